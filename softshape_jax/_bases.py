@@ -1,0 +1,235 @@
+"""Strain bases: ``kappa(s) = Phi(s) a`` (seed Sec. III-A), restricted to the arm's active strains.
+
+A *family* of scalar functions ``phi_i(s)`` on ``[0, L]`` is applied to every active strain component, so
+``Phi(s)`` is ``(3, n)`` with ``n = (number of functions) x (number of active strains)``. Coefficients are
+ordered function-major: ``a[i * C + c]`` multiplies ``phi_i`` in active strain ``c`` (e.g. for ``pwc2`` and
+``["twist", "bend_y"]``: twist and bend of segment 1, then twist and bend of segment 2).
+
+Names (``N`` a positive integer):
+
+============  =========================================================  ===================
+name          functions                                                  count per strain
+============  =========================================================  ===================
+``pwcN``      indicators of ``N`` equal segments (``pwc1`` = constant)   ``N``
+``polyN``     Legendre polynomials ``P_0..P_N`` of ``2 s / L - 1``       ``N + 1``
+``chebN``     Chebyshev polynomials ``T_0..T_N`` of ``2 s / L - 1``      ``N + 1``
+``fourierN``  ``1, cos(2 pi k s / L), sin(2 pi k s / L)``, ``k <= N``    ``2 N + 1``
+``linN``      ``N >= 2`` piecewise-linear hats on equally spaced nodes   ``N``
+============  =========================================================  ===================
+
+``polyN`` spans the same functions as the seed's monomials ``1, s, ..., s^N`` (Table II's "order"), but its
+Legendre form keeps the normal equations well conditioned. A *custom* basis (e.g. a learned one) is a
+``softshape-basis/1`` JSON file of vector-valued functions sampled on an arc-length grid and interpolated
+linearly between samples::
+
+    {"format": "softshape-basis/1", "name": "learned", "length_mm": 287.0,
+     "strains": ["twist", "bend_y"], "s_mm": [0.0, ..., 287.0],
+     "functions": [[[k_twist, k_bend_y], ... one per s_mm], ... one per coefficient]}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._arm import STRAIN_NAMES, Arm
+from ._errors import InputError
+
+jax.config.update("jax_enable_x64", True)
+
+FAMILIES = ("pwc", "poly", "cheb", "fourier", "lin")
+BASIS_FORMAT = "softshape-basis/1"
+_NAME = re.compile(r"^(pwc|poly|cheb|fourier|lin)(\d+)$")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Basis:
+    """A strain basis for one arm. A pytree: the custom samples are traced, everything else is static.
+
+    Attributes:
+        name: ``"pwc2"``, ``"poly3"``, ... or the custom basis's name.
+        family: one of ``FAMILIES`` or ``"custom"``.
+        order: ``N`` in the name (0 for custom).
+        length_mm: arm length ``L``.
+        strain_indices: indices into ``kappa`` of the active strains.
+        num_functions: functions per strain (families) or vector functions (custom).
+        knots_mm: interior arc lengths where ``Phi`` is not smooth; integration grids must contain them.
+        samples_s_mm: custom only, ``(S,)`` sample arc lengths.
+        samples: custom only, ``(n, S, C)`` function values at the samples, ``C`` active strains.
+    """
+
+    name: str = dataclasses.field(metadata=dict(static=True))
+    family: str = dataclasses.field(metadata=dict(static=True))
+    order: int = dataclasses.field(metadata=dict(static=True))
+    length_mm: float = dataclasses.field(metadata=dict(static=True))
+    strain_indices: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))
+    num_functions: int = dataclasses.field(metadata=dict(static=True))
+    knots_mm: tuple[float, ...] = dataclasses.field(metadata=dict(static=True))
+    samples_s_mm: jax.Array | None = None
+    samples: jax.Array | None = None
+
+    @property
+    def num_coefficients(self) -> int:
+        """Length ``n`` of the coefficient vector ``a``."""
+        if self.family == "custom":
+            return self.num_functions
+        return self.num_functions * len(self.strain_indices)
+
+    @property
+    def piecewise_constant(self) -> bool:
+        """True when ``kappa`` is constant between knots, so one exponential per piece is exact."""
+        return self.family == "pwc"
+
+    def functions(self, s: jax.Array) -> jax.Array:
+        """Scalar basis functions ``phi_i(s)`` of a family basis; ``(...,) -> (..., num_functions)``."""
+        length, n = self.length_mm, self.num_functions
+        if self.family == "pwc":
+            # The tiny slack puts a node computed as ``L * j / N`` in segment j whatever its rounding.
+            segment = jnp.clip(jnp.floor(s * (n / length) + 1e-9), 0, n - 1)
+            return (segment[..., None] == jnp.arange(n)).astype(s.dtype)
+        if self.family == "lin":
+            spacing = length / (n - 1)
+            return jnp.maximum(0.0, 1.0 - jnp.abs(s[..., None] / spacing - jnp.arange(n)))
+        if self.family == "fourier":
+            k = jnp.arange(1, self.order + 1)
+            angle = (2.0 * jnp.pi / length) * s[..., None] * k
+            return jnp.concatenate([jnp.ones_like(s)[..., None], jnp.cos(angle), jnp.sin(angle)], -1)
+        x = 2.0 * s / length - 1.0
+        values = [jnp.ones_like(x), x]
+        for k in range(1, self.order):
+            if self.family == "poly":  # Bonnet: (k+1) P_{k+1} = (2k+1) x P_k - k P_{k-1}
+                values.append(((2 * k + 1) * x * values[k] - k * values[k - 1]) / (k + 1))
+            else:  # Chebyshev: T_{k+1} = 2 x T_k - T_{k-1}
+                values.append(2.0 * x * values[k] - values[k - 1])
+        return jnp.stack(values[: n], axis=-1)
+
+    def matrix(self, s: jax.Array) -> jax.Array:
+        """``Phi(s)``: arc lengths ``(...,)`` -> ``(..., 3, n)``, zero rows for inactive strains."""
+        s = jnp.asarray(s, dtype=jnp.float64)
+        select = np.zeros((3, len(self.strain_indices)))
+        select[list(self.strain_indices), np.arange(len(self.strain_indices))] = 1.0
+        if self.family == "custom":
+            return jnp.einsum("rc,...cn->...rn", select, self._interpolated_samples(s))
+        phi = self.functions(s)
+        return jnp.einsum("...i,rc->...ric", phi, select).reshape(s.shape + (3, self.num_coefficients))
+
+    def _interpolated_samples(self, s: jax.Array) -> jax.Array:
+        """Custom samples interpolated linearly at ``s``: ``(...,) -> (..., C, n)``."""
+        knots = self.samples_s_mm
+        left = jnp.clip(jnp.searchsorted(knots, s, side="right") - 1, 0, knots.shape[0] - 2)
+        weight = ((s - knots[left]) / (knots[left + 1] - knots[left]))[..., None, None]
+        lower = jnp.moveaxis(self.samples[:, left], 0, -1)
+        upper = jnp.moveaxis(self.samples[:, left + 1], 0, -1)
+        return (1.0 - weight) * lower + weight * upper
+
+    def strain(self, s: jax.Array, coefficients: jax.Array) -> jax.Array:
+        """``kappa(s) = Phi(s) a``: arc lengths ``(...,)``, coefficients ``(n,)`` -> ``(..., 3)`` (1/mm)."""
+        return jnp.einsum("...rn,n->...r", self.matrix(s), coefficients)
+
+
+def _family_basis(family: str, order: int, arm: Arm) -> Basis:
+    length = arm.length_mm
+    if family == "pwc":
+        if order < 1:
+            raise InputError("pwcN needs N >= 1 segments", key="basis")
+        count, knots = order, tuple(length * j / order for j in range(1, order))
+    elif family == "lin":
+        if order < 2:
+            raise InputError("linN needs N >= 2 nodes", key="basis")
+        count, knots = order, tuple(length * j / (order - 1) for j in range(1, order - 1))
+    elif family == "fourier":
+        if order < 1:
+            raise InputError("fourierN needs N >= 1 harmonics", key="basis")
+        count, knots = 2 * order + 1, ()
+    else:
+        count, knots = order + 1, ()
+    return Basis(f"{family}{order}", family, order, length, arm.strain_indices, count, knots)
+
+
+def basis(name: str | Path, arm: Arm) -> Basis:
+    """The basis called ``name`` (see the module docstring) for ``arm``, or one read from a JSON file.
+
+    Table II's parameter counts for ``strains = ["twist", "bend_y"]``: ``pwc1`` 2, ``pwc2`` 4, ``poly1`` 4,
+    ``poly2`` 6, ``poly3`` 8.
+    """
+    text = str(name)
+    match = _NAME.match(text)
+    if match:
+        return _family_basis(match.group(1), int(match.group(2)), arm)
+    if text.endswith(".json") or Path(text).is_file():
+        return load_basis(text, arm)
+    raise InputError(
+        f"unknown basis {text!r}: use pwcN, polyN, chebN, fourierN, linN (N a whole number) "
+        "or the path of a softshape-basis/1 JSON file",
+        key="basis",
+    )
+
+
+def load_basis(path: str | Path, arm: Arm) -> Basis:
+    """Read a custom ``softshape-basis/1`` file and check it fits ``arm``."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(), parse_constant=_refuse_constant)
+    except FileNotFoundError:
+        raise InputError("basis file not found", file=str(path)) from None
+    except (json.JSONDecodeError, ValueError) as error:
+        raise InputError(f"not valid JSON: {error}", file=str(path)) from None
+
+    def fail(message: str, key: str) -> InputError:
+        return InputError(message, file=str(path), key=key)
+
+    if not isinstance(doc, dict) or doc.get("format") != BASIS_FORMAT:
+        raise fail(f"expected format {BASIS_FORMAT!r}", "format")
+    strains = doc.get("strains")
+    if list(strains or []) != list(arm.strains):
+        raise fail(f"basis strains {strains} differ from the arm's {list(arm.strains)}", "strains")
+    length = doc.get("length_mm")
+    if not isinstance(length, int | float) or not math.isclose(length, arm.length_mm, rel_tol=1e-9):
+        raise fail(f"basis length {length} differs from the arm's {arm.length_mm} mm", "length_mm")
+    try:
+        s = np.asarray(doc.get("s_mm"), dtype=np.float64)
+        values = np.asarray(doc.get("functions"), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise fail("s_mm must be a list of numbers and functions a nested list of numbers",
+                   "functions") from None
+    if s.ndim != 1 or s.size < 2 or not np.all(np.diff(s) > 0) or s[0] != 0.0 or s[-1] != arm.length_mm:
+        raise fail("s_mm must increase strictly from 0 to length_mm", "s_mm")
+    if values.ndim != 3 or values.shape[1:] != (s.size, len(arm.strains)) or values.shape[0] < 1:
+        raise fail(f"functions must have shape (n, {s.size}, {len(arm.strains)}), got {values.shape}",
+                   "functions")
+    if not np.all(np.isfinite(values)):
+        raise fail("functions contain a non-finite number", "functions")
+    name = doc.get("name") or path.stem
+    return Basis(str(name), "custom", 0, arm.length_mm, arm.strain_indices, values.shape[0],
+                 tuple(float(x) for x in s[1:-1]), jnp.asarray(s), jnp.asarray(values))
+
+
+def save_basis(
+    path: str | Path, basis_: Basis, s_mm: np.ndarray | None = None, name: str | None = None
+) -> None:
+    """Write ``basis_`` sampled at ``s_mm`` (default: 129 points, plus its knots) as ``softshape-basis/1``."""
+    if s_mm is None:
+        s_mm = np.union1d(np.linspace(0.0, basis_.length_mm, 129), basis_.knots_mm)
+    s = jnp.asarray(s_mm, dtype=jnp.float64)
+    phi = np.asarray(basis_.matrix(s))[:, list(basis_.strain_indices), :]  # (S, C, n)
+    doc = {
+        "format": BASIS_FORMAT,
+        "name": name or basis_.name,
+        "length_mm": basis_.length_mm,
+        "strains": [STRAIN_NAMES[i] for i in basis_.strain_indices],
+        "s_mm": [float(x) for x in s_mm],
+        "functions": np.transpose(phi, (2, 0, 1)).tolist(),
+    }
+    Path(path).write_text(json.dumps(doc))
+
+
+def _refuse_constant(token: str):
+    raise ValueError(f"non-finite number {token}")

@@ -1,0 +1,115 @@
+"""The forward model: strain coefficients -> backbone poses -> silhouette points -> pixels.
+
+``ShapeModel`` bundles what is fixed for a dataset (arm, basis, camera, integration grid, integrator); it is a
+pytree whose sizes and kinds are static and whose values (camera parameters, grid nodes, custom basis samples)
+are traced, so one compiled function serves every value of the same shape and calibration can differentiate
+through the camera. :func:`forward` is the batched entry point; the ``*_single`` functions are per-frame and
+are what the solver ``vmap``s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._arm import Arm
+from ._bases import Basis
+from ._envelope import silhouette
+from ._kinematics import INTEGRATORS, Grid, integrate, make_grid
+
+jax.config.update("jax_enable_x64", True)
+
+DEFAULT_STEPS = 48
+"""Integration steps for bases that are not piecewise constant, when the caller gives none."""
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ShapeModel:
+    """Everything but the coefficients and the base pose that the pixels depend on.
+
+    Attributes:
+        arm: geometry and active strains (static).
+        basis: the strain basis (pytree).
+        camera: a camera model (pytree) with ``project`` and ``visible``.
+        grid: integration grid; its query points are the ``Q`` arc lengths ``s_mm`` the model reports.
+        integrator: ``"poe"``, ``"magnus2"`` or ``"magnus4"`` (static).
+    """
+
+    arm: Arm = dataclasses.field(metadata=dict(static=True))
+    basis: Basis
+    camera: Any
+    grid: Grid
+    integrator: str = dataclasses.field(metadata=dict(static=True))
+
+    @property
+    def s_mm(self) -> jax.Array:
+        """``(Q,)`` arc lengths at which poses and pixels are reported."""
+        return self.grid.nodes[self.grid.query_index]
+
+
+def make_model(
+    arm: Arm,
+    basis: Basis,
+    camera: Any,
+    s_mm: Sequence[float],
+    *,
+    integrator: str = "magnus4",
+    steps: int | None = None,
+) -> ShapeModel:
+    """A model reporting poses and pixels at arc lengths ``s_mm`` (e.g. the markers).
+
+    ``steps=None`` integrates piecewise-constant bases exactly (one exponential per constant piece) and other
+    bases with ``DEFAULT_STEPS`` steps; an explicit ``steps`` bounds every step by ``L / steps``.
+    """
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
+    if steps is None and not basis.piecewise_constant:
+        steps = DEFAULT_STEPS
+    grid = make_grid(arm.length_mm, s_mm, basis.knots_mm, steps)
+    return ShapeModel(arm, basis, camera, grid, integrator)
+
+
+def poses_single(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) -> jax.Array:
+    """Backbone poses ``X(s)`` at ``model.s_mm``: coefficients ``(n,)``, base ``(4, 4)`` -> ``(Q, 4, 4)``."""
+    return integrate(lambda s: model.basis.strain(s, coefficients), base_pose, model.grid, model.integrator)
+
+
+def edge_points(model: ShapeModel, poses: jax.Array) -> jax.Array:
+    """Camera-frame silhouette points ``(..., 2, 3)`` (left, right) of cross-sections ``(..., 4, 4)``."""
+    return silhouette(poses, model.arm.radius_mm)
+
+
+def pixels_single(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) -> jax.Array:
+    """Left/right edge pixels ``(Q, 2, 2)`` (``[marker, side, uv]``, side 0 left) for one frame."""
+    return model.camera.project(edge_points(model, poses_single(model, coefficients, base_pose)))
+
+
+class Projection(NamedTuple):
+    """What the forward model predicts for one or many frames.
+
+    Attributes:
+        poses: ``(..., Q, 4, 4)`` camera-from-body poses at ``s_mm``.
+        pixels: ``(..., Q, 2, 2)`` left/right edge pixels ``[u, v]``.
+        visible: ``(..., Q, 2)`` whether each edge point lies in the camera's view and image.
+    """
+
+    poses: jax.Array
+    pixels: jax.Array
+    visible: jax.Array
+
+
+def forward(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) -> Projection:
+    """Poses and pixels for coefficients ``(..., n)`` and base poses ``(..., 4, 4)`` (broadcast together)."""
+
+    def single(a, x0):
+        poses = poses_single(model, a, x0)
+        points = edge_points(model, poses)
+        return poses, model.camera.project(points), model.camera.visible(points)
+
+    batched = jnp.vectorize(single, signature="(n),(i,j)->(q,i,j),(q,s,u),(q,s)")
+    return Projection(*batched(jnp.asarray(coefficients, jnp.float64), jnp.asarray(base_pose, jnp.float64)))

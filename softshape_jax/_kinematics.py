@@ -1,0 +1,178 @@
+"""SE(3) kinematics of an inextensible rod: the exponential map and integrators of ``dX/ds = X Omega(s)``.
+
+A twist is a 6-vector ``xi = (omega, v)``; its matrix is ``[[hat(omega), v], [0, 0]]``. For the rod,
+``Omega(s) = (kappa(s), q)`` with ``q = e1`` (inextensible, unshearable: seed Sec. III).
+
+Integrators (seed Sec. II-A, eq. ``X(s_{k+1}) = X(s_k) exp((s_{k+1} - s_k) Omega(s_k))`` and the Magnus
+methods it cites), on a grid ``s_0 < ... < s_K`` with steps ``h_k``:
+
+- ``"poe"``: the paper's first-order product of exponentials, ``Omega`` at the left end of each step;
+- ``"magnus2"``: the midpoint (second-order Magnus) rule, ``Omega`` at the centre of each step;
+- ``"magnus4"``: the fourth-order Magnus rule with two Gauss points ``c_{1,2} = s_k + h (1/2 -+ sqrt(3)/6)``:
+  ``exp(h/2 (Omega_1 + Omega_2) + sqrt(3)/12 h^2 [Omega_1, Omega_2])`` — the bracket is ``[Omega_1, Omega_2]``
+  (not ``[Omega_2, Omega_1]``) because the group element multiplies from the right.
+
+For piecewise-constant strains on a grid whose nodes contain the breakpoints each step is one exact
+exponential, whatever the rule; :func:`make_grid` then needs no subdivision (``steps=None``).
+
+The running product ``X_0 E_0 E_1 ... E_{K-1}`` is a prefix product, computed with ``lax.associative_scan``:
+no Python loop over grid points, ``O(log K)`` sequential depth.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+jax.config.update("jax_enable_x64", True)
+
+INTEGRATORS = ("poe", "magnus2", "magnus4")
+
+# Below this squared angle the Taylor series of the exponential's coefficients is exact to float64
+# (first omitted term ~ theta^8 / 9!), and the closed forms would lose digits to cancellation.
+_SMALL_ANGLE_SQ = 1e-4
+
+
+def hat(omega: jax.Array) -> jax.Array:
+    """Skew-symmetric matrix ``[omega]_x`` with ``hat(a) @ b == cross(a, b)``; ``(..., 3) -> (..., 3, 3)``."""
+    x, y, z = omega[..., 0], omega[..., 1], omega[..., 2]
+    zero = jnp.zeros_like(x)
+    return jnp.stack(
+        [jnp.stack([zero, -z, y], -1), jnp.stack([z, zero, -x], -1), jnp.stack([-y, x, zero], -1)], -2
+    )
+
+
+def twist_matrix(xi: jax.Array) -> jax.Array:
+    """The 4x4 Lie-algebra matrix ``[[hat(omega), v], [0, 0]]`` of twists ``(..., 6)``; ``-> (..., 4, 4)``."""
+    top = jnp.concatenate([hat(xi[..., :3]), xi[..., 3:, None]], axis=-1)
+    return jnp.concatenate([top, jnp.zeros(xi.shape[:-1] + (1, 4), xi.dtype)], axis=-2)
+
+
+def lie_bracket(xi_a: jax.Array, xi_b: jax.Array) -> jax.Array:
+    """Twist coordinates of ``[A, B] = AB - BA`` for twists ``(..., 6)``: ``(wa x wb, wa x vb - wb x va)``."""
+    wa, va, wb, vb = xi_a[..., :3], xi_a[..., 3:], xi_b[..., :3], xi_b[..., 3:]
+    return jnp.concatenate([jnp.cross(wa, wb), jnp.cross(wa, vb) - jnp.cross(wb, va)], axis=-1)
+
+
+def _exp_coefficients(theta_sq: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``sin(t)/t``, ``(1 - cos t)/t^2``, ``(t - sin t)/t^3`` as functions of ``t^2``, NaN-free at 0.
+
+    Both branches of the ``where`` are evaluated (and differentiated), so the closed-form branch gets a
+    harmless ``t^2 = 1`` where the angle is small.
+    """
+    small = theta_sq < _SMALL_ANGLE_SQ
+    t2 = jnp.where(small, 1.0, theta_sq)
+    t = jnp.sqrt(t2)
+    s, c = jnp.sin(t), jnp.cos(t)
+    closed = (s / t, (1.0 - c) / t2, (t - s) / (t2 * t))
+    x = theta_sq
+    taylor = (
+        1.0 - x / 6.0 * (1.0 - x / 20.0 * (1.0 - x / 42.0)),
+        0.5 - x / 24.0 * (1.0 - x / 30.0 * (1.0 - x / 56.0)),
+        1.0 / 6.0 - x / 120.0 * (1.0 - x / 42.0 * (1.0 - x / 72.0)),
+    )
+    return tuple(jnp.where(small, ts, cs) for ts, cs in zip(taylor, closed, strict=True))
+
+
+def se3_exp(xi: jax.Array) -> jax.Array:
+    """Closed-form exponential of twists ``(..., 6)`` -> homogeneous transforms ``(..., 4, 4)``.
+
+    ``R = I + A W + B W^2`` (Rodrigues), ``V = I + B W + C W^2``, ``p = V v`` with ``W = hat(omega)``,
+    ``A = sin t / t``, ``B = (1 - cos t) / t^2``, ``C = (t - sin t) / t^3``, ``t = |omega|``.
+    Value and all derivatives are finite at and near ``omega = 0``.
+    """
+    omega, v = xi[..., :3], xi[..., 3:]
+    a, b, c = _exp_coefficients(jnp.sum(omega * omega, axis=-1))
+    w = hat(omega)
+    w2 = w @ w
+    eye = jnp.eye(3, dtype=xi.dtype)
+    rot = eye + a[..., None, None] * w + b[..., None, None] * w2
+    vmat = eye + b[..., None, None] * w + c[..., None, None] * w2
+    p = jnp.einsum("...ij,...j->...i", vmat, v)
+    top = jnp.concatenate([rot, p[..., None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], xi.dtype), xi.shape[:-1] + (1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+class Grid(NamedTuple):
+    """Integration grid over the arm.
+
+    Attributes:
+        nodes: ``(K + 1,)`` increasing arc lengths (mm) from 0 to ``L``; they contain every query arc
+            length and every knot of the strain basis.
+        query_index: ``(Q,)`` int indices into ``nodes`` of the query arc lengths, in the caller's order.
+    """
+
+    nodes: jax.Array
+    query_index: jax.Array
+
+
+def make_grid(
+    length_mm: float, query_s_mm: Sequence[float], knots_mm: Sequence[float] = (), steps: int | None = None
+) -> Grid:
+    """Build a grid containing ``0``, ``L``, the query points and the knots (host-side, numpy).
+
+    With ``steps=None`` the nodes are exactly those points (the exact choice for piecewise-constant strains).
+    Otherwise every interval between consecutive points is split evenly so that no step exceeds ``L / steps``:
+    about ``steps`` steps in all, plus at most one per point.
+    """
+    query = np.asarray(query_s_mm, dtype=np.float64).reshape(-1)
+    if query.size and (query.min() < 0.0 or query.max() > length_mm):
+        raise ValueError(f"query arc lengths must lie in [0, {length_mm}], got {query.min()}..{query.max()}")
+    points = np.unique(np.concatenate([[0.0, length_mm], query, np.asarray(knots_mm, np.float64)]))
+    if steps is not None:
+        if steps < 1:
+            raise ValueError(f"steps must be a positive integer, got {steps}")
+        h_max = length_mm / steps
+        pieces = [points[:1]]
+        for a, b in zip(points[:-1], points[1:], strict=True):
+            n = max(1, int(np.ceil((b - a) / h_max - 1e-9)))
+            pieces.append(np.linspace(a, b, n + 1)[1:])
+        points = np.concatenate(pieces)
+    index = np.searchsorted(points, query)
+    return Grid(nodes=jnp.asarray(points), query_index=jnp.asarray(index, dtype=jnp.int32))
+
+
+StrainFn = Callable[[jax.Array], jax.Array]
+"""``kappa(s)``: arc lengths ``(K,)`` -> strains ``(K, 3)``."""
+
+
+def _rod_twist(kappa: jax.Array) -> jax.Array:
+    """``Omega = (kappa, e1)`` as twists; ``(..., 3) -> (..., 6)``."""
+    e1 = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0], kappa.dtype), kappa.shape)
+    return jnp.concatenate([kappa, e1], axis=-1)
+
+
+def step_twists(strain: StrainFn, nodes: jax.Array, integrator: str) -> jax.Array:
+    """Twist of each step's exponential, ``(K, 6)``, for the rule ``integrator`` (see module docstring)."""
+    left, h = nodes[:-1], jnp.diff(nodes)[:, None]
+    if integrator == "poe":
+        return h * _rod_twist(strain(left))
+    if integrator == "magnus2":
+        return h * _rod_twist(strain(left + 0.5 * h[:, 0]))
+    if integrator == "magnus4":
+        offset = np.sqrt(3.0) / 6.0
+        xi1 = _rod_twist(strain(left + (0.5 - offset) * h[:, 0]))
+        xi2 = _rod_twist(strain(left + (0.5 + offset) * h[:, 0]))
+        return 0.5 * h * (xi1 + xi2) + (np.sqrt(3.0) / 12.0) * h**2 * lie_bracket(xi1, xi2)
+    raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
+
+
+def integrate(strain: StrainFn, base_pose: jax.Array, grid: Grid, integrator: str = "magnus4") -> jax.Array:
+    """Poses ``X(s)`` at the grid's query points, ``(Q, 4, 4)``, camera-from-body.
+
+    Args:
+        strain: ``kappa(s)``, ``(K,) -> (K, 3)``.
+        base_pose: ``(4, 4)`` camera-from-base ``X(0)``.
+        grid: the integration grid (static size).
+        integrator: ``"poe"``, ``"magnus2"`` or ``"magnus4"`` (static).
+    """
+    steps = se3_exp(step_twists(strain, grid.nodes, integrator))
+    prefix = lax.associative_scan(jnp.matmul, steps)
+    at_nodes = jnp.concatenate([base_pose[None], base_pose @ prefix], axis=0)
+    return at_nodes[grid.query_index]

@@ -1,0 +1,142 @@
+"""Strain bases: sizes (Table II), the functions themselves, spans, custom files."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from numpy.polynomial import chebyshev, legendre
+
+from softshape_jax import Arm, InputError, basis, load_basis, save_basis
+
+ARM = Arm(length_mm=287.0, radius_mm=12.0, strains=("twist", "bend_y"))
+S = jnp.linspace(0.0, 287.0, 57)
+
+
+TABLE_II_AND_MORE = [("pwc1", 2), ("pwc2", 4), ("poly1", 4), ("poly2", 6), ("poly3", 8),
+                     ("cheb2", 6), ("fourier1", 6), ("lin3", 6)]
+
+
+@pytest.mark.parametrize(("name", "count"), TABLE_II_AND_MORE)
+def test_parameter_counts_match_table_ii(name, count):
+    assert basis(name, ARM).num_coefficients == count
+
+
+def test_all_three_strains_triple_the_count_per_function():
+    assert basis("pwc2", Arm(287.0, 12.0, ("twist", "bend_y", "bend_z"))).num_coefficients == 6
+
+
+def test_phi_places_functions_in_the_active_rows_function_major():
+    b = basis("pwc2", ARM)
+    phi = np.asarray(b.matrix(jnp.array([10.0, 200.0])))
+    assert phi.shape == (2, 3, 4)
+    # Near the base only segment 1 is on; twist is row 0, bend_y row 1, bend_z row 2 stays zero.
+    np.testing.assert_array_equal(phi[0], [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 0]])
+    np.testing.assert_array_equal(phi[1], [[0, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, 0]])
+    kappa = np.asarray(b.strain(jnp.array([10.0, 200.0]), jnp.array([1.0, 2.0, 3.0, 4.0])))
+    np.testing.assert_array_equal(kappa, [[1, 2, 0], [3, 4, 0]])
+
+
+def test_pwc_segments_are_half_open_and_the_tip_belongs_to_the_last():
+    phi = np.asarray(basis("pwc3", ARM).functions(jnp.array([0.0, 287.0 / 3, 2 * 287.0 / 3, 287.0])))
+    np.testing.assert_array_equal(np.argmax(phi, axis=1), [0, 1, 2, 2])
+    np.testing.assert_array_equal(phi.sum(axis=1), 1.0)
+
+
+def test_polynomial_families_match_numpy_reference_polynomials():
+    x = 2.0 * np.asarray(S) / 287.0 - 1.0
+    legendre_values = np.asarray(basis("poly3", ARM).functions(S))
+    chebyshev_values = np.asarray(basis("cheb3", ARM).functions(S))
+    for k in range(4):
+        unit = np.eye(4)[k]
+        np.testing.assert_allclose(legendre_values[:, k], legendre.legval(x, unit), atol=1e-13)
+        np.testing.assert_allclose(chebyshev_values[:, k], chebyshev.chebval(x, unit), atol=1e-13)
+
+
+def test_legendre_poly_spans_the_papers_monomials():
+    # Every monomial s^k, k <= 3, is an exact combination of the poly3 functions (same span as Table II).
+    phi = np.asarray(basis("poly3", ARM).functions(S))
+    for k in range(4):
+        target = (np.asarray(S) / 287.0) ** k
+        coef, *_ = np.linalg.lstsq(phi, target, rcond=None)
+        np.testing.assert_allclose(phi @ coef, target, atol=1e-12)
+    assert np.linalg.cond(phi) < 10.0  # monomials in mm would be ~1e10
+
+
+def test_lin_hats_are_a_partition_of_unity_and_interpolate_nodes():
+    b = basis("lin4", ARM)
+    phi = np.asarray(b.functions(S))
+    np.testing.assert_allclose(phi.sum(axis=1), 1.0, atol=1e-14)
+    nodes = jnp.linspace(0.0, 287.0, 4)
+    np.testing.assert_allclose(np.asarray(b.functions(nodes)), np.eye(4), atol=1e-14)
+    assert b.knots_mm == pytest.approx([287.0 / 3, 2 * 287.0 / 3])
+
+
+def test_fourier_functions():
+    phi = np.asarray(basis("fourier2", ARM).functions(S))
+    w = 2 * np.pi * np.asarray(S) / 287.0
+    np.testing.assert_allclose(phi, np.stack([np.ones_like(w), np.cos(w), np.cos(2 * w), np.sin(w),
+                                              np.sin(2 * w)], 1), atol=1e-13)
+
+
+@pytest.mark.parametrize("bad", ["pwc", "pwc0", "lin1", "spline3", "poly-1", "fourier0"])
+def test_unknown_or_invalid_names_are_refused(bad):
+    with pytest.raises(InputError, match="basis"):
+        basis(bad, ARM)
+
+
+def test_custom_basis_round_trip_reproduces_the_sampled_basis(tmp_path):
+    path = tmp_path / "learned.json"
+    save_basis(path, basis("poly2", ARM), name="learned")
+    custom = basis(str(path), ARM)
+    assert custom.name == "learned" and custom.num_coefficients == 6
+    a = jnp.array([0.01, -0.02, 0.003, 0.004, -0.001, 0.002])
+    s_nodes = jnp.asarray(json.loads(path.read_text())["s_mm"])
+    np.testing.assert_allclose(np.asarray(custom.strain(s_nodes, a)),
+                               np.asarray(basis("poly2", ARM).strain(s_nodes, a)), atol=1e-15)
+    # Linear between samples, so halfway between two samples it is their mean.
+    mid = 0.5 * (s_nodes[3] + s_nodes[4])
+    np.testing.assert_allclose(np.asarray(custom.strain(mid, a)),
+                               0.5 * np.asarray(custom.strain(s_nodes[3], a) + custom.strain(s_nodes[4], a)))
+    # Its samples are traced: a jitted strain sees new sample values without recompiling.
+    traces = []
+
+    @jax.jit
+    def strain(b, s):
+        traces.append(1)
+        return b.strain(s, a)
+
+    strain(custom, S)
+    strain(jax.tree_util.tree_map(lambda x: 2.0 * x, custom), S)
+    assert len(traces) == 1
+
+
+def _custom_doc(**changes):
+    doc = {"format": "softshape-basis/1", "name": "x", "length_mm": 287.0, "strains": ["twist", "bend_y"],
+           "s_mm": [0.0, 100.0, 287.0], "functions": [[[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]]]}
+    doc.update(changes)
+    return doc
+
+
+@pytest.mark.parametrize(("changes", "key"), [
+    ({"format": "other"}, "format"),
+    ({"strains": ["twist"]}, "strains"),
+    ({"length_mm": 250.0}, "length_mm"),
+    ({"s_mm": [0.0, 300.0, 287.0]}, "s_mm"),
+    ({"functions": [[[1.0, 0.0], [1.0, 0.0]]]}, "functions"),
+])
+def test_malformed_custom_basis_files_are_refused(tmp_path, changes, key):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(_custom_doc(**changes)))
+    with pytest.raises(InputError, match=key) as info:
+        load_basis(path, ARM)
+    assert "bad.json" in str(info.value)
+
+
+def test_non_finite_values_in_custom_basis_are_refused(tmp_path):
+    path = tmp_path / "nan.json"
+    path.write_text(json.dumps(_custom_doc()).replace("[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]",
+                                                      "[1.0, 0.0], [NaN, 0.0], [1.0, 0.0]"))
+    with pytest.raises(InputError, match="non-finite"):
+        load_basis(path, ARM)
