@@ -15,8 +15,9 @@ methods it cites), on a grid ``s_0 < ... < s_K`` with steps ``h_k``:
 For piecewise-constant strains on a grid whose nodes contain the breakpoints each step is one exact
 exponential, whatever the rule; :func:`make_grid` then needs no subdivision (``steps=None``).
 
-The running product ``X_0 E_0 E_1 ... E_{K-1}`` is a prefix product, computed with ``lax.associative_scan``:
-no Python loop over grid points, ``O(log K)`` sequential depth.
+The running product ``X_0 E_0 E_1 ... E_{K-1}`` is a ``lax.scan`` over the steps (no Python loop over grid
+points). On CPU it beats ``lax.associative_scan`` (measured 0.7 vs 1.7 ms for 100 frames of 56 steps, and
+6.4 vs 8.0 ms with a 4-column ``jacfwd``): the work per step is tiny and the tree costs extra passes.
 """
 
 from __future__ import annotations
@@ -79,24 +80,45 @@ def _exp_coefficients(theta_sq: jax.Array) -> tuple[jax.Array, jax.Array, jax.Ar
     return tuple(jnp.where(small, ts, cs) for ts, cs in zip(taylor, closed, strict=True))
 
 
+def _se3_exp_parts(xi: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Rotation ``(..., 3, 3)`` and translation ``(..., 3)`` of ``exp(xi)`` for twists ``(..., 6)``.
+
+    ``R = I + A W + B W^2`` (Rodrigues), ``p = v + B (omega x v) + C omega x (omega x v)`` with
+    ``W = hat(omega)``, ``A = sin t / t``, ``B = (1 - cos t) / t^2``, ``C = (t - sin t) / t^3``, ``t = |omega|``,
+    and ``W^2 = omega omega^T - t^2 I`` written out, so no small matrix products are needed.
+    """
+    omega, v = xi[..., :3], xi[..., 3:]
+    theta_sq = jnp.sum(omega * omega, axis=-1)
+    a, b, c = _exp_coefficients(theta_sq)
+    w = hat(omega)
+    w_sq = omega[..., :, None] * omega[..., None, :] - theta_sq[..., None, None] * jnp.eye(3, dtype=xi.dtype)
+    rot = jnp.eye(3, dtype=xi.dtype) + a[..., None, None] * w + b[..., None, None] * w_sq
+    cross_v = jnp.cross(omega, v)
+    p = v + b[..., None] * cross_v + c[..., None] * jnp.cross(omega, cross_v)
+    return rot, p
+
+
+def _homogeneous(rot: jax.Array, p: jax.Array) -> jax.Array:
+    """``[[R, p], [0, 1]]`` ``(..., 4, 4)`` from ``R (..., 3, 3)`` and ``p (..., 3)``."""
+    top = jnp.concatenate([rot, p[..., None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], rot.dtype), rot.shape[:-2] + (1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
 def se3_exp(xi: jax.Array) -> jax.Array:
     """Closed-form exponential of twists ``(..., 6)`` -> homogeneous transforms ``(..., 4, 4)``.
 
-    ``R = I + A W + B W^2`` (Rodrigues), ``V = I + B W + C W^2``, ``p = V v`` with ``W = hat(omega)``,
-    ``A = sin t / t``, ``B = (1 - cos t) / t^2``, ``C = (t - sin t) / t^3``, ``t = |omega|``.
-    Value and all derivatives are finite at and near ``omega = 0``.
+    Value and all derivatives are finite at and near ``omega = 0`` (see ``_exp_coefficients``).
     """
-    omega, v = xi[..., :3], xi[..., 3:]
-    a, b, c = _exp_coefficients(jnp.sum(omega * omega, axis=-1))
-    w = hat(omega)
-    w2 = w @ w
-    eye = jnp.eye(3, dtype=xi.dtype)
-    rot = eye + a[..., None, None] * w + b[..., None, None] * w2
-    vmat = eye + b[..., None, None] * w + c[..., None, None] * w2
-    p = jnp.einsum("...ij,...j->...i", vmat, v)
-    top = jnp.concatenate([rot, p[..., None]], axis=-1)
-    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], xi.dtype), xi.shape[:-1] + (1, 4))
-    return jnp.concatenate([top, bottom], axis=-2)
+    return _homogeneous(*_se3_exp_parts(xi))
+
+
+def _compose(first: tuple[jax.Array, jax.Array], second: tuple[jax.Array, jax.Array]):
+    """``(R1, p1) (R2, p2) = (R1 R2, R1 p2 + p1)`` for batched rotations and translations."""
+    r1, p1 = first
+    r2, p2 = second
+    rot = jnp.sum(r1[..., :, :, None] * r2[..., None, :, :], axis=-2)
+    return rot, jnp.sum(r1 * p2[..., None, :], axis=-1) + p1
 
 
 class Grid(NamedTuple):
@@ -172,7 +194,12 @@ def integrate(strain: StrainFn, base_pose: jax.Array, grid: Grid, integrator: st
         grid: the integration grid (static size).
         integrator: ``"poe"``, ``"magnus2"`` or ``"magnus4"`` (static).
     """
-    steps = se3_exp(step_twists(strain, grid.nodes, integrator))
-    prefix = lax.associative_scan(jnp.matmul, steps)
-    at_nodes = jnp.concatenate([base_pose[None], base_pose @ prefix], axis=0)
-    return at_nodes[grid.query_index]
+    def advance(pose, step):
+        pose = _compose(pose, step)
+        return pose, pose
+
+    base = (base_pose[:3, :3], base_pose[:3, 3])
+    _, (rot, p) = lax.scan(advance, base, _se3_exp_parts(step_twists(strain, grid.nodes, integrator)))
+    rot = jnp.concatenate([base[0][None], rot])[grid.query_index]
+    p = jnp.concatenate([base[1][None], p])[grid.query_index]
+    return _homogeneous(rot, p)

@@ -1,0 +1,548 @@
+"""Reading, validating and writing ``softshape-dataset/1`` folders (``shared/spec/dataset-format.md``).
+
+``load_dataset`` either returns a complete ``Dataset`` or raises exactly one ``InputError`` that names the
+file, the frame and the key at fault; it never returns a partial result. ``save_dataset`` writes a copy of a
+dataset folder (with, say, a calibrated base pose) atomically: it builds the copy in a hidden sibling folder
+and renames it into place, so a failure leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from ._arm import Arm
+from ._camera import load_camera
+from ._errors import InputError
+
+DATASET_FORMAT = "softshape-dataset/1"
+"""The value of a dataset's ``format`` key."""
+
+_SIDES = ("left_px", "right_px")
+_ROTATION_TOL = 1e-6
+_QUATERNION_NORM_TOL = 1e-3
+_KEEP: Any = object()
+
+
+@dataclasses.dataclass(frozen=True, eq=False, repr=False)
+class Dataset:
+    """A validated dataset, the solver's input: ``F`` frames, ``M`` markers; arrays are float64 unless noted.
+
+    Attributes:
+        path: the dataset folder (absolute).
+        arm: the arm's geometry.
+        camera: the camera model, as built by ``load_camera``.
+        camera_spec: the ``camera`` object of dataset.json as written, kept to write it back.
+        markers_s_mm: ``(M,)`` strictly increasing arc lengths of the markers, in ``[0, arm.length_mm]``.
+        base_pose: ``(4, 4)`` camera-from-base transform ``X(0)``, or None when it must be calibrated.
+        frame_ids: ``F`` unique frame ids, in file order.
+        observations: ``(F, M, 2, 2)`` edge pixels ``[frame, marker, side, (u, v)]``, side 0 left and 1 right;
+            0.0 (never NaN) where not observed.
+        observed: ``(F, M, 2)`` bool, True where ``observations`` holds a measured edge.
+        has_edges: ``(F,)`` bool, False for frames without ``left_px``/``right_px`` (edges from their image).
+        images: ``F`` absolute image paths, None for frames without an image.
+        tracker_position_mm: ``(F, 3)`` sensor positions in the tracker's own source frame, 0 where absent.
+        tracker_quaternion_wxyz: ``(F, 4)`` unit quaternions ``[w, x, y, z]`` of the sensor; 0 where absent.
+        has_tracker: ``(F,)`` bool, True for frames with a tracker pose.
+        inputs: actuation input name -> ``(F,)`` values, NaN for frames without that input.
+        raw: the parsed dataset.json as read (unknown keys included); ``save_dataset`` writes it back with the
+            typed fields above taking precedence.
+    """
+
+    path: Path
+    arm: Arm
+    camera: Any
+    camera_spec: dict
+    markers_s_mm: np.ndarray
+    base_pose: np.ndarray | None
+    frame_ids: tuple[str, ...]
+    observations: np.ndarray
+    observed: np.ndarray
+    has_edges: np.ndarray
+    images: tuple[Path | None, ...]
+    tracker_position_mm: np.ndarray
+    tracker_quaternion_wxyz: np.ndarray
+    has_tracker: np.ndarray
+    inputs: dict[str, np.ndarray]
+    raw: dict
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frame_ids)
+
+    @property
+    def num_markers(self) -> int:
+        return len(self.markers_s_mm)
+
+    def with_base_pose(self, base_pose: Any) -> Dataset:
+        """A copy with ``base_pose`` (``(4, 4)`` array-like, or None) in place of the current one.
+
+        Raises:
+            InputError: ``base_pose`` is not a rigid transform.
+        """
+        if base_pose is None:
+            return dataclasses.replace(self, base_pose=None)
+        try:
+            pose = np.array(base_pose, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"expected a 4x4 matrix, got {base_pose!r:.60}", key="base_pose") from None
+        return dataclasses.replace(self, base_pose=_checked_pose(pose, _Where()))
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.path)!r}, num_frames={self.num_frames}, num_markers={self.num_markers})"
+
+
+def load_dataset(path: str | os.PathLike) -> Dataset:
+    """Read and validate a dataset.
+
+    Args:
+        path: the dataset folder, or its dataset.json.
+
+    Raises:
+        InputError: anything in the dataset breaks ``shared/spec/dataset-format.md``; the message names the
+            file, the frame (its id, or ``#index`` when the id itself is at fault) and the key.
+    """
+    json_path = Path(path)
+    if json_path.is_dir():
+        json_path = json_path / "dataset.json"
+    where = _Where(str(json_path))
+    return _parse_dataset(_read_json(json_path, where), json_path.parent.resolve(), where)
+
+
+def save_dataset(dataset: Dataset, out_dir: str | os.PathLike, *, base_pose: Any = _KEEP) -> Path:
+    """Write ``dataset`` as a new dataset folder ``out_dir``, atomically.
+
+    The new dataset.json is ``dataset.raw`` (unknown keys kept) with ``dataset.base_pose`` written in; the
+    camera file and the images are copied to the same relative paths (a file outside the source folder is not
+    copied but referenced by its absolute path). ``out_dir`` may be missing, empty, or a previous dataset
+    folder, which is replaced as a whole.
+
+    Args:
+        dataset: the dataset to write.
+        out_dir: the folder to create or replace.
+        base_pose: ``(4, 4)`` camera-from-base transform (or None) to write instead of ``dataset.base_pose``.
+
+    Returns:
+        ``out_dir``, resolved.
+
+    Raises:
+        InputError: ``out_dir`` is (or holds) the source folder, or is a non-empty folder that is not a
+            dataset; ``base_pose`` is not a rigid transform; or writing failed. ``out_dir`` is then left as
+            it was.
+    """
+    if base_pose is not _KEEP:
+        dataset = dataset.with_base_pose(base_pose)
+    out = Path(out_dir).resolve()
+    _check_can_replace(out, dataset.path.resolve())
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent,
+                                         ignore_cleanup_errors=True) as staging:
+            built = Path(staging) / "dataset"
+            _write_folder(dataset, built)
+            _move_into_place(built, out, trash=Path(staging) / "previous")
+    except OSError as err:
+        raise InputError(f"could not write the dataset: {err}", file=str(out)) from None
+    return out
+
+
+# --- reading ------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class _Where:
+    """Where in the input a value sits, to build refusals."""
+
+    file: str | None = None
+    frame: str | None = None
+
+    def in_frame(self, frame: str) -> _Where:
+        return dataclasses.replace(self, frame=frame)
+
+    def refuse(self, key: str | None, message: str) -> InputError:
+        return InputError(message, file=self.file, frame=self.frame, key=key)
+
+
+class _Frame(NamedTuple):
+    """One validated frame, before stacking."""
+
+    id: str
+    uv: np.ndarray  # (M, 2, 2)
+    observed: np.ndarray  # (M, 2) bool
+    has_edges: bool
+    image: Path | None
+    tracker_position_mm: np.ndarray  # (3,)
+    tracker_quaternion_wxyz: np.ndarray  # (4,)
+    has_tracker: bool
+    inputs: dict[str, float]
+
+
+def _read_json(json_path: Path, where: _Where) -> Any:
+    try:
+        text = json_path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise where.refuse(None, "no such file") from None
+    except UnicodeDecodeError as err:
+        raise where.refuse(None, f"not UTF-8 text (byte {err.start})") from None
+    except OSError as err:
+        raise where.refuse(None, f"cannot read: {err.strerror}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        position = f"line {err.lineno}, column {err.colno}"
+        raise where.refuse(None, f"not valid JSON: {err.msg} at {position}") from None
+    except RecursionError:
+        raise where.refuse(None, "not valid JSON: nested too deeply") from None
+
+
+def _parse_dataset(doc: Any, folder: Path, where: _Where) -> Dataset:
+    if not isinstance(doc, dict):
+        raise where.refuse(None, f"expected a JSON object at the top level, got {_describe(doc)}")
+    if _required(doc, "format", where) != DATASET_FORMAT:
+        raise where.refuse("format", f"expected {DATASET_FORMAT!r}, got {_describe(doc['format'])}")
+    _refuse_non_finite(doc, where)
+    arm = _parse_arm(_required(doc, "arm", where), where)
+    camera_spec = _object(_required(doc, "camera", where), where, "camera")
+    camera = _load_camera(camera_spec, folder, where)
+    markers_s_mm = _parse_markers(_required(doc, "markers_s_mm", where), arm.length_mm, where)
+    base_pose = _parse_base_pose(doc.get("base_pose"), where)
+    frames = _parse_frames(_required(doc, "frames", where), len(markers_s_mm), folder, where)
+    input_names = dict.fromkeys(name for frame in frames for name in frame.inputs)
+    return Dataset(
+        path=folder,
+        arm=arm,
+        camera=camera,
+        camera_spec=camera_spec,
+        markers_s_mm=markers_s_mm,
+        base_pose=base_pose,
+        frame_ids=tuple(frame.id for frame in frames),
+        observations=np.stack([frame.uv for frame in frames]),
+        observed=np.stack([frame.observed for frame in frames]),
+        has_edges=np.array([frame.has_edges for frame in frames]),
+        images=tuple(frame.image for frame in frames),
+        tracker_position_mm=np.stack([frame.tracker_position_mm for frame in frames]),
+        tracker_quaternion_wxyz=np.stack([frame.tracker_quaternion_wxyz for frame in frames]),
+        has_tracker=np.array([frame.has_tracker for frame in frames]),
+        inputs={name: np.array([frame.inputs.get(name, np.nan) for frame in frames]) for name in input_names},
+        raw=doc,
+    )
+
+
+def _refuse_non_finite(doc: dict, where: _Where) -> None:
+    """Refuse NaN and infinities anywhere, unknown keys included: Python's json reads the non-standard
+    ``NaN``/``Infinity`` literals (and ``1e999`` as inf), and they could not be written back as JSON."""
+    scopes = [(where, {name: value for name, value in doc.items() if name != "frames"})]
+    if isinstance(doc.get("frames"), list):
+        scopes += [(where.in_frame(_frame_label(frame, i)), frame) for i, frame in enumerate(doc["frames"])]
+    for scope, value in scopes:
+        for key, number in _non_finite_numbers(value):
+            raise scope.refuse(key, f"expected a finite number, got {number}")
+
+
+def _non_finite_numbers(value: Any) -> Iterator[tuple[str, float]]:
+    """Yield ``(key path, number)`` for the non-finite numbers in a JSON value, in document order."""
+    pending = [("", value)]  # a stack rather than recursion: JSON may nest deeper than Python's stack
+    while pending:
+        key, item = pending.pop()
+        if isinstance(item, dict):
+            pending.extend(reversed([(f"{key}.{name}" if key else name, v) for name, v in item.items()]))
+        elif isinstance(item, list):
+            pending.extend(reversed([(f"{key}[{i}]", v) for i, v in enumerate(item)]))
+        elif _is_number(item) and not _is_finite(item):
+            yield key, item
+
+
+def _parse_arm(value: Any, where: _Where) -> Arm:
+    arm = _object(value, where, "arm")
+    length_mm = _number(_required(arm, "length_mm", where, "arm."), where, "arm.length_mm")
+    radius_mm = _number(_required(arm, "radius_mm", where, "arm."), where, "arm.radius_mm")
+    strains = _required(arm, "strains", where, "arm.")
+    if not isinstance(strains, list) or not all(isinstance(name, str) for name in strains):
+        raise where.refuse("arm.strains", f"expected a list of strain names, got {_describe(strains)}")
+    try:
+        return Arm(length_mm, radius_mm, tuple(strains))
+    except InputError as err:
+        raise where.refuse(err.key, err.reason) from None
+
+
+def _load_camera(spec: dict, folder: Path, where: _Where) -> Any:
+    try:
+        return load_camera(spec, base_dir=folder)
+    except InputError as err:
+        raise _camera_refusal(err, where) from None
+
+
+def _camera_refusal(err: InputError, where: _Where) -> InputError:
+    """Re-address a camera refusal to dataset.json, under a ``camera.`` key."""
+    if err.file is not None and err.file != where.file:
+        # The problem is inside the camera file: keep its own location in the message.
+        return where.refuse("camera.file", str(err))
+    key = err.key or "camera"
+    return where.refuse(key if key.startswith("camera") else f"camera.{key}", err.reason)
+
+
+def _parse_markers(value: Any, length_mm: float, where: _Where) -> np.ndarray:
+    s_mm = _numbers(value, where, "markers_s_mm", what="a list of arc lengths in mm")
+    if s_mm.size == 0:
+        raise where.refuse("markers_s_mm", "expected at least one marker")
+    for m, s in enumerate(s_mm):
+        if not 0.0 <= s <= length_mm:
+            raise where.refuse(f"markers_s_mm[{m}]", f"{s} mm is outside the arm's [0, {length_mm}] mm")
+    for m in range(1, len(s_mm)):
+        if s_mm[m] <= s_mm[m - 1]:
+            raise where.refuse(f"markers_s_mm[{m}]",
+                               f"arc lengths must increase strictly, got {s_mm[m - 1]} then {s_mm[m]}")
+    return s_mm
+
+
+def _parse_base_pose(value: Any, where: _Where) -> np.ndarray | None:
+    if value is None:
+        return None
+    ok = isinstance(value, list) and len(value) == 4 and all(
+        isinstance(row, list) and len(row) == 4 and all(_is_number(x) for x in row) for row in value
+    )
+    if not ok:
+        raise where.refuse("base_pose", f"expected a 4x4 matrix of numbers or null, got {_describe(value)}")
+    return _checked_pose(np.array(value, dtype=np.float64), where)
+
+
+def _checked_pose(pose: np.ndarray, where: _Where) -> np.ndarray:
+    """``pose`` itself if it is a finite rigid transform. Taken as given, never re-orthonormalised."""
+    if pose.shape != (4, 4):
+        raise where.refuse("base_pose", f"expected a 4x4 matrix, got shape {pose.shape}")
+    if not np.all(np.isfinite(pose)):
+        raise where.refuse("base_pose", "expected finite numbers, got NaN or infinity")
+    if not np.array_equal(pose[3], [0.0, 0.0, 0.0, 1.0]):
+        raise where.refuse("base_pose", f"expected the bottom row [0, 0, 0, 1], got {pose[3].tolist()}")
+    rotation = pose[:3, :3]
+    error = np.abs(rotation.T @ rotation - np.eye(3)).max()
+    det = np.linalg.det(rotation)
+    if error > _ROTATION_TOL or abs(det - 1.0) > _ROTATION_TOL:
+        raise where.refuse("base_pose", f"the top-left 3x3 block is not a rotation: max |R^T R - I| = "
+                                        f"{error:.3g}, det R = {det:.9g}")
+    return pose
+
+
+def _parse_frames(value: Any, num_markers: int, folder: Path, where: _Where) -> list[_Frame]:
+    if not isinstance(value, list) or not value:
+        raise where.refuse("frames", f"expected a non-empty list of frames, got {_describe(value)}")
+    index_of_id: dict[str, int] = {}
+    frames = []
+    for index, frame in enumerate(value):
+        at_index = where.in_frame(f"#{index}")
+        if not isinstance(frame, dict):
+            raise at_index.refuse(None, f"expected a frame object, got {_describe(frame)}")
+        frame_id = _required(frame, "id", at_index)
+        if not isinstance(frame_id, str) or not frame_id:
+            raise at_index.refuse("id", f"expected a non-empty string, got {_describe(frame_id)}")
+        if frame_id in index_of_id:
+            raise at_index.refuse("id", f"{frame_id!r} is already the id of frame #{index_of_id[frame_id]}")
+        index_of_id[frame_id] = index
+        frames.append(_parse_frame(frame, num_markers, folder, where.in_frame(frame_id)))
+    return frames
+
+
+def _parse_frame(frame: dict, num_markers: int, folder: Path, where: _Where) -> _Frame:
+    """One frame. An optional key set to null counts as absent."""
+    edges = _parse_edges(frame, num_markers, where)
+    image = _parse_image(frame.get("image"), folder, where)
+    if edges is None and image is None:
+        raise where.refuse("image", "a frame without left_px/right_px needs an image to take its edges from")
+    tracker = _parse_tracker(frame.get("tracker"), where)
+    uv, observed = edges or (np.zeros((num_markers, 2, 2)), np.zeros((num_markers, 2), dtype=bool))
+    position_mm, quaternion_wxyz = tracker or (np.zeros(3), np.zeros(4))
+    return _Frame(
+        id=frame["id"],
+        uv=uv,
+        observed=observed,
+        has_edges=edges is not None,
+        image=image,
+        tracker_position_mm=position_mm,
+        tracker_quaternion_wxyz=quaternion_wxyz,
+        has_tracker=tracker is not None,
+        inputs=_parse_inputs(frame.get("inputs"), where),
+    )
+
+
+def _parse_edges(frame: dict, num_markers: int, where: _Where) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(M, 2, 2)`` edge pixels and their ``(M, 2)`` mask, or None when the frame gives neither list."""
+    given = [frame.get(side) is not None for side in _SIDES]
+    if not any(given):
+        return None
+    if not all(given):
+        present, missing = _SIDES if given[0] else _SIDES[::-1]
+        raise where.refuse(missing, f"{present} is given without {missing}: give both lists or neither")
+    uv = np.zeros((num_markers, 2, 2))
+    observed = np.zeros((num_markers, 2), dtype=bool)
+    for side, key in enumerate(_SIDES):
+        entries = frame[key]
+        if not isinstance(entries, list) or len(entries) != num_markers:
+            raise where.refuse(key, f"expected a list of {num_markers} entries (one per marker), "
+                                    f"got {_describe(entries)}")
+        for m, entry in enumerate(entries):
+            if entry is not None:
+                uv[m, side] = _numbers(entry, where, f"{key}[{m}]", length=2, what="[u, v] or null")
+                observed[m, side] = True
+    return uv, observed
+
+
+def _parse_image(value: Any, folder: Path, where: _Where) -> Path | None:
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value:
+        raise where.refuse("image", f"expected a path relative to the dataset folder, got {_describe(value)}")
+    image = (folder / value).resolve()
+    if not image.is_file():
+        raise where.refuse("image", f"no such file: {image}")
+    return image
+
+
+def _parse_tracker(value: Any, where: _Where) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(3,)`` position and ``(4,)`` unit quaternion, or None when the frame has no tracker pose."""
+    if value is None:
+        return None
+    tracker = _object(value, where, "tracker")
+    position_mm = _numbers(_required(tracker, "position_mm", where, "tracker."), where,
+                           "tracker.position_mm", length=3)
+    quaternion = _numbers(_required(tracker, "quaternion_wxyz", where, "tracker."), where,
+                          "tracker.quaternion_wxyz", length=4)
+    norm = np.linalg.norm(quaternion)
+    # Rounded unit quaternions are normalised; anything further off is a mistake, not rounding.
+    if abs(norm - 1.0) > _QUATERNION_NORM_TOL:
+        raise where.refuse("tracker.quaternion_wxyz", f"expected a unit quaternion, its norm is {norm:.6g}")
+    return position_mm, quaternion / norm
+
+
+def _parse_inputs(value: Any, where: _Where) -> dict[str, float]:
+    if value is None:
+        return {}
+    inputs = _object(value, where, "inputs")
+    return {name: _number(x, where, f"inputs.{name}") for name, x in inputs.items()}
+
+
+# --- small validators ---------------------------------------------------------------------------------------
+
+
+def _required(obj: dict, name: str, where: _Where, prefix: str = "") -> Any:
+    if name not in obj:
+        raise where.refuse(prefix + name, "missing required key")
+    return obj[name]
+
+
+def _object(value: Any, where: _Where, key: str) -> dict:
+    if not isinstance(value, dict):
+        raise where.refuse(key, f"expected a JSON object, got {_describe(value)}")
+    return value
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _is_finite(number: float) -> bool:
+    try:
+        return math.isfinite(number)
+    except OverflowError:  # an integer too large for a float
+        return False
+
+
+def _number(value: Any, where: _Where, key: str) -> float:
+    if not _is_number(value):
+        raise where.refuse(key, f"expected a number, got {_describe(value)}")
+    return float(value)
+
+
+def _numbers(value: Any, where: _Where, key: str, *, length: int | None = None, what: str | None = None
+             ) -> np.ndarray:
+    """A JSON list of numbers (of exactly ``length`` entries, when given) as a float64 array."""
+    if not (isinstance(value, list) and all(_is_number(x) for x in value)
+            and (length is None or len(value) == length)):
+        what = what or (f"a list of {length} numbers" if length else "a list of numbers")
+        raise where.refuse(key, f"expected {what}, got {_describe(value)}")
+    return np.array(value, dtype=np.float64)
+
+
+def _describe(value: Any, limit: int = 60) -> str:
+    """A short JSON rendering of an offending value, for messages."""
+    text = json.dumps(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _frame_label(frame: Any, index: int) -> str:
+    frame_id = frame.get("id") if isinstance(frame, dict) else None
+    return frame_id if isinstance(frame_id, str) and frame_id else f"#{index}"
+
+
+# --- writing ------------------------------------------------------------------------------------------------
+
+
+def _check_can_replace(out: Path, source: Path) -> None:
+    """Refuse to replace ``out`` unless it is missing, empty or another dataset (paths resolved)."""
+    if out == source or out in source.parents:
+        raise InputError("refusing to overwrite the dataset being copied (or a folder holding it)",
+                         file=str(out))
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise InputError("exists and is not a folder", file=str(out))
+    if any(out.iterdir()) and not _is_dataset_folder(out):
+        raise InputError("refusing to overwrite a non-empty folder that is not a softshape dataset",
+                         file=str(out))
+
+
+def _is_dataset_folder(folder: Path) -> bool:
+    try:
+        doc = json.loads((folder / "dataset.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == DATASET_FORMAT
+
+
+def _write_folder(dataset: Dataset, folder: Path) -> None:
+    folder.mkdir()
+    doc = copy.deepcopy(dataset.raw)
+    doc["base_pose"] = None if dataset.base_pose is None else dataset.base_pose.tolist()
+    doc["camera"] = copy.deepcopy(dataset.camera_spec)
+    if isinstance(doc["camera"].get("file"), str):
+        doc["camera"]["file"] = _copy_file(dataset.path / doc["camera"]["file"], dataset.path, folder)
+    for frame, image in zip(doc["frames"], dataset.images, strict=True):
+        if image is not None:
+            frame["image"] = _copy_file(image, dataset.path, folder)
+    text = json.dumps(doc, indent=1, allow_nan=False)
+    (folder / "dataset.json").write_text(text + "\n", encoding="utf-8")
+
+
+def _copy_file(file: Path, source: Path, target: Path) -> str:
+    """Copy ``file`` to the same relative place under ``target`` as under ``source``; return the reference
+    to write. A file outside ``source`` is not copied but referenced by its absolute path."""
+    file, source = file.resolve(), source.resolve()
+    if not file.is_relative_to(source):
+        return str(file)
+    relative = file.relative_to(source)
+    (target / relative).parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(file, target / relative)
+    return relative.as_posix()
+
+
+def _move_into_place(built: Path, out: Path, trash: Path) -> None:
+    """Rename ``built`` to ``out``, first moving any existing ``out`` to ``trash`` (put back on failure)."""
+    if not out.exists():
+        built.rename(out)
+        return
+    # POSIX cannot swap two folders atomically: move the old one aside, then the new one in.
+    out.rename(trash)
+    try:
+        built.rename(out)
+    except OSError:
+        trash.rename(out)
+        raise

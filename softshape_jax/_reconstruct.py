@@ -1,0 +1,351 @@
+"""Shape reconstruction: the strain coefficients that best explain the observed edge pixels.
+
+Per frame (seed eq. for ``f(A; I, X0)``, Sec. III-B) the solver minimises
+
+    sum_m sum_{k in {l, r}} w_m || y_k(s_m) - P_k(X(s_m; a, X0)) ||^2
+
+over the observed edges, with the base pose ``X0`` fixed. Weights default to ``w_m = 0.1 + s_m / L`` (the paper
+weights the tip more). Missing edges are masked residuals (exactly zero), never NaNs.
+
+Initialisation avoids the wrong minima the paper's zero start can fall into (mirrored or over-twisted shapes):
+the constant-strain basis ``pwc1`` is solved first from a small grid of starts, its best solutions are lifted
+into the requested basis (the least-squares map between the two spans, exact when ``pwc1``'s span is inside the
+target's), and the richer basis is solved from each lift; the lowest cost wins.
+
+After the solve: the Gauss-Newton covariance ``sigma^2 (J^T J)^{-1}`` of the coefficients, with
+``sigma^2 = sum w r^2 / (m - n)``, is propagated to the tip position; frames whose reprojection RMS stays above
+``max_rms_px`` are flagged ``high_residual`` and not reported as converged; frames with too few observed edges
+(or a Jacobian whose null directions move the tip) are ``underdetermined`` and are not reported. A null
+direction that leaves the tip in place, like the twist of a straight arm, is harmless: the shape is determined.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._arm import Arm
+from ._bases import Basis
+from ._bases import basis as make_basis
+from ._forward import ShapeModel, make_model, pixels_single, poses_single
+from ._solver import GTOL, LOSSES, NON_FINITE, STATUS_NAMES, XTOL, SolverOptions, levenberg_marquardt
+
+jax.config.update("jax_enable_x64", True)
+
+UNDERDETERMINED, HIGH_RESIDUAL = len(STATUS_NAMES), len(STATUS_NAMES) + 1
+FRAME_STATUS_NAMES = (*STATUS_NAMES, "underdetermined", "high_residual")
+"""Frame status codes: the solver's (``gtol``, ``ftol``, ``xtol`` mean converged) and two of reconstruction's."""
+
+DEFAULT_MAX_RMS_PX = 5.0
+CHUNK_FRAMES = 256
+"""Frames solved per compiled call; longer batches go chunk by chunk behind a progress bar."""
+
+
+class FrameData(NamedTuple):
+    """One frame's observations, as the residual sees them.
+
+    Attributes:
+        pixels: ``(M, 2, 2)`` observed ``[marker, side, uv]``, 0 where unobserved.
+        observed: ``(M, 2)`` bool mask.
+        sqrt_weights: ``(M,)`` square roots of the marker weights.
+        base_pose: ``(4, 4)`` camera-from-base ``X0``.
+    """
+
+    pixels: jax.Array
+    observed: jax.Array
+    sqrt_weights: jax.Array
+    base_pose: jax.Array
+
+
+def edge_residuals(model: ShapeModel, coefficients: jax.Array, frame: FrameData) -> jax.Array:
+    """Weighted pixel residuals ``(M * 2 * 2,)``: ``sqrt(w_m) (P_k(X(s_m)) - y_k(s_m))``, 0 where unobserved.
+
+    ``model`` reports poses at the markers first (it may report more points after them, e.g. the tip).
+    """
+    markers = frame.pixels.shape[0]
+    predicted = pixels_single(model, coefficients, frame.base_pose)[:markers]
+    difference = jnp.where(frame.observed[..., None], predicted - frame.pixels, 0.0)
+    return (frame.sqrt_weights[:, None, None] * difference).reshape(-1)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Result:
+    """Reconstruction of ``F`` frames. A pytree.
+
+    Attributes:
+        coefficients: ``(F, n)`` strain coefficients (NaN for frames not solved).
+        tip_poses: ``(F, 4, 4)`` camera-from-tip ``X(L)``.
+        cost: ``(F,)`` final weighted sum of squared pixel residuals (robust cost when a robust loss was used).
+        rms_px: ``(F,)`` unweighted RMS of the pixel distances over observed edges.
+        iterations: ``(F,)`` Jacobian evaluations in the final solve.
+        status: ``(F,)`` codes of ``FRAME_STATUS_NAMES``.
+        tip_covariance: ``(F, 3, 3)`` Gauss-Newton covariance of the tip position (mm^2).
+        base_poses: ``(F, 4, 4)`` the base pose each frame was solved with.
+        model: the forward model at the markers (and the tip).
+    """
+
+    coefficients: jax.Array
+    tip_poses: jax.Array
+    cost: jax.Array
+    rms_px: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+    tip_covariance: jax.Array
+    base_poses: jax.Array
+    model: ShapeModel
+
+    @property
+    def converged(self) -> np.ndarray:
+        """``(F,)`` True where the solution is trustworthy (a convergence test passed, RMS acceptable)."""
+        status = np.asarray(self.status)
+        return (status >= GTOL) & (status <= XTOL)
+
+    @property
+    def status_names(self) -> list[str]:
+        """Status of each frame as a word (``converged`` for any convergence test)."""
+        return ["converged" if ok else FRAME_STATUS_NAMES[code]
+                for ok, code in zip(self.converged, np.asarray(self.status), strict=True)]
+
+    def poses(self, s_mm: Sequence[float], *, steps: int | None = None) -> jax.Array:
+        """Poses ``(F, Q, 4, 4)`` at any arc lengths ``s_mm``, integrated as in the solve."""
+        m = self.model
+        model = make_model(m.arm, m.basis, m.camera, s_mm, integrator=m.integrator, steps=steps)
+        coefficients = jnp.nan_to_num(self.coefficients)
+        poses = jax.vmap(poses_single, in_axes=(None, 0, 0))(model, coefficients, self.base_poses)
+        solved = jnp.all(jnp.isfinite(self.coefficients), axis=1)
+        return jnp.where(solved[:, None, None, None], poses, jnp.nan)
+
+
+def default_weights(markers_s_mm: np.ndarray, length_mm: float) -> np.ndarray:
+    """The paper's linearly growing marker weights: ``0.1 + s / L``; ``(M,) -> (M,)``."""
+    return 0.1 + np.asarray(markers_s_mm, np.float64) / length_mm
+
+
+def lift_matrix(source: Basis, target: Basis, samples: int = 513) -> np.ndarray:
+    """``T (n_target, n_source)`` with ``Phi_target T ~= Phi_source`` in least squares over ``[0, L]``.
+
+    Exact when the source span lies inside the target span (``pwc1`` into any basis with constants).
+    """
+    s = jnp.asarray(np.union1d(np.linspace(0.0, source.length_mm, samples),
+                               np.concatenate([source.knots_mm, target.knots_mm])))
+    phi_source = np.asarray(source.matrix(s)).reshape(-1, source.num_coefficients)
+    phi_target = np.asarray(target.matrix(s)).reshape(-1, target.num_coefficients)
+    return np.linalg.lstsq(phi_target, phi_source, rcond=None)[0]
+
+
+def constant_strain_starts(arm: Arm) -> np.ndarray:
+    """Grid of constant-strain starts ``(3^C, C)``: each active strain at ``0`` or ``+-`` a quarter turn."""
+    quarter_turn = 0.5 * np.pi / arm.length_mm
+    values = (0.0, quarter_turn, -quarter_turn)
+    return np.array(list(itertools.product(values, repeat=len(arm.strains))), dtype=np.float64)
+
+
+class _Problem(NamedTuple):
+    """What one compiled reconstruction call needs besides the frames (all traced)."""
+
+    model: ShapeModel
+    constant_model: ShapeModel
+    lift: jax.Array
+    starts: jax.Array
+    options: SolverOptions
+    max_rms_px: jax.Array
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations", "loss", "lifts"))
+def _solve_frames(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int):
+    """Reconstruct a batch of frames ``(B, ...)``; returns per-frame arrays."""
+    solve = functools.partial(levenberg_marquardt, max_iterations=max_iterations, loss=loss)
+    options = problem.options
+
+    def constant_residual(a, frame):
+        return edge_residuals(problem.constant_model, a, frame)
+
+    def target_residual(a, frame):
+        return edge_residuals(problem.model, a, frame)
+
+    # Stage 1: constant strain from every start: (B, S) problems.
+    per_start = jax.vmap(lambda x0, frame: solve(constant_residual, x0, frame, options), in_axes=(0, None))
+    stage1 = jax.vmap(lambda frame: per_start(problem.starts, frame))(frames)
+    order = jnp.argsort(jnp.where(jnp.isfinite(stage1.cost), stage1.cost, jnp.inf), axis=1)[:, :lifts]
+    best_constant = jnp.take_along_axis(stage1.x, order[..., None], axis=1)  # (B, lifts, C)
+
+    # Stage 2: the requested basis from each lifted constant solution.
+    per_lift = jax.vmap(lambda x0, frame: solve(target_residual, x0, frame, options), in_axes=(0, None))
+    stage2 = jax.vmap(per_lift)(best_constant @ problem.lift.T, frames)
+    pick = jnp.argmin(jnp.where(jnp.isfinite(stage2.cost), stage2.cost, jnp.inf), axis=1)
+    best = jax.tree_util.tree_map(lambda leaf: jnp.take_along_axis(
+        leaf, pick.reshape((-1,) + (1,) * (leaf.ndim - 1)), axis=1)[:, 0], stage2)
+
+    return jax.vmap(functools.partial(_summarise, problem))(best, frames)
+
+
+def _summarise(problem: _Problem, solution, frame: FrameData):
+    """Per-frame outputs: tip pose, weighted cost, RMS, tip covariance, final status."""
+    model = problem.model
+    markers = frame.pixels.shape[0]
+    a = solution.x
+    tip_pose = poses_single(model, a, frame.base_pose)[-1]
+
+    predicted = pixels_single(model, a, frame.base_pose)[:markers]
+    distance_sq = jnp.sum((predicted - frame.pixels) ** 2, axis=-1)
+    edges = jnp.sum(frame.observed)
+    rms = jnp.sqrt(jnp.sum(jnp.where(frame.observed, distance_sq, 0.0)) / jnp.maximum(edges, 1))
+
+    # Gauss-Newton covariance from the weighted residuals, inverting only the directions the data determine.
+    jac = solution.jacobian
+    n = a.shape[0]
+    dof = 2 * edges - n
+    sigma_sq = jnp.sum(solution.residuals**2) / jnp.where(dof > 0, dof, 1)
+    eigenvalues, eigenvectors = jnp.linalg.eigh(jac.T @ jac)
+    determined = eigenvalues > 1e-14 * jnp.maximum(eigenvalues[-1], jnp.finfo(jnp.float64).tiny)
+    inverse = jnp.where(determined, 1.0 / jnp.where(determined, eigenvalues, 1.0), 0.0)
+    coefficient_cov = sigma_sq * (eigenvectors * inverse) @ eigenvectors.T
+    tip_jacobian = jax.jacfwd(lambda x: poses_single(model, x, frame.base_pose)[-1, :3, 3])(a)
+    tip_cov = jnp.where(dof > 0, tip_jacobian @ coefficient_cov @ tip_jacobian.T, jnp.nan)
+    # An undetermined direction matters only if it moves the tip (twist of a straight arm does not).
+    tip_motion = jnp.linalg.norm(tip_jacobian @ eigenvectors, axis=0)
+    rank_deficient = jnp.any(~determined & (tip_motion > 1e-6 * jnp.max(tip_motion)))
+
+    status = jnp.where(rank_deficient | (2 * edges < n), UNDERDETERMINED, solution.status)
+    converged = (status >= GTOL) & (status <= XTOL)
+    status = jnp.where(converged & (rms > problem.max_rms_px), HIGH_RESIDUAL, status)
+    unsolved = status == UNDERDETERMINED
+    status = jnp.where(~unsolved & ~jnp.all(jnp.isfinite(a)), NON_FINITE, status)
+    nan_if_unsolved = functools.partial(jnp.where, unsolved, jnp.nan)
+    return dict(
+        coefficients=nan_if_unsolved(a), tip_poses=nan_if_unsolved(tip_pose),
+        cost=2.0 * solution.cost, rms_px=nan_if_unsolved(rms), iterations=solution.iterations, status=status,
+        tip_covariance=nan_if_unsolved(tip_cov),
+    )
+
+
+def _frames_from(dataset: Any, arm, camera, markers_s_mm, base_pose):
+    """Normalise a Dataset or plain arrays into (arm, camera, markers, pixels, observed, base pose)."""
+    if hasattr(dataset, "observations"):
+        arm, camera = arm or dataset.arm, camera or dataset.camera
+        markers_s_mm = dataset.markers_s_mm if markers_s_mm is None else markers_s_mm
+        base_pose = dataset.base_pose if base_pose is None else base_pose
+        pixels, observed = np.asarray(dataset.observations), np.asarray(dataset.observed)
+    else:
+        pixels = np.asarray(dataset, np.float64)
+        observed = np.all(np.isfinite(pixels), axis=-1)
+        pixels = np.where(observed[..., None], pixels, 0.0)
+    missing = [name for name, value in (("arm", arm), ("camera", camera), ("markers_s_mm", markers_s_mm),
+                                        ("base_pose", base_pose)) if value is None]
+    if missing:
+        raise ValueError(f"reconstruct needs {', '.join(missing)}: pass them, or a dataset that has them")
+    if pixels.ndim != 4 or pixels.shape[1:] != (len(markers_s_mm), 2, 2):
+        raise ValueError(f"observations must be (F, {len(markers_s_mm)}, 2, 2), got {pixels.shape}")
+    return arm, camera, np.asarray(markers_s_mm, np.float64), pixels, observed, np.asarray(base_pose, np.float64)
+
+
+def reconstruct(
+    dataset: Any,
+    basis: str | Basis = "pwc2",
+    *,
+    arm: Arm | None = None,
+    camera: Any = None,
+    markers_s_mm: Sequence[float] | None = None,
+    base_pose: Any = None,
+    weights: Sequence[float] | None = None,
+    integrator: str = "magnus4",
+    steps: int | None = None,
+    loss: str = "linear",
+    loss_scale: float = 1.0,
+    max_iterations: int = 100,
+    options: SolverOptions | None = None,
+    max_rms_px: float = DEFAULT_MAX_RMS_PX,
+    lifts: int = 2,
+    progress: bool = False,
+) -> Result:
+    """Reconstruct every frame of ``dataset``.
+
+    Args:
+        dataset: what :func:`load_dataset` returns, or plain observations ``(F, M, 2, 2)`` with NaN where an
+            edge was not seen (then ``arm``, ``camera``, ``markers_s_mm`` and ``base_pose`` are required).
+        basis: a basis name (``"pwc2"``, ``"poly3"``, ...), a basis JSON path, or a :class:`Basis`.
+        base_pose: ``(4, 4)`` or per-frame ``(F, 4, 4)`` camera-from-base; defaults to the dataset's.
+        weights: ``(M,)`` marker weights; default ``0.1 + s_m / L``.
+        integrator, steps: see :func:`make_model`.
+        loss, loss_scale: ``"linear"``, ``"huber"`` or ``"cauchy"`` on pixel residuals, bending at
+            ``loss_scale`` px.
+        max_iterations: cap per solve (static).
+        options: solver tolerances (:class:`SolverOptions`; its ``loss_scale`` is replaced by ``loss_scale``).
+        max_rms_px: a converged frame with a larger reprojection RMS is flagged ``high_residual``.
+        lifts: how many of the best constant-strain solutions seed the final basis.
+        progress: draw a progress bar on stderr.
+    """
+    if loss not in LOSSES:
+        raise ValueError(f"unknown loss {loss!r}; choose one of {LOSSES}")
+    arm, camera, markers, pixels, observed, base_pose = _frames_from(dataset, arm, camera, markers_s_mm,
+                                                                     base_pose)
+    target = basis if isinstance(basis, Basis) else make_basis(basis, arm)
+    constant = make_basis("pwc1", arm)
+    query = np.concatenate([markers, [arm.length_mm]])
+    model = make_model(arm, target, camera, query, integrator=integrator, steps=steps)
+    constant_model = make_model(arm, constant, camera, query, integrator=integrator)
+    weights = default_weights(markers, arm.length_mm) if weights is None else np.asarray(weights, np.float64)
+    if weights.shape != markers.shape or np.any(~(weights > 0)):
+        raise ValueError(f"weights must be {markers.shape[0]} positive numbers, got {weights}")
+    starts = constant_strain_starts(arm)
+    options = (options or SolverOptions())._replace(loss_scale=loss_scale)
+    problem = _Problem(model, constant_model, jnp.asarray(lift_matrix(constant, target)), jnp.asarray(starts),
+                       options, jnp.asarray(max_rms_px, jnp.float64))
+
+    count = pixels.shape[0]
+    poses = np.broadcast_to(base_pose, (count, 4, 4))
+    frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, markers.size)), poses)
+    chunk = min(count, CHUNK_FRAMES)
+    pieces = []
+    bar = _ProgressBar(count, enabled=progress)
+    for start in range(0, count, chunk):
+        part = jax.tree_util.tree_map(lambda x, s=start: _padded(x[s:s + chunk], chunk), frames)
+        out = _solve_frames(problem, part, max_iterations=max_iterations, loss=loss,
+                            lifts=min(lifts, starts.shape[0]))
+        pieces.append(jax.tree_util.tree_map(lambda x, s=start: np.asarray(x)[: min(chunk, count - s)], out))
+        bar.update(min(chunk, count - start))
+    bar.close()
+    merged = {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]}
+    return Result(base_poses=jnp.asarray(poses), model=model, **{k: jnp.asarray(v) for k, v in merged.items()})
+
+
+def _padded(x: np.ndarray, size: int) -> np.ndarray:
+    """Pad the leading axis to ``size`` by repeating the last row (so the compiled shape never changes)."""
+    x = np.asarray(x)
+    if x.shape[0] == size:
+        return x
+    return np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], axis=0)])
+
+
+class _ProgressBar:
+    """A minimal text progress bar on stderr (frames done, rate, elapsed)."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.done, self.enabled, self.start = total, 0, enabled, time.perf_counter()
+
+    def update(self, n: int) -> None:
+        self.done += n
+        if not self.enabled:
+            return
+        width = 30
+        filled = int(width * self.done / max(self.total, 1))
+        elapsed = time.perf_counter() - self.start
+        sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} frames "
+                         f"{elapsed:.1f} s")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+

@@ -1,0 +1,77 @@
+"""``softshape-results/1``: what ``softshape reconstruct`` writes (``shared/spec/dataset-format.md``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ._reconstruct import Result
+
+RESULTS_FORMAT = "softshape-results/1"
+BACKBONE_SAMPLES = 41
+"""Backbone points written per frame, evenly spaced in arc length."""
+
+
+def _matrix(value: np.ndarray) -> list | None:
+    """A nested list, or None when any entry is not finite (an unsolved frame)."""
+    value = np.asarray(value, dtype=np.float64)
+    return value.tolist() if np.all(np.isfinite(value)) else None
+
+
+def _number(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def results_document(result: Result, frame_ids: Sequence[str], basis_name: str,
+                     backbone_samples: int = BACKBONE_SAMPLES) -> dict:
+    """The results file's content for ``result`` (frames in the order of ``frame_ids``)."""
+    length = result.model.arm.length_mm
+    backbone_s = np.linspace(0.0, length, backbone_samples)
+    backbone = np.asarray(result.poses(backbone_s)[..., :3, 3])
+    base_poses = np.asarray(result.base_poses)
+    frames = []
+    for k, frame_id in enumerate(frame_ids):
+        solved = bool(np.all(np.isfinite(np.asarray(result.coefficients[k]))))
+        frames.append({
+            "id": frame_id,
+            "coefficients": _matrix(result.coefficients[k]),
+            "tip_pose": _matrix(result.tip_poses[k]),
+            "cost": _number(result.cost[k]),
+            "rms_px": _number(result.rms_px[k]),
+            "iterations": int(result.iterations[k]),
+            "converged": bool(result.converged[k]),
+            "status": result.status_names[k],
+            "tip_cov_mm2": _matrix(result.tip_covariance[k]),
+            "backbone_s_mm": backbone_s.tolist() if solved else None,
+            "backbone_mm": _matrix(backbone[k]) if solved else None,
+        })
+    same_base = bool(np.allclose(base_poses, base_poses[:1]))
+    return {"format": RESULTS_FORMAT, "basis": basis_name,
+            "base_pose": base_poses[0].tolist() if same_base else None, "frames": frames}
+
+
+def write_json_atomically(document: dict, path: str | os.PathLike) -> Path:
+    """Write ``document`` to ``path`` via a temporary file and a rename: never a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w") as stream:
+            json.dump(document, stream, indent=1)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_results(result: Result, path: str | os.PathLike, frame_ids: Sequence[str], basis_name: str) -> Path:
+    """Write ``result`` as ``softshape-results/1`` to ``path``, atomically."""
+    return write_json_atomically(results_document(result, frame_ids, basis_name), path)

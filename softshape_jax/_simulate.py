@@ -1,0 +1,196 @@
+"""A simulated BR2 rig: ground-truth shapes from pressures, a fisheye camera, markers, a tracker.
+
+The truth is deliberately outside every basis the package offers, so comparing bases means something:
+
+- bending ``kappa_b(s) = K_b(P_b) f(s)`` grows nonlinearly with the bending pressure (``K_b ~ P_b^1.3``) and
+  is non-uniform along the arm (``f`` rises towards the tip with a ripple);
+- twist ``kappa_t(s) = K_t(P_t) g(s) + c kappa_b(s)`` tapers along the arm and couples a little to bending;
+- an optional small out-of-plane bend ``kappa_z`` that a ``["twist", "bend_y"]`` estimator cannot represent.
+
+Shapes are integrated with the fourth-order Magnus rule on 2000 steps, far finer than the estimator's.
+The camera sits beside the base looking along the arm (as on the seed's rig): the base is ~40 mm below the
+optical centre and ~17 mm in front of it, the arm's tangent along the optical axis.
+
+The simulated tracker reports ``X_sen^mag = (X_mag^cam)^-1 X_tip (X_tip^sen)^-1`` with noise, so that
+``X_tip = X_mag^cam X_sen^mag X_tip^sen`` (the seed's Sec. IV-C convention).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._arm import BR2, Arm
+from ._camera import ocamcalib_from_polynomial, write_ocamcalib
+from ._envelope import silhouette
+from ._kinematics import integrate, make_grid, se3_exp
+from ._results import write_json_atomically
+
+jax.config.update("jax_enable_x64", True)
+
+TRUTH_STEPS = 2000
+
+
+@dataclasses.dataclass(frozen=True)
+class RigConfig:
+    """What a simulated experiment looks like. Defaults follow the seed's BR2 experiment (Sec. IV).
+
+    Attributes:
+        arm: the arm (BR2: 287 mm, radius 12 mm, twist and one-way bending).
+        bend_psi, twist_psi: pressure grid ranges; ``grid`` pressures each (``grid x grid`` frames).
+        markers: number of markers, evenly spaced from base to tip.
+        pixel_noise: standard deviation of the edge pixels (px).
+        dropout: probability that an edge is occluded (written as null).
+        out_of_plane: amplitude of the unmodelled ``bend_z`` strain (1/mm).
+        tracker_noise_mm, tracker_noise_deg: tracker position and orientation noise.
+        seed: random seed.
+    """
+
+    arm: Arm = BR2
+    grid: int = 10
+    bend_psi: tuple[float, float] = (0.0, 25.0)
+    twist_psi: tuple[float, float] = (0.0, 20.0)
+    markers: int = 7
+    pixel_noise: float = 1.0
+    dropout: float = 0.0
+    out_of_plane: float = 3e-4
+    tracker_noise_mm: float = 1.0
+    tracker_noise_deg: float = 0.5
+    seed: int = 0
+
+
+def true_strain(s: jax.Array, bend_psi: float, twist_psi: float, length_mm: float,
+                out_of_plane: float) -> jax.Array:
+    """Ground-truth ``kappa(s)`` ``(..., 3)`` (1/mm) for pressures in psi (see the module docstring)."""
+    x = s / length_mm
+    # Profiles of unit-order mean over [0, 1]: about 3.2 rad of bending at 25 psi, 2 rad of twist at 20 psi.
+    bend_total = 3.4 * (bend_psi / 25.0) ** 1.3
+    twist_total = 2.0 * (twist_psi / 20.0) ** 1.1
+    profile_b = 0.55 + 0.9 * x**1.5 + 0.08 * jnp.sin(3.0 * jnp.pi * x)
+    profile_t = 1.25 - 0.5 * x + 0.1 * jnp.cos(2.0 * jnp.pi * x)
+    kappa_b = bend_total / length_mm * profile_b
+    kappa_t = twist_total / length_mm * profile_t + 0.08 * kappa_b
+    kappa_z = out_of_plane * (bend_psi / 25.0) * jnp.sin(jnp.pi * x)
+    return jnp.stack([kappa_t, kappa_b, kappa_z], axis=-1)
+
+
+def default_camera(width: int = 1280, height: int = 960):
+    """A ~180 deg OCamCalib fisheye like the seed's (equidistant-like, ``a0 ~ -300`` px)."""
+    ss = np.array([-3.0e2, 0.0, 1.1e-3, -3.5e-7, 1.6e-9])
+    return ocamcalib_from_polynomial(ss, center=(height / 2 - 0.3, width / 2 + 7.0),
+                                     affine=(1.0004, 0.00007, -0.0002), width=width, height=height)
+
+
+def default_base_pose(rng: np.random.Generator) -> np.ndarray:
+    """Camera-from-base: arm along the optical axis, base below and in front of the lens, a few degrees off."""
+    nominal = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    tilt = np.asarray(se3_exp(jnp.asarray(np.concatenate([rng.normal(scale=0.04, size=3), np.zeros(3)]))))
+    pose = np.eye(4)
+    pose[:3, :3] = tilt[:3, :3] @ nominal
+    pose[:3, 3] = [-3.0, 40.0, 17.0] + rng.normal(scale=1.0, size=3)
+    return pose
+
+
+def _rotation_to_quaternion(rot: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``[w, x, y, z]`` of a rotation matrix (Shepperd's method)."""
+    trace = np.trace(rot)
+    candidates = np.array([trace, rot[0, 0], rot[1, 1], rot[2, 2]])
+    k = int(np.argmax(candidates))
+    if k == 0:
+        w = 0.5 * np.sqrt(1.0 + trace)
+        q = [w, (rot[2, 1] - rot[1, 2]) / (4 * w), (rot[0, 2] - rot[2, 0]) / (4 * w), (rot[1, 0] - rot[0, 1]) / (4 * w)]
+    else:
+        i, j, m = k - 1, k % 3, (k + 1) % 3
+        v = np.zeros(3)
+        v[i] = 0.5 * np.sqrt(1.0 + 2 * rot[i, i] - trace)
+        v[j] = (rot[j, i] + rot[i, j]) / (4 * v[i])
+        v[m] = (rot[m, i] + rot[i, m]) / (4 * v[i])
+        q = [(rot[m, j] - rot[j, m]) / (4 * v[i]), *v]
+    q = np.asarray(q)
+    return q / np.linalg.norm(q) * (1.0 if q[0] >= 0 else -1.0)
+
+
+def _random_small_rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:
+    return np.asarray(se3_exp(jnp.asarray(np.concatenate([rng.normal(scale=np.radians(degrees), size=3),
+                                                          np.zeros(3)]))))[:3, :3]
+
+
+def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
+    """Write a softshape-dataset/1 folder (``dataset.json``, ``calib_results.txt``) and ``truth.json`` beside it.
+
+    Returns the dataset folder. ``truth.json`` holds ``base_pose``, ``X_mag_cam``, ``X_tip_sen`` and per frame
+    ``marker_poses``, ``tip_pose``, ``backbone_mm`` (41 points), ``strain_s_mm`` and ``strain`` samples.
+    """
+    rng = np.random.default_rng(config.seed)
+    arm = config.arm
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    camera = default_camera()
+    base_pose = default_base_pose(rng)
+    markers = np.linspace(0.0, arm.length_mm, config.markers)
+    backbone_s = np.linspace(0.0, arm.length_mm, 41)
+    strain_s = np.linspace(0.0, arm.length_mm, 57)
+    query = np.concatenate([markers, backbone_s])
+    grid = make_grid(arm.length_mm, query, steps=TRUTH_STEPS)
+
+    x_mag_cam = np.asarray(se3_exp(jnp.asarray([0.3, -0.2, 1.4, 80.0, 120.0, 10.0])))
+    x_tip_sen = np.asarray(se3_exp(jnp.asarray([0.32, 0.0, 0.0, -7.0, 0.0, -4.0])))
+    x_sen_tip = np.linalg.inv(x_tip_sen)
+    x_cam_mag = np.linalg.inv(x_mag_cam)
+
+    @jax.jit
+    def shape(bend, twist):
+        poses = integrate(lambda s: true_strain(s, bend, twist, arm.length_mm, config.out_of_plane),
+                          jnp.asarray(base_pose), grid, "magnus4")
+        edges = silhouette(poses[: markers.size], arm.radius_mm)
+        return poses, camera.project(edges), camera.visible(edges)
+
+    frames, truth_frames = [], []
+    for i, bend in enumerate(np.linspace(*config.bend_psi, config.grid)):
+        for j, twist in enumerate(np.linspace(*config.twist_psi, config.grid)):
+            poses, pixels, visible = (np.asarray(x) for x in shape(bend, twist))
+            noisy = pixels + rng.normal(scale=config.pixel_noise, size=pixels.shape)
+            seen = visible & (rng.random(visible.shape) >= config.dropout) & camera_in_image(camera, noisy)
+            tip = poses[markers.size + backbone_s.size - 1]
+            reading = x_cam_mag @ tip @ x_sen_tip
+            reading[:3, :3] = reading[:3, :3] @ _random_small_rotation(rng, config.tracker_noise_deg)
+            reading[:3, 3] += rng.normal(scale=config.tracker_noise_mm / np.sqrt(3.0), size=3)
+            frame_id = f"b{i:02d}_t{j:02d}"
+            sides = [[noisy[m, k].round(4).tolist() if seen[m, k] else None for m in range(markers.size)]
+                     for k in range(2)]
+            frames.append({
+                "id": frame_id, "left_px": sides[0], "right_px": sides[1],
+                "tracker": {"position_mm": reading[:3, 3].tolist(),
+                            "quaternion_wxyz": _rotation_to_quaternion(reading[:3, :3]).tolist()},
+                "inputs": {"bend_psi": float(bend), "twist_psi": float(twist)},
+            })
+            truth_frames.append({
+                "id": frame_id, "marker_poses": poses[: markers.size].tolist(), "tip_pose": tip.tolist(),
+                "backbone_mm": poses[markers.size:, :3, 3].tolist(), "strain_s_mm": strain_s.tolist(),
+                "strain": np.asarray(true_strain(jnp.asarray(strain_s), bend, twist, arm.length_mm,
+                                                 config.out_of_plane)).tolist(),
+            })
+
+    write_ocamcalib(camera, out / "calib_results.txt")
+    dataset = {
+        "format": "softshape-dataset/1",
+        "arm": {"length_mm": arm.length_mm, "radius_mm": arm.radius_mm, "strains": list(arm.strains)},
+        "camera": {"model": "ocamcalib", "file": "calib_results.txt"},
+        "markers_s_mm": markers.tolist(),
+        "base_pose": base_pose.tolist(),
+        "frames": frames,
+    }
+    truth = {"base_pose": base_pose.tolist(), "X_mag_cam": x_mag_cam.tolist(), "X_tip_sen": x_tip_sen.tolist(),
+             "frames": truth_frames}
+    write_json_atomically(truth, out / "truth.json")
+    write_json_atomically(dataset, out / "dataset.json")
+    return out
+
+
+def camera_in_image(camera, pixels: np.ndarray) -> np.ndarray:
+    """``(...,)`` bool: pixels ``(..., 2)`` that fall inside the image."""
+    return np.asarray(camera.in_image(jnp.asarray(pixels)))

@@ -1,0 +1,144 @@
+"""``softshape``: the command line. It parses arguments, calls the library and prints; nothing else.
+
+Every refusal of bad input is one line on stderr and exit status 2; nothing is half-written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from ._errors import InputError
+
+DEMO_DATASET = "br2_demo"
+
+
+def _reconstruct_and_report(dataset_dir: Path, out: Path, args: argparse.Namespace) -> None:
+    from ._bases import basis as make_basis
+    from ._dataset import load_dataset
+    from ._reconstruct import reconstruct
+    from ._results import write_results
+
+    dataset = load_dataset(dataset_dir)
+    if dataset.base_pose is None:
+        raise InputError("base_pose is null: the camera-from-base pose is unknown. Fill it in, or calibrate "
+                         "it from the frames first", file=str(dataset.path / "dataset.json"), key="base_pose")
+    chosen = make_basis(args.basis, dataset.arm)
+    if not np.all(dataset.has_edges):
+        missing = dataset.frame_ids[int(np.argmin(dataset.has_edges))]
+        raise InputError("this frame has no left_px/right_px; extracting edges from images is not available "
+                         "yet", file=str(dataset.path / "dataset.json"), frame=missing, key="left_px")
+    start = time.perf_counter()
+    result = reconstruct(dataset, chosen, integrator=args.integrator, steps=args.steps, loss=args.loss,
+                         loss_scale=args.loss_scale, max_iterations=args.max_iterations,
+                         progress=dataset.num_frames > 20)
+    result.coefficients.block_until_ready()
+    elapsed = time.perf_counter() - start
+    write_results(result, out, dataset.frame_ids, chosen.name)
+    converged = result.converged
+    rms = np.asarray(result.rms_px)
+    median = float(np.nanmedian(rms[converged])) if converged.any() else float("nan")
+    print(f"{dataset.num_frames} frames, {int(converged.sum())} converged, median RMS {median:.3f} px, "
+          f"{elapsed:.2f} s (basis {chosen.name}, {chosen.num_coefficients} coefficients) -> {out}")
+    flagged = [(i, s) for i, s in zip(dataset.frame_ids, result.status_names, strict=True) if s != "converged"]
+    for frame_id, status in flagged[:10]:
+        print(f"  frame {frame_id}: {status}")
+    if len(flagged) > 10:
+        print(f"  ... and {len(flagged) - 10} more frames not converged")
+
+
+def _cmd_reconstruct(args: argparse.Namespace) -> None:
+    dataset_dir = Path(args.dataset)
+    out = Path(args.out) if args.out else (dataset_dir if dataset_dir.is_dir() else dataset_dir.parent) / \
+        "results.json"
+    _reconstruct_and_report(dataset_dir, out, args)
+
+
+def _cmd_demo(args: argparse.Namespace) -> None:
+    example = resources.files("softshape_jax") / "data" / DEMO_DATASET
+    with resources.as_file(example) as folder:
+        out = Path(args.out) / "results.json"
+        print(f"Reconstructing the bundled simulated BR2 example ({folder.name}) with basis {args.basis}")
+        _reconstruct_and_report(folder, out, args)
+        _report_truth(folder / "truth.json", out)
+
+
+def _report_truth(truth_path: Path, results_path: Path) -> None:
+    """Tip error of the written results against the simulator's truth."""
+    import json
+
+    truth = {f["id"]: np.asarray(f["tip_pose"]) for f in json.loads(truth_path.read_text())["frames"]}
+    frames = json.loads(results_path.read_text())["frames"]
+    errors = [np.linalg.norm(np.asarray(f["tip_pose"])[:3, 3] - truth[f["id"]][:3, 3])
+              for f in frames if f["tip_pose"] is not None]
+    print(f"tip position error against the truth: mean {np.mean(errors):.2f} mm, max {np.max(errors):.2f} mm")
+
+
+def _cmd_simulate(args: argparse.Namespace) -> None:
+    from ._simulate import RigConfig, simulate
+
+    config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
+                       seed=args.seed)
+    out = simulate(args.out, config)
+    print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="softshape", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    def solver_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--basis", default="pwc2", help="pwcN, polyN, chebN, fourierN, linN or a basis JSON file")
+        p.add_argument("--integrator", default="magnus4", choices=["poe", "magnus2", "magnus4"])
+        p.add_argument("--steps", type=_positive_int, default=None,
+                       help="integration steps (default: exact for pwcN, 48 otherwise)")
+        p.add_argument("--loss", default="linear", choices=["linear", "huber", "cauchy"])
+        p.add_argument("--loss-scale", type=float, default=2.0, help="pixels where a robust loss bends")
+        p.add_argument("--max-iterations", type=_positive_int, default=100)
+
+    rec = commands.add_parser("reconstruct", help="reconstruct every frame of a dataset")
+    rec.add_argument("dataset", help="dataset folder (or its dataset.json)")
+    rec.add_argument("--out", help="results file (default: DATASET/results.json)")
+    solver_options(rec)
+    rec.set_defaults(run=_cmd_reconstruct)
+
+    demo = commands.add_parser("demo", help="reconstruct the bundled simulated example")
+    demo.add_argument("--out", default="softshape-demo", help="folder for results.json")
+    solver_options(demo)
+    demo.set_defaults(run=_cmd_demo)
+
+    sim = commands.add_parser("simulate", help="write a simulated BR2 dataset")
+    sim.add_argument("out", help="output folder")
+    sim.add_argument("--grid", type=_positive_int, default=10, help="pressures per actuator (grid x grid frames)")
+    sim.add_argument("--markers", type=_positive_int, default=7)
+    sim.add_argument("--noise", type=float, default=1.0, help="pixel noise (px)")
+    sim.add_argument("--dropout", type=float, default=0.0, help="probability an edge is occluded")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.set_defaults(run=_cmd_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        args.run(args)
+    except InputError as error:
+        print(f"softshape: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

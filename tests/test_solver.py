@@ -1,0 +1,100 @@
+"""The Levenberg-Marquardt solver on its own, against scipy.optimize.least_squares."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from softshape_jax._solver import (
+    FTOL,
+    GTOL,
+    MAX_ITERATIONS,
+    NON_FINITE,
+    XTOL,
+    SolverOptions,
+    levenberg_marquardt,
+)
+
+T = np.linspace(0.0, 4.0, 40)
+
+
+def _exp_model(x, data):
+    t, y = data
+    return x[0] * jnp.exp(-x[1] * t) * jnp.cos(x[2] * t + x[3]) - y
+
+
+def _data(seed):
+    rng = np.random.default_rng(seed)
+    truth = np.array([2.0, 0.7, 2.5, 0.3]) * (1.0 + 0.2 * rng.normal(size=4))
+    y = np.asarray(_exp_model(jnp.asarray(truth), (T, 0.0))) + 0.01 * rng.normal(size=T.size)
+    return truth, (jnp.asarray(T), jnp.asarray(y))
+
+
+def test_batched_solutions_match_scipy_trf_costs():
+    truths, datas = zip(*(_data(seed) for seed in range(30)), strict=True)
+    data = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *datas)
+    x0 = jnp.asarray(np.stack(truths) * 0.8)
+    solve = jax.jit(jax.vmap(lambda x, d: levenberg_marquardt(_exp_model, x, d)))
+    ours = solve(x0, data)
+    assert np.all(np.isin(np.asarray(ours.status), [GTOL, FTOL, XTOL]))
+    for k, d in enumerate(datas):
+        ref = least_squares(lambda x, d=d: np.asarray(_exp_model(jnp.asarray(x), d)), np.asarray(x0[k]),
+                            method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        assert float(ours.cost[k]) <= ref.cost * (1 + 1e-6)
+        np.testing.assert_allclose(np.asarray(ours.x[k]), ref.x, rtol=1e-5)
+
+
+def test_rosenbrock_converges_from_the_classic_start():
+    def rosenbrock(x, _):
+        return jnp.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+
+    sol = levenberg_marquardt(rosenbrock, jnp.array([-1.2, 1.0]), None)
+    np.testing.assert_allclose(np.asarray(sol.x), [1.0, 1.0], atol=1e-8)
+    assert int(sol.status) in (GTOL, FTOL, XTOL)
+
+
+def test_iteration_cap_and_non_finite_start_are_reported():
+    truth, data = _data(0)
+    capped = levenberg_marquardt(_exp_model, jnp.asarray(truth * 0.5), data, max_iterations=2)
+    assert int(capped.status) == MAX_ITERATIONS and int(capped.iterations) == 2
+    bad = levenberg_marquardt(lambda x, d: jnp.log(x) - 1.0, jnp.array([-1.0]), None)
+    assert int(bad.status) == NON_FINITE
+
+
+def test_converged_problems_stay_frozen_while_others_iterate():
+    # Problem 0 starts at its exact solution; problem 1 needs iterations. Under vmap the first must not move.
+    _, data = _data(3)
+    exact_y = _exp_model(jnp.array([2.0, 0.7, 2.5, 0.3]), (data[0], 0.0))
+    datas = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), (data[0], exact_y), data)
+    x0 = jnp.array([[2.0, 0.7, 2.5, 0.3], [1.5, 0.5, 2.2, 0.0]])
+    out = jax.vmap(lambda x, d: levenberg_marquardt(_exp_model, x, d))(x0, datas)
+    assert int(out.iterations[0]) == 0 and int(out.status[0]) == GTOL
+    np.testing.assert_array_equal(np.asarray(out.x[0]), np.asarray(x0[0]))
+    assert int(out.iterations[1]) > 3
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_robust_loss_rejects_outliers(loss):
+    truth, (t, y) = _data(5)
+    y = y.at[::7].add(5.0)  # gross outliers
+    options = SolverOptions(loss_scale=0.05)
+    robust = levenberg_marquardt(_exp_model, jnp.asarray(truth * 0.9), (t, y), options, loss=loss)
+    plain = levenberg_marquardt(_exp_model, jnp.asarray(truth * 0.9), (t, y))
+    assert np.linalg.norm(np.asarray(robust.x) - truth) < 0.3 * np.linalg.norm(np.asarray(plain.x) - truth)
+
+
+def test_second_call_with_new_values_does_not_recompile():
+    traces = []
+
+    def residual(x, data):
+        traces.append(1)
+        return _exp_model(x, data)
+
+    solve = jax.jit(lambda x, d, o: levenberg_marquardt(residual, x, d, o))
+    truth, data = _data(1)
+    solve(jnp.asarray(truth), data, SolverOptions())
+    count = len(traces)
+    _, data2 = _data(2)
+    solve(jnp.asarray(truth * 1.1), data2, SolverOptions(ftol=1e-8, xtol=1e-9, gtol=1e-9, initial_damping=1e-2))
+    assert len(traces) == count
