@@ -4,7 +4,9 @@ Per frame (seed eq. for ``f(A; I, X0)``, Sec. III-B) the solver minimises
 
     sum_m sum_{k in {l, r}} w_m || y_k(s_m) - P_k(X(s_m; a, X0)) ||^2
 
-over the observed edges, with the base pose ``X0`` fixed. Weights default to ``w_m = 0.1 + s_m / L`` (the paper
+over the observed edges, with the base pose ``X0`` fixed, plus a tiny strain prior
+``lambda L int_0^L |kappa(s)|^2 ds`` (``lambda = 0.01`` px^2 per rad^2 by default) that only matters in
+directions the image cannot see. Weights default to ``w_m = 0.1 + s_m / L`` (the paper
 weights the tip more). Missing edges are masked residuals (exactly zero), never NaNs.
 
 Initialisation avoids the wrong minima the paper's zero start can fall into (mirrored or over-twisted shapes):
@@ -46,6 +48,10 @@ FRAME_STATUS_NAMES = (*STATUS_NAMES, "underdetermined", "high_residual")
 """Frame status codes: the solver's (``gtol``, ``ftol``, ``xtol`` mean converged) and two of reconstruction's."""
 
 DEFAULT_MAX_RMS_PX = 5.0
+DEFAULT_STRAIN_PRIOR = 1e-2
+"""px^2 per rad^2: negligible against pixel noise, but it pins directions the image cannot see (the twist
+of a straight arm), which would otherwise drift to absurd values and take the solver a hundred iterations."""
+STAGE1_ITERATIONS = 30
 CHUNK_FRAMES = 256
 """Frames solved per compiled call; longer batches go chunk by chunk behind a progress bar."""
 
@@ -85,7 +91,8 @@ class Result:
     Attributes:
         coefficients: ``(F, n)`` strain coefficients (NaN for frames not solved).
         tip_poses: ``(F, 4, 4)`` camera-from-tip ``X(L)``.
-        cost: ``(F,)`` final weighted sum of squared pixel residuals (robust cost when a robust loss was used).
+        cost: ``(F,)`` the minimised objective: weighted sum of squared pixel residuals (robust when a robust
+            loss was used) plus the strain prior's tiny share.
         rms_px: ``(F,)`` unweighted RMS of the pixel distances over observed edges.
         iterations: ``(F,)`` Jacobian evaluations in the final solve.
         status: ``(F,)`` codes of ``FRAME_STATUS_NAMES``.
@@ -150,11 +157,27 @@ def constant_strain_starts(arm: Arm) -> np.ndarray:
     return np.array(list(itertools.product(values, repeat=len(arm.strains))), dtype=np.float64)
 
 
+def strain_prior_factor(basis_: Basis, samples: int = 513) -> np.ndarray:
+    """Upper-triangular ``R (n, n)`` with ``|R a|^2 = L int_0^L |kappa(s; a)|^2 ds`` (radians squared).
+
+    The strain prior's residuals are ``sqrt(strain_prior) R a``: a bend or twist of one radian over the arm
+    costs ``strain_prior`` px^2.
+    """
+    s = np.union1d(np.linspace(0.0, basis_.length_mm, samples), basis_.knots_mm)
+    phi = np.asarray(basis_.matrix(jnp.asarray(s)))  # (S, 3, n)
+    integrand = np.einsum("sri,srj->sij", phi, phi)
+    gram = basis_.length_mm * np.trapezoid(integrand, s, axis=0)
+    eigenvalues, vectors = np.linalg.eigh(gram)
+    return (vectors * np.sqrt(np.maximum(eigenvalues, 0.0))).T
+
+
 class _Problem(NamedTuple):
     """What one compiled reconstruction call needs besides the frames (all traced)."""
 
     model: ShapeModel
+    prior: jax.Array
     constant_model: ShapeModel
+    constant_prior: jax.Array
     lift: jax.Array
     starts: jax.Array
     options: SolverOptions
@@ -164,22 +187,22 @@ class _Problem(NamedTuple):
 @functools.partial(jax.jit, static_argnames=("max_iterations", "loss", "lifts"))
 def _solve_frames(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int):
     """Reconstruct a batch of frames ``(B, ...)``; returns per-frame arrays."""
-    solve = functools.partial(levenberg_marquardt, max_iterations=max_iterations, loss=loss)
     options = problem.options
 
     def constant_residual(a, frame):
-        return edge_residuals(problem.constant_model, a, frame)
+        return jnp.concatenate([edge_residuals(problem.constant_model, a, frame), problem.constant_prior @ a])
 
-    def target_residual(a, frame):
-        return edge_residuals(problem.model, a, frame)
-
-    # Stage 1: constant strain from every start: (B, S) problems.
-    per_start = jax.vmap(lambda x0, frame: solve(constant_residual, x0, frame, options), in_axes=(0, None))
+    # Stage 1: constant strain from every start, (B, S) problems; it only seeds stage 2, so it stops earlier.
+    initial_solve = functools.partial(levenberg_marquardt, max_iterations=min(max_iterations, STAGE1_ITERATIONS),
+                                      loss=loss)
+    per_start = jax.vmap(lambda x0, frame: initial_solve(constant_residual, x0, frame, options), in_axes=(0, None))
     stage1 = jax.vmap(lambda frame: per_start(problem.starts, frame))(frames)
     order = jnp.argsort(jnp.where(jnp.isfinite(stage1.cost), stage1.cost, jnp.inf), axis=1)[:, :lifts]
     best_constant = jnp.take_along_axis(stage1.x, order[..., None], axis=1)  # (B, lifts, C)
 
     # Stage 2: the requested basis from each lifted constant solution.
+    solve = functools.partial(levenberg_marquardt, max_iterations=max_iterations, loss=loss)
+    target_residual = functools.partial(_target_residual, problem)
     per_lift = jax.vmap(lambda x0, frame: solve(target_residual, x0, frame, options), in_axes=(0, None))
     stage2 = jax.vmap(per_lift)(best_constant @ problem.lift.T, frames)
     pick = jnp.argmin(jnp.where(jnp.isfinite(stage2.cost), stage2.cost, jnp.inf), axis=1)
@@ -202,10 +225,11 @@ def _summarise(problem: _Problem, solution, frame: FrameData):
     rms = jnp.sqrt(jnp.sum(jnp.where(frame.observed, distance_sq, 0.0)) / jnp.maximum(edges, 1))
 
     # Gauss-Newton covariance from the weighted residuals, inverting only the directions the data determine.
-    jac = solution.jacobian
     n = a.shape[0]
+    data_rows = 4 * markers
+    jac = solution.jacobian[:data_rows]
     dof = 2 * edges - n
-    sigma_sq = jnp.sum(solution.residuals**2) / jnp.where(dof > 0, dof, 1)
+    sigma_sq = jnp.sum(solution.residuals[:data_rows] ** 2) / jnp.where(dof > 0, dof, 1)
     eigenvalues, eigenvectors = jnp.linalg.eigh(jac.T @ jac)
     determined = eigenvalues > 1e-14 * jnp.maximum(eigenvalues[-1], jnp.finfo(jnp.float64).tiny)
     inverse = jnp.where(determined, 1.0 / jnp.where(determined, eigenvalues, 1.0), 0.0)
@@ -249,9 +273,9 @@ def _frames_from(dataset: Any, arm, camera, markers_s_mm, base_pose):
     return arm, camera, np.asarray(markers_s_mm, np.float64), pixels, observed, np.asarray(base_pose, np.float64)
 
 
-def reconstruct(
+def _setup(
     dataset: Any,
-    basis: str | Basis = "pwc2",
+    basis: str | Basis,
     *,
     arm: Arm | None = None,
     camera: Any = None,
@@ -260,33 +284,12 @@ def reconstruct(
     weights: Sequence[float] | None = None,
     integrator: str = "magnus4",
     steps: int | None = None,
-    loss: str = "linear",
     loss_scale: float = 1.0,
-    max_iterations: int = 100,
     options: SolverOptions | None = None,
     max_rms_px: float = DEFAULT_MAX_RMS_PX,
-    lifts: int = 2,
-    progress: bool = False,
-) -> Result:
-    """Reconstruct every frame of ``dataset``.
-
-    Args:
-        dataset: what :func:`load_dataset` returns, or plain observations ``(F, M, 2, 2)`` with NaN where an
-            edge was not seen (then ``arm``, ``camera``, ``markers_s_mm`` and ``base_pose`` are required).
-        basis: a basis name (``"pwc2"``, ``"poly3"``, ...), a basis JSON path, or a :class:`Basis`.
-        base_pose: ``(4, 4)`` or per-frame ``(F, 4, 4)`` camera-from-base; defaults to the dataset's.
-        weights: ``(M,)`` marker weights; default ``0.1 + s_m / L``.
-        integrator, steps: see :func:`make_model`.
-        loss, loss_scale: ``"linear"``, ``"huber"`` or ``"cauchy"`` on pixel residuals, bending at
-            ``loss_scale`` px.
-        max_iterations: cap per solve (static).
-        options: solver tolerances (:class:`SolverOptions`; its ``loss_scale`` is replaced by ``loss_scale``).
-        max_rms_px: a converged frame with a larger reprojection RMS is flagged ``high_residual``.
-        lifts: how many of the best constant-strain solutions seed the final basis.
-        progress: draw a progress bar on stderr.
-    """
-    if loss not in LOSSES:
-        raise ValueError(f"unknown loss {loss!r}; choose one of {LOSSES}")
+    strain_prior: float = DEFAULT_STRAIN_PRIOR,
+) -> tuple[_Problem, FrameData]:
+    """The compiled calls' inputs: the problem (models, priors, starts, options) and the frames (numpy)."""
     arm, camera, markers, pixels, observed, base_pose = _frames_from(dataset, arm, camera, markers_s_mm,
                                                                      base_pose)
     target = basis if isinstance(basis, Basis) else make_basis(basis, arm)
@@ -297,26 +300,142 @@ def reconstruct(
     weights = default_weights(markers, arm.length_mm) if weights is None else np.asarray(weights, np.float64)
     if weights.shape != markers.shape or np.any(~(weights > 0)):
         raise ValueError(f"weights must be {markers.shape[0]} positive numbers, got {weights}")
-    starts = constant_strain_starts(arm)
     options = (options or SolverOptions())._replace(loss_scale=loss_scale)
-    problem = _Problem(model, constant_model, jnp.asarray(lift_matrix(constant, target)), jnp.asarray(starts),
+    prior_scale = np.sqrt(strain_prior)
+    problem = _Problem(model, jnp.asarray(prior_scale * strain_prior_factor(target)), constant_model,
+                       jnp.asarray(prior_scale * strain_prior_factor(constant)),
+                       jnp.asarray(lift_matrix(constant, target)), jnp.asarray(constant_strain_starts(arm)),
                        options, jnp.asarray(max_rms_px, jnp.float64))
-
     count = pixels.shape[0]
-    poses = np.broadcast_to(base_pose, (count, 4, 4))
-    frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, markers.size)), poses)
+    frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, markers.size)),
+                       np.broadcast_to(base_pose, (count, 4, 4)))
+    return problem, frames
+
+
+def _result(problem: _Problem, frames: FrameData, outputs: dict) -> Result:
+    return Result(base_poses=jnp.asarray(frames.base_pose), model=problem.model,
+                  **{key: jnp.asarray(value) for key, value in outputs.items()})
+
+
+def reconstruct(
+    dataset: Any,
+    basis: str | Basis = "pwc2",
+    *,
+    loss: str = "linear",
+    max_iterations: int = 100,
+    lifts: int = 2,
+    progress: bool = False,
+    **settings: Any,
+) -> Result:
+    """Reconstruct every frame of ``dataset`` independently (batched).
+
+    Args:
+        dataset: what :func:`load_dataset` returns, or plain observations ``(F, M, 2, 2)`` with NaN where an
+            edge was not seen (then ``arm``, ``camera``, ``markers_s_mm`` and ``base_pose`` are required).
+        basis: a basis name (``"pwc2"``, ``"poly3"``, ...), a basis JSON path, or a :class:`Basis`.
+        loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` on pixel residuals, bending at ``loss_scale`` px.
+        max_iterations: cap per solve (static).
+        lifts: how many of the best constant-strain solutions seed the final basis.
+        progress: draw a progress bar on stderr.
+        **settings: any of
+            ``arm``, ``camera``, ``markers_s_mm``: override (or, for plain arrays, supply) the dataset's;
+            ``base_pose``: ``(4, 4)`` or per-frame ``(F, 4, 4)`` camera-from-base, default the dataset's;
+            ``weights``: ``(M,)`` marker weights, default ``0.1 + s_m / L``;
+            ``integrator``, ``steps``: see :func:`make_model`;
+            ``loss_scale``: pixels where a robust loss bends (default 1);
+            ``options``: solver tolerances (:class:`SolverOptions`; its ``loss_scale`` is replaced);
+            ``max_rms_px``: a converged frame with a larger reprojection RMS is flagged ``high_residual``;
+            ``strain_prior``: weight (px^2 per rad^2) of the prior ``L int |kappa|^2 ds``; 0 turns it off.
+    """
+    if loss not in LOSSES:
+        raise ValueError(f"unknown loss {loss!r}; choose one of {LOSSES}")
+    problem, frames = _setup(dataset, basis, **settings)
+    count = frames.pixels.shape[0]
     chunk = min(count, CHUNK_FRAMES)
+    lifts = min(lifts, problem.starts.shape[0])
     pieces = []
     bar = _ProgressBar(count, enabled=progress)
     for start in range(0, count, chunk):
         part = jax.tree_util.tree_map(lambda x, s=start: _padded(x[s:s + chunk], chunk), frames)
-        out = _solve_frames(problem, part, max_iterations=max_iterations, loss=loss,
-                            lifts=min(lifts, starts.shape[0]))
+        out = _solve_frames(problem, part, max_iterations=max_iterations, loss=loss, lifts=lifts)
         pieces.append(jax.tree_util.tree_map(lambda x, s=start: np.asarray(x)[: min(chunk, count - s)], out))
         bar.update(min(chunk, count - start))
     bar.close()
-    merged = {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]}
-    return Result(base_poses=jnp.asarray(poses), model=model, **{k: jnp.asarray(v) for k, v in merged.items()})
+    return _result(problem, frames, {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]})
+
+
+def _target_residual(problem: _Problem, a: jax.Array, frame: FrameData) -> jax.Array:
+    return jnp.concatenate([edge_residuals(problem.model, a, frame), problem.prior @ a])
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))
+def _track_step(problem: _Problem, previous: jax.Array, frame: FrameData, *, max_iterations: int, loss: str):
+    """One tracking step: solve ``frame`` from ``previous`` coefficients; returns (next start, outputs)."""
+    solution = levenberg_marquardt(functools.partial(_target_residual, problem), previous, frame,
+                                   problem.options, max_iterations=max_iterations, loss=loss)
+    outputs = _summarise(problem, solution, frame)
+    usable = (outputs["status"] >= GTOL) & (outputs["status"] <= XTOL)
+    return jnp.where(usable, solution.x, previous), outputs
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))
+def _track_frames(problem: _Problem, initial: jax.Array, frames: FrameData, *, max_iterations: int, loss: str):
+    def step(previous, frame):
+        return _track_step(problem, previous, frame, max_iterations=max_iterations, loss=loss)
+
+    return jax.lax.scan(step, initial, frames)[1]
+
+
+def reconstruct_sequence(
+    dataset: Any,
+    basis: str | Basis = "pwc2",
+    *,
+    initial: Any = None,
+    loss: str = "linear",
+    max_iterations: int = 30,
+    **settings: Any,
+) -> Result:
+    """Reconstruct frames of a video in order, each warm-started from the previous frame's solution.
+
+    The first frame (unless ``initial`` coefficients ``(n,)`` are given) is solved as :func:`reconstruct`
+    does, with restarts; a frame that fails to converge hands on the last good solution. ``settings`` as
+    for :func:`reconstruct`. The whole sequence is one compiled ``lax.scan``.
+    """
+    problem, frames = _setup(dataset, basis, **settings)
+    if initial is None:
+        first = jax.tree_util.tree_map(lambda x: x[:1], frames)
+        initial = _solve_frames(problem, first, max_iterations=100, loss=loss, lifts=2)["coefficients"][0]
+        initial = jnp.nan_to_num(initial)
+    outputs = _track_frames(problem, jnp.asarray(initial, jnp.float64), frames, max_iterations=max_iterations,
+                            loss=loss)
+    return _result(problem, frames, outputs)
+
+
+class Tracker:
+    """Online reconstruction for a control loop: ``step`` solves one frame from the previous solution.
+
+    ``Tracker(dataset, "pwc2")`` takes the same ``settings`` as :func:`reconstruct` (a dataset supplies the
+    arm, camera, markers and base pose; its frames are not used). Each ``step`` is one compiled call.
+    """
+
+    def __init__(self, dataset: Any, basis: str | Basis = "pwc2", *, initial: Any = None,
+                 loss: str = "linear", max_iterations: int = 30, **settings: Any):
+        if not hasattr(dataset, "observations"):
+            markers = settings["markers_s_mm"]
+            dataset = np.full((1, len(markers), 2, 2), np.nan)
+        self.problem, frames = _setup(dataset, basis, **settings)
+        self._template = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), frames)
+        n = self.problem.model.basis.num_coefficients
+        self.coefficients = jnp.zeros(n) if initial is None else jnp.asarray(initial, jnp.float64)
+        self._static = dict(max_iterations=max_iterations, loss=loss)
+
+    def step(self, pixels: Any) -> dict:
+        """Solve one frame: ``pixels (M, 2, 2)`` with NaN for unseen edges. Returns that frame's outputs."""
+        pixels = jnp.asarray(pixels, jnp.float64)
+        observed = jnp.all(jnp.isfinite(pixels), axis=-1)
+        frame = self._template._replace(pixels=jnp.where(observed[..., None], pixels, 0.0), observed=observed)
+        self.coefficients, outputs = _track_step(self.problem, self.coefficients, frame, **self._static)
+        return outputs
 
 
 def _padded(x: np.ndarray, size: int) -> np.ndarray:
