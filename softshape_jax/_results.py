@@ -65,6 +65,7 @@ def write_json_atomically(document: dict, path: str | os.PathLike) -> Path:
     try:
         with os.fdopen(handle, "w") as stream:
             json.dump(document, stream, indent=1)
+        os.chmod(temporary, 0o644)  # mkstemp's 0600 would hide the file from other users
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
