@@ -5,7 +5,7 @@ Per frame (seed eq. for ``f(A; I, X0)``, Sec. III-B) the solver minimises
     sum_m sum_{k in {l, r}} w_m || y_k(s_m) - P_k(X(s_m; a, X0)) ||^2
 
 over the observed edges, with the base pose ``X0`` fixed, plus a tiny strain prior
-``lambda L int_0^L |kappa(s)|^2 ds`` (``lambda = 0.01`` px^2 per rad^2 by default) that only matters in
+``lambda L int_0^L |kappa(s)|^2 ds`` (``lambda = 1`` px^2 per rad^2 by default) that only matters in
 directions the image cannot see. Weights default to ``w_m = 0.1 + s_m / L`` (the paper
 weights the tip more). Missing edges are masked residuals (exactly zero), never NaNs.
 
@@ -48,10 +48,12 @@ FRAME_STATUS_NAMES = (*STATUS_NAMES, "underdetermined", "high_residual")
 """Frame status codes: the solver's (``gtol``, ``ftol``, ``xtol`` mean converged) and two of reconstruction's."""
 
 DEFAULT_MAX_RMS_PX = 5.0
-DEFAULT_STRAIN_PRIOR = 1e-2
-"""px^2 per rad^2: negligible against pixel noise, but it pins directions the image cannot see (the twist
-of a straight arm), which would otherwise drift to absurd values and take the solver a hundred iterations."""
-STAGE1_ITERATIONS = 30
+DEFAULT_STRAIN_PRIOR = 1.0
+"""px^2 per rad^2: small against the pixel cost (tens of px^2 per frame at 1 px noise; it moves a simulated BR2
+tip by hundredths of a millimetre), but it pins directions the image cannot see (the twist of a straight arm),
+which otherwise drift and take the solver a hundred iterations (measured: max 100 -> 25 iterations, warm
+100-frame batch 625 -> 385 ms, against 0.01)."""
+STAGE1_ITERATIONS = 15
 CHUNK_FRAMES = 256
 """Frames solved per compiled call; longer batches go chunk by chunk behind a progress bar."""
 
