@@ -26,8 +26,9 @@ def _reconstruct_and_report(dataset_dir: Path, out: Path, args: argparse.Namespa
 
     dataset = load_dataset(dataset_dir)
     if dataset.base_pose is None:
-        raise InputError("base_pose is null: the camera-from-base pose is unknown. Fill it in, or calibrate "
-                         "it from the frames first", file=str(dataset.path / "dataset.json"), key="base_pose")
+        raise InputError("base_pose is null: the camera-from-base pose is unknown. Calibrate it from the frames "
+                         "first (softshape calibrate DATASET --out CALIBRATED) and reconstruct CALIBRATED",
+                         file=str(dataset.path / "dataset.json"), key="base_pose")
     chosen = make_basis(args.basis, dataset.arm)
     if not np.all(dataset.has_edges):
         missing = dataset.frame_ids[int(np.argmin(dataset.has_edges))]
@@ -79,6 +80,22 @@ def _report_truth(truth_path: Path, results_path: Path) -> None:
     print(f"tip position error against the truth: mean {np.mean(errors):.2f} mm, max {np.max(errors):.2f} mm")
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> None:
+    from ._calibrate import calibrate
+    from ._dataset import load_dataset, save_dataset
+    from ._results import write_json_atomically
+
+    dataset = load_dataset(args.dataset)
+    start = time.perf_counter()
+    found = calibrate(dataset, args.basis)
+    out = save_dataset(dataset, args.out, base_pose=found.base_pose)
+    write_json_atomically(found.to_json(), out / "calibration.json")
+    tracker = (f", tracker tip-edge RMS {found.tracker_rms_px:.3f} px" if found.X_mag_cam is not None
+               else ", no tracker data")
+    print(f"calibrated {dataset.num_frames} frames in {time.perf_counter() - start:.1f} s: base fit RMS "
+          f"{found.base_rms_px:.3f} px{tracker} -> {out / 'dataset.json'}, {out / 'calibration.json'}")
+
+
 def _cmd_simulate(args: argparse.Namespace) -> None:
     from ._simulate import RigConfig, simulate
 
@@ -118,6 +135,12 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="softshape-demo", help="folder for results.json")
     solver_options(demo)
     demo.set_defaults(run=_cmd_demo)
+
+    cal = commands.add_parser("calibrate", help="calibrate the base pose and the tracker's transforms")
+    cal.add_argument("dataset", help="dataset folder (or its dataset.json)")
+    cal.add_argument("--out", required=True, help="folder for the calibrated copy and calibration.json")
+    cal.add_argument("--basis", default="poly3", help="shape model used while calibrating (default poly3)")
+    cal.set_defaults(run=_cmd_calibrate)
 
     sim = commands.add_parser("simulate", help="write a simulated BR2 dataset")
     sim.add_argument("out", help="output folder")

@@ -1,0 +1,357 @@
+"""Calibration of what the experiment leaves unknown: the base pose and an external tracker's frames.
+
+Base pose ``X0`` (seed Sec. IV-B). The paper fits ``X0`` to the base edges alone (its eq. for ``X0-hat``), but
+two edge points of one circle cannot fix six degrees of freedom: they leave the roll about the tangent and the
+tangent's tilt nearly free. So the package
+
+1. starts from the geometry of the edges (the rays' centre and angular width give each cross-section's
+   position; the base's position and the straightest frames' tip positions give the tangent);
+2. refines the base position with the paper's base-only fit over all frames;
+3. picks the roll about the tangent by reconstructing every frame at a few rolls and keeping the cheapest,
+   then resolves the half-turn that no image can tell apart by making the mean bending strain positive;
+4. refines ``X0`` jointly with every frame's coefficients on the whole image set, the problem that does
+   determine all six degrees of freedom.
+
+Tracker (seed Sec. IV-C): the tracker reports ``X_sen^mag`` (sensor in its source frame); the tip is
+``X_tip = X_mag^cam X_sen^mag X_tip^sen``. ``X_mag^cam`` has 6 degrees of freedom, ``X_tip^sen`` 3 (translations
+along body x and z, rotation about body x) as in the paper. They start from a closed-form rotation average and
+a linear solve against the reconstructed tips, then minimise the reprojection of the transformed readings'
+tip edges over all frames (the seed's eq. for the magnetic transforms), with the package's solver. The edges
+cannot see the sensor's roll about the tip's axis (a tube looks the same rolled), so that one angle comes from
+the reconstructed tip orientations instead.
+
+Every fit is one least-squares problem solved by :func:`levenberg_marquardt`; X0 updates are right
+perturbations ``X0 exp(xi)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._bases import Basis
+from ._bases import basis as make_basis
+from ._envelope import silhouette
+from ._errors import InputError
+from ._forward import make_model
+from ._kinematics import se3_exp
+from ._reconstruct import (
+    DEFAULT_STRAIN_PRIOR,
+    FrameData,
+    default_weights,
+    edge_residuals,
+    reconstruct,
+    strain_prior_factor,
+)
+from ._solver import levenberg_marquardt
+
+jax.config.update("jax_enable_x64", True)
+
+ROLL_CANDIDATES = 12
+
+
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    """What :func:`calibrate` found.
+
+    Attributes:
+        base_pose: ``(4, 4)`` camera-from-base ``X0``.
+        base_rms_px: reprojection RMS of the joint ``X0`` + coefficients fit over all observed edges.
+        X_mag_cam: ``(4, 4)`` camera-from-tracker-source, or None without tracker data.
+        X_tip_sen: ``(4, 4)`` sensor-from-tip, or None.
+        tracker_rms_px: reprojection RMS of the transformed readings' tip edges, or None.
+    """
+
+    base_pose: np.ndarray
+    base_rms_px: float
+    X_mag_cam: np.ndarray | None = None
+    X_tip_sen: np.ndarray | None = None
+    tracker_rms_px: float | None = None
+
+    def to_json(self) -> dict:
+        doc = {"base_pose": self.base_pose.tolist(), "base_rms_px": self.base_rms_px}
+        if self.X_mag_cam is not None:
+            doc.update(X_mag_cam=self.X_mag_cam.tolist(), X_tip_sen=self.X_tip_sen.tolist(),
+                       tracker_rms_px=self.tracker_rms_px)
+        return doc
+
+
+def _ray_centres(camera, pixels: np.ndarray, radius_mm: float) -> np.ndarray:
+    """Approximate cross-section centres ``(..., 3)`` from left/right edge pixels ``(..., 2, 2)``.
+
+    The two grazing rays of a circle of radius ``r`` at distance ``d`` meet at an angle ``~ 2 asin(r / d)``.
+    """
+    rays = np.asarray(camera.unproject(jnp.asarray(pixels)))
+    half_angle = 0.5 * np.arccos(np.clip(np.sum(rays[..., 0, :] * rays[..., 1, :], axis=-1), -1.0, 1.0))
+    direction = rays[..., 0, :] + rays[..., 1, :]
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    return direction * (radius_mm / np.maximum(np.sin(half_angle), 1e-9))[..., None]
+
+
+def _frame_from_tangent(tangent: np.ndarray) -> np.ndarray:
+    """A rotation whose first column is ``tangent``, the others chosen deterministically."""
+    t = tangent / np.linalg.norm(tangent)
+    helper = np.array([0.0, 1.0, 0.0]) if abs(t[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    z = np.cross(t, helper)
+    z /= np.linalg.norm(z)
+    return np.stack([t, np.cross(z, t), z], axis=1)
+
+
+def initial_base_pose(dataset: Any) -> np.ndarray:
+    """Geometric first guess of ``X0`` ``(4, 4)``: the base centre from the base marker's edges, the tangent
+    from the straightest frames (those whose tip lies farthest from the base: only a straight arm reaches
+    ``L``), the roll about the tangent arbitrary."""
+    observed = np.asarray(dataset.observed).all(axis=-1)  # (F, M) both edges seen
+    if dataset.markers_s_mm[0] != 0.0:
+        raise InputError("calibrating the base pose needs a marker at s = 0 (the base)", key="markers_s_mm")
+    if not observed[:, 0].any() or not observed[:, -1].any():
+        raise InputError("calibrating the base pose needs frames where both edges of the base marker and of the "
+                         "last marker are seen", key="left_px")
+    centres = _ray_centres(dataset.camera, dataset.observations, dataset.arm.radius_mm)  # (F, M, 3)
+    base = np.median(centres[observed[:, 0], 0], axis=0)
+    reach = np.where(observed[:, -1], np.linalg.norm(centres[:, -1] - base, axis=1), -np.inf)
+    straightest = reach >= np.quantile(reach[observed[:, -1]], 0.9)
+    # Least-squares line through the base, c_m ~ base + s_m t, over the straightest frames' seen markers.
+    offsets = (centres[straightest] - base) * observed[straightest][..., None]  # (K, M, 3)
+    s = np.asarray(dataset.markers_s_mm) * observed[straightest]  # (K, M)
+    tangent = np.einsum("km,kmi->i", s, offsets)
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = _frame_from_tangent(tangent), base
+    return pose
+
+
+def _perturbed(pose: jax.Array, xi: jax.Array) -> jax.Array:
+    return pose @ se3_exp(xi)
+
+
+def _base_only_fit(dataset: Any, start: np.ndarray) -> np.ndarray:
+    """The seed's base-only fit over all frames, restricted to the base position: two edge points per frame
+    pin the position well but leave the tangent's tilt nearly free (it drifted 7 -> 15 degrees in a test)."""
+    observed = jnp.asarray(dataset.observed[:, 0])  # (F, 2)
+    target = jnp.asarray(dataset.observations[:, 0])  # (F, 2, 2)
+    camera, radius = dataset.camera, dataset.arm.radius_mm
+
+    def moved(shift):
+        return jnp.asarray(start).at[:3, 3].add(shift)
+
+    def residual(shift, _):
+        predicted = camera.project(silhouette(moved(shift), radius))  # (2, 2)
+        return jnp.where(observed[..., None], predicted - target, 0.0).reshape(-1)
+
+    solution = jax.jit(lambda x0: levenberg_marquardt(residual, x0, None))(jnp.zeros(3))
+    return np.asarray(moved(solution.x))
+
+
+def _roll(pose: np.ndarray, angle: float) -> np.ndarray:
+    return pose @ np.asarray(se3_exp(jnp.asarray([angle, 0.0, 0.0, 0.0, 0.0, 0.0])))
+
+
+def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.ndarray,
+               strain_prior: float, max_iterations: int = 40) -> tuple[np.ndarray, float]:
+    """``X0`` and every frame's coefficients together, by variable projection; returns ``X0`` and the RMS (px).
+
+    The joint problem is block-structured (six shared unknowns, ``n`` per frame), so it is solved on the base
+    pose alone: for a trial ``X0`` every frame's coefficients are re-solved (batched), and the Gauss-Newton
+    step in ``X0`` uses each frame's Jacobian with the coefficient directions projected out,
+    ``(I - J_a J_a^+) J_xi`` (Kaufman's form of variable projection). The minimum is the joint minimum.
+    """
+    arm = dataset.arm
+    model = make_model(arm, basis_, dataset.camera, np.asarray(dataset.markers_s_mm))
+    count = dataset.num_frames
+    frames = FrameData(jnp.asarray(dataset.observations), jnp.asarray(dataset.observed),
+                       jnp.broadcast_to(jnp.sqrt(jnp.asarray(default_weights(dataset.markers_s_mm, arm.length_mm))),
+                                        dataset.observed.shape[:2]),
+                       jnp.broadcast_to(jnp.asarray(start), (count, 4, 4)))
+    prior = jnp.asarray(np.sqrt(strain_prior) * strain_prior_factor(basis_))
+    base = jnp.asarray(start)
+
+    def frame_residual(xi, a, frame):
+        frame = frame._replace(base_pose=_perturbed(base, xi))
+        return jnp.concatenate([edge_residuals(model, a, frame), prior @ a])
+
+    @jax.jit
+    def resolve(xi, coefficients):
+        solve = jax.vmap(lambda a, f: levenberg_marquardt(lambda x, g: frame_residual(xi, x, g), a, f,
+                                                          max_iterations=30))
+        solution = solve(coefficients, frames)
+        return solution.x, jnp.sum(solution.residuals**2)
+
+    @jax.jit
+    def reduced_step(xi, coefficients, damping):
+        def pieces(a, frame):
+            r = frame_residual(xi, a, frame)
+            jac_xi, jac_a = jax.jacfwd(frame_residual, argnums=(0, 1))(xi, a, frame)
+            projected = jac_xi - jac_a @ jnp.linalg.lstsq(jac_a, jac_xi)[0]
+            return projected.T @ projected, projected.T @ r
+
+        hessians, gradients = jax.vmap(pieces)(coefficients, frames)
+        hessian, gradient = jnp.sum(hessians, axis=0), jnp.sum(gradients, axis=0)
+        return jnp.linalg.solve(hessian + damping * jnp.diag(jnp.diag(hessian)), -gradient)
+
+    xi = jnp.zeros(6)
+    coefficients, cost = resolve(xi, jnp.asarray(coefficients))
+    damping = 1e-3
+    for _ in range(max_iterations):
+        step = reduced_step(xi, coefficients, damping)
+        trial_coefficients, trial_cost = resolve(xi + step, coefficients)
+        if trial_cost < cost:
+            converged = cost - trial_cost < 1e-10 * cost
+            xi, coefficients, cost, damping = xi + step, trial_coefficients, trial_cost, damping / 3.0
+            if converged or float(jnp.linalg.norm(step)) < 1e-10:
+                break
+        else:
+            damping *= 4.0
+            if damping > 1e8:
+                break
+    pose = np.asarray(_perturbed(base, xi))
+    predicted = jax.vmap(lambda a, f: edge_residuals(model, a, f._replace(base_pose=jnp.asarray(pose))))(
+        coefficients, frames)
+    pixel_error = np.asarray(predicted).reshape(count, -1, 2, 2) / np.asarray(frames.sqrt_weights)[..., None, None]
+    distance_sq = np.sum(pixel_error**2, axis=-1)[np.asarray(dataset.observed)]
+    return pose, float(np.sqrt(np.mean(distance_sq)))
+
+
+def calibrate_base_pose(dataset: Any, basis: str | Basis = "poly3", *,
+                        strain_prior: float = DEFAULT_STRAIN_PRIOR) -> tuple[np.ndarray, float]:
+    """Estimate ``X0`` from the frames (see the module docstring); returns ``(X0 (4, 4), rms_px)``."""
+    basis_ = basis if isinstance(basis, Basis) else make_basis(basis, dataset.arm)
+    if dataset.num_frames < 3:
+        raise InputError(f"calibration needs at least 3 frames, the dataset has {dataset.num_frames}",
+                         key="frames")
+    pose = _base_only_fit(dataset, initial_base_pose(dataset))
+    constant = make_basis("pwc1", dataset.arm)
+    candidates = [_roll(pose, angle) for angle in np.linspace(0.0, 2 * np.pi, ROLL_CANDIDATES, endpoint=False)]
+    costs = [float(np.nansum(np.asarray(reconstruct(dataset, constant, base_pose=c).cost))) for c in candidates]
+    pose = candidates[int(np.argmin(costs))]
+    pose, coefficients = _bend_positive(dataset, basis_, pose)
+    return _joint_fit(dataset, basis_, pose, coefficients, strain_prior)
+
+
+def _bend_positive(dataset: Any, basis_: Basis, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Resolve the half-turn ambiguity of the roll: a roll by pi maps ``(twist, bend_y, bend_z)`` to
+    ``(twist, -bend_y, -bend_z)`` and leaves every shape unchanged, so the base frame is chosen where the arm's
+    mean bending strain is positive (for a one-way bending arm like the BR2: it bends towards body -z)."""
+    def mean_bend(result):
+        s = jnp.linspace(0.0, dataset.arm.length_mm, 33)
+        kappa = jax.vmap(lambda a: basis_.strain(s, a))(jnp.nan_to_num(result.coefficients))
+        return float(np.nanmedian(np.asarray(jnp.mean(kappa[..., 1] + kappa[..., 2], axis=1))))
+
+    result = reconstruct(dataset, basis_, base_pose=pose)
+    if mean_bend(result) < 0:
+        pose = _roll(pose, np.pi)
+        result = reconstruct(dataset, basis_, base_pose=pose)
+    return pose, np.nan_to_num(np.asarray(result.coefficients))
+
+
+# --- tracker -------------------------------------------------------------------------------------------------
+
+def _quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
+    """Rotations ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` ``[w, x, y, z]``."""
+    w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def tracker_poses(dataset: Any) -> np.ndarray:
+    """``X_sen^mag`` ``(F, 4, 4)`` of every frame (identity rotation, zero position where absent)."""
+    poses = np.tile(np.eye(4), (dataset.num_frames, 1, 1))
+    has = np.asarray(dataset.has_tracker)
+    poses[has, :3, :3] = _quaternion_to_rotation(dataset.tracker_quaternion_wxyz[has])
+    poses[has, :3, 3] = dataset.tracker_position_mm[has]
+    return poses
+
+
+def _tip_from_sensor(params: jax.Array) -> jax.Array:
+    """``X_tip^sen`` from ``(tx, tz, roll)``: translation along body x and z, rotation about body x."""
+    c, s = jnp.cos(params[2]), jnp.sin(params[2])
+    return jnp.array([[1.0, 0.0, 0.0, params[0]], [0.0, c, -s, 0.0], [0.0, s, c, params[1]],
+                      [0.0, 0.0, 0.0, 1.0]])
+
+
+def _project_rotation(matrix: np.ndarray) -> np.ndarray:
+    u, _, vt = np.linalg.svd(matrix)
+    return u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+
+
+def _initial_tracker_transforms(readings: np.ndarray, tips: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-form start: ``R_mag`` by rotation averaging (``X_tip^sen`` rotation ~ I), then translations.
+
+    With ``T_i = A S_i B`` and ``B = [I, b]``: ``R_A = avg(R_Ti R_Si^T)``, and ``p_Ti = R_A (R_Si b + p_Si) + a``
+    is linear in ``(a, b)``.
+    """
+    rot_a = _project_rotation(np.sum(tips[:, :3, :3] @ np.swapaxes(readings[:, :3, :3], 1, 2), axis=0))
+    rows = np.concatenate([np.tile(np.eye(3), (len(tips), 1, 1)), rot_a @ readings[:, :3, :3]], axis=2)
+    rhs = tips[:, :3, 3] - readings[:, :3, 3] @ rot_a.T
+    solution = np.linalg.lstsq(rows.reshape(-1, 6), rhs.reshape(-1), rcond=None)[0]
+    a = np.eye(4)
+    a[:3, :3], a[:3, 3] = rot_a, solution[:3]
+    return a, np.array([solution[3], solution[5], 0.0])
+
+
+def calibrate_tracker(dataset: Any, base_pose: np.ndarray, basis: str | Basis = "poly3"
+                      ) -> tuple[np.ndarray, np.ndarray, float]:
+    """``X_mag^cam``, ``X_tip^sen`` and the tip-edge reprojection RMS (px) from frames with tracker data."""
+    has = np.asarray(dataset.has_tracker)
+    if not has.any():
+        raise InputError("no frame has tracker data", key="tracker")
+    if dataset.markers_s_mm[-1] != dataset.arm.length_mm:
+        raise InputError("calibrating the tracker needs a marker at the tip (s = length_mm)", key="markers_s_mm")
+    result = reconstruct(dataset, basis, base_pose=base_pose)
+    usable = has & result.converged
+    if usable.sum() < 3:
+        raise InputError(f"calibrating the tracker needs 3 or more frames with tracker data that reconstruct; "
+                         f"found {int(usable.sum())}", key="tracker")
+    readings = tracker_poses(dataset)[usable]
+    mag_start, sen_start = _initial_tracker_transforms(readings, np.asarray(result.tip_poses)[usable])
+
+    camera, radius = dataset.camera, dataset.arm.radius_mm
+    observed = jnp.asarray(dataset.observed[usable, -1])  # (U, 2)
+    target = jnp.asarray(dataset.observations[usable, -1])  # (U, 2, 2)
+    readings_j = jnp.asarray(readings)
+
+    def tips(params):
+        mag = jnp.asarray(mag_start) @ se3_exp(params[:6])
+        return mag @ readings_j @ _tip_from_sensor(params[6:])
+
+    def residual(params, _):
+        predicted = camera.project(silhouette(tips(params), radius))  # (U, 2, 2)
+        return jnp.where(observed[..., None], predicted - target, 0.0).reshape(-1)
+
+    x0 = jnp.concatenate([jnp.zeros(6), jnp.asarray(sen_start)])
+    solution = jax.jit(functools.partial(levenberg_marquardt, residual, data=None, max_iterations=200))(x0)
+    mag = np.asarray(jnp.asarray(mag_start) @ se3_exp(solution.x[:6]))
+    # A tube's silhouette does not change when it rolls about its own axis, so the edges leave the sensor's
+    # roll about the tip's x axis free; the reconstructed tip orientations (twist) fix it.
+    estimated = np.swapaxes(mag[:3, :3] @ readings[:, :3, :3], 1, 2) @ np.asarray(result.tip_poses)[usable, :3, :3]
+    block = np.sum(estimated[:, 1:, 1:], axis=0)
+    roll = np.arctan2(block[1, 0] - block[0, 1], block[0, 0] + block[1, 1])
+    sen = np.asarray(_tip_from_sensor(solution.x[6:].at[2].set(roll)))
+    distance_sq = np.sum(np.asarray(solution.residuals).reshape(-1, 2, 2) ** 2, axis=-1)[np.asarray(observed)]
+    return mag, sen, float(np.sqrt(np.mean(distance_sq)))
+
+
+def calibrate(dataset: Any, basis: str | Basis = "poly3") -> Calibration:
+    """Base pose (when the dataset has none) and, with tracker data, the tracker transforms.
+
+    ``basis`` is the shape model used while calibrating, independent of the one later used to reconstruct:
+    a rich one keeps its shape errors out of the transforms (simulated BR2, 1 px noise: base pose error
+    4.1 deg with ``pwc2``, 0.6 deg with ``poly3``).
+    """
+    if dataset.base_pose is None:
+        base_pose, base_rms = calibrate_base_pose(dataset, basis)
+    else:
+        base_pose = np.asarray(dataset.base_pose)
+        result = reconstruct(dataset, basis)
+        base_rms = float(np.sqrt(np.nanmean(np.asarray(result.rms_px) ** 2)))
+    if not np.asarray(dataset.has_tracker).any():
+        return Calibration(base_pose, base_rms)
+    mag, sen, tracker_rms = calibrate_tracker(dataset, base_pose, basis)
+    return Calibration(base_pose, base_rms, mag, sen, tracker_rms)

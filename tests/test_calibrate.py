@@ -1,0 +1,74 @@
+"""Calibration of the base pose and the tracker transforms on a simulated BR2 rig with known truth."""
+
+import json
+
+import numpy as np
+import pytest
+
+from softshape_jax import InputError, load_dataset
+from softshape_jax._calibrate import calibrate, calibrate_base_pose, calibrate_tracker
+from softshape_jax._simulate import RigConfig, simulate
+from softshape_jax.cli import main
+
+
+def _errors(estimate, truth):
+    """Rotation error (degrees) and translation error (mm) between two poses."""
+    relative = np.asarray(estimate)[:3, :3].T @ np.asarray(truth)[:3, :3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(relative) - 1.0) / 2.0, -1.0, 1.0)))
+    return angle, np.linalg.norm(np.asarray(estimate)[:3, 3] - np.asarray(truth)[:3, 3])
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    folder = simulate(tmp_path_factory.mktemp("rig"), RigConfig(grid=6, seed=3))
+    truth = json.loads((folder / "truth.json").read_text())
+    dataset = load_dataset(folder).with_base_pose(None)
+    return folder, dataset, truth, calibrate(dataset)
+
+
+def test_base_pose_is_recovered_from_the_frames(rig):
+    _, _, truth, found = rig
+    angle, distance = _errors(found.base_pose, truth["base_pose"])
+    assert angle < 1.5 and distance < 2.0, (angle, distance)
+    assert found.base_rms_px < 2.0  # 1 px noise per coordinate
+
+
+def test_tracker_transforms_are_recovered(rig):
+    _, _, truth, found = rig
+    angle, distance = _errors(found.X_mag_cam, truth["X_mag_cam"])
+    assert angle < 1.0 and distance < 2.0, (angle, distance)
+    sensor = np.asarray(found.X_tip_sen)
+    # The translation is seen in the tip edges; the roll about the tip axis only through the twist estimate.
+    assert np.linalg.norm(sensor[:3, 3] - np.asarray(truth["X_tip_sen"])[:3, 3]) < 2.0
+    np.testing.assert_allclose(sensor[0, :3], [1.0, 0.0, 0.0], atol=1e-12)  # rotation about body x only
+
+
+def test_base_pose_fit_refuses_too_few_frames(rig):
+    _, dataset, _, _ = rig
+    two = type(dataset)(**{**dataset.__dict__, "frame_ids": dataset.frame_ids[:2],
+                           "observations": dataset.observations[:2], "observed": dataset.observed[:2]})
+    with pytest.raises(InputError, match="at least 3 frames"):
+        calibrate_base_pose(two)
+
+
+def test_tracker_fit_refuses_a_dataset_without_tracker_data(rig):
+    _, dataset, truth, _ = rig
+    silent = type(dataset)(**{**dataset.__dict__, "has_tracker": np.zeros_like(dataset.has_tracker)})
+    with pytest.raises(InputError, match="no frame has tracker data"):
+        calibrate_tracker(silent, np.asarray(truth["base_pose"]))
+
+
+def test_cli_writes_the_calibrated_copy_and_calibration_json(rig, tmp_path, capsys):
+    folder, _, _, _ = rig
+    doc = json.loads((folder / "dataset.json").read_text())
+    doc["base_pose"] = None
+    source = tmp_path / "uncalibrated"
+    source.mkdir()
+    (source / "dataset.json").write_text(json.dumps(doc))
+    (source / "calib_results.txt").write_text((folder / "calib_results.txt").read_text())
+    out = tmp_path / "calibrated"
+    assert main(["calibrate", str(source), "--out", str(out), "--basis", "pwc3"]) == 0
+    written = json.loads((out / "calibration.json").read_text())
+    assert set(written) >= {"base_pose", "X_mag_cam", "X_tip_sen", "base_rms_px", "tracker_rms_px"}
+    assert load_dataset(out).base_pose is not None
+    assert "calibrated 36 frames" in capsys.readouterr().out
