@@ -96,6 +96,22 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
           f"{found.base_rms_px:.3f} px{tracker} -> {out / 'dataset.json'}, {out / 'calibration.json'}")
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> None:
+    from ._evaluate import evaluate_to_folder
+
+    bases = [name.strip() for name in args.bases.split(",") if name.strip()]
+    evaluation, out = evaluate_to_folder(args.dataset, bases, args.out, truth_path=args.truth,
+                                         calibration_basis=args.calibration_basis)
+    print((out / "table.md").read_text(), end="")
+    print(f"wrote {out / 'table.md'}, {out / 'table.json'} and {len(list(out.glob('*.png')))} figures "
+          f"(region A: {int(evaluation.region_a.sum())} of {evaluation.region_a.size} frames)")
+    if args.truth:
+        for row in evaluation.rows:
+            truth = row["truth_all"]
+            print(f"  {row['basis']}: against the truth E1 {truth['E1_mean']:.2f} ± {truth['E1_std']:.2f} mm, "
+                  f"E2 {truth['E2_mean']:.2f} ± {truth['E2_std']:.2f} deg")
+
+
 def _cmd_simulate(args: argparse.Namespace) -> None:
     from ._simulate import RigConfig, simulate
 
@@ -141,6 +157,14 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--out", required=True, help="folder for the calibrated copy and calibration.json")
     cal.add_argument("--basis", default="poly3", help="shape model used while calibrating (default poly3)")
     cal.set_defaults(run=_cmd_calibrate)
+
+    ev = commands.add_parser("evaluate", help="score bases against the tracker: Table II and figures")
+    ev.add_argument("dataset", help="dataset folder (or its dataset.json)")
+    ev.add_argument("--bases", default="pwc1,pwc2,poly1,poly2,poly3", help="comma-separated basis names")
+    ev.add_argument("--out", required=True, help="folder for table.md, table.json and the figures")
+    ev.add_argument("--truth", help="a simulator truth.json, to also score against the true tips")
+    ev.add_argument("--calibration-basis", default="poly3", help="shape model used while calibrating")
+    ev.set_defaults(run=_cmd_evaluate)
 
     sim = commands.add_parser("simulate", help="write a simulated BR2 dataset")
     sim.add_argument("out", help="output folder")
