@@ -12,12 +12,13 @@ weights the tip more). Missing edges are masked residuals (exactly zero), never 
 Initialisation avoids the wrong minima the paper's zero start can fall into (mirrored or over-twisted shapes):
 the constant-strain basis ``pwc1`` is solved first from a small grid of starts, its best solutions are lifted
 into the requested basis (the least-squares map between the two spans, exact when ``pwc1``'s span is inside the
-target's), and the richer basis is solved from each lift; the lowest cost wins.
+target's), and the richer basis is solved from each lift and from zero strain; the lowest cost wins.
 
-After the solve: the Gauss-Newton covariance ``sigma^2 (J^T J)^{-1}`` of the coefficients, with
-``sigma^2 = sum w r^2 / (m - n)``, is propagated to the tip position; frames whose reprojection RMS stays above
-``max_rms_px`` are flagged ``high_residual`` and not reported as converged; frames with too few observed edges
-(or a Jacobian whose null directions move the tip) are ``underdetermined`` and are not reported. A null
+After the solve: the Gauss-Newton covariance of the coefficients for equal pixel noise (the sandwich
+``sigma^2 A^+ J^T W^2 J A^+``, ``A = J^T W J``, ``sigma^2 = sum r^2 / (m - n)``) is propagated to the tip
+position; frames whose reprojection RMS stays above ``max_rms_px`` (over the inlier edges, with a robust loss)
+are flagged ``high_residual`` and not reported as converged; frames with too few observed edges (or a
+Jacobian whose null directions move the tip) are ``underdetermined`` and are not reported. A null
 direction that leaves the tip in place, like the twist of a straight arm, is harmless: the shape is determined.
 """
 
@@ -202,20 +203,27 @@ def _solve_frames(problem: _Problem, frames: FrameData, *, max_iterations: int, 
     order = jnp.argsort(jnp.where(jnp.isfinite(stage1.cost), stage1.cost, jnp.inf), axis=1)[:, :lifts]
     best_constant = jnp.take_along_axis(stage1.x, order[..., None], axis=1)  # (B, lifts, C)
 
-    # Stage 2: the requested basis from each lifted constant solution.
+    # Stage 2: the requested basis from each lifted constant solution and from zero strain (the prior's
+    # minimum), which wins on some near-straight frames.
     solve = functools.partial(levenberg_marquardt, max_iterations=max_iterations, loss=loss)
     target_residual = functools.partial(_target_residual, problem)
     per_lift = jax.vmap(lambda x0, frame: solve(target_residual, x0, frame, options), in_axes=(0, None))
-    stage2 = jax.vmap(per_lift)(best_constant @ problem.lift.T, frames)
+    seeds = best_constant @ problem.lift.T
+    seeds = jnp.concatenate([seeds, jnp.zeros_like(seeds[:, :1])], axis=1)
+    stage2 = jax.vmap(per_lift)(seeds, frames)
     pick = jnp.argmin(jnp.where(jnp.isfinite(stage2.cost), stage2.cost, jnp.inf), axis=1)
     best = jax.tree_util.tree_map(lambda leaf: jnp.take_along_axis(
         leaf, pick.reshape((-1,) + (1,) * (leaf.ndim - 1)), axis=1)[:, 0], stage2)
 
-    return jax.vmap(functools.partial(_summarise, problem))(best, frames)
+    return jax.vmap(functools.partial(_summarise, problem, loss=loss))(best, frames)
 
 
-def _summarise(problem: _Problem, solution, frame: FrameData):
-    """Per-frame outputs: tip pose, weighted cost, RMS, tip covariance, final status."""
+def _summarise(problem: _Problem, solution, frame: FrameData, *, loss: str):
+    """Per-frame outputs: tip pose, weighted cost, RMS, tip covariance, final status.
+
+    The fit-quality flag uses the RMS over all observed edges, or with a robust loss over its inliers (edges
+    within three loss scales), so that outliers the loss rejected do not condemn a good fit.
+    """
     model = problem.model
     markers = frame.pixels.shape[0]
     a = solution.x
@@ -225,17 +233,26 @@ def _summarise(problem: _Problem, solution, frame: FrameData):
     distance_sq = jnp.sum((predicted - frame.pixels) ** 2, axis=-1)
     edges = jnp.sum(frame.observed)
     rms = jnp.sqrt(jnp.sum(jnp.where(frame.observed, distance_sq, 0.0)) / jnp.maximum(edges, 1))
+    if loss == "linear":
+        quality = rms
+    else:
+        inlier = frame.observed & (distance_sq <= (3.0 * problem.options.loss_scale) ** 2)
+        quality = jnp.sqrt(jnp.sum(jnp.where(inlier, distance_sq, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
 
-    # Gauss-Newton covariance from the weighted residuals, inverting only the directions the data determine.
+    # Gauss-Newton covariance for equal, independent pixel noise: the weights shape the estimator, not the
+    # noise, so it is the sandwich sigma^2 A^+ (J_w^T W J_w) A^+ with A = J_w^T J_w, and sigma^2 comes from the
+    # unweighted residuals. A^+ inverts only the directions the data determine.
     n = a.shape[0]
     data_rows = 4 * markers
     jac = solution.jacobian[:data_rows]
+    row_weights = jnp.repeat(frame.sqrt_weights**2, 4)
     dof = 2 * edges - n
-    sigma_sq = jnp.sum(solution.residuals[:data_rows] ** 2) / jnp.where(dof > 0, dof, 1)
+    sigma_sq = jnp.sum(solution.residuals[:data_rows] ** 2 / row_weights) / jnp.where(dof > 0, dof, 1)
     eigenvalues, eigenvectors = jnp.linalg.eigh(jac.T @ jac)
     determined = eigenvalues > 1e-14 * jnp.maximum(eigenvalues[-1], jnp.finfo(jnp.float64).tiny)
     inverse = jnp.where(determined, 1.0 / jnp.where(determined, eigenvalues, 1.0), 0.0)
-    coefficient_cov = sigma_sq * (eigenvectors * inverse) @ eigenvectors.T
+    pseudo_inverse = (eigenvectors * inverse) @ eigenvectors.T
+    coefficient_cov = sigma_sq * pseudo_inverse @ (jac.T @ (row_weights[:, None] * jac)) @ pseudo_inverse
     tip_jacobian = jax.jacfwd(lambda x: poses_single(model, x, frame.base_pose)[-1, :3, 3])(a)
     tip_cov = jnp.where(dof > 0, tip_jacobian @ coefficient_cov @ tip_jacobian.T, jnp.nan)
     # An undetermined direction matters only if it moves the tip (twist of a straight arm does not).
@@ -244,7 +261,7 @@ def _summarise(problem: _Problem, solution, frame: FrameData):
 
     status = jnp.where(rank_deficient | (2 * edges < n), UNDERDETERMINED, solution.status)
     converged = (status >= GTOL) & (status <= XTOL)
-    status = jnp.where(converged & (rms > problem.max_rms_px), HIGH_RESIDUAL, status)
+    status = jnp.where(converged & (quality > problem.max_rms_px), HIGH_RESIDUAL, status)
     unsolved = status == UNDERDETERMINED
     status = jnp.where(~unsolved & ~jnp.all(jnp.isfinite(a)), NON_FINITE, status)
     nan_if_unsolved = functools.partial(jnp.where, unsolved, jnp.nan)
@@ -375,7 +392,7 @@ def _track_step(problem: _Problem, previous: jax.Array, frame: FrameData, *, max
     """One tracking step: solve ``frame`` from ``previous`` coefficients; returns (next start, outputs)."""
     solution = levenberg_marquardt(functools.partial(_target_residual, problem), previous, frame,
                                    problem.options, max_iterations=max_iterations, loss=loss)
-    outputs = _summarise(problem, solution, frame)
+    outputs = _summarise(problem, solution, frame, loss=loss)
     usable = (outputs["status"] >= GTOL) & (outputs["status"] <= XTOL)
     return jnp.where(usable, solution.x, previous), outputs
 

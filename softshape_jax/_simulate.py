@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,6 +34,7 @@ from ._results import write_json_atomically
 jax.config.update("jax_enable_x64", True)
 
 TRUTH_STEPS = 2000
+RENDER_SECTIONS = 400
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +50,9 @@ class RigConfig:
         out_of_plane: amplitude of the unmodelled ``bend_z`` strain (1/mm).
         tracker_noise_mm, tracker_noise_deg: tracker position and orientation noise.
         seed: random seed.
+        images: also render a JPEG per frame (``images/<id>.jpg``, named by each frame's ``image``).
+        band_mm: width of the white marker bands in the images.
+        jpeg_quality: JPEG quality of the images (0-100).
     """
 
     arm: Arm = BR2
@@ -61,6 +66,9 @@ class RigConfig:
     tracker_noise_mm: float = 1.0
     tracker_noise_deg: float = 0.5
     seed: int = 0
+    images: bool = False
+    band_mm: float = 6.0
+    jpeg_quality: int = 90
 
 
 def true_strain(s: jax.Array, bend_psi: float, twist_psi: float, length_mm: float,
@@ -134,7 +142,8 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
     markers = np.linspace(0.0, arm.length_mm, config.markers)
     backbone_s = np.linspace(0.0, arm.length_mm, 41)
     strain_s = np.linspace(0.0, arm.length_mm, 57)
-    query = np.concatenate([markers, backbone_s])
+    render_s = np.linspace(0.0, arm.length_mm, RENDER_SECTIONS)
+    query = np.concatenate([markers, backbone_s, render_s])
     grid = make_grid(arm.length_mm, query, steps=TRUTH_STEPS)
 
     x_mag_cam = np.asarray(se3_exp(jnp.asarray([0.3, -0.2, 1.4, 80.0, 120.0, 10.0])))
@@ -156,6 +165,12 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
             noisy = pixels + rng.normal(scale=config.pixel_noise, size=pixels.shape)
             seen = visible & (rng.random(visible.shape) >= config.dropout) & camera_in_image(camera, noisy)
             tip = poses[markers.size + backbone_s.size - 1]
+            if config.images:
+                image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
+                                     arm.radius_mm, config.band_mm, rng)
+                (out / "images").mkdir(exist_ok=True)
+                cv2.imwrite(str(out / "images" / f"b{i:02d}_t{j:02d}.jpg"), image,
+                            [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])
             reading = x_cam_mag @ tip @ x_sen_tip
             reading[:3, :3] = reading[:3, :3] @ _random_small_rotation(rng, config.tracker_noise_deg)
             reading[:3, 3] += rng.normal(scale=config.tracker_noise_mm / np.sqrt(3.0), size=3)
@@ -164,6 +179,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
                      for k in range(2)]
             frames.append({
                 "id": frame_id, "left_px": sides[0], "right_px": sides[1],
+                **({"image": f"images/{frame_id}.jpg"} if config.images else {}),
                 "tracker": {"position_mm": reading[:3, 3].tolist(),
                             "quaternion_wxyz": _rotation_to_quaternion(reading[:3, :3]).tolist()},
                 "inputs": {"bend_psi": float(bend), "twist_psi": float(twist)},
@@ -194,3 +210,29 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
 def camera_in_image(camera, pixels: np.ndarray) -> np.ndarray:
     """``(...,)`` bool: pixels ``(..., 2)`` that fall inside the image."""
     return np.asarray(camera.in_image(jnp.asarray(pixels)))
+
+
+def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.ndarray, radius_mm: float,
+                 band_mm: float, rng: np.random.Generator) -> np.ndarray:
+    """A BGR image of the tube (grey) with white marker bands on a dark noisy background.
+
+    The tube is drawn as quadrilaterals between consecutive cross-sections' silhouette points (poses
+    ``(S, 4, 4)`` at ``s_mm``), farthest first so nearer parts cover farther ones.
+    """
+    height, width = camera.height, camera.width
+    image = np.clip(45.0 + rng.normal(scale=6.0, size=(height, width, 1)), 0, 255).repeat(3, axis=2)
+    image = image.astype(np.uint8)
+    points = silhouette(jnp.asarray(poses), radius_mm)
+    pixels = np.asarray(camera.project(points))  # (S, 2, 2)
+    visible = np.asarray(camera.visible(points)).all(axis=1)
+    depth = np.linalg.norm(poses[:, :3, 3], axis=1)
+    middle = 0.5 * (s_mm[1:] + s_mm[:-1])
+    on_band = np.min(np.abs(middle[:, None] - markers_s_mm[None, :]), axis=1) <= band_mm / 2
+    for k in np.argsort(-(depth[1:] + depth[:-1])):
+        if not (visible[k] and visible[k + 1]):
+            continue
+        quad = np.array([pixels[k, 0], pixels[k, 1], pixels[k + 1, 1], pixels[k + 1, 0]])
+        shade = (235, 235, 235) if on_band[k] else (95, 110, 120)
+        cv2.fillPoly(image, [np.round(quad * 16).astype(np.int32)], shade, cv2.LINE_AA, shift=4)
+    image = cv2.GaussianBlur(image, (3, 3), 0.8)
+    return np.clip(image + rng.normal(scale=3.0, size=image.shape), 0, 255).astype(np.uint8)

@@ -116,7 +116,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     from ._simulate import RigConfig, simulate
 
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
-                       seed=args.seed)
+                       seed=args.seed, images=args.images)
     out = simulate(args.out, config)
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
@@ -173,6 +173,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--noise", type=float, default=1.0, help="pixel noise (px)")
     sim.add_argument("--dropout", type=float, default=0.0, help="probability an edge is occluded")
     sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--images", action="store_true", help="also render a JPEG image per frame")
     sim.set_defaults(run=_cmd_simulate)
     return parser
 

@@ -1,0 +1,222 @@
+"""The ``softshape`` command line, run in-process through ``cli.main`` (and once as a real subprocess).
+
+Each basis is one compilation of the reconstruction (~15 s on two cores), so the tests share one simulated
+3 x 3 dataset and run each basis once.
+"""
+
+import contextlib
+import io
+import json
+import math
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from softshape_jax import BR2, cli, save_basis
+from softshape_jax import basis as make_basis
+from softshape_jax._dataset import load_dataset
+
+FRAME_KEYS = {"id", "coefficients", "tip_pose", "cost", "rms_px", "iterations", "converged", "status",
+              "tip_cov_mm2", "backbone_s_mm", "backbone_mm"}
+TOP_KEYS = {"format", "basis", "base_pose", "frames"}
+SUMMARY = re.compile(r"^(\d+) frames, (\d+) converged, median RMS ([0-9.]+|nan) px, ([0-9.]+) s\b")
+
+
+def _main(argv: list[str]) -> tuple[int, str, str]:
+    """``cli.main(argv)`` with its stdout and stderr captured."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cli") / "sim"
+    code, out, err = _main(["simulate", folder, "--grid", "3"])
+    assert code == 0, err
+    assert out.startswith("wrote 9 frames")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def pwc2_run(simulated):
+    results = simulated.parent / "R.json"
+    code, out, err = _main(["reconstruct", simulated, "--basis", "pwc2", "--out", results])
+    return dict(code=code, out=out, err=err, path=results)
+
+
+def _check_document(document: dict, dataset, basis_name: str, num_coefficients: int) -> None:
+    assert set(document) == TOP_KEYS
+    assert document["format"] == "softshape-results/1"
+    assert document["basis"] == basis_name
+    np.testing.assert_allclose(document["base_pose"], dataset.base_pose, atol=1e-12)
+    assert [f["id"] for f in document["frames"]] == list(dataset.frame_ids)
+    length = dataset.arm.length_mm
+    for frame in document["frames"]:
+        assert set(frame) == FRAME_KEYS
+        assert isinstance(frame["converged"], bool) and isinstance(frame["iterations"], int)
+        assert isinstance(frame["status"], str) and frame["converged"] == (frame["status"] == "converged")
+        assert len(frame["coefficients"]) == num_coefficients
+        tip = np.asarray(frame["tip_pose"])
+        assert tip.shape == (4, 4) and np.all(np.isfinite(tip))
+        assert math.isfinite(frame["cost"]) and frame["cost"] >= 0
+        assert math.isfinite(frame["rms_px"]) and frame["rms_px"] >= 0
+        covariance = np.asarray(frame["tip_cov_mm2"])
+        assert covariance.shape == (3, 3)
+        np.testing.assert_allclose(covariance, covariance.T, atol=1e-12)
+        s = np.asarray(frame["backbone_s_mm"])
+        backbone = np.asarray(frame["backbone_mm"])
+        assert s[0] == 0.0 and math.isclose(s[-1], length) and np.all(np.diff(s) > 0)
+        assert backbone.shape == (s.size, 3)
+        np.testing.assert_allclose(backbone[0], dataset.base_pose[:3, 3], atol=1e-9)
+        np.testing.assert_allclose(backbone[-1], tip[:3, 3], atol=1e-6)
+
+
+def test_simulate_writes_a_dataset_and_its_truth(simulated):
+    dataset = load_dataset(simulated)
+    assert dataset.num_frames == 9 and dataset.base_pose is not None
+    truth = json.loads((simulated / "truth.json").read_text())
+    assert [f["id"] for f in truth["frames"]] == list(dataset.frame_ids)
+
+
+def test_reconstruct_writes_every_key_of_the_results_format(simulated, pwc2_run):
+    assert pwc2_run["code"] == 0, pwc2_run["err"]
+    document = json.loads(pwc2_run["path"].read_text())
+    _check_document(document, load_dataset(simulated), "pwc2", 4)
+    assert sum(f["converged"] for f in document["frames"]) >= 8
+
+
+def test_reconstruct_prints_a_one_line_summary(pwc2_run):
+    document = json.loads(pwc2_run["path"].read_text())
+    first = pwc2_run["out"].splitlines()[0]
+    match = SUMMARY.match(first)
+    assert match, first
+    frames, converged, median, seconds = match.groups()
+    rms = [f["rms_px"] for f in document["frames"] if f["converged"]]
+    assert int(frames) == 9 and int(converged) == len(rms)
+    assert math.isclose(float(median), float(np.median(rms)), abs_tol=5e-4)
+    assert float(seconds) > 0
+    assert str(pwc2_run["path"]) in first
+
+
+def test_reconstruct_writes_beside_the_dataset_by_default(simulated, pwc2_run, tmp_path):
+    folder = tmp_path / "copy"
+    shutil.copytree(simulated, folder)
+    code, out, err = _main(["reconstruct", folder])  # default basis pwc2: the compile is shared
+    assert code == 0, err
+    document = json.loads((folder / "results.json").read_text())
+    assert document["basis"] == "pwc2" and len(document["frames"]) == 9
+
+
+@pytest.fixture(scope="module")
+def custom_basis_file(simulated):
+    """``cheb2`` written as a custom ``softshape-basis/1`` file named ``learned`` (17 samples)."""
+    path = simulated.parent / "learned.json"
+    save_basis(path, make_basis("cheb2", BR2), s_mm=np.linspace(0.0, BR2.length_mm, 17), name="learned")
+    return path
+
+
+@pytest.mark.parametrize("name", ["pwc1", "pwc3", "poly2", "cheb2", "fourier1", "lin3", "custom"])
+def test_basis_option_accepts_every_family_and_a_basis_file(simulated, custom_basis_file, tmp_path, name):
+    arm = load_dataset(simulated).arm
+    if name == "custom":
+        option, expected_name, count = custom_basis_file, "learned", 6
+    else:
+        option, expected_name, count = name, name, make_basis(name, arm).num_coefficients
+    results = tmp_path / "results.json"
+    code, out, err = _main(["reconstruct", simulated, "--basis", option, "--out", results])
+    assert code == 0, err
+    assert SUMMARY.match(out) and f"basis {expected_name}, {count} coefficients" in out
+    _check_document(json.loads(results.read_text()), load_dataset(simulated), expected_name, count)
+
+
+# --- refusals -------------------------------------------------------------------------------------------------
+
+
+def _copy_with(simulated: Path, folder: Path, edit) -> Path:
+    shutil.copytree(simulated, folder)
+    document = json.loads((folder / "dataset.json").read_text())
+    edit(document)
+    (folder / "dataset.json").write_text(json.dumps(document))
+    return folder
+
+
+def _refused(argv, results: Path, *words: str) -> None:
+    siblings = set(results.parent.iterdir()) if results.parent.exists() else set()
+    code, out, err = _main([*argv, "--out", results])
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("softshape: error:"), err
+    assert "Traceback" not in err
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    assert not results.exists()
+    if results.parent.exists():
+        assert set(results.parent.iterdir()) == siblings  # nor any temporary file
+
+
+def test_refuses_a_null_base_pose(simulated, tmp_path):
+    folder = _copy_with(simulated, tmp_path / "no_base", lambda d: d.update(base_pose=None))
+    _refused(["reconstruct", folder], tmp_path / "R.json", "base_pose")
+
+
+def test_refuses_an_unknown_basis_name(simulated, tmp_path):
+    _refused(["reconstruct", simulated, "--basis", "spline7"], tmp_path / "R.json", "unknown basis", "spline7")
+
+
+def test_refuses_a_missing_basis_file(simulated, tmp_path):
+    _refused(["reconstruct", simulated, "--basis", tmp_path / "nowhere.json"], tmp_path / "R.json",
+             "nowhere.json")
+
+
+def test_refuses_a_dataset_of_the_wrong_format(simulated, tmp_path):
+    folder = _copy_with(simulated, tmp_path / "wrong", lambda d: d.update(format="softshape-dataset/9"))
+    _refused(["reconstruct", folder], tmp_path / "R.json", "dataset.json", "format")
+
+
+def test_refuses_a_dataset_json_that_is_not_json(simulated, tmp_path):
+    folder = tmp_path / "broken"
+    shutil.copytree(simulated, folder)
+    (folder / "dataset.json").write_text('{"format": "softshape-dataset/1", "frames": [')
+    _refused(["reconstruct", folder], tmp_path / "R.json", "dataset.json", "not valid JSON")
+
+
+def test_refuses_a_malformed_frame(simulated, tmp_path):
+    def shorten(document):
+        document["frames"][1]["left_px"] = document["frames"][1]["left_px"][:3]
+
+    folder = _copy_with(simulated, tmp_path / "short", shorten)
+    _refused(["reconstruct", folder], tmp_path / "R.json", "left_px", "b00_t01")
+
+
+def test_refuses_a_missing_dataset_folder(tmp_path):
+    _refused(["reconstruct", tmp_path / "does_not_exist"], tmp_path / "R.json", "does_not_exist")
+
+
+def test_refusal_leaves_the_default_results_path_unwritten(simulated, tmp_path):
+    folder = _copy_with(simulated, tmp_path / "no_base", lambda d: d.update(base_pose=None))
+    code, _, err = _main(["reconstruct", folder])
+    assert code == 2 and "base_pose" in err
+    assert not (folder / "results.json").exists()
+
+
+def test_help_runs_as_a_real_subprocess():
+    done = subprocess.run([sys.executable, "-m", "softshape_jax.cli", "--help"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    for command in ("reconstruct", "simulate", "demo"):
+        assert command in done.stdout
+
+
+def test_refusal_exit_status_in_a_real_subprocess(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "softshape_jax.cli", "reconstruct", str(tmp_path / "missing")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert len(done.stderr.strip().splitlines()) == 1 and "softshape: error:" in done.stderr
+    assert not (tmp_path / "results.json").exists()

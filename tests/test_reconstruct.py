@@ -1,0 +1,494 @@
+"""Reconstruction end to end on simulated BR2 data: optimality against scipy, recovery, missing edges, robust
+losses, covariance, tracking, ``Result.poses`` and the ``high_residual`` flag.
+
+Compiled programs are keyed on the basis, the loss and the batch shape, so the tests share them: everything
+solved with ``pwc2`` and the linear loss goes through batches of exactly 100 frames (the simulated grid), and
+the single-frame solves share the compile that ``reconstruct_sequence`` makes for its first frame.
+"""
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from softshape_jax import _reconstruct as reconstruction
+from softshape_jax import basis as make_basis
+from softshape_jax import forward, make_model
+from softshape_jax._dataset import load_dataset
+from softshape_jax._reconstruct import (
+    FRAME_STATUS_NAMES,
+    FrameData,
+    Result,
+    Tracker,
+    edge_residuals,
+    reconstruct,
+    reconstruct_sequence,
+    strain_prior_factor,
+)
+from softshape_jax._simulate import RigConfig, simulate
+
+GRID = 10
+FRAMES = GRID * GRID
+BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
+
+
+# --- shared data ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    """A 100-frame simulated dataset (1 px noise) with its truth and the pieces plain-array calls need."""
+    folder = simulate(tmp_path_factory.mktemp("rig"), RigConfig(grid=GRID, pixel_noise=1.0, seed=0))
+    dataset = load_dataset(folder)
+    truth = json.loads((folder / "truth.json").read_text())
+    assert [f["id"] for f in truth["frames"]] == list(dataset.frame_ids)
+    assert dataset.observed.all()
+    return dict(
+        folder=folder,
+        dataset=dataset,
+        tips=np.array([f["tip_pose"] for f in truth["frames"]])[:, :3, 3],
+        pixels=np.where(dataset.observed[..., None], dataset.observations, np.nan),
+        bend_psi=np.asarray(dataset.inputs["bend_psi"]),
+        settings=dict(arm=dataset.arm, camera=dataset.camera, markers_s_mm=dataset.markers_s_mm,
+                      base_pose=dataset.base_pose),
+    )
+
+
+@pytest.fixture(scope="module")
+def batch(rig):
+    """``reconstruct(dataset, "pwc2")`` with every default: the reference solution."""
+    return reconstruct(rig["dataset"], "pwc2")
+
+
+def _tips(result: Result) -> np.ndarray:
+    return np.asarray(result.tip_poses)[:, :3, 3]
+
+
+def _tip_errors(result: Result, rig) -> np.ndarray:
+    return np.linalg.norm(_tips(result) - rig["tips"], axis=-1)
+
+
+def _frame_data(rig, k: int, weights=None) -> FrameData:
+    dataset = rig["dataset"]
+    markers = dataset.markers_s_mm
+    weights = reconstruction.default_weights(markers, dataset.arm.length_mm) if weights is None else weights
+    return FrameData(jnp.asarray(dataset.observations[k]), jnp.asarray(dataset.observed[k]),
+                     jnp.asarray(np.sqrt(weights)), jnp.asarray(dataset.base_pose))
+
+
+def _objective(rig, basis_name: str):
+    """The package's objective, rebuilt from its public pieces: the weighted edge residuals at the markers
+    (the model also reports the tip, as ``reconstruct``'s does) and the strain prior's residuals."""
+    dataset = rig["dataset"]
+    arm = dataset.arm
+    basis = make_basis(basis_name, arm)
+    model = make_model(arm, basis, dataset.camera, np.append(dataset.markers_s_mm, arm.length_mm))
+    prior = jnp.asarray(np.sqrt(reconstruction.DEFAULT_STRAIN_PRIOR) * strain_prior_factor(basis))
+
+    def residual(a, frame):
+        return jnp.concatenate([edge_residuals(model, a, frame), prior @ a])
+
+    return basis, jax.jit(residual), jax.jit(jax.jacfwd(residual))
+
+
+def _in_span_pixels(rig, basis_name: str, coefficients) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Noise-free edge pixels ``(M, 2, 2)`` of a shape inside the basis span, their visibility and its tip."""
+    dataset = rig["dataset"]
+    arm = dataset.arm
+    model = make_model(arm, make_basis(basis_name, arm), dataset.camera,
+                       np.append(dataset.markers_s_mm, arm.length_mm))
+    projection = forward(model, jnp.asarray(coefficients, jnp.float64), jnp.asarray(dataset.base_pose))
+    markers = dataset.num_markers
+    return (np.asarray(projection.pixels)[:markers], np.asarray(projection.visible)[:markers],
+            np.asarray(projection.poses)[-1, :3, 3])
+
+
+class _CompileCounter:
+    """Counts XLA backend compilations while registered."""
+
+    def __init__(self):
+        self.count = 0
+
+    def __call__(self, event, duration, **kwargs):
+        if event == BACKEND_COMPILE:
+            self.count += 1
+
+    def __enter__(self):
+        jax.monitoring.register_event_duration_secs_listener(self)
+        return self
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self)
+
+
+def test_frame_status_names_include_reconstruction_codes():
+    assert "underdetermined" in FRAME_STATUS_NAMES and "high_residual" in FRAME_STATUS_NAMES
+
+
+# --- 1. optimality against scipy.optimize.least_squares(method="trf") on the same objective -------------------
+
+
+@pytest.fixture(scope="module")
+def scipy_fits(rig):
+    """Per frame: scipy's ``2 * cost`` (the plain sum of squares) and status from two starts, ``(F, 2)`` each.
+
+    Start 0 lifts scipy's own best constant-strain (``pwc1``) fit, from the package's grid of constant starts
+    (0 or a quarter turn either way per strain), into ``pwc2``; start 1 is zero (the paper's start).
+    """
+    pwc2, residual, jacobian = _objective(rig, "pwc2")
+    pwc1, residual1, jacobian1 = _objective(rig, "pwc1")
+    length = rig["dataset"].arm.length_mm
+    quarter = 0.5 * np.pi / length
+    constant_starts = np.array([[x, y] for x in (0.0, quarter, -quarter) for y in (0.0, quarter, -quarter)])
+    s = jnp.linspace(0.0, length, 257)
+    lift = np.linalg.lstsq(np.asarray(pwc2.matrix(s)).reshape(-1, pwc2.num_coefficients),
+                           np.asarray(pwc1.matrix(s)).reshape(-1, pwc1.num_coefficients), rcond=None)[0]
+    tolerances = dict(method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    costs, statuses = np.zeros((FRAMES, 2)), np.zeros((FRAMES, 2), dtype=int)
+    for k in range(FRAMES):
+        frame = _frame_data(rig, k)
+
+        def fun(a, r=residual, f=frame):
+            return np.asarray(r(jnp.asarray(a), f))
+
+        def jac(a, j=jacobian, f=frame):
+            return np.asarray(j(jnp.asarray(a), f))
+
+        constant = min((least_squares(lambda a, f=frame: np.asarray(residual1(jnp.asarray(a), f)), x0,
+                                      jac=lambda a, f=frame: np.asarray(jacobian1(jnp.asarray(a), f)),
+                                      **tolerances) for x0 in constant_starts), key=lambda fit: fit.cost)
+        for i, x0 in enumerate((lift @ constant.x, np.zeros(pwc2.num_coefficients))):
+            fit = least_squares(fun, x0, jac=jac, **tolerances)
+            costs[k, i], statuses[k, i] = 2.0 * fit.cost, fit.status
+    return dict(costs=costs, statuses=statuses, residual=residual)
+
+
+def test_result_cost_is_the_sum_of_squares_of_the_objective(rig, batch, scipy_fits):
+    """``Result.cost`` is twice the solver's ``0.5 sum r^2``: the plain sum of squares of the residuals that
+    the comparison with scipy rebuilds (so the two are compared like with like)."""
+    residual = scipy_fits["residual"]
+    coefficients = np.asarray(batch.coefficients)
+    assert np.all(np.isfinite(coefficients))
+    own = np.array([np.sum(np.asarray(residual(jnp.asarray(coefficients[k]), _frame_data(rig, k))) ** 2)
+                    for k in range(FRAMES)])
+    np.testing.assert_allclose(np.asarray(batch.cost), own, rtol=1e-9)
+
+
+def _check_against_scipy(batch, scipy_fits, frames):
+    ours = np.asarray(batch.cost)[frames]
+    theirs, converged = scipy_fits["costs"][frames], scipy_fits["statuses"][frames] > 0
+    assert converged.mean() > 0.9
+    worse = converged & (ours[:, None] > theirs * (1 + 1e-6))
+    assert not worse.any(), (f"package cost above a converged scipy fit on frames {np.flatnonzero(worse.any(1))}: "
+                             f"ratio up to {np.max(ours[:, None] / theirs):.6f}")
+    best = np.minimum(ours, theirs.min(axis=1))
+    assert np.all(ours <= 1.01 * best), f"worst cost / best {np.max(ours / best):.4f}"
+
+
+def test_costs_match_or_beat_scipy_on_every_bent_frame(rig, batch, scipy_fits):
+    _check_against_scipy(batch, scipy_fits, rig["bend_psi"] > 0)
+
+
+def test_costs_match_or_beat_scipy_on_every_frame(rig, batch, scipy_fits):
+    _check_against_scipy(batch, scipy_fits, np.ones(FRAMES, dtype=bool))
+
+
+# --- 2. exact recovery inside a basis span ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("basis_name", "coefficients"), [
+    ("pwc2", [0.004, 0.006, 0.007, 0.012]),
+    ("poly2", [0.004, 0.008, -0.001, 0.003, 0.0005, 0.001]),
+    ("lin3", [0.006, 0.004, 0.004, 0.008, 0.002, 0.014]),
+])
+def test_recovers_shapes_inside_the_basis_span(rig, basis_name, coefficients):
+    pixels, visible, tip = _in_span_pixels(rig, basis_name, coefficients)
+    assert visible.all()
+    result = reconstruct(pixels[None], basis_name, strain_prior=0.0, **rig["settings"])
+    assert result.status_names == ["converged"]
+    assert np.linalg.norm(_tips(result)[0] - tip) < 1e-3
+    np.testing.assert_allclose(np.asarray(result.coefficients[0]), coefficients, rtol=1e-6, atol=1e-9)
+    assert float(result.rms_px[0]) < 1e-6
+
+
+# --- 3. missing edges ---------------------------------------------------------------------------------------------
+
+FEW_DROPPED = {3: [(1, 0), (4, 1), (5, 0)], 25: [(2, 1), (3, 0), (5, 1)], 47: [(1, 1), (2, 0), (4, 0)],
+               68: [(3, 1), (4, 0), (5, 1)]}
+"""Frame -> (marker, side) edges removed."""
+MARKER_OUT_OF_VIEW = {7: 3, 55: 2, 81: 4}
+"""Frame -> a marker whose two edges are not observed."""
+ONLY_BASE, NOTHING = 11, 15
+
+
+def _with_missing_edges(pixels: np.ndarray) -> np.ndarray:
+    pixels = pixels.copy()
+    for k, edges in FEW_DROPPED.items():
+        for marker, side in edges:
+            pixels[k, marker, side] = np.nan
+    for k, marker in MARKER_OUT_OF_VIEW.items():
+        pixels[k, marker] = np.nan
+    pixels[ONLY_BASE, 1:] = np.nan
+    pixels[NOTHING] = np.nan
+    return pixels
+
+
+@pytest.fixture(scope="module")
+def missing(rig):
+    return reconstruct(_with_missing_edges(rig["pixels"]), "pwc2", **rig["settings"])
+
+
+def test_dropped_edges_and_an_unseen_marker_stay_accurate(rig, batch, missing):
+    for k in [*FEW_DROPPED, *MARKER_OUT_OF_VIEW]:
+        assert missing.status_names[k] == "converged", k
+        for leaf in (missing.coefficients, missing.tip_poses, missing.tip_covariance, missing.rms_px):
+            assert np.all(np.isfinite(np.asarray(leaf[k]))), k
+        shift = np.linalg.norm(_tips(missing)[k] - _tips(batch)[k])
+        assert shift < 2.0, (k, shift)
+        assert _tip_errors(missing, rig)[k] < _tip_errors(batch, rig)[k] + 2.0
+
+
+@pytest.mark.parametrize("frame", [ONLY_BASE, NOTHING])
+def test_frames_with_too_few_edges_are_underdetermined(missing, frame):
+    assert missing.status_names[frame] == "underdetermined"
+    assert not missing.converged[frame]
+    assert np.all(np.isnan(np.asarray(missing.coefficients[frame])))
+    assert np.all(np.isnan(np.asarray(missing.tip_poses[frame])))
+    assert np.all(np.isnan(np.asarray(missing.poses([100.0])[frame])))
+
+
+def test_other_frames_in_the_batch_are_unaffected(batch, missing):
+    touched = [*FEW_DROPPED, *MARKER_OUT_OF_VIEW, ONLY_BASE, NOTHING]
+    others = np.setdiff1d(np.arange(FRAMES), touched)
+    np.testing.assert_array_equal(np.asarray(missing.status)[others], np.asarray(batch.status)[others])
+    for name in ("coefficients", "tip_poses", "cost", "rms_px", "tip_covariance"):
+        np.testing.assert_allclose(np.asarray(getattr(missing, name))[others],
+                                   np.asarray(getattr(batch, name))[others], rtol=1e-9, atol=1e-12)
+
+
+def test_null_edges_in_a_dataset_match_nan_pixels(rig, missing, tmp_path):
+    """The same edges written as ``null`` in dataset.json give the same reconstruction as NaN pixels."""
+    folder = tmp_path / "with_nulls"
+    shutil.copytree(rig["folder"], folder)
+    document = json.loads((folder / "dataset.json").read_text())
+    holes = np.isnan(_with_missing_edges(rig["pixels"])).any(-1)
+    for k, frame in enumerate(document["frames"]):
+        for side, key in enumerate(("left_px", "right_px")):
+            frame[key] = [None if holes[k, m, side] else uv for m, uv in enumerate(frame[key])]
+    (folder / "dataset.json").write_text(json.dumps(document))
+    dataset = load_dataset(folder)
+    np.testing.assert_array_equal(dataset.observed, ~holes)
+    result = reconstruct(dataset, "pwc2")
+    assert result.status_names == missing.status_names
+    for name in ("coefficients", "tip_poses", "cost"):
+        np.testing.assert_allclose(np.asarray(getattr(result, name)), np.asarray(getattr(missing, name)),
+                                   rtol=1e-9, atol=1e-12)
+
+
+# --- 4. robust losses -------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def outliers(rig):
+    """Every frame with two gross outliers (+40 px in u) on edges of markers 2-6."""
+    rng = np.random.default_rng(11)
+    pixels = rig["pixels"].copy()
+    for k in range(FRAMES):
+        markers = rng.choice(np.arange(2, rig["dataset"].num_markers), size=2, replace=False)
+        pixels[k, markers, rng.integers(0, 2, size=2), 0] += 40.0
+    return dict(pixels=pixels, linear=reconstruct(pixels, "pwc2", loss_scale=2.0, **rig["settings"]))
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_robust_loss_resists_outliers(rig, batch, outliers, loss):
+    robust = reconstruct(outliers["pixels"], "pwc2", loss=loss, loss_scale=2.0, **rig["settings"])
+    assert np.all(np.isfinite(np.asarray(robust.coefficients)))
+    linear_error, robust_error = _tip_errors(outliers["linear"], rig), _tip_errors(robust, rig)
+    clean_error = _tip_errors(batch, rig)
+    assert np.mean(robust_error) < 0.4 * np.mean(linear_error)
+    assert np.mean(robust_error < linear_error) > 0.9
+    assert np.mean(robust_error) < 2.0 * np.mean(clean_error)
+
+
+# --- 5. covariance ------------------------------------------------------------------------------------------------
+
+
+def test_tip_covariance_is_symmetric_positive_semidefinite(batch):
+    covariance = np.asarray(batch.tip_covariance)[batch.converged]
+    assert covariance.shape[0] > 90 and np.all(np.isfinite(covariance))
+    np.testing.assert_allclose(covariance, np.swapaxes(covariance, 1, 2), rtol=0, atol=1e-12)
+    eigenvalues = np.linalg.eigvalsh(covariance)
+    assert np.all(eigenvalues >= -1e-9 * eigenvalues[:, -1:])
+    assert np.all(eigenvalues[:, -1] > 0)
+
+
+COVARIANCE_FRAME = 55
+"""``b05_t05``: a mid-range bend and twist."""
+
+
+def _noise_draws(rig, batch, sigma: float, seed: int, weights=None) -> tuple[np.ndarray, np.ndarray]:
+    """100 noisy copies of one in-span frame: empirical tip covariance and the mean predicted one."""
+    clean, _, _ = _in_span_pixels(rig, "pwc2", np.asarray(batch.coefficients[COVARIANCE_FRAME]))
+    noisy = clean + sigma * np.random.default_rng(seed).normal(size=(FRAMES, *clean.shape))
+    result = reconstruct(noisy, "pwc2", weights=weights, **rig["settings"])
+    assert result.converged.all()
+    return np.cov(_tips(result).T), np.mean(np.asarray(result.tip_covariance), axis=0)
+
+
+def _relative_eigenvalues(covariance: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Eigenvalues of ``reference^-1/2 covariance reference^-1/2``: the variance ratio in every direction."""
+    return np.sort(np.linalg.eigvals(np.linalg.solve(reference, covariance)).real)
+
+
+@pytest.fixture(scope="module")
+def unit_weight_draws(rig, batch):
+    ones = np.ones(rig["dataset"].num_markers)
+    return {sigma: _noise_draws(rig, batch, sigma, seed, weights=ones)
+            for sigma, seed in ((0.5, 1), (2.0, 2))}
+
+
+def test_tip_covariance_matches_the_spread_over_noise_draws(unit_weight_draws):
+    """With equal marker weights (so i.i.d. pixel noise is what the Gauss-Newton covariance assumes), the
+    predicted tip covariance matches the spread of 100 re-solves in every direction, within a factor 2."""
+    for sigma, (empirical, predicted) in unit_weight_draws.items():
+        ratios = _relative_eigenvalues(empirical, predicted)
+        assert ratios[0] > 0.5 and ratios[-1] < 2.0, (sigma, ratios)
+
+
+def test_tip_covariance_scales_with_the_noise_variance(unit_weight_draws):
+    ratio = np.trace(unit_weight_draws[2.0][1]) / np.trace(unit_weight_draws[0.5][1])
+    assert 8.0 < ratio < 32.0  # (2 / 0.5)^2 = 16
+
+
+def test_tip_covariance_with_default_weights_matches_the_linearised_covariance(rig, batch):
+    sigma = 1.0
+    empirical, predicted = _noise_draws(rig, batch, sigma, seed=3)
+    # The exact linearised covariance of the tip under i.i.d. pixel noise of variance sigma^2.
+    dataset = rig["dataset"]
+    arm = dataset.arm
+    model = make_model(arm, make_basis("pwc2", arm), dataset.camera,
+                       np.append(dataset.markers_s_mm, arm.length_mm))
+    base = jnp.asarray(dataset.base_pose)
+    a = jnp.asarray(batch.coefficients[COVARIANCE_FRAME])
+    markers = dataset.num_markers
+    pixel_jacobian = np.asarray(jax.jacfwd(lambda x: forward(model, x, base).pixels[:markers].reshape(-1))(a))
+    tip_jacobian = np.asarray(jax.jacfwd(lambda x: forward(model, x, base).poses[-1, :3, 3])(a))
+    w = np.repeat(reconstruction.default_weights(dataset.markers_s_mm, arm.length_mm), 4)
+    normal_inverse = np.linalg.inv(pixel_jacobian.T @ (w[:, None] * pixel_jacobian))
+    gain = tip_jacobian @ normal_inverse @ pixel_jacobian.T * w
+    linearised = sigma**2 * gain @ gain.T
+    assert _relative_eigenvalues(empirical, linearised)[-1] < 1.5  # the re-solves agree with the linearisation
+    ratios = _relative_eigenvalues(linearised, predicted)
+    assert ratios[0] > 1 / 1.5 and ratios[-1] < 1.5, ratios
+
+
+# --- 6. tracking and compilation ---------------------------------------------------------------------------------
+
+
+def _snake(descending: bool) -> np.ndarray:
+    """Frame order of a video sweeping the pressure grid row by row (boustrophedon)."""
+    order = np.concatenate([np.arange(GRID * i, GRID * (i + 1))[:: 1 if i % 2 == 0 else -1] for i in range(GRID)])
+    return order[::-1] if descending else order
+
+
+def _check_sequence(rig, batch, order, frames):
+    sequence = reconstruct_sequence(rig["pixels"][order], "pwc2", **rig["settings"])
+    assert isinstance(sequence, Result) and sequence.cost.shape == (FRAMES,)
+    ours, reference = np.asarray(sequence.cost), np.asarray(batch.cost)[order]
+    selected = frames[order]
+    worse = selected & (ours > reference * (1 + 1e-6))
+    assert not worse.any(), (f"{worse.sum()} frames worse than reconstruct, "
+                             f"e.g. {[rig['dataset'].frame_ids[k] for k in order[worse][:5]]}, "
+                             f"cost ratio up to {np.max(ours[selected] / reference[selected]):.3g}")
+    assert sequence.converged[selected].all()
+
+
+def test_sequence_from_a_bent_arm_matches_reconstruct(rig, batch):
+    """Sweeping from the most bent frame down to the straight arm: every bent frame as good as ``reconstruct``
+    (on the straight row the twist is invisible and either may end in a slightly different minimum)."""
+    _check_sequence(rig, batch, _snake(descending=True), rig["bend_psi"] > 0)
+
+
+def test_sequence_from_a_straight_arm_matches_reconstruct(rig, batch):
+    """Starting on the straight arm (twist invisible) must not carry a wrong twist into the bent frames."""
+    _check_sequence(rig, batch, _snake(descending=False), np.ones(FRAMES, dtype=bool))
+
+
+def test_tracker_steps_give_finite_converged_output(rig, batch):
+    tracker = Tracker(rig["dataset"], "pwc2")
+    for k in _snake(descending=True)[:5]:
+        out = tracker.step(rig["pixels"][k])
+        assert int(out["status"]) in (1, 2, 3) and FRAME_STATUS_NAMES[int(out["status"])] in ("gtol", "ftol", "xtol")
+        for value in out.values():
+            assert np.all(np.isfinite(np.asarray(value)))
+        assert float(out["cost"]) <= float(batch.cost[k]) * (1 + 1e-6)
+        np.testing.assert_allclose(np.asarray(out["tip_poses"])[:3, 3], _tips(batch)[k], atol=1e-3)
+        np.testing.assert_allclose(np.asarray(tracker.coefficients), np.asarray(out["coefficients"]))
+
+
+def test_second_dataset_of_the_same_shape_does_not_recompile(batch, tmp_path):
+    other = load_dataset(simulate(tmp_path, RigConfig(grid=GRID, pixel_noise=0.5, seed=1)))
+    cache_size = getattr(reconstruction._solve_frames, "_cache_size", None)
+    before = cache_size() if cache_size else None
+    with _CompileCounter() as counter:
+        result = reconstruct(other, "pwc2")
+        result.cost.block_until_ready()
+    assert counter.count == 0
+    if cache_size:
+        assert cache_size() == before
+    assert result.converged.mean() > 0.9
+
+
+# --- 7. poses at any arc length -----------------------------------------------------------------------------------
+
+
+def test_poses_at_arbitrary_arc_lengths(rig, batch):
+    length = rig["dataset"].arm.length_mm
+    s = np.array([0.0, 13.7, length / 3, 200.1, length - 1.0, length])
+    poses = np.asarray(batch.poses(s))
+    assert poses.shape == (FRAMES, s.size, 4, 4) and np.all(np.isfinite(poses))
+    np.testing.assert_allclose(poses[:, -1], np.asarray(batch.tip_poses), atol=1e-9)
+    np.testing.assert_allclose(poses[:, 0], np.broadcast_to(rig["dataset"].base_pose, (FRAMES, 4, 4)), atol=1e-12)
+    rotations = poses[..., :3, :3]
+    np.testing.assert_allclose(rotations @ np.swapaxes(rotations, -1, -2), np.broadcast_to(np.eye(3), rotations.shape),
+                               atol=1e-9)
+    np.testing.assert_allclose(poses[..., 3, :], np.broadcast_to([0.0, 0.0, 0.0, 1.0], poses[..., 3, :].shape))
+    # An inextensible backbone: chords no longer than the arc, and nearly equal to it over 1 mm.
+    chords = np.linalg.norm(np.diff(poses[..., :3, 3], axis=1), axis=-1)
+    assert np.all(chords <= np.diff(s) * (1 + 1e-9))
+    np.testing.assert_allclose(chords[:, -1], 1.0, rtol=1e-3)
+    # The order of the query points does not matter, and the tip agrees with any other sampling.
+    reversed_poses = np.asarray(batch.poses(s[::-1]))
+    np.testing.assert_allclose(reversed_poses[:, ::-1], poses, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(batch.poses(np.linspace(0.0, length, 41)))[:, -1], poses[:, -1],
+                               atol=1e-9)
+
+
+# --- 8. high residuals --------------------------------------------------------------------------------------------
+
+
+def test_inconsistent_observations_are_flagged_high_residual(rig, batch):
+    pixels = rig["pixels"].copy()
+    shuffled, swapped = 20, 30
+    pixels[shuffled] = pixels[shuffled][np.random.default_rng(4).permutation(rig["dataset"].num_markers)]
+    pixels[swapped] = pixels[swapped][::-1, ::-1]  # markers in reverse order, left and right exchanged
+    result = reconstruct(pixels, "pwc2", **rig["settings"])
+    for k in (shuffled, swapped):
+        assert float(result.rms_px[k]) > reconstruction.DEFAULT_MAX_RMS_PX
+        assert not result.converged[k]
+        assert result.status_names[k] in ("high_residual", "max_iterations")
+    others = np.setdiff1d(np.arange(FRAMES), [shuffled, swapped])
+    np.testing.assert_array_equal(np.asarray(result.status)[others], np.asarray(batch.status)[others])
+
+
+def test_max_rms_px_threshold_flags_converged_frames(rig, batch):
+    strict = reconstruct(rig["dataset"], "pwc2", max_rms_px=0.5)
+    was_converged = batch.converged & (np.asarray(batch.rms_px) > 0.5)
+    assert was_converged.sum() > 90
+    assert all(strict.status_names[k] == "high_residual" for k in np.flatnonzero(was_converged))
+    assert not strict.converged.any()
+    np.testing.assert_allclose(np.asarray(strict.cost), np.asarray(batch.cost), rtol=1e-12)
