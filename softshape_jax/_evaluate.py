@@ -67,7 +67,8 @@ class Evaluation:
 
     Attributes:
         rows: one dict per basis, as in ``table.json`` (``basis``, ``order``, ``segments``, ``parameters``,
-            ``all`` and ``region_a`` summaries, and ``truth_all`` when a truth file was given).
+            ``frames`` scored (solved), ``converged``, ``all`` and ``region_a`` summaries, and ``truth_all``
+            when a truth file was given).
         results: basis name -> :class:`Result`.
         errors: basis name -> ``(E1 (F,), E2 (F,))`` against the tracker.
         tracked: ``(F, 4, 4)`` tracker tips in the camera frame.
@@ -101,11 +102,13 @@ def evaluate(dataset: Any, calibration: Calibration, bases: Sequence[str],
     for name in bases:
         chosen = make_basis(name, dataset.arm)
         result = reconstruct(dataset, chosen, base_pose=calibration.base_pose, progress=progress)
-        tips = np.where(result.converged[:, None, None], np.asarray(result.tip_poses), np.nan)
+        # Every solved frame counts, a poor fit included: the table scores what the basis can do.
+        tips = np.asarray(result.tip_poses)
         e1, e2 = tip_errors(tips, tracked)
         order, segments = _order_and_segments(chosen)
         row = {"basis": chosen.name, "order": order, "segments": segments, "parameters": chosen.num_coefficients,
-               "frames": int(np.isfinite(e1).sum()), "all": _summary(e1, e2),
+               "frames": int(np.isfinite(e1).sum()), "converged": int(result.converged.sum()),
+               "all": _summary(e1, e2),
                "region_a": _summary(e1[in_region], e2[in_region])}
         if truth_tips is not None:
             row["truth_all"] = _summary(*tip_errors(tips, truth_tips))
@@ -206,6 +209,6 @@ def _write_outputs(dataset: Any, calibration: Calibration, evaluation: Evaluatio
     best = min(evaluation.rows, key=lambda row: row["all"]["E1_mean"])["basis"]
     result = evaluation.results[best]
     dense = np.asarray(result.poses(np.linspace(0.0, length, 60)))
-    for k in np.flatnonzero([image is not None for image in dataset.images])[:6]:
+    for k in (k for k in shown if dataset.images[k] is not None):  # the same spread of bending as above
         overlay(dataset.images[k], dataset.camera, dense[k], dataset.arm.radius_mm, dataset.observations[k],
                 np.asarray(dataset.observed[k]), tracked[k, :3, 3], folder / f"overlay_{dataset.frame_ids[k]}.png")
