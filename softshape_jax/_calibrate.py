@@ -38,16 +38,8 @@ from ._bases import Basis
 from ._bases import basis as make_basis
 from ._envelope import silhouette
 from ._errors import InputError
-from ._forward import make_model
 from ._kinematics import se3_exp
-from ._reconstruct import (
-    DEFAULT_STRAIN_PRIOR,
-    FrameData,
-    default_weights,
-    edge_residuals,
-    reconstruct,
-    strain_prior_factor,
-)
+from ._reconstruct import DEFAULT_STRAIN_PRIOR, _setup, _target_residual, edge_residuals, reconstruct
 from ._solver import levenberg_marquardt
 
 jax.config.update("jax_enable_x64", True)
@@ -160,19 +152,13 @@ def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.
     step in ``X0`` uses each frame's Jacobian with the coefficient directions projected out,
     ``(I - J_a J_a^+) J_xi`` (Kaufman's form of variable projection). The minimum is the joint minimum.
     """
-    arm = dataset.arm
-    model = make_model(arm, basis_, dataset.camera, np.asarray(dataset.markers_s_mm))
-    count = dataset.num_frames
-    frames = FrameData(jnp.asarray(dataset.observations), jnp.asarray(dataset.observed),
-                       jnp.broadcast_to(jnp.sqrt(jnp.asarray(default_weights(dataset.markers_s_mm, arm.length_mm))),
-                                        dataset.observed.shape[:2]),
-                       jnp.broadcast_to(jnp.asarray(start), (count, 4, 4)))
-    prior = jnp.asarray(np.sqrt(strain_prior) * strain_prior_factor(basis_))
+    problem, frames = _setup(dataset, basis_, base_pose=start, strain_prior=strain_prior)
+    frames = jax.tree_util.tree_map(jnp.asarray, frames)
+    model, count = problem.model, dataset.num_frames
     base = jnp.asarray(start)
 
     def frame_residual(xi, a, frame):
-        frame = frame._replace(base_pose=_perturbed(base, xi))
-        return jnp.concatenate([edge_residuals(model, a, frame), prior @ a])
+        return _target_residual(problem, a, frame._replace(base_pose=_perturbed(base, xi)))
 
     @jax.jit
     def resolve(xi, coefficients):
