@@ -129,7 +129,8 @@ def _positive_int(text: str) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="softshape", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="softshape", description="Reconstruct the 3-D shape of a soft continuum arm from camera images.")
     commands = parser.add_subparsers(dest="command", required=True)
 
     def solver_options(p: argparse.ArgumentParser) -> None:
