@@ -434,7 +434,9 @@ class Tracker:
     """Online reconstruction for a control loop: ``step`` solves one frame from the previous solution.
 
     ``Tracker(dataset, "pwc2")`` takes the same ``settings`` as :func:`reconstruct` (a dataset supplies the
-    arm, camera, markers and base pose; its frames are not used). Each ``step`` is one compiled call.
+    arm, camera, markers and base pose; its frames are not used). Each ``step`` is one compiled call that takes
+    the raw pixels: the fixed problem (models, camera, priors) is baked into it as constants, so nothing is
+    flattened or masked eagerly per frame (measured on 2 cores: 1.09 -> about 0.7 ms per frame).
     """
 
     def __init__(self, dataset: Any, basis: str | Basis = "pwc2", *, initial: Any = None,
@@ -443,17 +445,21 @@ class Tracker:
             markers = settings["markers_s_mm"]
             dataset = np.full((1, len(markers), 2, 2), np.nan)
         self.problem, frames = _setup(dataset, basis, **settings)
-        self._template = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), frames)
-        n = self.problem.model.basis.num_coefficients
+        problem = self.problem
+        template = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), frames)
+        n = problem.model.basis.num_coefficients
         self.coefficients = jnp.zeros(n) if initial is None else jnp.asarray(initial, jnp.float64)
-        self._static = dict(max_iterations=max_iterations, loss=loss)
+
+        def step(previous, pixels):
+            observed = jnp.all(jnp.isfinite(pixels), axis=-1)
+            frame = template._replace(pixels=jnp.where(observed[..., None], pixels, 0.0), observed=observed)
+            return _track_step(problem, previous, frame, max_iterations=max_iterations, loss=loss)
+
+        self._step = jax.jit(step)
 
     def step(self, pixels: Any) -> dict:
         """Solve one frame: ``pixels (M, 2, 2)`` with NaN for unseen edges. Returns that frame's outputs."""
-        pixels = jnp.asarray(pixels, jnp.float64)
-        observed = jnp.all(jnp.isfinite(pixels), axis=-1)
-        frame = self._template._replace(pixels=jnp.where(observed[..., None], pixels, 0.0), observed=observed)
-        self.coefficients, outputs = _track_step(self.problem, self.coefficients, frame, **self._static)
+        self.coefficients, outputs = self._step(self.coefficients, np.asarray(pixels, np.float64))
         return outputs
 
 
