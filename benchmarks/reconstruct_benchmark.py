@@ -40,8 +40,7 @@ def _timed(fn, repeats):
 
 def _seeds(problem, frames):
     """The package's stage-2 starts ``(F, n)``: best constant-strain solution over the starts, lifted."""
-    def constant(a, frame):
-        return jnp.concatenate([R.edge_residuals(problem.constant_model, a, frame), problem.constant_prior @ a])
+    constant = functools.partial(R.objective_residual, problem.constant_model, problem.constant_prior)
 
     @jax.jit
     def run(frames):

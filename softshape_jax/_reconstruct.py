@@ -39,7 +39,7 @@ import numpy as np
 from ._arm import Arm
 from ._bases import Basis
 from ._bases import basis as make_basis
-from ._forward import ShapeModel, make_model, pixels_single, poses_single
+from ._forward import ShapeModel, edge_points, make_model, pixels_single, poses_single
 from ._solver import GTOL, LOSSES, NON_FINITE, STATUS_NAMES, XTOL, SolverOptions, levenberg_marquardt
 
 jax.config.update("jax_enable_x64", True)
@@ -192,8 +192,7 @@ def _solve_frames(problem: _Problem, frames: FrameData, *, max_iterations: int, 
     """Reconstruct a batch of frames ``(B, ...)``; returns per-frame arrays."""
     options = problem.options
 
-    def constant_residual(a, frame):
-        return jnp.concatenate([edge_residuals(problem.constant_model, a, frame), problem.constant_prior @ a])
+    constant_residual = functools.partial(objective_residual, problem.constant_model, problem.constant_prior)
 
     # Stage 1: constant strain from every start, (B, S) problems; it only seeds stage 2, so it stops earlier.
     initial_solve = functools.partial(levenberg_marquardt, max_iterations=min(max_iterations, STAGE1_ITERATIONS),
@@ -227,9 +226,9 @@ def _summarise(problem: _Problem, solution, frame: FrameData, *, loss: str):
     model = problem.model
     markers = frame.pixels.shape[0]
     a = solution.x
-    tip_pose = poses_single(model, a, frame.base_pose)[-1]
-
-    predicted = pixels_single(model, a, frame.base_pose)[:markers]
+    poses = poses_single(model, a, frame.base_pose)
+    tip_pose = poses[-1]
+    predicted = model.camera.project(edge_points(model, poses[:markers]))
     distance_sq = jnp.sum((predicted - frame.pixels) ** 2, axis=-1)
     edges = jnp.sum(frame.observed)
     rms = jnp.sqrt(jnp.sum(jnp.where(frame.observed, distance_sq, 0.0)) / jnp.maximum(edges, 1))
@@ -383,8 +382,13 @@ def reconstruct(
     return _result(problem, frames, {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]})
 
 
+def objective_residual(model: ShapeModel, prior: jax.Array, a: jax.Array, frame: FrameData) -> jax.Array:
+    """The solver's residual vector: weighted edge residuals, then the strain prior's ``sqrt(lambda) R a``."""
+    return jnp.concatenate([edge_residuals(model, a, frame), prior @ a])
+
+
 def _target_residual(problem: _Problem, a: jax.Array, frame: FrameData) -> jax.Array:
-    return jnp.concatenate([edge_residuals(problem.model, a, frame), problem.prior @ a])
+    return objective_residual(problem.model, problem.prior, a, frame)
 
 
 @functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))

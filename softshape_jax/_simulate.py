@@ -163,7 +163,8 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
         for j, twist in enumerate(np.linspace(*config.twist_psi, config.grid)):
             poses, pixels, visible = (np.asarray(x) for x in shape(bend, twist))
             noisy = pixels + rng.normal(scale=config.pixel_noise, size=pixels.shape)
-            seen = visible & (rng.random(visible.shape) >= config.dropout) & camera_in_image(camera, noisy)
+            in_image = np.asarray(camera.in_image(jnp.asarray(noisy)))
+            seen = visible & (rng.random(visible.shape) >= config.dropout) & in_image
             tip = poses[markers.size + backbone_s.size - 1]
             if config.images:
                 image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
@@ -205,11 +206,6 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
     write_json_atomically(truth, out / "truth.json")
     write_json_atomically(dataset, out / "dataset.json")
     return out
-
-
-def camera_in_image(camera, pixels: np.ndarray) -> np.ndarray:
-    """``(...,)`` bool: pixels ``(..., 2)`` that fall inside the image."""
-    return np.asarray(camera.in_image(jnp.asarray(pixels)))
 
 
 def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.ndarray, radius_mm: float,
