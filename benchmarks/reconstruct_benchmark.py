@@ -1,11 +1,13 @@
 """Reconstruction benchmark: batched JAX solve vs scipy TRF, on a simulated 10x10-pressure dataset.
 
 Run ``python3 benchmarks/reconstruct_benchmark.py`` (``--quick`` for a 3x3 smoke run). Prints, for ``pwc2``
-with the default exact grid (``steps=None``) and with ``steps=50``: compile time (first call minus a warm
-call), warm batch time, frames/s, single-frame tracking latency (``Tracker.step``), and scipy's
+with ``steps=50`` (first, so its compile time includes the constant-strain stage) and with the default exact
+grid (``steps=None``): compile time (first call minus a warm call, in a process whose persistent compilation
+cache is off), warm batch time, frames/s, where the warm time goes (constant-strain stage, screening of the
+seeds, final solve, summary), single-frame tracking latency (``Tracker.step``), and scipy's
 ``least_squares(method="trf")`` frame by frame with 2-point finite differences and with the package's jitted
-residual and ``jacfwd`` Jacobian, as time ratios. scipy starts each frame from the package's own stage-2 seed
-(the best constant-strain solution lifted into ``pwc2``), so it is timed on the final solve only.
+residual and ``jacfwd`` Jacobian, as time ratios. scipy starts each frame from the package's own final-solve
+start (the screened seed), so both are timed on the same final solve.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ from scipy.optimize import least_squares
 from softshape_jax import _reconstruct as R
 from softshape_jax._dataset import load_dataset
 from softshape_jax._simulate import RigConfig, simulate
-from softshape_jax._solver import levenberg_marquardt
 
 
 def _timed(fn, repeats):
@@ -36,21 +37,6 @@ def _timed(fn, repeats):
         jax.block_until_ready(out)
         times.append(time.perf_counter() - start)
     return min(times), out
-
-
-def _seeds(problem, frames):
-    """The package's stage-2 starts ``(F, n)``: best constant-strain solution over the starts, lifted."""
-    constant = functools.partial(R.objective_residual, problem.constant_model, problem.constant_prior)
-
-    @jax.jit
-    def run(frames):
-        solve = jax.vmap(lambda x0, f: levenberg_marquardt(constant, x0, f, problem.options,
-                                                           max_iterations=R.STAGE1_ITERATIONS), (0, None))
-        out = jax.vmap(lambda f: solve(problem.starts, f))(frames)
-        best = jnp.take_along_axis(out.x, jnp.argmin(out.cost, axis=1)[:, None, None], axis=1)[:, 0]
-        return best @ problem.lift.T
-
-    return np.asarray(run(jax.tree_util.tree_map(jnp.asarray, frames)))
 
 
 def _scipy(problem, frames, seeds, use_jacobian):
@@ -71,6 +57,52 @@ def _scipy(problem, frames, seeds, use_jacobian):
     return time.perf_counter() - start, np.asarray(costs)
 
 
+def _benchmark(dataset, steps, repeats):
+    """Print one configuration's timings (see the module docstring)."""
+    count = dataset.observations.shape[0]
+    label = "steps=None (exact)" if steps is None else f"steps={steps}"
+    start = time.perf_counter()
+    jax.block_until_ready(R.reconstruct(dataset, "pwc2", steps=steps).cost)
+    first = time.perf_counter() - start
+    warm, result = _timed(lambda: R.reconstruct(dataset, "pwc2", steps=steps).cost, repeats)
+    iterations = np.asarray(R.reconstruct(dataset, "pwc2", steps=steps).iterations)
+    print(f"\n[{label}]")
+    print(f"  compile (first call - warm): {first - warm:8.2f} s")
+    print(f"  warm {count}-frame batch:      {warm * 1e3:8.1f} ms   ({count / warm:8.1f} frames/s)")
+    print(f"  final-solve iterations: mean {iterations.mean():.1f}, max {iterations.max()}")
+
+    tracker = R.Tracker(dataset, "pwc2", steps=steps)
+    pixels = np.where(np.asarray(dataset.observed)[..., None], np.asarray(dataset.observations), np.nan)
+    start = time.perf_counter()
+    jax.block_until_ready(tracker.step(pixels[0])["cost"])
+    track_compile = time.perf_counter() - start
+    latencies = []
+    for frame_pixels in pixels:
+        start = time.perf_counter()
+        jax.block_until_ready(tracker.step(frame_pixels)["cost"])
+        latencies.append(time.perf_counter() - start)
+    print(f"  Tracker.step latency: median {statistics.median(latencies) * 1e3:.2f} ms, "
+          f"max {max(latencies) * 1e3:.2f} ms (compile {track_compile:.2f} s)")
+
+    problem, frames = R._setup(dataset, "pwc2", steps=steps)
+    settings = dict(max_iterations=100, loss="linear")
+    stages = {}
+    stages["constant-strain stage"], seeds = _timed(lambda: R._seeds(problem, frames, lifts=2, **settings),
+                                                    repeats)
+    stages["screening"], start = _timed(lambda: R._screen(problem, frames, seeds, **settings), repeats)
+    stages["final solve"], final = _timed(lambda: R._solve_batch(
+        problem.model, problem.prior, problem.options, start, frames, 100, loss="linear"), repeats)
+    stages["summary"], _ = _timed(lambda: R._summarise_batch(problem, final, frames, loss="linear"), repeats)
+    print("  where the warm time goes: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in stages.items()))
+    ours = np.asarray(result)
+    for name, use_jacobian in (("scipy TRF, 2-point finite differences", False),
+                               ("scipy TRF, jitted residual + jacfwd", True)):
+        seconds, costs = _scipy(problem, frames, start, use_jacobian)
+        worse = np.max((ours - costs) / costs)
+        print(f"  {name}: {seconds * 1e3:9.1f} ms = {seconds / warm:6.1f} x the batch"
+              f" (package cost - scipy cost, worst relative: {worse:+.1e})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="3x3 pressures, fewer repeats (smoke run)")
@@ -83,40 +115,8 @@ def main() -> None:
     count = dataset.observations.shape[0]
     print(f"dataset: {count} frames ({grid}x{grid} pressures), basis pwc2")
 
-    for steps in (None, 50):
-        label = "steps=None (exact)" if steps is None else f"steps={steps}"
-        start = time.perf_counter()
-        jax.block_until_ready(R.reconstruct(dataset, "pwc2", steps=steps).cost)
-        first = time.perf_counter() - start
-        warm, result = _timed(lambda s=steps: R.reconstruct(dataset, "pwc2", steps=s).cost, repeats)
-        iterations = np.asarray(R.reconstruct(dataset, "pwc2", steps=steps).iterations)
-        print(f"\n[{label}]")
-        print(f"  compile (first call - warm): {first - warm:8.2f} s")
-        print(f"  warm {count}-frame batch:      {warm * 1e3:8.1f} ms   ({count / warm:8.1f} frames/s)")
-        print(f"  stage-2 iterations: mean {iterations.mean():.1f}, max {iterations.max()}")
-
-        tracker = R.Tracker(dataset, "pwc2", steps=steps)
-        pixels = np.where(np.asarray(dataset.observed)[..., None], np.asarray(dataset.observations), np.nan)
-        start = time.perf_counter()
-        jax.block_until_ready(tracker.step(pixels[0])["cost"])
-        track_compile = time.perf_counter() - start
-        latencies = []
-        for frame_pixels in pixels:
-            start = time.perf_counter()
-            jax.block_until_ready(tracker.step(frame_pixels)["cost"])
-            latencies.append(time.perf_counter() - start)
-        print(f"  Tracker.step latency: median {statistics.median(latencies) * 1e3:.2f} ms, "
-              f"max {max(latencies) * 1e3:.2f} ms (compile {track_compile:.2f} s)")
-
-        problem, frames = R._setup(dataset, "pwc2", steps=steps)
-        seeds = _seeds(problem, frames)
-        ours = np.asarray(result)
-        for name, use_jacobian in (("scipy TRF, 2-point finite differences", False),
-                                   ("scipy TRF, jitted residual + jacfwd", True)):
-            seconds, costs = _scipy(problem, frames, seeds, use_jacobian)
-            worse = np.max((ours - costs) / costs)
-            print(f"  {name}: {seconds * 1e3:9.1f} ms = {seconds / warm:6.1f} x the batch"
-                  f" (package cost - scipy cost, worst relative: {worse:+.1e})")
+    for steps in (50, None):
+        _benchmark(dataset, steps, repeats)
 
 
 if __name__ == "__main__":

@@ -54,10 +54,15 @@ from ._errors import InputError
 jax.config.update("jax_enable_x64", True)
 
 _NEWTON_STEPS = 10
-"""Newton iterations of every iterative inverse (all converge quadratically from a close start)."""
+"""Newton iterations of the OpenCV models' iterative inverses (they converge quadratically from a close start)."""
 
-_LUT_SIZE = 256
-"""Entries of OCamCalib's theta -> r lookup table, which starts the Newton solve."""
+_LUT_SIZE = 1024
+"""Entries of OCamCalib's theta -> r lookup table, evenly spaced in theta, which starts and brackets the Newton
+solve: its linear interpolation is within about 1e-3 px of the root."""
+
+_OCAM_NEWTON_STEPS = 4
+"""Safeguarded Newton steps of OCamCalib's projection from the table's start: two reach machine precision from
+1e-3 px; near a fold of ``theta(r)``, where ``dG/dr`` vanishes, convergence is slower and needs four (tested)."""
 
 _MONOTONE_SAMPLES = 32
 """Radii at which the distortion of the OpenCV models is checked to be increasing, out to a point's own."""
@@ -160,8 +165,8 @@ class OCamCalib(_Camera):
             radius, used only when ``use_invpol``.
         center: ``(2,)`` ``(xc, yc)`` = (row, column) of the optical axis.
         affine: ``(3,)`` ``(c, d, e)``: ``row = c x + d y + xc``, ``col = e x + y + yc``.
-        lut_theta, lut_r: ``(_LUT_SIZE,)`` angle from the optical axis and sensor radius, both increasing,
-            from the centre to ``r_max``: the start and bracket of the exact inverse. They are not updated
+        lut_theta, lut_r: ``(_LUT_SIZE,)`` angle from the optical axis, evenly spaced from 0, and the sensor
+            radius there, out to ``r_max``: the start and bracket of the exact inverse. They are not updated
             when ``ss`` is (say, traced by a calibration): the solve stays exact while the root stays within
             ``[0, r_max]`` and Newton's method converges from the table's start.
         width, height: image size in pixels (static).
@@ -263,9 +268,10 @@ class OCamCalib(_Camera):
 def _solve_sensor_radius(ss, lut_theta, lut_r, rho, z):
     """The root ``r`` in ``[0, r_max]`` of ``G(r) = r z + f(r) rho``, ``(...)``, to machine precision.
 
-    ``G < 0`` below the root and ``> 0`` above it while the angle ``atan2(r, -f(r))`` increases, so each step
-    shrinks a bracket by the sign of ``G`` and takes the Newton step when it stays inside, else bisects.
-    Call it with stopped gradients.
+    The table's entries on either side of the point's angle bracket the root (``lut_theta`` is evenly spaced,
+    so they are found by arithmetic, not a search). ``G < 0`` below the root and ``> 0`` above it while the
+    angle ``atan2(r, -f(r))`` increases, so each step shrinks the bracket by the sign of ``G`` and takes the
+    Newton step when it stays inside, else bisects. Call it with stopped gradients.
     """
 
     def step(_, state):
@@ -278,9 +284,12 @@ def _solve_sensor_radius(ss, lut_theta, lut_r, rho, z):
         accept = (slope > 0) & (newton >= low) & (newton <= high)
         return jnp.where(accept, newton, 0.5 * (low + high)), low, high
 
-    start = jnp.interp(jnp.arctan2(rho, z), lut_theta, lut_r)
-    bracket = (jnp.zeros_like(start), jnp.broadcast_to(lut_r[-1], start.shape))
-    return lax.fori_loop(0, _NEWTON_STEPS, step, (start, *bracket))[0]
+    last = lut_theta.shape[0] - 1
+    position = jnp.clip(jnp.arctan2(rho, z) * (last / lut_theta[-1]), 0.0, last)
+    index = jnp.minimum(position.astype(jnp.int32), last - 1)
+    low, high = lut_r[index], lut_r[index + 1]
+    start = low + (position - index) * (high - low)
+    return lax.fori_loop(0, _OCAM_NEWTON_STEPS, step, (start, low, high))[0]
 
 
 def ocamcalib_from_polynomial(ss, center, affine, width: int, height: int, *, invpol=None) -> OCamCalib:
@@ -321,11 +330,32 @@ def ocamcalib_from_polynomial(ss, center, affine, width: int, height: int, *, in
         invpol = _fit_invpol(ss, min(r_max, corner_radius))
     else:
         invpol = _numbers(invpol, "invpol", _is_nonempty_list, "a list of coefficients")
-    lut_r = np.linspace(0.0, r_max, _LUT_SIZE)
-    lut_theta = np.arctan2(lut_r, -np.polynomial.polynomial.polyval(lut_r, ss))
+    lut_theta, lut_r = _radius_table(ss, r_max)
     return OCamCalib(ss=jnp.asarray(ss), invpol=jnp.asarray(invpol), center=jnp.asarray(center),
                      affine=jnp.asarray(affine), lut_theta=jnp.asarray(lut_theta), lut_r=jnp.asarray(lut_r),
                      width=width, height=height)
+
+
+def _radius_table(ss: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(_LUT_SIZE,)`` evenly spaced angles ``theta`` from 0 to ``theta(r_max)`` and the radii ``r(theta)``.
+
+    ``theta(r) = atan2(r, -f(r))`` increases on ``[0, r_max]``; it is inverted by interpolation on a fine grid
+    and polished by Newton's method with ``dtheta/dr = (r f' - f) / (r^2 + f^2)``.
+    """
+    polyval, derivative = np.polynomial.polynomial.polyval, np.polynomial.polynomial.polyder(ss)
+
+    def theta(r):
+        return np.arctan2(r, -polyval(r, ss))
+
+    fine = np.linspace(0.0, r_max, 64 * _LUT_SIZE)
+    angles = np.linspace(0.0, theta(r_max), _LUT_SIZE)
+    radii = np.interp(angles, theta(fine), fine)
+    for _ in range(4):
+        f = polyval(radii, ss)
+        slope = (radii * polyval(radii, derivative) - f) / (radii**2 + f**2)
+        radii = np.clip(radii - (theta(radii) - angles) / slope, 0.0, r_max)
+    radii[0], radii[-1] = 0.0, r_max
+    return angles, radii
 
 
 def _fold_radius(ss: np.ndarray, search_radius: float) -> float:

@@ -12,7 +12,8 @@ weights the tip more). Missing edges are masked residuals (exactly zero), never 
 Initialisation avoids the wrong minima the paper's zero start can fall into (mirrored or over-twisted shapes):
 the constant-strain basis ``pwc1`` is solved first from a small grid of starts, its best solutions are lifted
 into the requested basis (the least-squares map between the two spans, exact when ``pwc1``'s span is inside the
-target's), and the richer basis is solved from each lift and from zero strain; the lowest cost wins.
+target's), the richer basis takes a few steps from each lift and from zero strain, and the cheapest of these
+is solved to convergence.
 
 After the solve: the Gauss-Newton covariance of the coefficients for equal pixel noise (the sandwich
 ``sigma^2 A^+ J^T W^2 J A^+``, ``A = J^T W J``, ``sigma^2 = sum r^2 / (m - n)``) is propagated to the tip
@@ -54,7 +55,12 @@ DEFAULT_STRAIN_PRIOR = 1.0
 tip by hundredths of a millimetre), but it pins directions the image cannot see (the twist of a straight arm),
 which otherwise drift and take the solver a hundred iterations (measured: max 100 -> 25 iterations, warm
 100-frame batch 625 -> 385 ms, against 0.01)."""
-STAGE1_ITERATIONS = 15
+STAGE1_ITERATIONS = 5
+"""Steps from each constant-strain start: stage 1 only seeds stage 2 (measured on three simulated 100-frame sets:
+final costs with 4 steps equal those with 15 to 3e-11 relative; the batch takes half the time)."""
+SCREEN_ITERATIONS = 3
+"""Steps every stage-2 seed takes before only the cheapest goes on (measured on three simulated 100-frame sets:
+the pick ends within 2e-11 relative cost of the best of all seeds run to convergence; 1 step missed by 4 %)."""
 CHUNK_FRAMES = 256
 """Frames solved per compiled call; longer batches go chunk by chunk behind a progress bar."""
 
@@ -187,34 +193,69 @@ class _Problem(NamedTuple):
     max_rms_px: jax.Array
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations", "loss", "lifts"))
-def _solve_frames(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int):
-    """Reconstruct a batch of frames ``(B, ...)``; returns per-frame arrays."""
-    options = problem.options
+@functools.partial(jax.jit, static_argnames=("loss",))
+def _solve_batch(model: ShapeModel, prior: jax.Array, options: SolverOptions, starts: jax.Array,
+                 frames: FrameData, max_iterations: jax.Array, *, loss: str):
+    """Levenberg-Marquardt on every frame of a batch ``(B, ...)`` from ``starts (B, n)``.
 
-    constant_residual = functools.partial(objective_residual, problem.constant_model, problem.constant_prior)
+    The iteration cap is traced, so the short screening solves and the final solve are one compiled program.
+    """
+    residual = functools.partial(objective_residual, model, prior)
 
-    # Stage 1: constant strain from every start, (B, S) problems; it only seeds stage 2, so it stops earlier.
-    initial_solve = functools.partial(levenberg_marquardt, max_iterations=min(max_iterations, STAGE1_ITERATIONS),
-                                      loss=loss)
-    per_start = jax.vmap(lambda x0, frame: initial_solve(constant_residual, x0, frame, options), in_axes=(0, None))
-    stage1 = jax.vmap(lambda frame: per_start(problem.starts, frame))(frames)
-    order = jnp.argsort(jnp.where(jnp.isfinite(stage1.cost), stage1.cost, jnp.inf), axis=1)[:, :lifts]
-    best_constant = jnp.take_along_axis(stage1.x, order[..., None], axis=1)  # (B, lifts, C)
+    def single(x0, frame):
+        return levenberg_marquardt(residual, x0, frame, options, max_iterations=max_iterations, loss=loss)
 
-    # Stage 2: the requested basis from each lifted constant solution and from zero strain (the prior's
-    # minimum), which wins on some near-straight frames.
-    solve = functools.partial(levenberg_marquardt, max_iterations=max_iterations, loss=loss)
-    target_residual = functools.partial(_target_residual, problem)
-    per_lift = jax.vmap(lambda x0, frame: solve(target_residual, x0, frame, options), in_axes=(0, None))
-    seeds = best_constant @ problem.lift.T
-    seeds = jnp.concatenate([seeds, jnp.zeros_like(seeds[:, :1])], axis=1)
-    stage2 = jax.vmap(per_lift)(seeds, frames)
-    pick = jnp.argmin(jnp.where(jnp.isfinite(stage2.cost), stage2.cost, jnp.inf), axis=1)
-    best = jax.tree_util.tree_map(lambda leaf: jnp.take_along_axis(
-        leaf, pick.reshape((-1,) + (1,) * (leaf.ndim - 1)), axis=1)[:, 0], stage2)
+    return jax.vmap(single)(starts, frames)
 
-    return jax.vmap(functools.partial(_summarise, problem, loss=loss))(best, frames)
+
+@functools.partial(jax.jit, static_argnames=("loss",))
+def _summarise_batch(problem: _Problem, solutions, frames: FrameData, *, loss: str) -> dict:
+    return jax.vmap(functools.partial(_summarise, problem, loss=loss))(solutions, frames)
+
+
+def _seeds(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int) -> np.ndarray:
+    """Stage 1: the target-basis seeds ``(B, lifts + 1, n)`` of a batch of frames ``(B, ...)``.
+
+    Constant strain is solved from every start, ``B * S`` problems (it only seeds stage 2, so it stops early);
+    the best ``lifts`` solutions are lifted into the target basis, and zero strain (the prior's minimum, which
+    wins on some near-straight frames) is added.
+    """
+    count, starts = frames.pixels.shape[0], np.asarray(problem.starts)
+    tries = starts.shape[0]
+    repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, tries, axis=0), frames)
+    stage1 = _solve_batch(problem.constant_model, problem.constant_prior, problem.options,
+                          np.tile(starts, (count, 1)), repeated, min(max_iterations, STAGE1_ITERATIONS), loss=loss)
+    cost = np.asarray(stage1.cost).reshape(count, tries)
+    order = np.argsort(np.where(np.isfinite(cost), cost, np.inf), axis=1)[:, :lifts]
+    best = np.take_along_axis(np.asarray(stage1.x).reshape(count, tries, -1), order[..., None], axis=1)
+    seeds = best @ np.asarray(problem.lift).T
+    return np.concatenate([seeds, np.zeros_like(seeds[:, :1])], axis=1)
+
+
+def _screen(problem: _Problem, frames: FrameData, seeds: np.ndarray, *, max_iterations: int,
+            loss: str) -> np.ndarray:
+    """Stage 2's start ``(B, n)``: every seed ``(B, K, n)`` takes a few steps and the cheapest goes on.
+
+    A seed that loses early rarely wins late, and one that wanders (the zero seed takes up to 100 steps) would
+    hold up the whole batch's while loop.
+    """
+    screened = [_solve_batch(problem.model, problem.prior, problem.options, seeds[:, k], frames,
+                             min(max_iterations, SCREEN_ITERATIONS), loss=loss) for k in range(seeds.shape[1])]
+    cost = np.stack([np.asarray(solution.cost) for solution in screened], axis=1)
+    pick = np.argmin(np.where(np.isfinite(cost), cost, np.inf), axis=1)
+    return np.stack([np.asarray(solution.x) for solution in screened], axis=1)[np.arange(cost.shape[0]), pick]
+
+
+def _solve_frames(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int) -> dict:
+    """Reconstruct a batch of frames ``(B, ...)`` (numpy); returns per-frame arrays.
+
+    Three compiled programs, each compiled once per problem shape: the constant-strain solve, the target-basis
+    solve (screening and final solve alike) and the summary.
+    """
+    seeds = _seeds(problem, frames, max_iterations=max_iterations, loss=loss, lifts=lifts)
+    start = _screen(problem, frames, seeds, max_iterations=max_iterations, loss=loss)
+    best = _solve_batch(problem.model, problem.prior, problem.options, start, frames, max_iterations, loss=loss)
+    return _summarise_batch(problem, best, frames, loss=loss)
 
 
 def _summarise(problem: _Problem, solution, frame: FrameData, *, loss: str):

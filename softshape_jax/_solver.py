@@ -100,6 +100,8 @@ class _State(NamedTuple):
     mu: jax.Array
     nu: jax.Array
     scaling: jax.Array
+    step: jax.Array
+    predicted: jax.Array
     iterations: jax.Array
     status: jax.Array
 
@@ -110,7 +112,7 @@ def levenberg_marquardt(
     data: Any,
     options: SolverOptions | None = None,
     *,
-    max_iterations: int = 100,
+    max_iterations: int | jax.Array = 100,
     loss: str = "linear",
 ) -> Solution:
     """Minimise ``1/2 sum rho(r(x, data)^2)`` from ``x0`` for ONE problem; ``vmap`` it for many.
@@ -120,14 +122,15 @@ def levenberg_marquardt(
         x0: ``(n,)`` starting point.
         data: any pytree passed through to ``residual_fn``.
         options: traced tolerances and damping (default ``SolverOptions()``).
-        max_iterations: cap on steps tried (static).
+        max_iterations: cap on steps tried; traced, so one compiled solver serves every cap.
         loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` (static).
-    """
-    def residual_and_jacobian(x):
-        return residual_fn(x, data), jax.jacfwd(residual_fn)(x, data)
 
+    The loop body evaluates the residual and Jacobian once, at the trial point, and the first pass evaluates
+    ``x0``: one copy of the (expensive to compile) Jacobian in the program.
+    """
     x0 = jnp.asarray(x0, jnp.float64)
     options = SolverOptions() if options is None else options
+    tiny = jnp.finfo(jnp.float64).tiny
 
     def robust_cost(r):
         rho, _ = _robust(loss, r * r, options.loss_scale)
@@ -142,35 +145,22 @@ def levenberg_marquardt(
         rw, jw = reweighted(r, jac)
         g = jw.T @ rw
         column_norms = jnp.sqrt(jnp.sum(jw * jw, axis=0))
-        cosine = jnp.abs(g) / jnp.maximum(column_norms * jnp.linalg.norm(rw), jnp.finfo(jnp.float64).tiny)
+        cosine = jnp.abs(g) / jnp.maximum(column_norms * jnp.linalg.norm(rw), tiny)
         return jnp.max(cosine) < options.gtol
 
-    r0, jac0 = residual_and_jacobian(x0)
-    cost0 = robust_cost(r0)
-    finite0 = jnp.isfinite(cost0) & jnp.all(jnp.isfinite(jac0))
-    _, jw0 = reweighted(r0, jac0)
-    column_sq = jnp.sum(jw0 * jw0, axis=0)
-    # A column that is zero at the start (e.g. twist of a straight arm) still gets a little damping.
-    scaling0 = jnp.maximum(column_sq, jnp.finfo(jnp.float64).eps * jnp.max(column_sq))
-    status0 = jnp.where(~finite0, NON_FINITE, jnp.where(gradient_converged(r0, jac0), GTOL, RUNNING))
-    state = _State(x0, r0, jac0, cost0, jnp.asarray(options.initial_damping, jnp.float64), jnp.asarray(2.0),
-                   scaling0, jnp.asarray(0), status0)
-
     def body(s: _State) -> _State:
-        rw, jw = reweighted(s.r, s.jac)
-        hessian, gradient = jw.T @ jw, jw.T @ rw
-        scaling = jnp.maximum(s.scaling, jnp.diag(hessian))
-        step = jnp.linalg.solve(hessian + s.mu * jnp.diag(scaling), -gradient)
-        x_trial = s.x + step
-        r_trial, jac_trial = residual_and_jacobian(x_trial)
+        first = s.iterations < 0
+        x_trial = s.x + s.step
+        r_trial = residual_fn(x_trial, data)
+        jac_trial = jax.jacfwd(residual_fn)(x_trial, data)
         cost_trial = robust_cost(r_trial)
         trial_finite = jnp.isfinite(cost_trial) & jnp.all(jnp.isfinite(jac_trial))
-        predicted = 0.5 * jnp.dot(step, s.mu * scaling * step - gradient)
         actual = s.cost - cost_trial
-        gain = actual / jnp.where(predicted > 0.0, predicted, 1.0)
-        accept = trial_finite & (actual > 0.0) & (predicted > 0.0)
+        gain = actual / jnp.where(s.predicted > 0.0, s.predicted, 1.0)
+        accept = first | (trial_finite & (actual > 0.0) & (s.predicted > 0.0))
 
-        mu = jnp.where(accept, s.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), s.mu * s.nu)
+        mu = jnp.where(first, s.mu, jnp.where(accept, s.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3),
+                                               s.mu * s.nu))
         nu = jnp.where(accept, 2.0, 2.0 * s.nu)
         x = jnp.where(accept, x_trial, s.x)
         r = jnp.where(accept, r_trial, s.r)
@@ -178,17 +168,33 @@ def levenberg_marquardt(
         cost = jnp.where(accept, cost_trial, s.cost)
         iterations = s.iterations + 1
 
-        small_step = jnp.linalg.norm(step) < options.xtol * (options.xtol + jnp.linalg.norm(s.x))
+        rw, jw = reweighted(r, jac)
+        hessian, gradient = jw.T @ jw, jw.T @ rw
+        # Moré's running maximum; a column that is zero at the start (e.g. twist of a straight arm) still gets
+        # a little damping.
+        diagonal = jnp.diag(hessian)
+        scaling = jnp.where(first, jnp.maximum(diagonal, jnp.finfo(jnp.float64).eps * jnp.max(diagonal)),
+                            jnp.maximum(s.scaling, diagonal))
+
+        small_step = jnp.linalg.norm(s.step) < options.xtol * (options.xtol + jnp.linalg.norm(s.x))
         small_gain = accept & (actual < options.ftol * s.cost) & (gain > 0.25)
         status = jnp.select(
-            [accept & gradient_converged(r, jac), small_gain, small_step, iterations >= max_iterations,
-             ~jnp.isfinite(mu)],
-            [GTOL, FTOL, XTOL, MAX_ITERATIONS, NON_FINITE],
+            [first & ~trial_finite, accept & gradient_converged(r, jac), ~first & small_gain, ~first & small_step,
+             iterations >= max_iterations, ~jnp.isfinite(mu)],
+            [NON_FINITE, GTOL, FTOL, XTOL, MAX_ITERATIONS, NON_FINITE],
             RUNNING,
         )
-        new = _State(x, r, jac, cost, mu, nu, scaling, iterations, status)
+        step = jnp.linalg.solve(hessian + mu * jnp.diag(scaling), -gradient)
+        predicted = 0.5 * jnp.dot(step, mu * scaling * step - gradient)
+        new = _State(x, r, jac, cost, mu, nu, scaling, step, predicted, iterations, status)
         # Freeze a problem once it has stopped, so a batch can run on for the others.
         return jax.tree_util.tree_map(lambda old, upd: jnp.where(s.status == RUNNING, upd, old), s, new)
 
+    m = jax.eval_shape(residual_fn, x0, data).shape[0]
+    n = x0.shape[0]
+    zero = jnp.zeros((), jnp.float64)
+    state = _State(x0, jnp.zeros(m), jnp.zeros((m, n)), jnp.asarray(jnp.inf), jnp.asarray(options.initial_damping,
+                   jnp.float64), jnp.asarray(2.0), jnp.ones(n), jnp.zeros(n), zero, jnp.asarray(-1),
+                   jnp.asarray(RUNNING))
     final = lax.while_loop(lambda s: s.status == RUNNING, body, state)
     return Solution(final.x, final.cost, final.r, final.jac, final.iterations, final.status)

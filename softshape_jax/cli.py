@@ -1,11 +1,16 @@
 """``softshape``: the command line. It parses arguments, calls the library and prints; nothing else.
 
 Every refusal of bad input is one line on stderr and exit status 2; nothing is half-written.
+
+Compiled programs are kept between runs in a persistent XLA cache (``$SOFTSHAPE_CACHE_DIR``, default
+``~/.cache/softshape-jax``; set it empty to turn the cache off): a cold run spends most of its first seconds
+compiling, a warm one loads the programs instead.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from importlib import resources
@@ -179,8 +184,18 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _use_compilation_cache() -> None:
+    default = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "softshape-jax"
+    path = os.environ.get("SOFTSHAPE_CACHE_DIR", str(default))
+    if path:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", path)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    _use_compilation_cache()
     try:
         args.run(args)
     except InputError as error:

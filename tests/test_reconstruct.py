@@ -432,14 +432,13 @@ def test_tracker_steps_give_finite_converged_output(rig, batch):
 
 def test_second_dataset_of_the_same_shape_does_not_recompile(batch, tmp_path):
     other = load_dataset(simulate(tmp_path, RigConfig(grid=GRID, pixel_noise=0.5, seed=1)))
-    cache_size = getattr(reconstruction._solve_frames, "_cache_size", None)
-    before = cache_size() if cache_size else None
+    compiled = (reconstruction._solve_batch, reconstruction._summarise_batch)
+    before = [fn._cache_size() for fn in compiled]
     with _CompileCounter() as counter:
         result = reconstruct(other, "pwc2")
         result.cost.block_until_ready()
     assert counter.count == 0
-    if cache_size:
-        assert cache_size() == before
+    assert [fn._cache_size() for fn in compiled] == before
     assert result.converged.mean() > 0.9
 
 
