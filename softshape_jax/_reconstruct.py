@@ -267,7 +267,13 @@ def _summarise(problem: _Problem, solution, frame: FrameData, *, loss: str):
     model = problem.model
     markers = frame.pixels.shape[0]
     a = solution.x
-    poses = poses_single(model, a, frame.base_pose)
+
+    def tip_position(x):
+        poses = poses_single(model, x, frame.base_pose)
+        return poses[-1, :3, 3], poses
+
+    # One integration gives the poses and the tip's Jacobian (for the covariance below).
+    tip_jacobian, poses = jax.jacfwd(tip_position, has_aux=True)(a)
     tip_pose = poses[-1]
     predicted = model.camera.project(edge_points(model, poses[:markers]))
     distance_sq = jnp.sum((predicted - frame.pixels) ** 2, axis=-1)
@@ -293,7 +299,6 @@ def _summarise(problem: _Problem, solution, frame: FrameData, *, loss: str):
     inverse = jnp.where(determined, 1.0 / jnp.where(determined, eigenvalues, 1.0), 0.0)
     pseudo_inverse = (eigenvectors * inverse) @ eigenvectors.T
     coefficient_cov = sigma_sq * pseudo_inverse @ (jac.T @ (row_weights[:, None] * jac)) @ pseudo_inverse
-    tip_jacobian = jax.jacfwd(lambda x: poses_single(model, x, frame.base_pose)[-1, :3, 3])(a)
     tip_cov = jnp.where(dof > 0, tip_jacobian @ coefficient_cov @ tip_jacobian.T, jnp.nan)
     # An undetermined direction matters only if it moves the tip (twist of a straight arm does not).
     tip_motion = jnp.linalg.norm(tip_jacobian @ eigenvectors, axis=0)
