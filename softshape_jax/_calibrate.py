@@ -18,7 +18,7 @@ along body x and z, rotation about body x) as in the paper. They start from a cl
 a linear solve against the reconstructed tips, then minimise the reprojection of the transformed readings'
 tip edges over all frames (the seed's eq. for the magnetic transforms), with the package's solver. The edges
 cannot see the sensor's roll about the tip's axis (a tube looks the same rolled), so that one angle comes from
-the reconstructed tip orientations instead.
+the reconstructed tip orientations instead (:func:`sensor_roll`).
 
 Every fit is one least-squares problem solved by :func:`levenberg_marquardt`; X0 updates are right
 perturbations ``X0 exp(xi)``.
@@ -38,13 +38,22 @@ from ._bases import Basis
 from ._bases import basis as make_basis
 from ._envelope import silhouette
 from ._errors import InputError
+from ._forward import poses_single
 from ._kinematics import se3_exp
-from ._reconstruct import DEFAULT_STRAIN_PRIOR, _setup, _target_residual, edge_residuals, reconstruct
+from ._reconstruct import DEFAULT_STRAIN_PRIOR, _setup, _target_residual, edge_residuals, lift_matrix, reconstruct
 from ._solver import levenberg_marquardt
 
 jax.config.update("jax_enable_x64", True)
 
 ROLL_CANDIDATES = 12
+ROLL_BASIS = "pwc6"
+ROLL_STRAIN_PRIOR = 0.1
+"""Shape model of :func:`sensor_roll`. The tip roll is the integrated twist, and the distal twist is seen only
+weakly, so the default prior (1 px^2 per rad^2) shrinks it: the sensor roll came out 6-13 deg low on simulated
+BR2 sets, with poly3 another 2-6 deg from the basis. pwc6 with a tenth of the prior: within 0.8 deg."""
+TRACKER_POSITION_MM = 1.0
+TRACKER_DIRECTION_RAD = float(np.radians(0.5))
+"""Tracker noise the roll fit assumes (the seed's Polhemus: about 1 mm; orientation about half a degree)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -314,14 +323,63 @@ def calibrate_tracker(dataset: Any, base_pose: np.ndarray, basis: str | Basis = 
     x0 = jnp.concatenate([jnp.zeros(6), jnp.asarray(sen_start)])
     solution = jax.jit(functools.partial(levenberg_marquardt, residual, data=None, max_iterations=200))(x0)
     mag = np.asarray(jnp.asarray(mag_start) @ se3_exp(solution.x[:6]))
-    # A tube's silhouette does not change when it rolls about its own axis, so the edges leave the sensor's
-    # roll about the tip's x axis free; the reconstructed tip orientations (twist) fix it.
-    estimated = np.swapaxes(mag[:3, :3] @ readings[:, :3, :3], 1, 2) @ np.asarray(result.tip_poses)[usable, :3, :3]
-    block = np.sum(estimated[:, 1:, 1:], axis=0)
-    roll = np.arctan2(block[1, 0] - block[0, 1], block[0, 0] + block[1, 1])
-    sen = np.asarray(_tip_from_sensor(solution.x[6:].at[2].set(roll)))
+    sensed = mag @ readings @ np.asarray(_tip_from_sensor(solution.x[6:]))  # (U, 4, 4) right but for the roll
+    lift = lift_matrix(result.model.basis, make_basis(ROLL_BASIS, dataset.arm))
+    start = np.asarray(result.coefficients)[usable] @ lift.T
+    roll = sensor_roll(dataset, base_pose, sensed, start, usable)
+    sen = np.asarray(_tip_from_sensor(solution.x[6:].at[2].add(roll)))
     distance_sq = np.sum(np.asarray(solution.residuals).reshape(-1, 2, 2) ** 2, axis=-1)[np.asarray(observed)]
     return mag, sen, float(np.sqrt(np.mean(distance_sq)))
+
+
+def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: np.ndarray,
+                frames_used: np.ndarray) -> float:
+    """The tip-from-sensor roll (rad) still missing from ``sensed``, the tips the tracker reports ``(U, 4, 4)``.
+
+    A tube's silhouette does not change when it rolls about its own axis, so the roll comes from the shapes: the
+    tip roll is the integrated twist, seen through the bending plane turning along the arm. Each frame is
+    reconstructed in ``ROLL_BASIS`` from ``start`` ``(U, n)`` with the tracker's tip position and tangent as
+    extra data (neither depends on the roll; they pin the distal shape, the part the edges see worst), and the
+    per-frame roll offsets are averaged with weights ``1 / var``: the Gauss-Newton posterior variance of the
+    frame's tip roll plus the tracker's. A straight or weakly bent frame says nothing about its twist and gets
+    almost no weight (measured on a simulated 10x10 BR2 set: the uniform mean is 2-7 deg off, the weighted one
+    within 0.8 deg).
+
+    Args:
+        dataset: the frames; ``frames_used`` ``(F,)`` bool selects the ``U`` frames ``sensed`` belongs to.
+        base_pose: ``(4, 4)`` camera-from-base.
+    """
+    problem, frames = _setup(dataset, ROLL_BASIS, base_pose=base_pose, strain_prior=ROLL_STRAIN_PRIOR)
+    frames = jax.tree_util.tree_map(lambda x: jnp.asarray(x[frames_used]), frames)
+    model = problem.model
+
+    def tip_rotation(a, frame):
+        return poses_single(model, a, frame.base_pose)[-1, :3, :3]
+
+    def residual(a, data):
+        frame, tracked = data
+        tip = poses_single(model, a, frame.base_pose)[-1]
+        return jnp.concatenate([_target_residual(problem, a, frame),
+                                (tip[:3, 0] - tracked[:3, 0]) / TRACKER_DIRECTION_RAD,
+                                (tip[:3, 3] - tracked[:3, 3]) / TRACKER_POSITION_MM])
+
+    @jax.jit
+    @jax.vmap
+    def per_frame(a, frame, tracked):
+        a = levenberg_marquardt(residual, a, (frame, tracked), max_iterations=50).x
+        jac = jax.jacfwd(residual)(a, (frame, tracked))
+        rotation = tip_rotation(a, frame)
+        # Body-frame roll per coefficient: the (z, y) entry of R^T dR/da.
+        gradient = jnp.einsum("ji,jkn->ikn", rotation, jax.jacfwd(tip_rotation)(a, frame))[2, 1]
+        variance = gradient @ jnp.linalg.solve(jac.T @ jac, gradient) + TRACKER_DIRECTION_RAD**2
+        offset = rotation.T @ tracked[:3, :3]
+        return jnp.arctan2(offset[2, 1] - offset[1, 2], offset[1, 1] + offset[2, 2]), variance
+
+    rolls, variances = per_frame(jnp.asarray(start), frames, jnp.asarray(sensed))
+    weights = 1.0 / np.asarray(variances)
+    rolls = np.asarray(rolls)
+    # Weighted mean on the circle: the sign of the frame offsets is -roll (sensed = tip rolled back by it).
+    return float(-np.arctan2(np.sum(weights * np.sin(rolls)), np.sum(weights * np.cos(rolls))))
 
 
 def calibrate(dataset: Any, basis: str | Basis = "poly3") -> Calibration:

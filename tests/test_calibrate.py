@@ -38,8 +38,10 @@ def test_tracker_transforms_are_recovered(rig):
     angle, distance = _errors(found.X_mag_cam, truth["X_mag_cam"])
     assert angle < 1.0 and distance < 2.0, (angle, distance)
     sensor = np.asarray(found.X_tip_sen)
-    # The translation is seen in the tip edges; the roll about the tip axis only through the twist estimate.
-    assert np.linalg.norm(sensor[:3, 3] - np.asarray(truth["X_tip_sen"])[:3, 3]) < 2.0
+    # The translation is seen in the tip edges; the roll about the tip axis only through the twist estimate,
+    # which only the strongly bent frames pin: 3.1 deg on these 36 frames, within 0.7 deg on 10x10 sets.
+    roll, distance = _errors(sensor, truth["X_tip_sen"])
+    assert roll < 4.5 and distance < 2.0, (roll, distance)
     np.testing.assert_allclose(sensor[0, :3], [1.0, 0.0, 0.0], atol=1e-12)  # rotation about body x only
 
 
