@@ -41,7 +41,17 @@ from ._arm import Arm
 from ._bases import Basis
 from ._bases import basis as make_basis
 from ._forward import ShapeModel, edge_points, make_model, pixels_single, poses_single
-from ._solver import GTOL, LOSSES, NON_FINITE, STATUS_NAMES, XTOL, SolverOptions, levenberg_marquardt
+from ._solver import (
+    GTOL,
+    LOSSES,
+    MAX_ITERATIONS,
+    NON_FINITE,
+    STATUS_NAMES,
+    XTOL,
+    Solution,
+    SolverOptions,
+    levenberg_marquardt,
+)
 
 jax.config.update("jax_enable_x64", True)
 
@@ -62,7 +72,15 @@ SCREEN_ITERATIONS = 3
 """Steps every stage-2 seed takes before only the cheapest goes on (measured on three simulated 100-frame sets:
 the pick ends within 2e-11 relative cost of the best of all seeds run to convergence; 1 step missed by 4 %)."""
 CHUNK_FRAMES = 256
-"""Frames solved per compiled call; longer batches go chunk by chunk behind a progress bar."""
+"""Frames per chunk of the constant-strain stage and the summary; longer batches go chunk by chunk behind a
+progress bar."""
+SLOT_PROBLEMS = 25
+"""Problems per call of the target-basis solver. A vmapped while loop runs until its slowest problem stops, and
+its cost grows with the batch (measured: 1.0 ms per Jacobian for 25 frames, 4.4 ms for 100, steps=50), so
+small slots keep a slow frame from holding up many fast ones."""
+FIRST_ROUND_ITERATIONS = 8
+"""Steps of the final solve before the problems still running are gathered into slots of their own (most
+frames converge in 2-5 steps; a straight arm, whose twist only the prior sees, takes up to 30)."""
 
 
 class FrameData(NamedTuple):
@@ -232,6 +250,23 @@ def _seeds(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: s
     return np.concatenate([seeds, np.zeros_like(seeds[:, :1])], axis=1)
 
 
+def _solve_in_slots(problem: _Problem, starts: np.ndarray, frames: FrameData, max_iterations: int, *,
+                    slot: int, loss: str) -> Solution:
+    """The target-basis solve of ``P`` problems ``starts (P, n)``, ``frames (P, ...)``, ``slot`` at a time.
+
+    Every call has the same shape, so one compiled program serves the screening, the final solve and its
+    stragglers. All slots are dispatched before any result is read, so Python overlaps the computation.
+    Returns numpy arrays.
+    """
+    count = starts.shape[0]
+    pending = []
+    for begin in range(0, count, slot):
+        part = jax.tree_util.tree_map(lambda x, b=begin: _padded(x[b:b + slot], slot), (starts, frames))
+        pending.append(_solve_batch(problem.model, problem.prior, problem.options, *part, max_iterations,
+                                    loss=loss))
+    return jax.tree_util.tree_map(lambda *parts: np.concatenate([np.asarray(x) for x in parts])[:count], *pending)
+
+
 def _screen(problem: _Problem, frames: FrameData, seeds: np.ndarray, *, max_iterations: int,
             loss: str) -> np.ndarray:
     """Stage 2's start ``(B, n)``: every seed ``(B, K, n)`` takes a few steps and the cheapest goes on.
@@ -239,22 +274,44 @@ def _screen(problem: _Problem, frames: FrameData, seeds: np.ndarray, *, max_iter
     A seed that loses early rarely wins late, and one that wanders (the zero seed takes up to 100 steps) would
     hold up the whole batch's while loop.
     """
-    screened = [_solve_batch(problem.model, problem.prior, problem.options, seeds[:, k], frames,
-                             min(max_iterations, SCREEN_ITERATIONS), loss=loss) for k in range(seeds.shape[1])]
-    cost = np.stack([np.asarray(solution.cost) for solution in screened], axis=1)
+    count, tries = seeds.shape[:2]
+    repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, tries, axis=0), frames)
+    screened = _solve_in_slots(problem, seeds.reshape(count * tries, -1), repeated,
+                               min(max_iterations, SCREEN_ITERATIONS), slot=min(count, SLOT_PROBLEMS), loss=loss)
+    cost = screened.cost.reshape(count, tries)
     pick = np.argmin(np.where(np.isfinite(cost), cost, np.inf), axis=1)
-    return np.stack([np.asarray(solution.x) for solution in screened], axis=1)[np.arange(cost.shape[0]), pick]
+    return screened.x.reshape(count, tries, -1)[np.arange(count), pick]
+
+
+def _final_solve(problem: _Problem, frames: FrameData, start: np.ndarray, *, max_iterations: int,
+                 loss: str) -> Solution:
+    """Solve every frame from ``start (B, n)`` to convergence: a first round for all, then the stragglers."""
+    first, slot = min(max_iterations, FIRST_ROUND_ITERATIONS), min(start.shape[0], SLOT_PROBLEMS)
+    solution = _solve_in_slots(problem, start, frames, first, slot=slot, loss=loss)
+    late = np.flatnonzero(solution.status == MAX_ITERATIONS) if max_iterations > first else np.zeros(0, int)
+    if late.size == 0:
+        return solution
+    late_frames = jax.tree_util.tree_map(lambda x: np.asarray(x)[late], frames)
+    rest = _solve_in_slots(problem, solution.x[late], late_frames, max_iterations - first, slot=slot, loss=loss)
+    rest = rest._replace(iterations=rest.iterations + first)
+    return jax.tree_util.tree_map(lambda whole, part: _with_rows(whole, late, part), solution, rest)
+
+
+def _with_rows(whole: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
+    out = np.array(whole)
+    out[rows] = values
+    return out
 
 
 def _solve_frames(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int) -> dict:
     """Reconstruct a batch of frames ``(B, ...)`` (numpy); returns per-frame arrays.
 
     Three compiled programs, each compiled once per problem shape: the constant-strain solve, the target-basis
-    solve (screening and final solve alike) and the summary.
+    solve (screening, final solve and stragglers alike) and the summary.
     """
     seeds = _seeds(problem, frames, max_iterations=max_iterations, loss=loss, lifts=lifts)
     start = _screen(problem, frames, seeds, max_iterations=max_iterations, loss=loss)
-    best = _solve_batch(problem.model, problem.prior, problem.options, start, frames, max_iterations, loss=loss)
+    best = _final_solve(problem, frames, start, max_iterations=max_iterations, loss=loss)
     return _summarise_batch(problem, best, frames, loss=loss)
 
 

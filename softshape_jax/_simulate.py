@@ -147,7 +147,9 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
     grid = make_grid(arm.length_mm, query, steps=TRUTH_STEPS)
 
     x_mag_cam = np.asarray(se3_exp(jnp.asarray([0.3, -0.2, 1.4, 80.0, 120.0, 10.0])))
-    x_tip_sen = np.asarray(se3_exp(jnp.asarray([0.32, 0.0, 0.0, -7.0, 0.0, -4.0])))
+    # The paper's sensor mount: offsets along the tip's x and z, a roll about its x (nothing else).
+    x_tip_sen = np.array(se3_exp(jnp.asarray([0.32, 0.0, 0.0, 0.0, 0.0, 0.0])))
+    x_tip_sen[:3, 3] = [-7.0, 0.0, -4.0]
     x_sen_tip = np.linalg.inv(x_tip_sen)
     x_cam_mag = np.linalg.inv(x_mag_cam)
 
