@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from ._arm import Arm
 from ._bases import Basis
 from ._envelope import silhouette
-from ._kinematics import INTEGRATORS, Grid, integrate, make_grid
+from ._kinematics import INTEGRATORS, Grid, PieceGrid, integrate, make_grid, piece_grid
 
 jax.config.update("jax_enable_x64", True)
 
@@ -36,20 +36,21 @@ class ShapeModel:
         arm: geometry and active strains (static).
         basis: the strain basis (pytree).
         camera: a camera model (pytree) with ``project`` and ``visible``.
-        grid: integration grid; its query points are the ``Q`` arc lengths ``s_mm`` the model reports.
+        grid: integration grid (a :class:`PieceGrid` for piecewise-constant bases integrated exactly); its
+            query points are the ``Q`` arc lengths ``s_mm`` the model reports.
         integrator: ``"poe"``, ``"magnus2"`` or ``"magnus4"`` (static).
     """
 
     arm: Arm = dataclasses.field(metadata=dict(static=True))
     basis: Basis
     camera: Any
-    grid: Grid
+    grid: Grid | PieceGrid
     integrator: str = dataclasses.field(metadata=dict(static=True))
 
     @property
     def s_mm(self) -> jax.Array:
         """``(Q,)`` arc lengths at which poses and pixels are reported."""
-        return self.grid.nodes[self.grid.query_index]
+        return self.grid.query_s
 
 
 def make_model(
@@ -63,14 +64,16 @@ def make_model(
 ) -> ShapeModel:
     """A model reporting poses and pixels at arc lengths ``s_mm`` (e.g. the markers).
 
-    ``steps=None`` integrates piecewise-constant bases exactly (one exponential per constant piece) and other
-    bases with ``DEFAULT_STEPS`` steps; an explicit ``steps`` bounds every step by ``L / steps``.
+    ``steps=None`` integrates piecewise-constant bases exactly (one exponential per constant piece and one per
+    query point) and other bases with ``DEFAULT_STEPS`` steps; an explicit ``steps`` bounds every step by
+    ``L / steps``.
     """
     if integrator not in INTEGRATORS:
         raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
-    if steps is None and not basis.piecewise_constant:
-        steps = DEFAULT_STEPS
-    grid = make_grid(arm.length_mm, s_mm, basis.knots_mm, steps)
+    if steps is None and basis.piecewise_constant:
+        grid = piece_grid(arm.length_mm, s_mm, basis.knots_mm)
+    else:
+        grid = make_grid(arm.length_mm, s_mm, basis.knots_mm, DEFAULT_STEPS if steps is None else steps)
     return ShapeModel(arm, basis, camera, grid, integrator)
 
 

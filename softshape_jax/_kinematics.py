@@ -12,8 +12,10 @@ methods it cites), on a grid ``s_0 < ... < s_K`` with steps ``h_k``:
   ``exp(h/2 (Omega_1 + Omega_2) + sqrt(3)/12 h^2 [Omega_1, Omega_2])`` — the bracket is ``[Omega_1, Omega_2]``
   (not ``[Omega_2, Omega_1]``) because the group element multiplies from the right.
 
-For piecewise-constant strains on a grid whose nodes contain the breakpoints each step is one exact
-exponential, whatever the rule; :func:`make_grid` then needs no subdivision (``steps=None``).
+For piecewise-constant strains the solution is exact: on a :class:`PieceGrid` (``piece_grid``) every piece
+is one exponential, the pose at the start of each piece is their running product, and each query point is one
+more exponential from the start of its piece, all query points at once. (A :class:`Grid` whose nodes contain
+the breakpoints is exact too, whatever the rule, but walks every node in turn.)
 
 The running product ``X_0 E_0 E_1 ... E_{K-1}`` is a ``lax.scan`` over the steps (no Python loop over grid
 points). On CPU it beats ``lax.associative_scan`` (measured 0.7 vs 1.7 ms for 100 frames of 56 steps, and
@@ -22,6 +24,7 @@ points). On CPU it beats ``lax.associative_scan`` (measured 0.7 vs 1.7 ms for 10
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -34,9 +37,23 @@ jax.config.update("jax_enable_x64", True)
 
 INTEGRATORS = ("poe", "magnus2", "magnus4")
 
-# Below this squared angle the Taylor series of the exponential's coefficients is exact to float64
-# (first omitted term ~ theta^8 / 9!), and the closed forms would lose digits to cancellation.
-_SMALL_ANGLE_SQ = 1e-4
+_SMALL_ANGLE_SQ = 0.1
+"""Below this squared angle the exponential's coefficients come from their Taylor series (``_TAYLOR_TERMS``
+terms: the first omitted one is below 1e-19 here). The closed forms lose digits to cancellation as the angle
+shrinks, worst in the slopes, whose absolute error grows like ``eps / t^4`` (2e-14 at the switch; 1e-8 at
+``t^2 = 1e-4``, which the derivative test caught)."""
+_TAYLOR_TERMS = 7
+
+
+def _series(offset: int, derivative: bool) -> np.ndarray:
+    """Ascending coefficients in ``x = t^2`` of ``sum_k (-x)^k / (2k + offset)!`` or of its ``d/dx``."""
+    k = np.arange(_TAYLOR_TERMS + 1)
+    coefficients = (-1.0) ** k / np.array([math.factorial(2 * i + offset) for i in k], dtype=np.float64)
+    return (coefficients[1:] * k[1:]) if derivative else coefficients[:-1]
+
+
+# A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3, then dA/dx, dB/dx, dC/dx.
+_TAYLOR = tuple(_series(offset, derivative) for derivative in (False, True) for offset in (1, 2, 3))
 
 
 def hat(omega: jax.Array) -> jax.Array:
@@ -74,16 +91,15 @@ def _exp_coefficients(theta_sq: jax.Array) -> tuple[jax.Array, ...]:
     s, c = jnp.sin(t), jnp.cos(t)
     a, b, cc = s / t, (1.0 - c) / t2, (t - s) / (t2 * t)
     closed = (a, b, cc, (c - a) / (2.0 * t2), (a - 2.0 * b) / (2.0 * t2), (b - 3.0 * cc) / (2.0 * t2))
-    x = theta_sq
-    taylor = (
-        1.0 - x / 6.0 * (1.0 - x / 20.0 * (1.0 - x / 42.0)),
-        0.5 - x / 24.0 * (1.0 - x / 30.0 * (1.0 - x / 56.0)),
-        1.0 / 6.0 - x / 120.0 * (1.0 - x / 42.0 * (1.0 - x / 72.0)),
-        -1.0 / 6.0 + x / 60.0 * (1.0 - x / 28.0 * (1.0 - x / 54.0)),
-        -1.0 / 24.0 + x / 360.0 * (1.0 - x / 37.333333333333336 * (1.0 - x / 67.5)),
-        -1.0 / 120.0 + x / 2520.0 * (1.0 - x / 48.0 * (1.0 - x / 82.5)),
-    )
+    taylor = (_horner(coefficients, theta_sq) for coefficients in _TAYLOR)
     return tuple(jnp.where(small, ts, cs) for ts, cs in zip(taylor, closed, strict=True))
+
+
+def _horner(coefficients: np.ndarray, x: jax.Array) -> jax.Array:
+    value = jnp.full_like(x, coefficients[-1])
+    for coefficient in coefficients[-2::-1]:
+        value = value * x + coefficient
+    return value
 
 
 def _cross(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -179,6 +195,40 @@ class Grid(NamedTuple):
     nodes: jax.Array
     query_index: jax.Array
 
+    @property
+    def query_s(self) -> jax.Array:
+        """``(Q,)`` the query arc lengths."""
+        return self.nodes[self.query_index]
+
+
+class PieceGrid(NamedTuple):
+    """Exact integration of a piecewise-constant strain (see the module docstring).
+
+    Attributes:
+        knots: ``(J + 1,)`` piece boundaries from 0 to ``L`` (mm).
+        query_s: ``(Q,)`` query arc lengths, in the caller's order.
+        query_piece: ``(Q,)`` int index of the piece each query point lies in.
+    """
+
+    knots: jax.Array
+    query_s: jax.Array
+    query_piece: jax.Array
+
+
+def piece_grid(length_mm: float, query_s_mm: Sequence[float], knots_mm: Sequence[float] = ()) -> PieceGrid:
+    """The :class:`PieceGrid` of pieces ``[0, knots..., L]`` for query points ``query_s_mm`` (host-side)."""
+    query = _checked_query(length_mm, query_s_mm)
+    knots = np.unique(np.concatenate([[0.0, length_mm], np.asarray(knots_mm, np.float64)]))
+    piece = np.clip(np.searchsorted(knots, query, side="right") - 1, 0, knots.size - 2)
+    return PieceGrid(jnp.asarray(knots), jnp.asarray(query), jnp.asarray(piece, dtype=jnp.int32))
+
+
+def _checked_query(length_mm: float, query_s_mm: Sequence[float]) -> np.ndarray:
+    query = np.asarray(query_s_mm, dtype=np.float64).reshape(-1)
+    if query.size and (query.min() < 0.0 or query.max() > length_mm):
+        raise ValueError(f"query arc lengths must lie in [0, {length_mm}], got {query.min()}..{query.max()}")
+    return query
+
 
 def make_grid(
     length_mm: float, query_s_mm: Sequence[float], knots_mm: Sequence[float] = (), steps: int | None = None
@@ -189,9 +239,7 @@ def make_grid(
     Otherwise every interval between consecutive points is split evenly so that no step exceeds ``L / steps``:
     about ``steps`` steps in all, plus at most one per point.
     """
-    query = np.asarray(query_s_mm, dtype=np.float64).reshape(-1)
-    if query.size and (query.min() < 0.0 or query.max() > length_mm):
-        raise ValueError(f"query arc lengths must lie in [0, {length_mm}], got {query.min()}..{query.max()}")
+    query = _checked_query(length_mm, query_s_mm)
     points = np.unique(np.concatenate([[0.0, length_mm], query, np.asarray(knots_mm, np.float64)]))
     if steps is not None:
         if steps < 1:
@@ -231,21 +279,39 @@ def step_twists(strain: StrainFn, nodes: jax.Array, integrator: str) -> jax.Arra
     raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
 
 
-def integrate(strain: StrainFn, base_pose: jax.Array, grid: Grid, integrator: str = "magnus4") -> jax.Array:
+def integrate(strain: StrainFn, base_pose: jax.Array, grid: Grid | PieceGrid, integrator: str = "magnus4"
+              ) -> jax.Array:
     """Poses ``X(s)`` at the grid's query points, ``(Q, 4, 4)``, camera-from-body.
 
     Args:
         strain: ``kappa(s)``, ``(K,) -> (K, 3)``.
         base_pose: ``(4, 4)`` camera-from-base ``X(0)``.
-        grid: the integration grid (static size).
+        grid: the integration grid (static size); a :class:`PieceGrid` integrates a strain that is constant
+            on each of its pieces exactly, and ignores ``integrator``.
         integrator: ``"poe"``, ``"magnus2"`` or ``"magnus4"`` (static).
     """
+    base = (base_pose[:3, :3], base_pose[:3, 3])
+    if isinstance(grid, PieceGrid):
+        return _integrate_pieces(strain, base, grid)
+
     def advance(pose, step):
         pose = _compose(pose, step)
         return pose, pose
 
-    base = (base_pose[:3, :3], base_pose[:3, 3])
     _, (rot, p) = lax.scan(advance, base, _se3_exp_parts(step_twists(strain, grid.nodes, integrator)))
     rot = jnp.concatenate([base[0][None], rot])[grid.query_index]
     p = jnp.concatenate([base[1][None], p])[grid.query_index]
     return _homogeneous(rot, p)
+
+
+def _integrate_pieces(strain: StrainFn, base: tuple[jax.Array, jax.Array], grid: PieceGrid) -> jax.Array:
+    """``X(s_q) = X(k_j) exp((s_q - k_j) Omega_j)`` for query ``q`` in piece ``j``; ``X(k_j)`` by running product."""
+    knots = grid.knots
+    rate = _rod_twist(strain(0.5 * (knots[:-1] + knots[1:])))  # (J, 6) twist per mm of each piece
+    rot, p = _se3_exp_parts(jnp.diff(knots)[:, None] * rate)
+    starts = [base]
+    for j in range(rate.shape[0] - 1):
+        starts.append(_compose(starts[-1], (rot[j], p[j])))
+    start_rot, start_p = (jnp.stack(parts)[grid.query_piece] for parts in zip(*starts, strict=True))
+    offset = grid.query_s - knots[grid.query_piece]
+    return _homogeneous(*_compose((start_rot, start_p), _se3_exp_parts(offset[:, None] * rate[grid.query_piece])))

@@ -8,7 +8,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 from softshape_jax import Arm, basis
-from softshape_jax._kinematics import integrate, lie_bracket, make_grid, se3_exp, twist_matrix
+from softshape_jax._kinematics import integrate, lie_bracket, make_grid, piece_grid, se3_exp, twist_matrix
 
 
 def test_se3_exp_matches_scipy_expm_across_angle_scales():
@@ -23,6 +23,21 @@ def test_se3_exp_matches_scipy_expm_across_angle_scales():
     for xi, mine in zip(xis, ours, strict=True):
         reference = expm(np.asarray(twist_matrix(jnp.asarray(xi))))
         np.testing.assert_allclose(mine, reference, rtol=0, atol=1e-12 * max(1.0, np.abs(xi[3:]).max()))
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-6, 3e-3, 9.9e-3, 1.01e-2, 0.3, 2.5])
+def test_se3_exp_hand_written_derivative_matches_central_differences(angle):
+    # Both sides of the small-angle switch (|omega|^2 = 1e-4) and large angles.
+    rng = np.random.default_rng(1)
+    direction = rng.normal(size=3)
+    xi = jnp.asarray(np.concatenate([angle * direction / np.linalg.norm(direction), [20.0, -3.0, 7.0]]))
+    jac = np.asarray(jax.jacfwd(se3_exp)(xi))
+    step = 1e-6
+    for i in range(6):
+        e = np.zeros(6)
+        e[i] = step
+        central = (np.asarray(se3_exp(xi + e)) - np.asarray(se3_exp(xi - e))) / (2 * step)
+        np.testing.assert_allclose(jac[..., i], central, rtol=0, atol=2e-8)
 
 
 def test_se3_exp_jacobian_is_finite_and_exact_at_zero_rotation():
@@ -144,6 +159,10 @@ def test_piecewise_constant_is_exact_with_one_exponential_per_piece():
             s0 = max(s0, s1)
         out.append(pose)
     np.testing.assert_allclose(np.asarray(exact), np.stack(out), atol=1e-10)
+    # The piece grid: one exponential per piece and one per query point, markers on a knot included.
+    pieces = piece_grid(ARM.length_mm, markers, pwc.knots_mm)
+    np.testing.assert_allclose(np.asarray(integrate(lambda s: pwc.strain(s, a), jnp.eye(4), pieces)), np.stack(out),
+                               atol=1e-10)
 
 
 def test_make_grid_contains_queries_and_knots_and_respects_steps():
