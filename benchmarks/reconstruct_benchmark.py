@@ -87,9 +87,10 @@ def _benchmark(dataset, steps, repeats):
     problem, frames = R._setup(dataset, "pwc2", steps=steps)
     settings = dict(max_iterations=100, loss="linear")
     stages = {}
-    stages["constant-strain stage"], seeds = _timed(lambda: R._seeds(problem, frames, lifts=2, **settings),
-                                                    repeats)
-    stages["screening"], start = _timed(lambda: R._screen(problem, frames, seeds, **settings), repeats)
+    stages["constant-strain stage"], (seeds, distinct) = _timed(
+        lambda: R._seeds(problem, frames, lifts=2, **settings), repeats)
+    stages["screening"], start = _timed(lambda: R._screen(problem, frames, seeds, distinct, **settings), repeats)
+    print(f"  distinct seeds per frame: mean {distinct.sum(axis=1).mean():.2f}")
     stages["final solve"], final = _timed(lambda: R._solve_batch(
         problem.model, problem.prior, problem.options, start, frames, 100, loss="linear"), repeats)
     stages["summary"], _ = _timed(lambda: R._summarise_batch(problem, final, frames, loss="linear"), repeats)

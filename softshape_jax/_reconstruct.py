@@ -71,6 +71,8 @@ final costs with 4 steps equal those with 15 to 3e-11 relative; the batch takes 
 SCREEN_ITERATIONS = 3
 """Steps every stage-2 seed takes before only the cheapest goes on (measured on three simulated 100-frame sets:
 the pick ends within 2e-11 relative cost of the best of all seeds run to convergence; 1 step missed by 4 %)."""
+SEED_TOLERANCE = 1e-3
+"""Radians over the arm: constant-strain seeds of a frame closer than this are the same seed."""
 CHUNK_FRAMES = 256
 """Frames per chunk of the constant-strain stage and the summary; longer batches go chunk by chunk behind a
 progress bar."""
@@ -231,12 +233,15 @@ def _summarise_batch(problem: _Problem, solutions, frames: FrameData, *, loss: s
     return jax.vmap(functools.partial(_summarise, problem, loss=loss))(solutions, frames)
 
 
-def _seeds(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int) -> np.ndarray:
-    """Stage 1: the target-basis seeds ``(B, lifts + 1, n)`` of a batch of frames ``(B, ...)``.
+def _seeds(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: str,
+           lifts: int) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 1: target-basis seeds ``(B, lifts + 1, n)`` of a batch of frames ``(B, ...)`` and which of them
+    are distinct ``(B, lifts + 1)`` bool.
 
     Constant strain is solved from every start, ``B * S`` problems (it only seeds stage 2, so it stops early);
     the best ``lifts`` solutions are lifted into the target basis, and zero strain (the prior's minimum, which
-    wins on some near-straight frames) is added.
+    wins on some near-straight frames) is added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame
+    (several starts often reach the same minimum) is not distinct.
     """
     count, starts = frames.pixels.shape[0], np.asarray(problem.starts)
     tries = starts.shape[0]
@@ -246,8 +251,11 @@ def _seeds(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: s
     cost = np.asarray(stage1.cost).reshape(count, tries)
     order = np.argsort(np.where(np.isfinite(cost), cost, np.inf), axis=1)[:, :lifts]
     best = np.take_along_axis(np.asarray(stage1.x).reshape(count, tries, -1), order[..., None], axis=1)
-    seeds = best @ np.asarray(problem.lift).T
-    return np.concatenate([seeds, np.zeros_like(seeds[:, :1])], axis=1)
+    constant = np.concatenate([best, np.zeros_like(best[:, :1])], axis=1)  # (B, K, C), zero strain last
+    gap = np.max(np.abs(constant[:, :, None] - constant[:, None, :]), axis=-1) * problem.model.arm.length_mm
+    earlier = np.tril(np.ones(gap.shape[1:], dtype=bool), k=-1)
+    distinct = ~np.any((gap <= SEED_TOLERANCE) & earlier, axis=2)
+    return constant @ np.asarray(problem.lift).T, distinct
 
 
 def _solve_in_slots(problem: _Problem, starts: np.ndarray, frames: FrameData, max_iterations: int, *,
@@ -267,20 +275,31 @@ def _solve_in_slots(problem: _Problem, starts: np.ndarray, frames: FrameData, ma
     return jax.tree_util.tree_map(lambda *parts: np.concatenate([np.asarray(x) for x in parts])[:count], *pending)
 
 
-def _screen(problem: _Problem, frames: FrameData, seeds: np.ndarray, *, max_iterations: int,
-            loss: str) -> np.ndarray:
-    """Stage 2's start ``(B, n)``: every seed ``(B, K, n)`` takes a few steps and the cheapest goes on.
+def _screen(problem: _Problem, frames: FrameData, seeds: np.ndarray, distinct: np.ndarray, *,
+            max_iterations: int, loss: str) -> np.ndarray:
+    """Stage 2's start ``(B, n)``: the distinct seeds ``(B, K, n)`` of each frame take a few steps and the
+    cheapest goes on (a frame with one distinct seed starts from it).
 
     A seed that loses early rarely wins late, and one that wanders (the zero seed takes up to 100 steps) would
     hold up the whole batch's while loop.
     """
-    count, tries = seeds.shape[:2]
-    repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, tries, axis=0), frames)
-    screened = _solve_in_slots(problem, seeds.reshape(count * tries, -1), repeated,
-                               min(max_iterations, SCREEN_ITERATIONS), slot=min(count, SLOT_PROBLEMS), loss=loss)
-    cost = screened.cost.reshape(count, tries)
-    pick = np.argmin(np.where(np.isfinite(cost), cost, np.inf), axis=1)
-    return screened.x.reshape(count, tries, -1)[np.arange(count), pick]
+    count = seeds.shape[0]
+    start = seeds[:, 0].copy()
+    contested = np.flatnonzero(distinct.sum(axis=1) > 1)
+    frame_of, seed_of = np.nonzero(distinct[contested])
+    if frame_of.size == 0:
+        return start
+    frame_of = contested[frame_of]
+    screened = _solve_in_slots(problem, seeds[frame_of, seed_of], jax.tree_util.tree_map(
+        lambda x: np.asarray(x)[frame_of], frames), min(max_iterations, SCREEN_ITERATIONS),
+        slot=min(count, SLOT_PROBLEMS), loss=loss)
+    cost = np.full(distinct.shape, np.inf)
+    cost[frame_of, seed_of] = np.where(np.isfinite(screened.cost), screened.cost, np.inf)
+    reached = np.zeros(seeds.shape)
+    reached[frame_of, seed_of] = screened.x
+    pick = np.argmin(cost[contested], axis=1)
+    start[contested] = reached[contested, pick]
+    return start
 
 
 def _final_solve(problem: _Problem, frames: FrameData, start: np.ndarray, *, max_iterations: int,
@@ -309,8 +328,8 @@ def _solve_frames(problem: _Problem, frames: FrameData, *, max_iterations: int, 
     Three compiled programs, each compiled once per problem shape: the constant-strain solve, the target-basis
     solve (screening, final solve and stragglers alike) and the summary.
     """
-    seeds = _seeds(problem, frames, max_iterations=max_iterations, loss=loss, lifts=lifts)
-    start = _screen(problem, frames, seeds, max_iterations=max_iterations, loss=loss)
+    seeds, distinct = _seeds(problem, frames, max_iterations=max_iterations, loss=loss, lifts=lifts)
+    start = _screen(problem, frames, seeds, distinct, max_iterations=max_iterations, loss=loss)
     best = _final_solve(problem, frames, start, max_iterations=max_iterations, loss=loss)
     return _summarise_batch(problem, best, frames, loss=loss)
 
