@@ -91,8 +91,7 @@ def _benchmark(dataset, steps, repeats):
         lambda: R._seeds(problem, frames, lifts=2, **settings), repeats)
     stages["screening"], start = _timed(lambda: R._screen(problem, frames, seeds, distinct, **settings), repeats)
     print(f"  distinct seeds per frame: mean {distinct.sum(axis=1).mean():.2f}")
-    stages["final solve"], final = _timed(lambda: R._solve_batch(
-        problem.model, problem.prior, problem.options, start, frames, 100, loss="linear"), repeats)
+    stages["final solve"], final = _timed(lambda: R._final_solve(problem, frames, start, **settings), repeats)
     stages["summary"], _ = _timed(lambda: R._summarise_batch(problem, final, frames, loss="linear"), repeats)
     print("  where the warm time goes: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in stages.items()))
     ours = np.asarray(result)
