@@ -160,8 +160,15 @@ def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.
     pose alone: for a trial ``X0`` every frame's coefficients are re-solved (batched), and the Gauss-Newton
     step in ``X0`` uses each frame's Jacobian with the coefficient directions projected out,
     ``(I - J_a J_a^+) J_xi`` (Kaufman's form of variable projection). The minimum is the joint minimum.
+
+    What the images cannot separate is the roll about the base tangent from a twist concentrated at the base
+    (a tube rolled at its base looks the same): only the shape model's regularity and the bending plane near
+    the base tell them apart, so the roll carries the shape model's bias (up to 2 deg on simulated BR2 sets).
     """
-    problem, frames = _setup(dataset, basis_, base_pose=start, strain_prior=strain_prior)
+    # Equal marker weights, not the tip-heavy default: the base's roll shows in the bending plane near the base
+    # (measured on three simulated 10x10 sets: 1.46 / 2.45 / 2.02 deg -> 0.06 / 1.90 / 0.85 deg).
+    problem, frames = _setup(dataset, basis_, base_pose=start, strain_prior=strain_prior,
+                             weights=np.ones(dataset.num_markers))
     frames = jax.tree_util.tree_map(jnp.asarray, frames)
     model, count = problem.model, dataset.num_frames
     base = jnp.asarray(start)
