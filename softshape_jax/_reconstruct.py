@@ -298,7 +298,9 @@ def _screen(problem: _Problem, frames: FrameData, seeds: np.ndarray, distinct: n
     reached = np.zeros(seeds.shape)
     reached[frame_of, seed_of] = screened.x
     pick = np.argmin(cost[contested], axis=1)
-    start[contested] = reached[contested, pick]
+    # Where every seed of a frame went non-finite, the final solve starts from (and reports on) a seed itself.
+    usable = np.isfinite(cost[contested, pick])[:, None]
+    start[contested] = np.where(usable, reached[contested, pick], seeds[contested, pick])
     return start
 
 

@@ -13,8 +13,8 @@ and ``max_iterations`` steps. Every problem gets a status code (``STATUS_NAMES``
 Under ``vmap`` the ``while_loop`` runs until the last problem stops; a problem that has stopped is frozen by a
 ``jnp.where`` on its state (no ``lax.cond``, which ``vmap`` turns into a ``select`` of both branches anyway).
 
-Static: ``max_iterations``, the loss kind and the residual function. Traced: tolerances, initial damping,
-loss scale and the data.
+Static: the loss kind and the residual function. Traced: ``max_iterations`` (one compiled program serves
+every cap), tolerances, initial damping, loss scale and the data.
 
 Robust losses (``"huber"``, ``"cauchy"``) rescale residuals and Jacobian rows by ``sqrt(rho'(r^2))`` each
 iteration (iteratively reweighted Gauss-Newton); step acceptance uses the robust cost itself.
