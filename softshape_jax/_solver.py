@@ -141,18 +141,19 @@ def levenberg_marquardt(
         w = jnp.sqrt(slope)
         return w * r, w[:, None] * jac
 
-    def gradient_converged(r, jac):
-        rw, jw = reweighted(r, jac)
-        g = jw.T @ rw
+    def gradient_converged(rw, jw, gradient):
         column_norms = jnp.sqrt(jnp.sum(jw * jw, axis=0))
-        cosine = jnp.abs(g) / jnp.maximum(column_norms * jnp.linalg.norm(rw), tiny)
+        cosine = jnp.abs(gradient) / jnp.maximum(column_norms * jnp.linalg.norm(rw), tiny)
         return jnp.max(cosine) < options.gtol
+
+    def with_value(x):
+        r = residual_fn(x, data)
+        return r, r
 
     def body(s: _State) -> _State:
         first = s.iterations < 0
         x_trial = s.x + s.step
-        r_trial = residual_fn(x_trial, data)
-        jac_trial = jax.jacfwd(residual_fn)(x_trial, data)
+        jac_trial, r_trial = jax.jacfwd(with_value, has_aux=True)(x_trial)  # one evaluation gives both
         cost_trial = robust_cost(r_trial)
         trial_finite = jnp.isfinite(cost_trial) & jnp.all(jnp.isfinite(jac_trial))
         actual = s.cost - cost_trial
@@ -179,8 +180,8 @@ def levenberg_marquardt(
         small_step = jnp.linalg.norm(s.step) < options.xtol * (options.xtol + jnp.linalg.norm(s.x))
         small_gain = accept & (actual < options.ftol * s.cost) & (gain > 0.25)
         status = jnp.select(
-            [first & ~trial_finite, accept & gradient_converged(r, jac), ~first & small_gain, ~first & small_step,
-             iterations >= max_iterations, ~jnp.isfinite(mu)],
+            [first & ~trial_finite, accept & gradient_converged(rw, jw, gradient), ~first & small_gain,
+             ~first & small_step, iterations >= max_iterations, ~jnp.isfinite(mu)],
             [NON_FINITE, GTOL, FTOL, XTOL, MAX_ITERATIONS, NON_FINITE],
             RUNNING,
         )
