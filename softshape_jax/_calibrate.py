@@ -373,11 +373,11 @@ def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: 
     @jax.jit
     @jax.vmap
     def per_frame(a, frame, tracked):
-        a = levenberg_marquardt(residual, a, (frame, tracked), max_iterations=50).x
-        jac = jax.jacfwd(residual)(a, (frame, tracked))
-        rotation = tip_rotation(a, frame)
+        solution = levenberg_marquardt(residual, a, (frame, tracked), max_iterations=50)
+        jac = solution.jacobian
+        rotation_jacobian, rotation = jax.jacfwd(lambda x: (tip_rotation(x, frame),) * 2, has_aux=True)(solution.x)
         # Body-frame roll per coefficient: the (z, y) entry of R^T dR/da.
-        gradient = jnp.einsum("ji,jkn->ikn", rotation, jax.jacfwd(tip_rotation)(a, frame))[2, 1]
+        gradient = jnp.einsum("ji,jkn->ikn", rotation, rotation_jacobian)[2, 1]
         variance = gradient @ jnp.linalg.solve(jac.T @ jac, gradient) + TRACKER_DIRECTION_RAD**2
         offset = rotation.T @ tracked[:3, :3]
         return jnp.arctan2(offset[2, 1] - offset[1, 2], offset[1, 1] + offset[2, 2]), variance
