@@ -86,12 +86,13 @@ def _benchmark(dataset, steps, repeats):
 
     problem, frames = R._setup(dataset, "pwc2", steps=steps)
     settings = dict(max_iterations=100, loss="linear")
+    slotted = dict(settings, slot=min(count, R.SLOT_PROBLEMS))
     stages = {}
     stages["constant-strain stage"], (seeds, distinct) = _timed(
         lambda: R._seeds(problem, frames, lifts=2, **settings), repeats)
-    stages["screening"], start = _timed(lambda: R._screen(problem, frames, seeds, distinct, **settings), repeats)
+    stages["screening"], start = _timed(lambda: R._screen(problem, frames, seeds, distinct, **slotted), repeats)
     print(f"  distinct seeds per frame: mean {distinct.sum(axis=1).mean():.2f}")
-    stages["final solve"], final = _timed(lambda: R._final_solve(problem, frames, start, **settings), repeats)
+    stages["final solve"], final = _timed(lambda: R._final_solve(problem, frames, start, **slotted), repeats)
     stages["summary"], _ = _timed(lambda: R._summarise_batch(problem, final, frames, loss="linear"), repeats)
     print("  where the warm time goes: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in stages.items()))
     ours = np.asarray(result)

@@ -74,7 +74,7 @@ def twist_matrix(xi: jax.Array) -> jax.Array:
 def lie_bracket(xi_a: jax.Array, xi_b: jax.Array) -> jax.Array:
     """Twist coordinates of ``[A, B] = AB - BA`` for twists ``(..., 6)``: ``(wa x wb, wa x vb - wb x va)``."""
     wa, va, wb, vb = xi_a[..., :3], xi_a[..., 3:], xi_b[..., :3], xi_b[..., 3:]
-    return jnp.concatenate([jnp.cross(wa, wb), jnp.cross(wa, vb) - jnp.cross(wb, va)], axis=-1)
+    return jnp.concatenate([_cross(wa, wb), _cross(wa, vb) - _cross(wb, va)], axis=-1)
 
 
 def _exp_coefficients(theta_sq: jax.Array) -> tuple[jax.Array, ...]:

@@ -276,23 +276,21 @@ def _solve_in_slots(problem: _Problem, starts: np.ndarray, frames: FrameData, ma
 
 
 def _screen(problem: _Problem, frames: FrameData, seeds: np.ndarray, distinct: np.ndarray, *,
-            max_iterations: int, loss: str) -> np.ndarray:
+            max_iterations: int, slot: int, loss: str) -> np.ndarray:
     """Stage 2's start ``(B, n)``: the distinct seeds ``(B, K, n)`` of each frame take a few steps and the
     cheapest goes on (a frame with one distinct seed starts from it).
 
     A seed that loses early rarely wins late, and one that wanders (the zero seed takes up to 100 steps) would
     hold up the whole batch's while loop.
     """
-    count = seeds.shape[0]
     start = seeds[:, 0].copy()
     contested = np.flatnonzero(distinct.sum(axis=1) > 1)
     frame_of, seed_of = np.nonzero(distinct[contested])
     if frame_of.size == 0:
         return start
     frame_of = contested[frame_of]
-    screened = _solve_in_slots(problem, seeds[frame_of, seed_of], jax.tree_util.tree_map(
-        lambda x: np.asarray(x)[frame_of], frames), min(max_iterations, SCREEN_ITERATIONS),
-        slot=min(count, SLOT_PROBLEMS), loss=loss)
+    screened = _solve_in_slots(problem, seeds[frame_of, seed_of], _rows(frames, frame_of),
+                               min(max_iterations, SCREEN_ITERATIONS), slot=slot, loss=loss)
     cost = np.full(distinct.shape, np.inf)
     cost[frame_of, seed_of] = np.where(np.isfinite(screened.cost), screened.cost, np.inf)
     reached = np.zeros(seeds.shape)
@@ -304,18 +302,23 @@ def _screen(problem: _Problem, frames: FrameData, seeds: np.ndarray, distinct: n
     return start
 
 
-def _final_solve(problem: _Problem, frames: FrameData, start: np.ndarray, *, max_iterations: int,
+def _final_solve(problem: _Problem, frames: FrameData, start: np.ndarray, *, max_iterations: int, slot: int,
                  loss: str) -> Solution:
     """Solve every frame from ``start (B, n)`` to convergence: a first round for all, then the stragglers."""
-    first, slot = min(max_iterations, FIRST_ROUND_ITERATIONS), min(start.shape[0], SLOT_PROBLEMS)
+    first = min(max_iterations, FIRST_ROUND_ITERATIONS)
     solution = _solve_in_slots(problem, start, frames, first, slot=slot, loss=loss)
     late = np.flatnonzero(solution.status == MAX_ITERATIONS) if max_iterations > first else np.zeros(0, int)
     if late.size == 0:
         return solution
-    late_frames = jax.tree_util.tree_map(lambda x: np.asarray(x)[late], frames)
-    rest = _solve_in_slots(problem, solution.x[late], late_frames, max_iterations - first, slot=slot, loss=loss)
+    rest = _solve_in_slots(problem, solution.x[late], _rows(frames, late), max_iterations - first, slot=slot,
+                           loss=loss)
     rest = rest._replace(iterations=rest.iterations + first)
     return jax.tree_util.tree_map(lambda whole, part: _with_rows(whole, late, part), solution, rest)
+
+
+def _rows(tree: Any, index: np.ndarray) -> Any:
+    """The rows ``index`` of every leaf of ``tree`` (numpy)."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[index], tree)
 
 
 def _with_rows(whole: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -330,9 +333,10 @@ def _solve_frames(problem: _Problem, frames: FrameData, *, max_iterations: int, 
     Three compiled programs, each compiled once per problem shape: the constant-strain solve, the target-basis
     solve (screening, final solve and stragglers alike) and the summary.
     """
+    settings = dict(max_iterations=max_iterations, slot=min(frames.pixels.shape[0], SLOT_PROBLEMS), loss=loss)
     seeds, distinct = _seeds(problem, frames, max_iterations=max_iterations, loss=loss, lifts=lifts)
-    start = _screen(problem, frames, seeds, distinct, max_iterations=max_iterations, loss=loss)
-    best = _final_solve(problem, frames, start, max_iterations=max_iterations, loss=loss)
+    start = _screen(problem, frames, seeds, distinct, **settings)
+    best = _final_solve(problem, frames, start, **settings)
     return _summarise_batch(problem, best, frames, loss=loss)
 
 
