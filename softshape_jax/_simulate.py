@@ -168,21 +168,20 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
             in_image = np.asarray(camera.in_image(jnp.asarray(noisy)))
             seen = visible & (rng.random(visible.shape) >= config.dropout) & in_image
             tip = poses[markers.size + backbone_s.size - 1]
+            frame_id = f"b{i:02d}_t{j:02d}"
             if config.images:
                 image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
                                      arm.radius_mm, config.band_mm, rng)
                 (out / "images").mkdir(exist_ok=True)
-                cv2.imwrite(str(out / "images" / f"b{i:02d}_t{j:02d}.jpg"), image,
-                            [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])
+                cv2.imwrite(str(out / _image_name(frame_id)), image, [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])
             reading = x_cam_mag @ tip @ x_sen_tip
             reading[:3, :3] = reading[:3, :3] @ _random_small_rotation(rng, config.tracker_noise_deg)
             reading[:3, 3] += rng.normal(scale=config.tracker_noise_mm / np.sqrt(3.0), size=3)
-            frame_id = f"b{i:02d}_t{j:02d}"
             sides = [[noisy[m, k].round(4).tolist() if seen[m, k] else None for m in range(markers.size)]
                      for k in range(2)]
             frames.append({
                 "id": frame_id, "left_px": sides[0], "right_px": sides[1],
-                **({"image": f"images/{frame_id}.jpg"} if config.images else {}),
+                **({"image": _image_name(frame_id)} if config.images else {}),
                 "tracker": {"position_mm": reading[:3, 3].tolist(),
                             "quaternion_wxyz": _rotation_to_quaternion(reading[:3, :3]).tolist()},
                 "inputs": {"bend_psi": float(bend), "twist_psi": float(twist)},
@@ -208,6 +207,11 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
     write_json_atomically(truth, out / "truth.json")
     write_json_atomically(dataset, out / "dataset.json")
     return out
+
+
+def _image_name(frame_id: str) -> str:
+    """A frame's image, relative to the dataset folder."""
+    return f"images/{frame_id}.jpg"
 
 
 def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.ndarray, radius_mm: float,
