@@ -10,10 +10,11 @@ directions the image cannot see. Weights default to ``w_m = 0.1 + s_m / L`` (the
 weights the tip more). Missing edges are masked residuals (exactly zero), never NaNs.
 
 Initialisation avoids the wrong minima the paper's zero start can fall into (mirrored or over-twisted shapes):
-the constant-strain basis ``pwc1`` is solved first from a small grid of starts, its best solutions are lifted
-into the requested basis (the least-squares map between the two spans, exact when ``pwc1``'s span is inside the
-target's), the richer basis takes a few steps from each lift and from zero strain, and the cheapest of these
-is solved to convergence.
+the constant-strain (``pwc1``) objective is searched on a dense grid of constant strains (one forward pass per
+grid point, shared by all frames), the best local minima of the grid are solved in ``pwc1`` and lifted into the
+requested basis (the least-squares map between the two spans, exact when ``pwc1``'s span is inside the
+target's); where a second minimum or zero strain comes close in cost, the richer basis takes a few steps from
+each, and the cheapest is solved to convergence.
 
 After the solve: the Gauss-Newton covariance of the coefficients for equal pixel noise (the sandwich
 ``sigma^2 A^+ J^T W^2 J A^+``, ``A = J^T W J``, ``sigma^2 = sum r^2 / (m - n)``) is propagated to the tip
@@ -50,6 +51,7 @@ from ._solver import (
     XTOL,
     Solution,
     SolverOptions,
+    _robust,
     levenberg_marquardt,
 )
 
@@ -65,7 +67,7 @@ DEFAULT_STRAIN_PRIOR = 1.0
 tip by hundredths of a millimetre), but it pins directions the image cannot see (the twist of a straight arm),
 which otherwise drift and take the solver a hundred iterations (measured: max 100 -> 25 iterations, warm
 100-frame batch 625 -> 385 ms, against 0.01)."""
-STAGE1_ITERATIONS = 5
+STAGE1_ITERATIONS = 3
 """Steps from each constant-strain start: stage 1 only seeds stage 2 (measured on three simulated 100-frame sets:
 final costs with 4 steps equal those with 15 to 3e-11 relative; the batch takes half the time)."""
 SCREEN_ITERATIONS = 3
@@ -73,6 +75,10 @@ SCREEN_ITERATIONS = 3
 the pick ends within 2e-11 relative cost of the best of all seeds run to convergence; 1 step missed by 4 %)."""
 SEED_TOLERANCE = 1e-3
 """Radians over the arm: constant-strain seeds of a frame closer than this are the same seed."""
+SEED_COST_RATIO = 4.0
+"""A constant-strain minimum costlier than this times the frame's cheapest seeds nothing (measured on three
+simulated 100-frame sets: a second minimum never ended cheaper than the first; where it survives this test it is a
+near tie, like a mirrored shape)."""
 CHUNK_FRAMES = 256
 """Frames per chunk of the constant-strain stage and the summary; longer batches go chunk by chunk behind a
 progress bar."""
@@ -179,10 +185,19 @@ def lift_matrix(source: Basis, target: Basis, samples: int = 513) -> np.ndarray:
     return np.linalg.lstsq(phi_target, phi_source, rcond=None)[0]
 
 
-def constant_strain_starts(arm: Arm) -> np.ndarray:
-    """Grid of constant-strain starts ``(3^C, C)``: each active strain at ``0`` or ``+-`` a quarter turn."""
-    quarter_turn = 0.5 * np.pi / arm.length_mm
-    values = (0.0, quarter_turn, -quarter_turn)
+CONSTANT_GRID_POINTS = {1: 61, 2: 31, 3: 11}
+"""Points per active strain of the constant-strain search grid, by the number of active strains (the grid has
+``points^C`` entries; 31 x 31 spaces a two-strain grid 0.3 rad apart)."""
+CONSTANT_GRID_TURNS = 0.75
+"""Half-width of the constant-strain search grid, in turns over the arm (a simulated BR2 bends 3.4 rad at 25
+psi; 0.75 turns is 4.7 rad)."""
+
+
+def constant_strain_grid(arm: Arm) -> np.ndarray:
+    """The constant strains ``(G, C)`` searched before any solve: every active strain evenly from
+    ``-CONSTANT_GRID_TURNS`` to ``+CONSTANT_GRID_TURNS`` turns over the arm, zero included (1/mm)."""
+    points = CONSTANT_GRID_POINTS[len(arm.strains)]
+    values = np.linspace(-1.0, 1.0, points) * (2.0 * np.pi * CONSTANT_GRID_TURNS / arm.length_mm)
     return np.array(list(itertools.product(values, repeat=len(arm.strains))), dtype=np.float64)
 
 
@@ -208,7 +223,7 @@ class _Problem(NamedTuple):
     constant_model: ShapeModel
     constant_prior: jax.Array
     lift: jax.Array
-    starts: jax.Array
+    constant_grid: jax.Array
     options: SolverOptions
     max_rms_px: jax.Array
 
@@ -233,28 +248,80 @@ def _summarise_batch(problem: _Problem, solutions, frames: FrameData, *, loss: s
     return jax.vmap(functools.partial(_summarise, problem, loss=loss))(solutions, frames)
 
 
+@functools.partial(jax.jit, static_argnames=("count", "loss"))
+def _grid_search(problem: _Problem, base_pose: jax.Array, frames: FrameData, *, count: int,
+                 loss: str) -> tuple[jax.Array, jax.Array]:
+    """Each frame's ``count`` cheapest local minima of the constant-strain objective on the search grid
+    (``constant_strain_grid``; no neighbour, diagonals included, is cheaper), cheapest first, as strains
+    ``(B, count, C)`` (a frame with fewer minima repeats its cheapest), and the objective at zero strain ``(B,)``.
+
+    The frames ``(B, ...)`` share ``base_pose (4, 4)``, so the grid costs one forward pass per point, none per frame.
+    """
+    model, grid = problem.constant_model, problem.constant_grid
+    frame_count, markers = frames.pixels.shape[:2]
+    predicted = jax.vmap(pixels_single, in_axes=(None, 0, None))(model, grid, base_pose)[:, :markers]
+    row_weights = jnp.where(frames.observed[..., None], frames.sqrt_weights[:, :, None, None], 0.0)
+    row_weights = jnp.broadcast_to(row_weights, frames.pixels.shape).reshape(frame_count, 1, -1)
+    prior, _ = _robust(loss, (grid @ problem.constant_prior.T) ** 2, problem.options.loss_scale)
+    if loss == "linear":  # |w (p - y)|^2 expanded: two matrix products instead of a (B, G, 4M) array
+        weights_sq, observed = row_weights[:, 0] ** 2, frames.pixels.reshape(frame_count, -1)
+        flat = predicted.reshape(grid.shape[0], -1)
+        edges = (jnp.sum(weights_sq * observed**2, axis=1)[:, None] - 2.0 * (weights_sq * observed) @ flat.T
+                 + weights_sq @ (flat**2).T)
+    else:
+        difference = predicted.reshape(1, grid.shape[0], -1) - frames.pixels.reshape(frame_count, 1, -1)
+        edges = jnp.sum(_robust(loss, (row_weights * difference) ** 2, problem.options.loss_scale)[0], axis=2)
+    costs = 0.5 * (edges + jnp.sum(prior, axis=1)[None])  # (B, G)
+
+    points, dims = CONSTANT_GRID_POINTS[grid.shape[1]], grid.shape[1]
+    cube = jnp.where(jnp.isfinite(costs), costs, jnp.inf).reshape((frame_count,) + (points,) * dims)
+    padded = jnp.pad(cube, [(0, 0)] + [(1, 1)] * dims, constant_values=jnp.inf)
+    minimum = jnp.ones(cube.shape, dtype=bool)
+    for offset in itertools.product((-1, 0, 1), repeat=dims):
+        if any(offset):
+            minimum &= cube <= padded[(slice(None),) + tuple(slice(1 + o, 1 + o + points) for o in offset)]
+    ranked = jnp.where(minimum, cube, jnp.inf).reshape(frame_count, -1)
+    picks = []
+    for _ in range(count):  # count is small: repeated argmin beats a sort (lax.top_k is slow on CPU)
+        picks.append(jnp.argmin(ranked, axis=1))
+        ranked = ranked.at[jnp.arange(frame_count), picks[-1]].set(jnp.inf)
+    index = jnp.stack(picks, axis=1)
+    found = jnp.isfinite(jnp.take_along_axis(jnp.where(minimum.reshape(frame_count, -1), costs, jnp.inf), index, 1))
+    return grid[jnp.where(found, index, index[:, :1])], costs[:, grid.shape[0] // 2]
+
+
 def _seeds(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: str,
            lifts: int) -> tuple[np.ndarray, np.ndarray]:
     """Stage 1: target-basis seeds ``(B, lifts + 1, n)`` of a batch of frames ``(B, ...)`` and which of them
     are distinct ``(B, lifts + 1)`` bool.
 
-    Constant strain is solved from every start, ``B * S`` problems (it only seeds stage 2, so it stops early);
-    the best ``lifts`` solutions are lifted into the target basis, and zero strain (the prior's minimum, which
-    wins on some near-straight frames) is added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame
-    (several starts often reach the same minimum) is not distinct.
+    The constant-strain objective is evaluated on a grid (``constant_strain_grid``: a forward pass per grid
+    point, shared by the frames with the same base pose); each frame's ``lifts`` cheapest local minima of the grid
+    are solved in constant strain (``B * lifts`` problems; they only seed stage 2, so they stop early) and lifted
+    into the target basis, and zero strain (the prior's minimum, which wins on some near-straight frames) is
+    added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is not distinct.
     """
-    count, starts = frames.pixels.shape[0], np.asarray(problem.starts)
-    tries = starts.shape[0]
-    repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, tries, axis=0), frames)
+    count, grid = frames.pixels.shape[0], np.asarray(problem.constant_grid)
+    starts, zero_cost = np.empty((count, lifts, grid.shape[1])), np.empty(count)
+    poses, group = np.unique(np.asarray(frames.base_pose).reshape(count, 16), axis=0, return_inverse=True)
+    for index, pose in enumerate(poses):
+        members = np.flatnonzero(group.reshape(-1) == index)
+        starts[members], zero_cost[members] = _grid_search(problem, pose.reshape(4, 4), _rows(frames, members),
+                                                           count=lifts, loss=loss)
+    repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, lifts, axis=0), frames)
     stage1 = _solve_batch(problem.constant_model, problem.constant_prior, problem.options,
-                          np.tile(starts, (count, 1)), repeated, min(max_iterations, STAGE1_ITERATIONS), loss=loss)
-    cost = np.asarray(stage1.cost).reshape(count, tries)
-    order = np.argsort(np.where(np.isfinite(cost), cost, np.inf), axis=1)[:, :lifts]
-    best = np.take_along_axis(np.asarray(stage1.x).reshape(count, tries, -1), order[..., None], axis=1)
+                          starts.reshape(count * lifts, -1), repeated, min(max_iterations, STAGE1_ITERATIONS),
+                          loss=loss)
+    cost = np.asarray(stage1.cost).reshape(count, lifts)
+    order = np.argsort(np.where(np.isfinite(cost), cost, np.inf), axis=1)
+    best = np.take_along_axis(np.asarray(stage1.x).reshape(count, lifts, -1), order[..., None], axis=1)
     constant = np.concatenate([best, np.zeros_like(best[:, :1])], axis=1)  # (B, K, C), zero strain last
     gap = np.max(np.abs(constant[:, :, None] - constant[:, None, :]), axis=-1) * problem.model.arm.length_mm
     earlier = np.tril(np.ones(gap.shape[1:], dtype=bool), k=-1)
     distinct = ~np.any((gap <= SEED_TOLERANCE) & earlier, axis=2)
+    # Seeds whose constant-strain cost (zero strain's is on the grid) is far above the best are dropped.
+    seed_cost = np.concatenate([np.take_along_axis(cost, order, axis=1), zero_cost[:, None]], axis=1)
+    distinct[:, 1:] &= seed_cost[:, 1:] <= SEED_COST_RATIO * seed_cost[:, :1]
     return constant @ np.asarray(problem.lift).T, distinct
 
 
@@ -450,7 +517,7 @@ def _setup(
     prior_scale = np.sqrt(strain_prior)
     problem = _Problem(model, jnp.asarray(prior_scale * strain_prior_factor(target)), constant_model,
                        jnp.asarray(prior_scale * strain_prior_factor(constant)),
-                       jnp.asarray(lift_matrix(constant, target)), jnp.asarray(constant_strain_starts(arm)),
+                       jnp.asarray(lift_matrix(constant, target)), jnp.asarray(constant_strain_grid(arm)),
                        options, jnp.asarray(max_rms_px, jnp.float64))
     count = pixels.shape[0]
     frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, markers.size)),
@@ -498,7 +565,6 @@ def reconstruct(
     problem, frames = _setup(dataset, basis, **settings)
     count = frames.pixels.shape[0]
     chunk = min(count, CHUNK_FRAMES)
-    lifts = min(lifts, problem.starts.shape[0])
     pieces = []
     bar = _ProgressBar(count, enabled=progress)
     for start in range(0, count, chunk):

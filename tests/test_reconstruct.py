@@ -430,9 +430,28 @@ def test_tracker_steps_give_finite_converged_output(rig, batch):
         np.testing.assert_allclose(np.asarray(tracker.coefficients), np.asarray(out["coefficients"]))
 
 
+@pytest.mark.parametrize("twist_rad, bend_rad", [(0.6, 2.5), (-1.2, 3.9), (0.0, -1.0)])
+def test_grid_search_brackets_a_constant_strain_shape(rig, twist_rad, bend_rad):
+    """Noise-free pixels of a constant-strain arm: the cheapest grid minimum is the grid point next to the truth
+    (within half a spacing in each strain), and the zero-strain cost is the objective at zero."""
+    dataset = rig["dataset"]
+    problem, frames = reconstruction._setup(dataset, "pwc2")
+    length = dataset.arm.length_mm
+    truth = np.array([twist_rad, bend_rad]) / length
+    pixels = forward(problem.constant_model, truth, dataset.base_pose).pixels[:-1]
+    frames = frames._replace(pixels=np.broadcast_to(pixels, frames.pixels.shape))
+    starts, zero_cost = reconstruction._grid_search(problem, dataset.base_pose, frames, count=2, loss="linear")
+    grid = np.asarray(problem.constant_grid)
+    spacing = np.max(np.diff(np.unique(grid[:, 0])))
+    assert np.all(np.abs(np.asarray(starts)[:, 0] - truth) <= 0.5 * spacing + 1e-12)
+    zero_residual = reconstruction.objective_residual(problem.constant_model, problem.constant_prior,
+                                                      jnp.zeros(2), jax.tree_util.tree_map(lambda x: x[0], frames))
+    np.testing.assert_allclose(zero_cost, 0.5 * np.sum(np.asarray(zero_residual) ** 2), rtol=1e-10)
+
+
 def test_second_dataset_of_the_same_shape_does_not_recompile(batch, tmp_path):
     other = load_dataset(simulate(tmp_path, RigConfig(grid=GRID, pixel_noise=0.5, seed=1)))
-    compiled = (reconstruction._solve_batch, reconstruction._summarise_batch)
+    compiled = (reconstruction._grid_search, reconstruction._solve_batch, reconstruction._summarise_batch)
     before = [fn._cache_size() for fn in compiled]
     with _CompileCounter() as counter:
         result = reconstruct(other, "pwc2")
