@@ -104,54 +104,83 @@ def _horner(coefficients: np.ndarray, x: jax.Array) -> jax.Array:
 
 def _cross(a: jax.Array, b: jax.Array) -> jax.Array:
     """``a x b`` for ``(..., 3)`` vectors, written out (XLA fuses it better than ``jnp.cross``'s gathers)."""
-    a0, a1, a2, b0, b1, b2 = a[..., 0], a[..., 1], a[..., 2], b[..., 0], b[..., 1], b[..., 2]
-    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    return jnp.stack(_cross_parts(tuple(a[..., i] for i in range(3)), tuple(b[..., i] for i in range(3))), -1)
 
 
-def _rotation_and_translation(omega, v, theta_sq, a, b, c):
-    """``R = I + A W + B W^2``, ``p = v + B (omega x v) + C omega x (omega x v)`` (see ``_se3_exp_parts``)."""
-    eye = jnp.eye(3, dtype=omega.dtype)
-    w_sq = omega[..., :, None] * omega[..., None, :] - theta_sq[..., None, None] * eye
-    rot = eye + a[..., None, None] * hat(omega) + b[..., None, None] * w_sq
-    cross_v = _cross(omega, v)
-    return rot, v + b[..., None] * cross_v + c[..., None] * _cross(omega, cross_v), w_sq, cross_v
+# The exponential in components: each of its 12 outputs (rotation entries row by row, then translation) is an
+# array of the twists' shape, so under ``vmap`` every entry is one contiguous vector over the steps and frames
+# (and ``jacfwd``'s directions), where ``(..., 3)`` inputs would be read with a stride. Measured for the Jacobian
+# of 54 steps: 0.12 -> 0.08 ms for one frame, 2.3 -> 2.1 ms for 100. The running product stays in ``(3, 3)``
+# blocks: in components its scan body is slower (0.28 ms for one frame).
+Vec3 = tuple[jax.Array, jax.Array, jax.Array]
+Parts = tuple[jax.Array, ...]
+
+_HAT = {(0, 1): (2, -1.0), (0, 2): (1, 1.0), (1, 0): (2, 1.0), (1, 2): (0, -1.0), (2, 0): (1, -1.0), (2, 1): (0, 1.0)}
+"""Off-diagonal entries of ``hat(w)``: ``(i, j) -> (k, sign)`` with ``hat(w)[i, j] = sign * w[k]``."""
+
+
+def _cross_parts(a: Vec3, b: Vec3) -> Vec3:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _exp_rotation(a, b, w: Vec3, theta_sq) -> Parts:
+    """Rodrigues' ``R = I + A W + B (w w^T - t^2 I)``, ``W = hat(w)``, as 9 entries row by row."""
+    entries = []
+    for i in range(3):
+        for j in range(3):
+            if i == j:
+                entries.append(1.0 + b * (w[i] * w[i] - theta_sq))
+            else:
+                k, sign = _HAT[i, j]
+                entries.append(sign * a * w[k] + b * w[i] * w[j])
+    return tuple(entries)
 
 
 @jax.custom_jvp
-def _se3_exp_parts(xi: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Rotation ``(..., 3, 3)`` and translation ``(..., 3)`` of ``exp(xi)`` for twists ``(..., 6)``.
-
-    ``R = I + A W + B W^2`` (Rodrigues), ``p = v + B (omega x v) + C omega x (omega x v)`` with
-    ``W = hat(omega)``, ``A = sin t / t``, ``B = (1 - cos t) / t^2``, ``C = (t - sin t) / t^3``, ``t = |omega|``,
-    and ``W^2 = omega omega^T - t^2 I`` written out, so no small matrix products are needed.
+def _exp(w: Vec3, v: Vec3) -> Parts:
+    """``exp`` of the twist ``(w, v)`` in components: ``R`` (Rodrigues) and ``p = v + B (w x v) + C w x (w x v)``,
+    ``A = sin t / t``, ``B = (1 - cos t) / t^2``, ``C = (t - sin t) / t^3``, ``t = |w|``.
 
     Its derivative is written by hand from the same coefficients and their slopes in ``t^2`` (3.4x faster
     under ``jacfwd`` than differentiating the formulas, measured for 100 frames of 58 steps).
     """
-    omega, v = xi[..., :3], xi[..., 3:]
-    theta_sq = jnp.sum(omega * omega, axis=-1)
+    theta_sq = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
     a, b, c, *_ = _exp_coefficients(theta_sq)
-    return _rotation_and_translation(omega, v, theta_sq, a, b, c)[:2]
+    wv = _cross_parts(w, v)
+    wwv = _cross_parts(w, wv)
+    return _exp_rotation(a, b, w, theta_sq) + tuple(v[i] + b * wv[i] + c * wwv[i] for i in range(3))
 
 
-@_se3_exp_parts.defjvp
-def _se3_exp_parts_jvp(primals, tangents):
-    (xi,), (dxi,) = primals, tangents
-    omega, v, d_omega, dv = xi[..., :3], xi[..., 3:], dxi[..., :3], dxi[..., 3:]
-    theta_sq = jnp.sum(omega * omega, axis=-1)
+@_exp.defjvp
+def _exp_jvp(primals, tangents):
+    (w, v), (dw, dv) = primals, tangents
+    theta_sq = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
     a, b, c, slope_a, slope_b, slope_c = _exp_coefficients(theta_sq)
-    rot, p, w_sq, cross_v = _rotation_and_translation(omega, v, theta_sq, a, b, c)
-    d_theta_sq = 2.0 * jnp.sum(omega * d_omega, axis=-1)
+    wv = _cross_parts(w, v)
+    wwv = _cross_parts(w, wv)
+    value = _exp_rotation(a, b, w, theta_sq) + tuple(v[i] + b * wv[i] + c * wwv[i] for i in range(3))
+    d_theta_sq = 2.0 * (w[0] * dw[0] + w[1] * dw[1] + w[2] * dw[2])
     da, db, dc = slope_a * d_theta_sq, slope_b * d_theta_sq, slope_c * d_theta_sq
-    eye = jnp.eye(3, dtype=xi.dtype)
-    d_w_sq = (d_omega[..., :, None] * omega[..., None, :] + omega[..., :, None] * d_omega[..., None, :]
-              - d_theta_sq[..., None, None] * eye)
-    d_rot = (da[..., None, None] * hat(omega) + a[..., None, None] * hat(d_omega) + db[..., None, None] * w_sq
-             + b[..., None, None] * d_w_sq)
-    d_cross_v = _cross(d_omega, v) + _cross(omega, dv)
-    dp = (dv + db[..., None] * cross_v + b[..., None] * d_cross_v + dc[..., None] * _cross(omega, cross_v)
-          + c[..., None] * (_cross(d_omega, cross_v) + _cross(omega, d_cross_v)))
-    return (rot, p), (d_rot, dp)
+    d_rot = []
+    for i in range(3):
+        for j in range(3):
+            d_outer = db * w[i] * w[j] + b * (dw[i] * w[j] + w[i] * dw[j])
+            if i == j:
+                d_rot.append(d_outer - db * theta_sq - b * d_theta_sq)
+            else:
+                k, sign = _HAT[i, j]
+                d_rot.append(d_outer + sign * (da * w[k] + a * dw[k]))
+    d_wv = tuple(x + y for x, y in zip(_cross_parts(dw, v), _cross_parts(w, dv), strict=True))
+    d_wwv = tuple(x + y for x, y in zip(_cross_parts(dw, wv), _cross_parts(w, d_wv), strict=True))
+    dp = tuple(dv[i] + db * wv[i] + b * d_wv[i] + dc * wwv[i] + c * d_wwv[i] for i in range(3))
+    return value, tuple(d_rot) + dp
+
+
+def _se3_exp_parts(xi: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Rotation ``(..., 3, 3)`` and translation ``(..., 3)`` of ``exp(xi)`` for twists ``(..., 6)``."""
+    parts = _exp(tuple(xi[..., i] for i in range(3)), tuple(xi[..., i] for i in range(3, 6)))
+    rot = jnp.stack([jnp.stack(parts[3 * i:3 * i + 3], axis=-1) for i in range(3)], axis=-2)
+    return rot, jnp.stack(parts[9:], axis=-1)
 
 
 def _homogeneous(rot: jax.Array, p: jax.Array) -> jax.Array:
