@@ -82,13 +82,14 @@ near tie, like a mirrored shape)."""
 CHUNK_FRAMES = 256
 """Frames per chunk of the constant-strain stage and the summary; longer batches go chunk by chunk behind a
 progress bar."""
-SLOT_PROBLEMS = 25
+SLOT_PROBLEMS = 20
 """Problems per call of the target-basis solver. A vmapped while loop runs until its slowest problem stops, and
-its cost grows with the batch (measured: 1.0 ms per Jacobian for 25 frames, 4.4 ms for 100, steps=50), so
-small slots keep a slow frame from holding up many fast ones."""
-FIRST_ROUND_ITERATIONS = 8
+its cost grows with the batch, so small slots keep a slow frame from holding up many fast ones (measured, final
+solve of 100 frames at steps=50: 40 ms in slots of 12 or 20, 54 ms in slots of 25, 75 ms in one call)."""
+FIRST_ROUND_ITERATIONS = 6
 """Steps of the final solve before the problems still running are gathered into slots of their own (most
-frames converge in 2-5 steps; a straight arm, whose twist only the prior sees, takes up to 30)."""
+frames converge in 4-7 steps; a straight arm, whose twist only the prior sees, takes up to 30; 6 and 8 steps
+measured 40 and 42 ms on the set above)."""
 
 
 class FrameData(NamedTuple):
@@ -112,8 +113,12 @@ def edge_residuals(model: ShapeModel, coefficients: jax.Array, frame: FrameData)
 
     ``model`` reports poses at the markers first (it may report more points after them, e.g. the tip).
     """
-    markers = frame.pixels.shape[0]
-    predicted = pixels_single(model, coefficients, frame.base_pose)[:markers]
+    return _edge_residuals(model, poses_single(model, coefficients, frame.base_pose), frame)
+
+
+def _edge_residuals(model: ShapeModel, poses: jax.Array, frame: FrameData) -> jax.Array:
+    """``edge_residuals`` from the model's poses ``(Q, 4, 4)``, markers first."""
+    predicted = model.camera.project(edge_points(model, poses[:frame.pixels.shape[0]]))
     difference = jnp.where(frame.observed[..., None], predicted - frame.pixels, 0.0)
     return (frame.sqrt_weights[:, None, None] * difference).reshape(-1)
 
@@ -235,10 +240,11 @@ def _solve_batch(model: ShapeModel, prior: jax.Array, options: SolverOptions, st
 
     The iteration cap is traced, so the short screening solves and the final solve are one compiled program.
     """
-    residual = functools.partial(objective_residual, model, prior)
+    residual = functools.partial(_objective_and_tip, model, prior)
 
     def single(x0, frame):
-        return levenberg_marquardt(residual, x0, frame, options, max_iterations=max_iterations, loss=loss)
+        return levenberg_marquardt(residual, x0, frame, options, max_iterations=max_iterations, loss=loss,
+                                   with_outputs=True)
 
     return jax.vmap(single)(starts, frames)
 
@@ -417,13 +423,8 @@ def _summarise(problem: _Problem, solution, frame: FrameData, *, loss: str):
     markers = frame.pixels.shape[0]
     a = solution.x
 
-    def tip_position(x):
-        poses = poses_single(model, x, frame.base_pose)
-        return poses[-1, :3, 3], poses
-
-    # One integration gives the poses and the tip's Jacobian (for the covariance below).
-    tip_jacobian, poses = jax.jacfwd(tip_position, has_aux=True)(a)
-    tip_pose = poses[-1]
+    poses = poses_single(model, a, frame.base_pose)
+    tip_pose, tip_jacobian = poses[-1], solution.outputs_jacobian  # the solver's Jacobian of the tip position
     predicted = model.camera.project(edge_points(model, poses[:markers]))
     distance_sq = jnp.sum((predicted - frame.pixels) ** 2, axis=-1)
     edges = jnp.sum(frame.observed)
@@ -578,7 +579,15 @@ def reconstruct(
 
 def objective_residual(model: ShapeModel, prior: jax.Array, a: jax.Array, frame: FrameData) -> jax.Array:
     """The solver's residual vector: weighted edge residuals, then the strain prior's ``sqrt(lambda) R a``."""
-    return jnp.concatenate([edge_residuals(model, a, frame), prior @ a])
+    return _objective_and_tip(model, prior, a, frame)[0]
+
+
+def _objective_and_tip(model: ShapeModel, prior: jax.Array, a: jax.Array,
+                       frame: FrameData) -> tuple[jax.Array, jax.Array]:
+    """``objective_residual`` and the tip position ``(3,)`` (the model's last query point), from one integration:
+    the solver's residual function, so that it returns the tip's Jacobian with the solution."""
+    poses = poses_single(model, a, frame.base_pose)
+    return jnp.concatenate([_edge_residuals(model, poses, frame), prior @ a]), poses[-1, :3, 3]
 
 
 def _target_residual(problem: _Problem, a: jax.Array, frame: FrameData) -> jax.Array:
@@ -588,8 +597,8 @@ def _target_residual(problem: _Problem, a: jax.Array, frame: FrameData) -> jax.A
 @functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))
 def _track_step(problem: _Problem, previous: jax.Array, frame: FrameData, *, max_iterations: int, loss: str):
     """One tracking step: solve ``frame`` from ``previous`` coefficients; returns (next start, outputs)."""
-    solution = levenberg_marquardt(functools.partial(_target_residual, problem), previous, frame,
-                                   problem.options, max_iterations=max_iterations, loss=loss)
+    solution = levenberg_marquardt(functools.partial(_objective_and_tip, problem.model, problem.prior), previous,
+                                   frame, problem.options, max_iterations=max_iterations, loss=loss, with_outputs=True)
     outputs = _summarise(problem, solution, frame, loss=loss)
     usable = (outputs["status"] >= GTOL) & (outputs["status"] <= XTOL)
     return jnp.where(usable, solution.x, previous), outputs

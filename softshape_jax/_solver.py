@@ -66,6 +66,8 @@ class Solution(NamedTuple):
         jacobian: ``(m, n)`` Jacobian at ``x``.
         iterations: Levenberg-Marquardt steps tried (each one Jacobian evaluation, after the first at ``x0``).
         status: a code of ``STATUS_NAMES``.
+        outputs: ``(k,)`` the residual function's other outputs at ``x`` (``with_outputs``), else None.
+        outputs_jacobian: ``(k, n)`` their Jacobian at ``x``, else None.
     """
 
     x: jax.Array
@@ -74,6 +76,8 @@ class Solution(NamedTuple):
     jacobian: jax.Array
     iterations: jax.Array
     status: jax.Array
+    outputs: jax.Array | None = None
+    outputs_jacobian: jax.Array | None = None
 
 
 def _robust(loss: str, squared: jax.Array, scale: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -96,6 +100,8 @@ class _State(NamedTuple):
     x: jax.Array
     r: jax.Array
     jac: jax.Array
+    outputs: Any
+    outputs_jac: Any
     cost: jax.Array
     mu: jax.Array
     nu: jax.Array
@@ -114,6 +120,7 @@ def levenberg_marquardt(
     *,
     max_iterations: int | jax.Array = 100,
     loss: str = "linear",
+    with_outputs: bool = False,
 ) -> Solution:
     """Minimise ``1/2 sum rho(r(x, data)^2)`` from ``x0`` for ONE problem; ``vmap`` it for many.
 
@@ -124,6 +131,9 @@ def levenberg_marquardt(
         options: traced tolerances and damping (default ``SolverOptions()``).
         max_iterations: cap on steps tried; traced, so one compiled solver serves every cap.
         loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` (static).
+        with_outputs: ``residual_fn`` returns ``(residuals (m,), outputs (k,))``, and the solution carries the
+            outputs and their Jacobian at ``x`` (static). Forward mode differentiates every output of the
+            evaluation anyway, so e.g. the tip position's Jacobian comes at no extra cost.
 
     The loop body evaluates the residual and Jacobian once, at the trial point, and the first pass evaluates
     ``x0``: one copy of the (expensive to compile) Jacobian in the program.
@@ -146,14 +156,17 @@ def levenberg_marquardt(
         cosine = jnp.abs(gradient) / jnp.maximum(column_norms * jnp.linalg.norm(rw), tiny)
         return jnp.max(cosine) < options.gtol
 
-    def with_value(x):
-        r = residual_fn(x, data)
-        return r, r
+    def evaluate(x):
+        """``((r, outputs), (J, outputs Jacobian))`` at ``x``: one forward-mode pass."""
+        def value(x):
+            out = residual_fn(x, data)
+            return (out, out) if with_outputs else ((out, jnp.zeros(0)), (out, jnp.zeros(0)))
+        return jax.jacfwd(value, has_aux=True)(x)[::-1]
 
     def body(s: _State) -> _State:
         first = s.iterations < 0
         x_trial = s.x + s.step
-        jac_trial, r_trial = jax.jacfwd(with_value, has_aux=True)(x_trial)  # one evaluation gives both
+        (r_trial, outputs_trial), (jac_trial, outputs_jac_trial) = evaluate(x_trial)
         cost_trial = robust_cost(r_trial)
         trial_finite = jnp.isfinite(cost_trial) & jnp.all(jnp.isfinite(jac_trial))
         actual = s.cost - cost_trial
@@ -166,6 +179,8 @@ def levenberg_marquardt(
         x = jnp.where(accept, x_trial, s.x)
         r = jnp.where(accept, r_trial, s.r)
         jac = jnp.where(accept, jac_trial, s.jac)
+        outputs = jnp.where(accept, outputs_trial, s.outputs)
+        outputs_jac = jnp.where(accept, outputs_jac_trial, s.outputs_jac)
         cost = jnp.where(accept, cost_trial, s.cost)
         iterations = s.iterations + 1
 
@@ -187,15 +202,16 @@ def levenberg_marquardt(
         )
         step = jnp.linalg.solve(hessian + mu * jnp.diag(scaling), -gradient)
         predicted = 0.5 * jnp.dot(step, mu * scaling * step - gradient)
-        new = _State(x, r, jac, cost, mu, nu, scaling, step, predicted, iterations, status)
+        new = _State(x, r, jac, outputs, outputs_jac, cost, mu, nu, scaling, step, predicted, iterations, status)
         # Freeze a problem once it has stopped, so a batch can run on for the others.
         return jax.tree_util.tree_map(lambda old, upd: jnp.where(s.status == RUNNING, upd, old), s, new)
 
-    m = jax.eval_shape(residual_fn, x0, data).shape[0]
-    n = x0.shape[0]
+    (r_shape, outputs_shape), _ = jax.eval_shape(evaluate, x0)
+    m, k, n = r_shape.shape[0], outputs_shape.shape[0], x0.shape[0]
     zero = jnp.zeros((), jnp.float64)
-    state = _State(x0, jnp.zeros(m), jnp.zeros((m, n)), jnp.asarray(jnp.inf), jnp.asarray(options.initial_damping,
-                   jnp.float64), jnp.asarray(2.0), jnp.ones(n), jnp.zeros(n), zero, jnp.asarray(-1),
-                   jnp.asarray(RUNNING))
+    state = _State(x0, jnp.zeros(m), jnp.zeros((m, n)), jnp.zeros(k), jnp.zeros((k, n)), jnp.asarray(jnp.inf),
+                   jnp.asarray(options.initial_damping, jnp.float64), jnp.asarray(2.0), jnp.ones(n), jnp.zeros(n),
+                   zero, jnp.asarray(-1), jnp.asarray(RUNNING))
     final = lax.while_loop(lambda s: s.status == RUNNING, body, state)
-    return Solution(final.x, final.cost, final.r, final.jac, final.iterations, final.status)
+    outputs = (final.outputs, final.outputs_jac) if with_outputs else (None, None)
+    return Solution(final.x, final.cost, final.r, final.jac, final.iterations, final.status, *outputs)

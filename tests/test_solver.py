@@ -99,3 +99,19 @@ def test_second_call_with_new_values_does_not_recompile():
     _, data2 = _data(2)
     solve(jnp.asarray(truth * 1.1), data2, SolverOptions(ftol=1e-8, xtol=1e-9, gtol=1e-9, initial_damping=1e-2))
     assert len(traces) == count
+
+
+def test_outputs_and_their_jacobian_come_with_the_solution():
+    truth, data = _data(3)
+
+    def with_peak(x, d):  # residuals, plus two quantities of interest derived from the parameters
+        return _exp_model(x, d), jnp.array([x[0] * jnp.cos(x[3]), x[1] * x[2]])
+
+    solution = levenberg_marquardt(with_peak, jnp.asarray(truth * 0.8), data, with_outputs=True)
+    plain = levenberg_marquardt(_exp_model, jnp.asarray(truth * 0.8), data)
+    np.testing.assert_array_equal(np.asarray(solution.x), np.asarray(plain.x))
+    assert plain.outputs is None and plain.outputs_jacobian is None
+    expected = with_peak(solution.x, data)[1]
+    expected_jacobian = jax.jacfwd(lambda x: with_peak(x, data)[1])(solution.x)
+    np.testing.assert_allclose(np.asarray(solution.outputs), np.asarray(expected), rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(solution.outputs_jacobian), np.asarray(expected_jacobian), rtol=1e-14)
