@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
+from softshape_jax import Arm, forward, make_model
 from softshape_jax import _reconstruct as reconstruction
 from softshape_jax import basis as make_basis
-from softshape_jax import forward, make_model
 from softshape_jax._dataset import load_dataset
 from softshape_jax._reconstruct import (
     FRAME_STATUS_NAMES,
@@ -95,10 +95,10 @@ def _objective(rig, basis_name: str):
     return basis, jax.jit(residual), jax.jit(jax.jacfwd(residual))
 
 
-def _in_span_pixels(rig, basis_name: str, coefficients) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _in_span_pixels(rig, basis_name: str, coefficients, arm=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Noise-free edge pixels ``(M, 2, 2)`` of a shape inside the basis span, their visibility and its tip."""
     dataset = rig["dataset"]
-    arm = dataset.arm
+    arm = arm or dataset.arm
     model = make_model(arm, make_basis(basis_name, arm), dataset.camera,
                        np.append(dataset.markers_s_mm, arm.length_mm))
     projection = forward(model, jnp.asarray(coefficients, jnp.float64), jnp.asarray(dataset.base_pose))
@@ -213,6 +213,20 @@ def test_recovers_shapes_inside_the_basis_span(rig, basis_name, coefficients):
     assert np.linalg.norm(_tips(result)[0] - tip) < 1e-3
     np.testing.assert_allclose(np.asarray(result.coefficients[0]), coefficients, rtol=1e-6, atol=1e-9)
     assert float(result.rms_px[0]) < 1e-6
+
+
+@pytest.mark.parametrize(("strains", "coefficients"), [
+    (("bend_y",), [0.004, 0.009]),
+    (("twist", "bend_y", "bend_z"), [0.004, 0.006, 0.0015, 0.007, 0.012, -0.002]),
+])
+def test_recovers_shapes_of_arms_with_one_or_three_strains(rig, strains, coefficients):
+    """The constant-strain grid search and the seeds work for any number of active strains (1-D and 3-D grids)."""
+    arm = Arm(length_mm=rig["dataset"].arm.length_mm, radius_mm=rig["dataset"].arm.radius_mm, strains=strains)
+    pixels, visible, tip = _in_span_pixels(rig, "pwc2", coefficients, arm)
+    assert visible.all()
+    result = reconstruct(pixels[None], "pwc2", strain_prior=0.0, **dict(rig["settings"], arm=arm))
+    assert result.status_names == ["converged"]
+    assert np.linalg.norm(_tips(result)[0] - tip) < 1e-3
 
 
 # --- 3. missing edges ---------------------------------------------------------------------------------------------
