@@ -68,8 +68,8 @@ tip by hundredths of a millimetre), but it pins directions the image cannot see 
 which otherwise drift and take the solver a hundred iterations (measured: max 100 -> 25 iterations, warm
 100-frame batch 625 -> 385 ms, against 0.01)."""
 STAGE1_ITERATIONS = 3
-"""Steps from each constant-strain start: stage 1 only seeds stage 2 (measured on three simulated 100-frame sets:
-final costs with 4 steps equal those with 15 to 3e-11 relative; the batch takes half the time)."""
+"""Constant-strain steps from each grid minimum: stage 1 only seeds stage 2 (measured on three simulated
+100-frame sets: final costs with 3 steps equal those with 5 to 2e-11 relative)."""
 SCREEN_ITERATIONS = 3
 """Steps every stage-2 seed takes before only the cheapest goes on (measured on three simulated 100-frame sets:
 the pick ends within 2e-11 relative cost of the best of all seeds run to convergence; 1 step missed by 4 %)."""
@@ -549,7 +549,7 @@ def reconstruct(
         basis: a basis name (``"pwc2"``, ``"poly3"``, ...), a basis JSON path, or a :class:`Basis`.
         loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` on pixel residuals, bending at ``loss_scale`` px.
         max_iterations: cap per solve (static).
-        lifts: how many of the best constant-strain solutions seed the final basis.
+        lifts: how many of each frame's best constant-strain grid minima are solved and seed the final basis.
         progress: draw a progress bar on stderr.
         **settings: any of
             ``arm``, ``camera``, ``markers_s_mm``: override (or, for plain arrays, supply) the dataset's;

@@ -100,8 +100,8 @@ class _State(NamedTuple):
     x: jax.Array
     r: jax.Array
     jac: jax.Array
-    outputs: Any
-    outputs_jac: Any
+    outputs: jax.Array
+    outputs_jac: jax.Array
     cost: jax.Array
     mu: jax.Array
     nu: jax.Array
@@ -156,12 +156,15 @@ def levenberg_marquardt(
         cosine = jnp.abs(gradient) / jnp.maximum(column_norms * jnp.linalg.norm(rw), tiny)
         return jnp.max(cosine) < options.gtol
 
+    def residual_and_outputs(x):
+        out = residual_fn(x, data)
+        out = out if with_outputs else (out, jnp.zeros(0))
+        return out, out
+
     def evaluate(x):
-        """``((r, outputs), (J, outputs Jacobian))`` at ``x``: one forward-mode pass."""
-        def value(x):
-            out = residual_fn(x, data)
-            return (out, out) if with_outputs else ((out, jnp.zeros(0)), (out, jnp.zeros(0)))
-        return jax.jacfwd(value, has_aux=True)(x)[::-1]
+        """``((r, outputs), (J, outputs' Jacobian))`` at ``x``, from one forward-mode pass."""
+        jacobians, values = jax.jacfwd(residual_and_outputs, has_aux=True)(x)
+        return values, jacobians
 
     def body(s: _State) -> _State:
         first = s.iterations < 0

@@ -136,8 +136,9 @@ def test_frame_status_names_include_reconstruction_codes():
 def scipy_fits(rig):
     """Per frame: scipy's ``2 * cost`` (the plain sum of squares) and status from two starts, ``(F, 2)`` each.
 
-    Start 0 lifts scipy's own best constant-strain (``pwc1``) fit, from the package's grid of constant starts
-    (0 or a quarter turn either way per strain), into ``pwc2``; start 1 is zero (the paper's start).
+    Start 0 lifts scipy's own best constant-strain (``pwc1``) fit from nine constant starts (0 or a quarter turn
+    either way per strain; independent of the package's grid search) into ``pwc2``; start 1 is zero (the paper's
+    start).
     """
     pwc2, residual, jacobian = _objective(rig, "pwc2")
     pwc1, residual1, jacobian1 = _objective(rig, "pwc1")
