@@ -4,7 +4,8 @@ Run ``python3 benchmarks/reconstruct_benchmark.py`` (``--quick`` for a 3x3 smoke
 with ``steps=50`` (first, so its compile time includes the constant-strain stage) and with the default exact
 grid (``steps=None``): compile time (first call minus a warm call, in a process whose persistent compilation
 cache is off), warm batch time, frames/s, where the warm time goes (constant-strain stage, screening of the
-seeds, final solve, summary), single-frame tracking latency (``Tracker.step``), and scipy's
+seeds, final solve, summary), single-frame tracking latency (``Tracker.step``, over the frames in raster order,
+so the first frame of each row is a jump the tracker solves from scratch), and scipy's
 ``least_squares(method="trf")`` frame by frame with 2-point finite differences and with the package's jitted
 residual and ``jacfwd`` Jacobian, as time ratios. scipy starts each frame from the package's own final-solve
 start (the screened seed), so both are timed on the same final solve.
@@ -71,18 +72,21 @@ def _benchmark(dataset, steps, repeats):
     print(f"  warm {count}-frame batch:      {warm * 1e3:8.1f} ms   ({count / warm:8.1f} frames/s)")
     print(f"  final-solve iterations: mean {iterations.mean():.1f}, max {iterations.max()}")
 
+    start = time.perf_counter()
     tracker = R.Tracker(dataset, "pwc2", steps=steps)
     pixels = np.where(np.asarray(dataset.observed)[..., None], np.asarray(dataset.observations), np.nan)
-    start = time.perf_counter()
     jax.block_until_ready(tracker.step(pixels[0])["cost"])
     track_compile = time.perf_counter() - start
-    latencies = []
+    latencies, recovered = [], 0
     for frame_pixels in pixels:
         start = time.perf_counter()
-        jax.block_until_ready(tracker.step(frame_pixels)["cost"])
+        outputs = tracker.step(frame_pixels)
+        jax.block_until_ready(outputs["cost"])
         latencies.append(time.perf_counter() - start)
+        recovered += bool(outputs["recovered"])
     print(f"  Tracker.step latency: median {statistics.median(latencies) * 1e3:.2f} ms, "
-          f"max {max(latencies) * 1e3:.2f} ms (compile {track_compile:.2f} s)")
+          f"max {max(latencies) * 1e3:.2f} ms, {recovered} frames solved from scratch after a jump "
+          f"(construction and first step, with their compiles: {track_compile:.2f} s)")
 
     problem, frames = R._setup(dataset, "pwc2", steps=steps)
     settings = dict(max_iterations=100, loss="linear")

@@ -644,18 +644,25 @@ class Tracker:
     arm, camera, markers and base pose; its frames are not used). Each ``step`` is one compiled call that takes
     the raw pixels: the fixed problem (models, camera, priors) is baked into it as constants, so nothing is
     flattened or masked eagerly per frame (measured on 2 cores: 1.09 -> about 0.7 ms per frame).
+
+    With ``recover=True`` a frame the warm start does not solve (the arm moved too far since the last frame, so
+    the step stops at its iteration cap, goes non-finite or ends at a poor fit) is solved again from scratch as
+    :func:`reconstruct` does (grid search and seeds), and its output has ``recovered=True``. The programs for
+    that are compiled when the tracker is built, so a jump costs one batch solve of one frame, not a compile.
     """
 
     def __init__(self, dataset: Any, basis: str | Basis = "pwc2", *, initial: Any = None,
-                 loss: str = "linear", max_iterations: int = 30, **settings: Any):
+                 loss: str = "linear", max_iterations: int = 30, recover: bool = True, **settings: Any):
         if not hasattr(dataset, "observations"):
             markers = settings["markers_s_mm"]
             dataset = np.full((1, len(markers), 2, 2), np.nan)
         self.problem, frames = _setup(dataset, basis, **settings)
         problem = self.problem
+        self._frame = _rows(frames, np.zeros(1, dtype=int))  # a one-frame batch: the recovery's template
         template = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), frames)
         n = problem.model.basis.num_coefficients
         self.coefficients = jnp.zeros(n) if initial is None else jnp.asarray(initial, jnp.float64)
+        self._loss, self._recover = loss, recover
 
         def step(previous, pixels):
             observed = jnp.all(jnp.isfinite(pixels), axis=-1)
@@ -663,11 +670,26 @@ class Tracker:
             return _track_step(problem, previous, frame, max_iterations=max_iterations, loss=loss)
 
         self._step = jax.jit(step)
+        if recover:
+            self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan))  # compile it now
 
     def step(self, pixels: Any) -> dict:
         """Solve one frame: ``pixels (M, 2, 2)`` with NaN for unseen edges. Returns that frame's outputs."""
-        self.coefficients, outputs = self._step(self.coefficients, np.asarray(pixels, np.float64))
-        return outputs
+        pixels = np.asarray(pixels, np.float64)
+        self.coefficients, outputs = self._step(self.coefficients, pixels)
+        status = int(outputs["status"])
+        if not self._recover or GTOL <= status <= XTOL or status == UNDERDETERMINED:
+            return dict(outputs, recovered=False)
+        outputs = self._solve_from_scratch(pixels)
+        if GTOL <= int(outputs["status"]) <= XTOL:
+            self.coefficients = outputs["coefficients"]
+        return dict(outputs, recovered=True)
+
+    def _solve_from_scratch(self, pixels: np.ndarray) -> dict:
+        observed = np.all(np.isfinite(pixels), axis=-1)
+        frame = self._frame._replace(pixels=np.where(observed[..., None], pixels, 0.0)[None], observed=observed[None])
+        outputs = _solve_frames(self.problem, frame, max_iterations=100, loss=self._loss, lifts=2)
+        return {key: jnp.asarray(value[0]) for key, value in outputs.items()}
 
 
 def _padded(x: np.ndarray, size: int) -> np.ndarray:

@@ -445,6 +445,21 @@ def test_tracker_steps_give_finite_converged_output(rig, batch):
         np.testing.assert_allclose(np.asarray(tracker.coefficients), np.asarray(out["coefficients"]))
 
 
+def test_tracker_recovers_from_a_jump_between_frames(rig, batch):
+    """Frame 39 (bend 8 psi, twist 20 psi) to 40 (bend 11 psi, twist 0): too far for the warm start, so the step
+    is solved from scratch and matches the batch."""
+    frames = rig["pixels"][39], rig["pixels"][40]
+    plain = Tracker(rig["dataset"], "pwc2", recover=False)
+    outputs = [plain.step(pixels) for pixels in frames]
+    assert FRAME_STATUS_NAMES[int(outputs[1]["status"])] == "max_iterations" and not outputs[1]["recovered"]
+    tracker = Tracker(rig["dataset"], "pwc2")
+    first, jump = (tracker.step(pixels) for pixels in frames)
+    assert not first["recovered"] and jump["recovered"]
+    assert FRAME_STATUS_NAMES[int(jump["status"])] in ("gtol", "ftol", "xtol")
+    assert float(jump["cost"]) <= float(batch.cost[40]) * (1 + 1e-6)
+    np.testing.assert_allclose(np.asarray(tracker.coefficients), np.asarray(batch.coefficients[40]), atol=1e-8)
+
+
 @pytest.mark.parametrize("twist_rad, bend_rad", [(0.6, 2.5), (-1.2, 3.9), (0.0, -1.0)])
 def test_grid_search_brackets_a_constant_strain_shape(rig, twist_rad, bend_rad):
     """Noise-free pixels of a constant-strain arm: the cheapest grid minimum is the grid point next to the truth
