@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import tempfile
 from collections.abc import Sequence
@@ -178,6 +179,9 @@ def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str 
 
     out.parent.mkdir(parents=True, exist_ok=True)
     building = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    building.chmod(0o777 & ~umask)  # mkdtemp's 0700 would hide the results from other users
     try:
         _write_outputs(dataset, calibration, evaluation, building)
         if out.exists():

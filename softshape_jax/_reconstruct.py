@@ -674,16 +674,23 @@ class Tracker:
             self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan))  # compile it now
 
     def step(self, pixels: Any) -> dict:
-        """Solve one frame: ``pixels (M, 2, 2)`` with NaN for unseen edges. Returns that frame's outputs."""
+        """Solve one frame: ``pixels (M, 2, 2)`` with NaN for unseen edges.
+
+        Returns that frame's outputs, as :class:`Result` has them for a batch: ``coefficients (n,)``,
+        ``tip_poses (4, 4)``, ``cost``, ``rms_px``, ``iterations``, ``status`` (a code of
+        ``FRAME_STATUS_NAMES``), ``tip_covariance (3, 3)``, and ``converged`` (status gtol, ftol or xtol) and
+        ``recovered`` (solved from scratch after a jump).
+        """
         pixels = np.asarray(pixels, np.float64)
         self.coefficients, outputs = self._step(self.coefficients, pixels)
         status = int(outputs["status"])
-        if not self._recover or GTOL <= status <= XTOL or status == UNDERDETERMINED:
-            return dict(outputs, recovered=False)
-        outputs = self._solve_from_scratch(pixels)
-        if GTOL <= int(outputs["status"]) <= XTOL:
-            self.coefficients = outputs["coefficients"]
-        return dict(outputs, recovered=True)
+        recovered = self._recover and not (GTOL <= status <= XTOL or status == UNDERDETERMINED)
+        if recovered:
+            outputs = self._solve_from_scratch(pixels)
+            status = int(outputs["status"])
+            if GTOL <= status <= XTOL:
+                self.coefficients = outputs["coefficients"]
+        return dict(outputs, converged=GTOL <= status <= XTOL, recovered=recovered)
 
     def _solve_from_scratch(self, pixels: np.ndarray) -> dict:
         observed = np.all(np.isfinite(pixels), axis=-1)

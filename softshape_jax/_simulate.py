@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._arm import BR2, Arm
+from ._errors import InputError
 from ._camera import ocamcalib_from_polynomial, write_ocamcalib
 from ._envelope import silhouette
 from ._kinematics import integrate, make_grid, se3_exp
@@ -69,6 +70,19 @@ class RigConfig:
     images: bool = False
     band_mm: float = 6.0
     jpeg_quality: int = 90
+
+    def __post_init__(self):
+        checks = [("grid", self.grid >= 1, "a positive whole number"),
+                  ("markers", self.markers >= 2, "at least 2"),
+                  ("pixel_noise", self.pixel_noise >= 0, "a non-negative number of pixels"),
+                  ("dropout", 0 <= self.dropout < 1, "a probability in [0, 1)"),
+                  ("tracker_noise_mm", self.tracker_noise_mm >= 0, "a non-negative number of mm"),
+                  ("tracker_noise_deg", self.tracker_noise_deg >= 0, "a non-negative number of degrees"),
+                  ("band_mm", self.band_mm > 0, "a positive width in mm"),
+                  ("jpeg_quality", 0 <= self.jpeg_quality <= 100, "a quality from 0 to 100")]
+        for name, ok, expected in checks:
+            if not ok:
+                raise InputError(f"{name} must be {expected}, got {getattr(self, name)}", key=name)
 
 
 def true_strain(s: jax.Array, bend_psi: float, twist_psi: float, length_mm: float,
@@ -134,6 +148,8 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
     ``marker_poses``, ``tip_pose``, ``backbone_mm`` (41 points), ``strain_s_mm`` and ``strain`` samples.
     """
     rng = np.random.default_rng(config.seed)
+    # The images' noise has a stream of its own, so a seed gives the same edges and readings with or without them.
+    image_rng = np.random.default_rng([config.seed, 1])
     arm = config.arm
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -171,7 +187,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
             frame_id = f"b{i:02d}_t{j:02d}"
             if config.images:
                 image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
-                                     arm.radius_mm, config.band_mm, rng)
+                                     arm.radius_mm, config.band_mm, image_rng)
                 (out / "images").mkdir(exist_ok=True)
                 cv2.imwrite(str(out / _image_name(frame_id)), image, [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])
             reading = x_cam_mag @ tip @ x_sen_tip

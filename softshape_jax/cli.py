@@ -62,6 +62,10 @@ def _cmd_reconstruct(args: argparse.Namespace) -> None:
     dataset_dir = Path(args.dataset)
     out = Path(args.out) if args.out else (dataset_dir if dataset_dir.is_dir() else dataset_dir.parent) / \
         "results.json"
+    if out.is_dir():
+        raise InputError("is a folder: --out takes the path of the results file to write", file=str(out))
+    if not out.parent.is_dir():
+        raise InputError(f"the folder for --out does not exist: {out.parent}", file=str(out))
     _reconstruct_and_report(dataset_dir, out, args)
 
 
@@ -126,45 +130,81 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text}")
-    return value
+def _number(kind: type, accept, expected: str):
+    """An argparse type: ``kind(text)``, refused with ``expected`` unless ``accept(value)``."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            value = None
+        if value is None or not accept(value):
+            raise argparse.ArgumentTypeError(f"must be {expected}, got {text}")
+        return value
+    return parse
+
+
+_positive_int = _number(int, lambda v: v >= 1, "a positive whole number")
+_positive_float = _number(float, lambda v: 0 < v < float("inf"), "a positive number")
+_non_negative_float = _number(float, lambda v: 0 <= v < float("inf"), "a non-negative number")
+_probability = _number(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
+
+
+class _Parser(argparse.ArgumentParser):
+    """Refusals in one line (``prog: error: ...``) and exit status 2, like every other refusal of the CLI."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("softshape-jax")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="softshape", description="Reconstruct the 3-D shape of a soft continuum arm from camera images.")
+    parser = _Parser(prog="softshape",
+                     description="Reconstruct the 3-D shape of a soft continuum arm from camera images.")
+    parser.add_argument("--version", action="version", version=f"softshape-jax {_version()}")
     commands = parser.add_subparsers(dest="command", required=True)
+
+    def command(name: str, help: str) -> argparse.ArgumentParser:
+        return commands.add_parser(name, help=help, description=help,
+                                   formatter_class=argparse.ArgumentDefaultsHelpFormatter)
 
     def solver_options(p: argparse.ArgumentParser) -> None:
         p.add_argument("--basis", default="pwc2", help="pwcN, polyN, chebN, fourierN, linN or a basis JSON file")
-        p.add_argument("--integrator", default="magnus4", choices=["poe", "magnus2", "magnus4"])
+        p.add_argument("--integrator", default="magnus4", choices=["poe", "magnus2", "magnus4"],
+                       help="backbone integrator: product of exponentials, 2nd- or 4th-order Magnus")
         p.add_argument("--steps", type=_positive_int, default=None,
-                       help="integration steps (default: exact for pwcN, 48 otherwise)")
-        p.add_argument("--loss", default="linear", choices=["linear", "huber", "cauchy"])
-        p.add_argument("--loss-scale", type=float, default=2.0, help="pixels where a robust loss bends")
-        p.add_argument("--max-iterations", type=_positive_int, default=100)
+                       help="integration steps (None: exact for pwcN, 48 otherwise)")
+        p.add_argument("--loss", default="linear", choices=["linear", "huber", "cauchy"],
+                       help="loss on the pixel residuals (huber and cauchy resist outlier edges)")
+        p.add_argument("--loss-scale", type=_positive_float, default=2.0, help="pixels where a robust loss bends")
+        p.add_argument("--max-iterations", type=_positive_int, default=100,
+                       help="Levenberg-Marquardt steps per frame at most")
 
-    rec = commands.add_parser("reconstruct", help="reconstruct every frame of a dataset")
+    rec = command("reconstruct", "reconstruct every frame of a dataset")
     rec.add_argument("dataset", help="dataset folder (or its dataset.json)")
     rec.add_argument("--out", help="results file (default: DATASET/results.json)")
     solver_options(rec)
     rec.set_defaults(run=_cmd_reconstruct)
 
-    demo = commands.add_parser("demo", help="reconstruct the bundled simulated example")
+    demo = command("demo", "reconstruct the bundled simulated example")
     demo.add_argument("--out", default="softshape-demo", help="folder for results.json")
     solver_options(demo)
     demo.set_defaults(run=_cmd_demo)
 
-    cal = commands.add_parser("calibrate", help="calibrate the base pose and the tracker's transforms")
+    cal = command("calibrate", "calibrate the base pose and the tracker's transforms")
     cal.add_argument("dataset", help="dataset folder (or its dataset.json)")
     cal.add_argument("--out", required=True, help="folder for the calibrated copy and calibration.json")
-    cal.add_argument("--basis", default="poly3", help="shape model used while calibrating (default poly3)")
+    cal.add_argument("--basis", default="poly3", help="shape model used while calibrating")
     cal.set_defaults(run=_cmd_calibrate)
 
-    ev = commands.add_parser("evaluate", help="score bases against the tracker: Table II and figures")
+    ev = command("evaluate", "score bases against the tracker: Table II and figures")
     ev.add_argument("dataset", help="dataset folder (or its dataset.json)")
     ev.add_argument("--bases", default="pwc1,pwc2,poly1,poly2,poly3", help="comma-separated basis names")
     ev.add_argument("--out", required=True, help="folder for table.md, table.json and the figures")
@@ -172,13 +212,14 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--calibration-basis", default="poly3", help="shape model used while calibrating")
     ev.set_defaults(run=_cmd_evaluate)
 
-    sim = commands.add_parser("simulate", help="write a simulated BR2 dataset")
+    sim = command("simulate", "write a simulated BR2 dataset")
     sim.add_argument("out", help="output folder")
     sim.add_argument("--grid", type=_positive_int, default=10, help="pressures per actuator (grid x grid frames)")
-    sim.add_argument("--markers", type=_positive_int, default=7)
-    sim.add_argument("--noise", type=float, default=1.0, help="pixel noise (px)")
-    sim.add_argument("--dropout", type=float, default=0.0, help="probability an edge is occluded")
-    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--markers", type=_number(int, lambda v: v >= 2, "at least 2"), default=7,
+                     help="markers, evenly spaced from base to tip")
+    sim.add_argument("--noise", type=_non_negative_float, default=1.0, help="pixel noise (px)")
+    sim.add_argument("--dropout", type=_probability, default=0.0, help="probability an edge is occluded")
+    sim.add_argument("--seed", type=int, default=0, help="random seed (noise, base pose)")
     sim.add_argument("--images", action="store_true", help="also render a JPEG image per frame")
     sim.set_defaults(run=_cmd_simulate)
     return parser

@@ -220,3 +220,35 @@ def test_refusal_exit_status_in_a_real_subprocess(tmp_path):
     assert done.returncode == 2
     assert len(done.stderr.strip().splitlines()) == 1 and "softshape: error:" in done.stderr
     assert not (tmp_path / "results.json").exists()
+
+
+def test_refuses_a_results_path_that_is_a_folder_before_solving(simulated, tmp_path):
+    code, out, err = _main(["reconstruct", simulated, "--out", tmp_path])
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "is a folder" in err and str(tmp_path) in err
+    code, _, err = _main(["reconstruct", simulated, "--out", tmp_path / "missing" / "R.json"])
+    assert code == 2 and "does not exist" in err
+
+
+@pytest.mark.parametrize(("argv", "option"), [
+    (["simulate", "{tmp}/s", "--noise", "-1"], "--noise"),
+    (["simulate", "{tmp}/s", "--dropout", "1.5"], "--dropout"),
+    (["simulate", "{tmp}/s", "--markers", "1"], "--markers"),
+    (["reconstruct", "{tmp}", "--steps", "0"], "--steps"),
+    (["reconstruct", "{tmp}", "--loss-scale", "-1"], "--loss-scale"),
+])
+def test_out_of_range_options_are_one_line_refusals(tmp_path, argv, option):
+    with pytest.raises(SystemExit) as exit_info, contextlib.redirect_stderr(io.StringIO()) as err:
+        cli.main([a.format(tmp=tmp_path) for a in argv])
+    assert exit_info.value.code == 2
+    lines = err.getvalue().strip().splitlines()
+    assert len(lines) == 1 and option in lines[0] and "error" in lines[0]
+    assert not (tmp_path / "s").exists()
+
+
+def test_version_is_the_installed_one():
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as exit_info, contextlib.redirect_stdout(io.StringIO()) as out:
+        cli.main(["--version"])
+    assert exit_info.value.code == 0 and out.getvalue().strip() == f"softshape-jax {version('softshape-jax')}"

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from softshape_jax import load_dataset
+from softshape_jax import InputError, load_dataset
 from softshape_jax._calibrate import tracker_poses
 from softshape_jax._simulate import RigConfig, simulate
 
@@ -58,3 +58,19 @@ def test_images_show_white_bands_at_the_marker_edges(rig):
         assert np.median(image) < 70  # dark background
     # White bands (235) over a grey tube (~110): foreshortened far bands blur towards the tube's grey.
     assert np.median(band_levels) > 200 and min(band_levels) > 125, band_levels
+
+
+def test_images_do_not_change_the_edges_or_the_readings(rig, tmp_path):
+    """The images' noise is drawn from a stream of its own: a seed gives the same data with or without them."""
+    folder, dataset, _ = rig
+    plain = load_dataset(simulate(tmp_path, RigConfig(grid=3, seed=5, images=False, pixel_noise=0.5)))
+    np.testing.assert_array_equal(plain.observations, dataset.observations)
+    np.testing.assert_array_equal(plain.observed, dataset.observed)
+    np.testing.assert_array_equal(plain.tracker_position_mm, dataset.tracker_position_mm)
+    np.testing.assert_array_equal(plain.tracker_quaternion_wxyz, dataset.tracker_quaternion_wxyz)
+
+
+@pytest.mark.parametrize("field, value", [("pixel_noise", -1.0), ("dropout", 1.0), ("grid", 0), ("markers", 1)])
+def test_rig_config_refuses_values_out_of_range(field, value):
+    with pytest.raises(InputError, match=field):
+        RigConfig(**{field: value})
