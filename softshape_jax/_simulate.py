@@ -26,9 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._arm import BR2, Arm
-from ._errors import InputError
 from ._camera import ocamcalib_from_polynomial, write_ocamcalib
 from ._envelope import silhouette
+from ._errors import InputError
 from ._kinematics import integrate, make_grid, se3_exp
 from ._results import write_json_atomically
 
