@@ -215,4 +215,5 @@ def _write_outputs(dataset: Any, calibration: Calibration, evaluation: Evaluatio
     dense = np.asarray(result.poses(np.linspace(0.0, length, 60)))
     for k in (k for k in shown if dataset.images[k] is not None):  # the same spread of bending as above
         overlay(dataset.images[k], dataset.camera, dense[k], dataset.arm.radius_mm, dataset.observations[k],
-                np.asarray(dataset.observed[k]), tracked[k, :3, 3], folder / f"overlay_{dataset.frame_ids[k]}.png")
+                np.asarray(dataset.observed[k]), tracked[k, :3, 3], folder / f"overlay_{dataset.frame_ids[k]}.png",
+                title=f"frame {dataset.frame_ids[k]}, basis {best}")

@@ -19,6 +19,8 @@ from ._envelope import silhouette
 
 BASIS_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75)]
 """RGB colours, one per basis."""
+TRACKER_BGR = (255, 170, 60)
+"""The tracker's tip in image overlays: a light blue that reads on a dark background."""
 
 
 def _bgr(rgb):
@@ -33,8 +35,9 @@ def _write_png(path: Path, image: np.ndarray) -> Path:
 
 
 def overlay(image_path: Path, camera, poses: np.ndarray, radius_mm: float, observed_px: np.ndarray,
-            observed: np.ndarray, tracker_tip: np.ndarray | None, out: Path) -> Path:
-    """Draw estimated edges (poses ``(S, 4, 4)`` densely along the arm) and observed edges ``(M, 2, 2)``."""
+            observed: np.ndarray, tracker_tip: np.ndarray | None, out: Path, title: str = "") -> Path:
+    """Draw estimated edges (poses ``(S, 4, 4)`` densely along the arm) and observed edges ``(M, 2, 2)``, with a
+    legend under ``title``."""
     image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
     if image is None:
         raise OSError(f"could not read image {image_path}")
@@ -45,7 +48,11 @@ def overlay(image_path: Path, camera, poses: np.ndarray, radius_mm: float, obser
         cv2.circle(image, tuple(int(v) for v in np.round(point)), 6, (0, 0, 255), 2, cv2.LINE_AA)
     if tracker_tip is not None and np.all(np.isfinite(tracker_tip)):
         tip = np.asarray(camera.project(jnp.asarray(tracker_tip)))
-        cv2.circle(image, tuple(int(v) for v in np.round(tip)), 7, (255, 0, 0), -1, cv2.LINE_AA)
+        cv2.circle(image, tuple(int(v) for v in np.round(tip)), 7, TRACKER_BGR, -1, cv2.LINE_AA)
+    legend = [(title, (255, 255, 255))] + [(text, colour) for text, colour in (
+        ("estimated edges", (0, 200, 0)), ("observed edges", (0, 0, 255)), ("tracker tip", TRACKER_BGR))]
+    for row, (text, colour) in enumerate(legend):
+        _text(image, text, (16, 30 + 24 * row), 0.6, colour)
     return _write_png(out, image)
 
 
@@ -65,12 +72,40 @@ class _Panel:
         return np.round(self.origin + self.margin + pixel).astype(np.int32)
 
     def frame(self, canvas: np.ndarray, title: str, x_label: str, y_label: str) -> None:
+        """The panel's box, title, axis names and tick marks with their values (mm) on the bottom and left."""
         x0, y0 = self.origin
         cv2.rectangle(canvas, (int(x0) + 5, int(y0) + 5), (int(x0) + self.size[0] - 5, int(y0) + self.size[1] - 5),
                       (200, 200, 200), 1)
         _text(canvas, title, (int(x0) + 12, int(y0) + 24), 0.6)
-        _text(canvas, f"{x_label} (mm)", (int(x0) + self.size[0] // 2 - 30, int(y0) + self.size[1] - 12), 0.45)
+        x_name = f"{x_label} (mm)"
+        width = cv2.getTextSize(x_name, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0]
+        _text(canvas, x_name, (int(x0) + self.size[0] - 14 - width, int(y0) + self.size[1] - 12), 0.45)
         _text(canvas, f"{y_label} (mm)", (int(x0) + 12, int(y0) + 44), 0.45)
+        # Light grid lines at round values, labelled along the bottom and the left.
+        extent = (np.asarray(self.size) - 2 * self.margin) / self.scale  # world span shown on each axis
+        top_left = self(self.low + np.array([0.0, extent[1]]))
+        bottom_right = self(self.low + np.array([extent[0], 0.0]))
+        for axis in range(2):
+            for value in _ticks(self.low[axis], self.low[axis] + extent[axis]):
+                world = self.low.copy()
+                world[axis] = value
+                at = self(world)
+                if axis == 0:
+                    cv2.line(canvas, (int(at[0]), int(top_left[1])), (int(at[0]), int(bottom_right[1])),
+                             (232, 232, 232), 1)
+                    _text(canvas, f"{value:g}", (int(at[0]) - 10, int(bottom_right[1]) + 18), 0.4, (90, 90, 90))
+                else:
+                    cv2.line(canvas, (int(top_left[0]), int(at[1])), (int(bottom_right[0]), int(at[1])),
+                             (232, 232, 232), 1)
+                    _text(canvas, f"{value:g}", (int(top_left[0]) - 30, int(at[1]) + 4), 0.4, (90, 90, 90))
+
+
+def _ticks(low: float, high: float, count: int = 5) -> np.ndarray:
+    """Round values (1, 2 or 5 times a power of ten apart) inside ``[low, high]``, about ``count`` of them."""
+    raw = max((high - low) / count, 1e-12)
+    power = 10.0 ** np.floor(np.log10(raw))
+    step = power * min((m for m in (1.0, 2.0, 5.0, 10.0) if m * power >= raw), default=10.0)
+    return np.arange(np.ceil(low / step), np.floor(high / step) + 1) * step
 
 
 def _text(canvas, text, at, scale=0.5, colour=(0, 0, 0)):
@@ -100,6 +135,9 @@ def shapes_figure(backbones: dict[str, np.ndarray], tracker_tips: np.ndarray, ou
                 _text(canvas, name, (58, row))
         for tip in panel(pick(tracker_tips)):
             cv2.drawMarker(canvas, tuple(int(v) for v in tip), (0, 0, 0), cv2.MARKER_CROSS, 14, 2)
+    row = 70 + 22 * len(backbones)
+    cv2.drawMarker(canvas, (35, row - 5), (0, 0, 0), cv2.MARKER_CROSS, 14, 2)
+    _text(canvas, f"tracker tip ({len(tracker_tips)} frames)", (58, row))
     return _write_png(out, canvas)
 
 
@@ -127,6 +165,9 @@ def error_map(positions: np.ndarray, e1: np.ndarray, e2: np.ndarray, title: str,
         bar = cv2.applyColorMap(np.linspace(0, 255, 200).astype(np.uint8).reshape(1, -1), cv2.COLORMAP_VIRIDIS)
         x0 = k * size[0] // 2 + 60
         canvas[size[1] - 45:size[1] - 30, x0:x0 + 200] = np.repeat(bar, 15, axis=0)
-        _text(canvas, "0", (x0 - 15, size[1] - 33), 0.45)
-        _text(canvas, f"{top:.1f}", (x0 + 208, size[1] - 33), 0.45)
+        for value in _ticks(0.0, top, 4):
+            at = x0 + int(round(200 * value / max(top, 1e-9)))
+            cv2.line(canvas, (at, size[1] - 30), (at, size[1] - 26), (60, 60, 60), 1)
+            _text(canvas, f"{value:g}", (at - 8, size[1] - 12), 0.4)
+        _text(canvas, f"max {top:.1f}", (x0 + 208, size[1] - 33), 0.45)
     return _write_png(out, canvas)
