@@ -105,7 +105,7 @@ def _ticks(low: float, high: float, count: int = 5) -> np.ndarray:
     raw = max((high - low) / count, 1e-12)
     power = 10.0 ** np.floor(np.log10(raw))
     step = power * min((m for m in (1.0, 2.0, 5.0, 10.0) if m * power >= raw), default=10.0)
-    return np.arange(np.ceil(low / step), np.floor(high / step) + 1) * step
+    return np.arange(np.ceil(low / step), np.floor(high / step) + 1) * step + 0.0  # + 0.0: no "-0" label
 
 
 def _text(canvas, text, at, scale=0.5, colour=(0, 0, 0)):
