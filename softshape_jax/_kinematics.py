@@ -144,21 +144,25 @@ def _exp(w: Vec3, v: Vec3) -> Parts:
     Its derivative is written by hand from the same coefficients and their slopes in ``t^2`` (3.4x faster
     under ``jacfwd`` than differentiating the formulas, measured for 100 frames of 58 steps).
     """
+    return _exp_value(w, v)[0]
+
+
+def _exp_value(w: Vec3, v: Vec3):
+    """``exp(w, v)``'s 12 entries and what its derivative reuses: ``t^2``, the six coefficients of
+    ``_exp_coefficients``, ``w x v`` and ``w x (w x v)``."""
     theta_sq = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
-    a, b, c, *_ = _exp_coefficients(theta_sq)
+    coefficients = _exp_coefficients(theta_sq)
+    a, b, c = coefficients[:3]
     wv = _cross_parts(w, v)
     wwv = _cross_parts(w, wv)
-    return _exp_rotation(a, b, w, theta_sq) + tuple(v[i] + b * wv[i] + c * wwv[i] for i in range(3))
+    value = _exp_rotation(a, b, w, theta_sq) + tuple(v[i] + b * wv[i] + c * wwv[i] for i in range(3))
+    return value, theta_sq, coefficients, wv, wwv
 
 
 @_exp.defjvp
 def _exp_jvp(primals, tangents):
     (w, v), (dw, dv) = primals, tangents
-    theta_sq = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
-    a, b, c, slope_a, slope_b, slope_c = _exp_coefficients(theta_sq)
-    wv = _cross_parts(w, v)
-    wwv = _cross_parts(w, wv)
-    value = _exp_rotation(a, b, w, theta_sq) + tuple(v[i] + b * wv[i] + c * wwv[i] for i in range(3))
+    value, theta_sq, (a, b, c, slope_a, slope_b, slope_c), wv, wwv = _exp_value(w, v)
     d_theta_sq = 2.0 * (w[0] * dw[0] + w[1] * dw[1] + w[2] * dw[2])
     da, db, dc = slope_a * d_theta_sq, slope_b * d_theta_sq, slope_c * d_theta_sq
     d_rot = []

@@ -209,8 +209,7 @@ def levenberg_marquardt(
         # Freeze a problem once it has stopped, so a batch can run on for the others.
         return jax.tree_util.tree_map(lambda old, upd: jnp.where(s.status == RUNNING, upd, old), s, new)
 
-    shapes = jax.eval_shape(residual_fn, x0, data)
-    (r_shape, outputs_shape) = shapes if with_outputs else (shapes, jnp.zeros(0))
+    r_shape, outputs_shape = jax.eval_shape(residual_and_outputs, x0)[0]
     m, k, n = r_shape.shape[0], outputs_shape.shape[0], x0.shape[0]
     zero = jnp.zeros((), jnp.float64)
     state = _State(x0, jnp.zeros(m), jnp.zeros((m, n)), jnp.zeros(k), jnp.zeros((k, n)), jnp.asarray(jnp.inf),
