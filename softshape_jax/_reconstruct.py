@@ -154,8 +154,7 @@ class Result:
     @property
     def converged(self) -> np.ndarray:
         """``(F,)`` True where the solution is trustworthy (a convergence test passed, RMS acceptable)."""
-        status = np.asarray(self.status)
-        return (status >= GTOL) & (status <= XTOL)
+        return _converged(np.asarray(self.status))
 
     @property
     def status_names(self) -> list[str]:
@@ -403,8 +402,9 @@ def _with_rows(whole: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.nd
 def _solve_frames(problem: _Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int) -> dict:
     """Reconstruct a batch of frames ``(B, ...)`` (numpy); returns per-frame arrays.
 
-    Three compiled programs, each compiled once per problem shape: the constant-strain solve, the target-basis
-    solve (screening, final solve and stragglers alike) and the summary.
+    Four compiled programs, each compiled once per problem shape: the constant-strain grid search, the
+    constant-strain solve, the target-basis solve (screening, final solve and stragglers alike) and the
+    summary.
     """
     settings = dict(max_iterations=max_iterations, slot=min(frames.pixels.shape[0], SLOT_PROBLEMS), loss=loss)
     seeds, distinct = _seeds(problem, frames, max_iterations=max_iterations, loss=loss, lifts=lifts)
@@ -455,8 +455,7 @@ def _summarise(problem: _Problem, solution, frame: FrameData, *, loss: str):
     rank_deficient = jnp.any(~determined & (tip_motion > 1e-6 * jnp.max(tip_motion)))
 
     status = jnp.where(rank_deficient | (2 * edges < n), UNDERDETERMINED, solution.status)
-    converged = (status >= GTOL) & (status <= XTOL)
-    status = jnp.where(converged & (quality > problem.max_rms_px), HIGH_RESIDUAL, status)
+    status = jnp.where(_converged(status) & (quality > problem.max_rms_px), HIGH_RESIDUAL, status)
     unsolved = status == UNDERDETERMINED
     status = jnp.where(~unsolved & ~jnp.all(jnp.isfinite(a)), NON_FINITE, status)
     nan_if_unsolved = functools.partial(jnp.where, unsolved, jnp.nan)
@@ -467,6 +466,17 @@ def _summarise(problem: _Problem, solution, frame: FrameData, *, loss: str):
     )
 
 
+def _converged(status):
+    """Whether frame status codes (any shape, numpy, JAX or int) say a convergence test passed."""
+    return (status >= GTOL) & (status <= XTOL)
+
+
+def _masked(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """NaN-marked pixels ``(..., M, 2, 2)`` -> pixels with 0 where unobserved, and the mask ``(..., M, 2)``."""
+    observed = np.all(np.isfinite(pixels), axis=-1)
+    return np.where(observed[..., None], pixels, 0.0), observed
+
+
 def _frames_from(dataset: Any, arm, camera, markers_s_mm, base_pose):
     """Normalise a Dataset or plain arrays into (arm, camera, markers, pixels, observed, base pose)."""
     if hasattr(dataset, "observations"):
@@ -475,9 +485,7 @@ def _frames_from(dataset: Any, arm, camera, markers_s_mm, base_pose):
         base_pose = dataset.base_pose if base_pose is None else base_pose
         pixels, observed = np.asarray(dataset.observations), np.asarray(dataset.observed)
     else:
-        pixels = np.asarray(dataset, np.float64)
-        observed = np.all(np.isfinite(pixels), axis=-1)
-        pixels = np.where(observed[..., None], pixels, 0.0)
+        pixels, observed = _masked(np.asarray(dataset, np.float64))
     missing = [name for name, value in (("arm", arm), ("camera", camera), ("markers_s_mm", markers_s_mm),
                                         ("base_pose", base_pose)) if value is None]
     if missing:
@@ -600,8 +608,7 @@ def _track_step(problem: _Problem, previous: jax.Array, frame: FrameData, *, max
     solution = levenberg_marquardt(functools.partial(_objective_and_tip, problem.model, problem.prior), previous,
                                    frame, problem.options, max_iterations=max_iterations, loss=loss, with_outputs=True)
     outputs = _summarise(problem, solution, frame, loss=loss)
-    usable = (outputs["status"] >= GTOL) & (outputs["status"] <= XTOL)
-    return jnp.where(usable, solution.x, previous), outputs
+    return jnp.where(_converged(outputs["status"]), solution.x, previous), outputs
 
 
 @functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))
@@ -684,17 +691,17 @@ class Tracker:
         pixels = np.asarray(pixels, np.float64)
         self.coefficients, outputs = self._step(self.coefficients, pixels)
         status = int(outputs["status"])
-        recovered = self._recover and not (GTOL <= status <= XTOL or status == UNDERDETERMINED)
+        recovered = self._recover and not (_converged(status) or status == UNDERDETERMINED)
         if recovered:
             outputs = self._solve_from_scratch(pixels)
             status = int(outputs["status"])
-            if GTOL <= status <= XTOL:
+            if _converged(status):
                 self.coefficients = outputs["coefficients"]
-        return dict(outputs, converged=GTOL <= status <= XTOL, recovered=recovered)
+        return dict(outputs, converged=_converged(status), recovered=recovered)
 
     def _solve_from_scratch(self, pixels: np.ndarray) -> dict:
-        observed = np.all(np.isfinite(pixels), axis=-1)
-        frame = self._frame._replace(pixels=np.where(observed[..., None], pixels, 0.0)[None], observed=observed[None])
+        pixels, observed = _masked(pixels[None])
+        frame = self._frame._replace(pixels=pixels, observed=observed)
         outputs = _solve_frames(self.problem, frame, max_iterations=100, loss=self._loss, lifts=2)
         return {key: jnp.asarray(value[0]) for key, value in outputs.items()}
 
