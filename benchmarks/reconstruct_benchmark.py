@@ -26,8 +26,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from softshape_jax import _reconstruct as R
-from softshape_jax._dataset import load_dataset
-from softshape_jax._simulate import RigConfig, simulate
+from softshape_jax.io import load_dataset
+from softshape_jax.simulation import RigConfig, simulate
 
 
 def _timed(fn, repeats):

@@ -1,45 +1,56 @@
 """softshape-jax: 3-D shape of a soft continuum arm from one camera image, in JAX.
 
-The pipeline, one private module per stage::
+The pipeline, one subpackage per stage (each uses the earlier ones only through their public names)::
 
-    load_dataset ─▶ observations (F, M, 2, 2) + mask            (_dataset)
-    Arm + basis(name) ─▶ kappa(s) = Phi(s) a                     (_arm, _bases)
-    integrate (PoE / Magnus) ─▶ poses X(s_m)                     (_kinematics)
-    silhouette ─▶ left/right 3-D points ─▶ camera.project        (_envelope, _camera)
-    forward / make_model ─▶ pixels                               (_forward)
-    reconstruct (batched Levenberg-Marquardt) ─▶ Result          (_solver, _reconstruct, _results)
-    calibrate (base pose, tracker) ─▶ evaluate (Table II, figures) (_calibrate, _evaluate, _figures)
-    simulate (a BR2 rig with truth and rendered images)          (_simulate)
+    io           load_dataset ─▶ observations (F, M, 2, 2) + mask; write_results
+    model        Arm + basis(name) ─▶ kappa(s) = Phi(s) a; silhouette; forward / make_model ─▶ pixels
+    geometry     integrate dX/ds = X [[hat(kappa), e1], [0, 0]] (PoE / Magnus / exact pwc)
+    camera       project / unproject (OCamCalib, pinhole, Kannala-Brandt)
+    solve        batched, differentiable Levenberg-Marquardt (implicit adjoint)
+    reconstruction  configuration, seeding, batching policy, summary, tracking ─▶ Result
+    calibration  base pose, tracker transforms
+    evaluation   Table II, figures
+    simulation   a BR2 rig with truth and rendered images
 
-Everything is float64 (``jax_enable_x64`` is switched on at import).
+Everything is float64: importing the package switches on ``jax_enable_x64`` for the whole process (JAX has no
+scoped switch that jitted code honours), so other JAX code in the same process computes in float64 too.
 """
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from ._arm import BR2, STRAIN_NAMES, Arm  # noqa: E402
-from ._bases import Basis, basis, load_basis, save_basis  # noqa: E402
-from ._calibrate import Calibration, calibrate  # noqa: E402
-from ._camera import KannalaBrandt, OCamCalib, Pinhole, load_camera  # noqa: E402
-from ._dataset import Dataset, load_dataset, save_dataset  # noqa: E402
+from . import calibration, camera, evaluation, geometry, io, model, reconstruction, simulation, solve  # noqa: E402
 from ._errors import InputError  # noqa: E402
-from ._evaluate import Evaluation, evaluate, evaluate_to_folder  # noqa: E402
-from ._forward import Projection, ShapeModel, forward, make_model  # noqa: E402
-from ._reconstruct import FRAME_STATUS_NAMES, Result, Tracker, reconstruct, reconstruct_sequence  # noqa: E402
-from ._results import write_results  # noqa: E402
-from ._simulate import RigConfig, simulate  # noqa: E402
-from ._solver import SolverOptions  # noqa: E402
+from .calibration import Calibration, calibrate  # noqa: E402
+from .camera import KannalaBrandt, OCamCalib, Pinhole, load_camera  # noqa: E402
+from .evaluation import Evaluation, evaluate, evaluate_to_folder  # noqa: E402
+from .io import Dataset, load_dataset, save_dataset, write_results  # noqa: E402
+from .model import (  # noqa: E402
+    BR2,
+    STRAIN_NAMES,
+    Arm,
+    Basis,
+    Projection,
+    ShapeModel,
+    basis,
+    forward,
+    load_basis,
+    make_model,
+    save_basis,  # noqa: E402
+)
+from .reconstruction import Result, Tracker, reconstruct, reconstruct_sequence  # noqa: E402
+from .simulation import RigConfig, simulate  # noqa: E402
+from .solve import ImplicitAdjoint, Solution, SolverOptions, Status, levenberg_marquardt  # noqa: E402
 
 __all__ = [
-    "BR2",
-    "FRAME_STATUS_NAMES",
-    "STRAIN_NAMES",
     "Arm",
+    "BR2",
     "Basis",
     "Calibration",
     "Dataset",
     "Evaluation",
+    "ImplicitAdjoint",
     "InputError",
     "KannalaBrandt",
     "OCamCalib",
@@ -47,23 +58,36 @@ __all__ = [
     "Projection",
     "Result",
     "RigConfig",
+    "STRAIN_NAMES",
     "ShapeModel",
+    "Solution",
     "SolverOptions",
+    "Status",
     "Tracker",
     "basis",
     "calibrate",
+    "calibration",
+    "camera",
     "evaluate",
     "evaluate_to_folder",
+    "evaluation",
     "forward",
+    "geometry",
+    "io",
+    "levenberg_marquardt",
     "load_basis",
     "load_camera",
     "load_dataset",
     "make_model",
+    "model",
     "reconstruct",
     "reconstruct_sequence",
+    "reconstruction",
     "save_basis",
     "save_dataset",
     "simulate",
+    "simulation",
+    "solve",
     "write_results",
 ]
 __version__ = "0.1.0"

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from softshape_jax import InputError, load_dataset
-from softshape_jax._calibrate import calibrate, calibrate_base_pose, calibrate_tracker
-from softshape_jax._simulate import RigConfig, simulate
+from softshape_jax.calibration import calibrate, calibrate_base_pose, calibrate_tracker
 from softshape_jax.cli import main
+from softshape_jax.simulation import RigConfig, simulate
 
 
 def _errors(estimate, truth):

@@ -1,4 +1,4 @@
-"""Tests of the camera models (softshape_jax._camera).
+"""Tests of the camera models (softshape_jax.camera).
 
 The OCamCalib fixtures under ``fixtures/cameras`` are made by ``fixtures/cameras/make_fixtures.py``; the
 real-looking export and the conformance dataset come from ``shared/examples/conformance``, beside the
@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from softshape_jax._camera import (
+from softshape_jax import InputError
+from softshape_jax.camera import (
     KannalaBrandt,
     OCamCalib,
     Pinhole,
@@ -30,7 +31,6 @@ from softshape_jax._camera import (
     read_ocamcalib,
     write_ocamcalib,
 )
-from softshape_jax._errors import InputError
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "cameras"
 CONFORMANCE = Path(__file__).resolve().parents[2] / "shared" / "examples" / "conformance"

@@ -19,7 +19,7 @@ import pytest
 
 from softshape_jax import BR2, cli, save_basis
 from softshape_jax import basis as make_basis
-from softshape_jax._dataset import load_dataset
+from softshape_jax.io import load_dataset
 
 FRAME_KEYS = {"id", "coefficients", "tip_pose", "cost", "rms_px", "iterations", "converged", "status",
               "tip_cov_mm2", "backbone_s_mm", "backbone_mm"}

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from softshape_jax._dataset import DATASET_FORMAT, load_dataset, save_dataset
-from softshape_jax._errors import InputError
+from softshape_jax import InputError
+from softshape_jax.io import DATASET_FORMAT, load_dataset, save_dataset
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CONFORMANCE = SHARED / "examples" / "conformance"

@@ -5,9 +5,9 @@ import json
 import pytest
 
 from softshape_jax import InputError
-from softshape_jax._evaluate import evaluate_to_folder, table_markdown
-from softshape_jax._simulate import RigConfig, simulate
 from softshape_jax.cli import main
+from softshape_jax.evaluation import evaluate_to_folder, table_markdown
+from softshape_jax.simulation import RigConfig, simulate
 
 KEYS = {"E1_mean", "E1_std", "E1_max", "E2_mean", "E2_std", "E2_max"}
 

@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 
 from softshape_jax import Arm, basis, forward, load_dataset, make_model, save_basis
-from softshape_jax._camera import kannala_brandt_from_opencv, pinhole_from_opencv, read_ocamcalib
-from softshape_jax._envelope import silhouette
-from softshape_jax._forward import pixels_single
+from softshape_jax.camera import kannala_brandt_from_opencv, pinhole_from_opencv, read_ocamcalib
+from softshape_jax.model import pixels_single, silhouette
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CONFORMANCE = SHARED / "examples" / "conformance"

@@ -8,7 +8,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 from softshape_jax import Arm, basis
-from softshape_jax._kinematics import integrate, lie_bracket, make_grid, piece_grid, se3_exp, twist_matrix
+from softshape_jax.geometry import integrate, lie_bracket, make_grid, piece_grid, se3_exp, twist_matrix
 
 
 def test_se3_exp_matches_scipy_expm_across_angle_scales():

@@ -15,21 +15,20 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from softshape_jax import Arm, forward, make_model
-from softshape_jax import _reconstruct as reconstruction
+from softshape_jax import Arm, forward, make_model, reconstruction
 from softshape_jax import basis as make_basis
-from softshape_jax._dataset import load_dataset
-from softshape_jax._reconstruct import (
-    FRAME_STATUS_NAMES,
-    FrameData,
+from softshape_jax.io import load_dataset
+from softshape_jax.model import FrameData, default_weights, edge_residuals
+from softshape_jax.reconstruction import (
+    ReconstructConfig,
     Result,
     Tracker,
-    edge_residuals,
     reconstruct,
     reconstruct_sequence,
     strain_prior_factor,
 )
-from softshape_jax._simulate import RigConfig, simulate
+from softshape_jax.simulation import RigConfig, simulate
+from softshape_jax.solve import Status
 
 GRID = 10
 FRAMES = GRID * GRID
@@ -75,7 +74,7 @@ def _tip_errors(result: Result, rig) -> np.ndarray:
 def _frame_data(rig, k: int, weights=None) -> FrameData:
     dataset = rig["dataset"]
     markers = dataset.markers_s_mm
-    weights = reconstruction.default_weights(markers, dataset.arm.length_mm) if weights is None else weights
+    weights = default_weights(markers, dataset.arm.length_mm) if weights is None else weights
     return FrameData(jnp.asarray(dataset.observations[k]), jnp.asarray(dataset.observed[k]),
                      jnp.asarray(np.sqrt(weights)), jnp.asarray(dataset.base_pose))
 
@@ -126,7 +125,7 @@ class _CompileCounter:
 
 
 def test_frame_status_names_include_reconstruction_codes():
-    assert "underdetermined" in FRAME_STATUS_NAMES and "high_residual" in FRAME_STATUS_NAMES
+    assert Status.UNDERDETERMINED.word == "underdetermined" and Status.HIGH_RESIDUAL.word == "high_residual"
 
 
 # --- 1. optimality against scipy.optimize.least_squares(method="trf") on the same objective -------------------
@@ -392,7 +391,7 @@ def test_tip_covariance_with_default_weights_matches_the_linearised_covariance(r
     markers = dataset.num_markers
     pixel_jacobian = np.asarray(jax.jacfwd(lambda x: forward(model, x, base).pixels[:markers].reshape(-1))(a))
     tip_jacobian = np.asarray(jax.jacfwd(lambda x: forward(model, x, base).poses[-1, :3, 3])(a))
-    w = np.repeat(reconstruction.default_weights(dataset.markers_s_mm, arm.length_mm), 4)
+    w = np.repeat(default_weights(dataset.markers_s_mm, arm.length_mm), 4)
     normal_inverse = np.linalg.inv(pixel_jacobian.T @ (w[:, None] * pixel_jacobian))
     gain = tip_jacobian @ normal_inverse @ pixel_jacobian.T * w
     linearised = sigma**2 * gain @ gain.T
@@ -437,12 +436,12 @@ def test_tracker_steps_give_finite_converged_output(rig, batch):
     tracker = Tracker(rig["dataset"], "pwc2")
     for k in _snake(descending=True)[:5]:
         out = tracker.step(rig["pixels"][k])
-        assert int(out["status"]) in (1, 2, 3) and FRAME_STATUS_NAMES[int(out["status"])] in ("gtol", "ftol", "xtol")
+        assert out.converged and Status(int(out.status)).word == "converged"
         for value in out.values():
             assert np.all(np.isfinite(np.asarray(value)))
-        assert float(out["cost"]) <= float(batch.cost[k]) * (1 + 1e-6)
-        np.testing.assert_allclose(np.asarray(out["tip_poses"])[:3, 3], _tips(batch)[k], atol=1e-3)
-        np.testing.assert_allclose(np.asarray(tracker.coefficients), np.asarray(out["coefficients"]))
+        assert float(out.cost) <= float(batch.cost[k]) * (1 + 1e-6)
+        np.testing.assert_allclose(np.asarray(out.tip_pose)[:3, 3], _tips(batch)[k], atol=1e-3)
+        np.testing.assert_allclose(np.asarray(tracker.coefficients), np.asarray(out.coefficients))
 
 
 def test_tracker_recovers_from_a_jump_between_frames(rig, batch):
@@ -451,12 +450,12 @@ def test_tracker_recovers_from_a_jump_between_frames(rig, batch):
     frames = rig["pixels"][39], rig["pixels"][40]
     plain = Tracker(rig["dataset"], "pwc2", recover=False)
     outputs = [plain.step(pixels) for pixels in frames]
-    assert FRAME_STATUS_NAMES[int(outputs[1]["status"])] == "max_iterations" and not outputs[1]["recovered"]
+    assert Status(int(outputs[1].status)) == Status.MAX_ITERATIONS and not outputs[1].recovered
     tracker = Tracker(rig["dataset"], "pwc2")
     first, jump = (tracker.step(pixels) for pixels in frames)
-    assert not first["recovered"] and jump["recovered"]
-    assert FRAME_STATUS_NAMES[int(jump["status"])] in ("gtol", "ftol", "xtol")
-    assert float(jump["cost"]) <= float(batch.cost[40]) * (1 + 1e-6)
+    assert not first.recovered and jump.recovered
+    assert Status(int(jump.status)).converged
+    assert float(jump.cost) <= float(batch.cost[40]) * (1 + 1e-6)
     np.testing.assert_allclose(np.asarray(tracker.coefficients), np.asarray(batch.coefficients[40]), atol=1e-8)
 
 
@@ -465,23 +464,24 @@ def test_grid_search_brackets_a_constant_strain_shape(rig, twist_rad, bend_rad):
     """Noise-free pixels of a constant-strain arm: the cheapest grid minimum is the grid point next to the truth
     (within half a spacing in each strain), and the zero-strain cost is the objective at zero."""
     dataset = rig["dataset"]
-    problem, frames = reconstruction._setup(dataset, "pwc2")
+    problem, frames = reconstruction.make_problem(dataset, "pwc2", ReconstructConfig())
     length = dataset.arm.length_mm
     truth = np.array([twist_rad, bend_rad]) / length
     pixels = forward(problem.constant_model, truth, dataset.base_pose).pixels[:-1]
     frames = frames._replace(pixels=np.broadcast_to(pixels, frames.pixels.shape))
-    starts, zero_cost = reconstruction._grid_search(problem, dataset.base_pose, frames, count=2, loss="linear")
+    starts, zero_cost = reconstruction.grid_search(problem, dataset.base_pose, frames, count=2, loss="linear")
     grid = np.asarray(problem.constant_grid)
     spacing = np.max(np.diff(np.unique(grid[:, 0])))
     assert np.all(np.abs(np.asarray(starts)[:, 0] - truth) <= 0.5 * spacing + 1e-12)
-    zero_residual = reconstruction.objective_residual(problem.constant_model, problem.constant_prior,
-                                                      jnp.zeros(2), jax.tree_util.tree_map(lambda x: x[0], frames))
+    first = jax.tree_util.tree_map(lambda x: x[0], frames)
+    zero_residual = reconstruction.objective_residual(jnp.zeros(2), (problem.constant_model, problem.constant_prior,
+                                                                     first))
     np.testing.assert_allclose(zero_cost, 0.5 * np.sum(np.asarray(zero_residual) ** 2), rtol=1e-10)
 
 
 def test_second_dataset_of_the_same_shape_does_not_recompile(batch, tmp_path):
     other = load_dataset(simulate(tmp_path, RigConfig(grid=GRID, pixel_noise=0.5, seed=1)))
-    compiled = (reconstruction._grid_search, reconstruction._solve_batch, reconstruction._summarise_batch)
+    compiled = (reconstruction.grid_search, reconstruction.solve_batch, reconstruction.summarise_batch)
     before = [fn._cache_size() for fn in compiled]
     with _CompileCounter() as counter:
         result = reconstruct(other, "pwc2")

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from softshape_jax import InputError, load_dataset
-from softshape_jax._calibrate import tracker_poses
-from softshape_jax._simulate import RigConfig, simulate
+from softshape_jax.calibration import tracker_poses
+from softshape_jax.simulation import RigConfig, simulate
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def test_dataset_is_valid_and_the_truth_is_a_separate_file(rig):
 
 
 def test_edge_noise_has_the_configured_size(rig):
-    from softshape_jax._envelope import silhouette
+    from softshape_jax.model import silhouette
 
     _, dataset, truth = rig
     poses = np.asarray([f["marker_poses"] for f in truth["frames"]])

@@ -6,15 +6,10 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from softshape_jax._solver import (
-    FTOL,
-    GTOL,
-    MAX_ITERATIONS,
-    NON_FINITE,
-    XTOL,
-    SolverOptions,
-    levenberg_marquardt,
-)
+from softshape_jax.solve import SolverOptions, Status, levenberg_marquardt
+
+GTOL, FTOL, XTOL, MAX_ITERATIONS, NON_FINITE = (Status.GTOL, Status.FTOL, Status.XTOL, Status.MAX_ITERATIONS,
+                                                Status.NON_FINITE)
 
 T = np.linspace(0.0, 4.0, 40)
 

@@ -16,12 +16,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..geometry import INTEGRATORS, Grid, PieceGrid, integrate, make_grid, piece_grid
 from ._arm import Arm
 from ._bases import Basis
-from ._envelope import silhouette
-from ._kinematics import INTEGRATORS, Grid, PieceGrid, integrate, make_grid, piece_grid
-
-jax.config.update("jax_enable_x64", True)
+from ._silhouette import silhouette
 
 DEFAULT_STEPS = 48
 """Integration steps for bases that are not piecewise constant, when the caller gives none."""

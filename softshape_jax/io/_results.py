@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._reconstruct import Result
+from ..reconstruction import Result
 
 RESULTS_FORMAT = "softshape-results/1"
 BACKBONE_SAMPLES = 41

@@ -25,14 +25,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._arm import BR2, Arm
-from ._camera import ocamcalib_from_polynomial, write_ocamcalib
-from ._envelope import silhouette
-from ._errors import InputError
-from ._kinematics import integrate, make_grid, se3_exp
-from ._results import write_json_atomically
-
-jax.config.update("jax_enable_x64", True)
+from .._errors import InputError
+from ..camera import ocamcalib_from_polynomial, write_ocamcalib
+from ..geometry import integrate, make_grid, se3_exp
+from ..io import write_json_atomically
+from ..model import BR2, Arm, silhouette
 
 TRUTH_STEPS = 2000
 RENDER_SECTIONS = 400

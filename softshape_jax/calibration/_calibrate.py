@@ -34,16 +34,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._bases import Basis
-from ._bases import basis as make_basis
-from ._envelope import silhouette
-from ._errors import InputError
-from ._forward import poses_single
-from ._kinematics import se3_exp
-from ._reconstruct import DEFAULT_STRAIN_PRIOR, _setup, _target_residual, edge_residuals, lift_matrix, reconstruct
-from ._solver import levenberg_marquardt
-
-jax.config.update("jax_enable_x64", True)
+from .._errors import InputError
+from ..geometry import se3_exp
+from ..model import Basis, edge_residuals, poses_single, silhouette
+from ..model import basis as make_basis
+from ..reconstruction import (
+    DEFAULT_STRAIN_PRIOR,
+    ReconstructConfig,
+    lift_matrix,
+    make_problem,
+    objective_residual,
+    reconstruct,
+)
+from ..solve import levenberg_marquardt
 
 ROLL_CANDIDATES = 12
 ROLL_BASIS = "pwc6"
@@ -167,19 +170,22 @@ def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.
     """
     # Equal marker weights, not the tip-heavy default: the base's roll shows in the bending plane near the base
     # (measured on three simulated 10x10 sets: 1.46 / 2.45 / 2.02 deg -> 0.06 / 1.90 / 0.85 deg).
-    problem, frames = _setup(dataset, basis_, base_pose=start, strain_prior=strain_prior,
-                             weights=np.ones(dataset.num_markers))
+    problem, frames = make_problem(dataset, basis_, ReconstructConfig(strain_prior=strain_prior), base_pose=start,
+                                   weights=np.ones(dataset.num_markers))
     frames = jax.tree_util.tree_map(jnp.asarray, frames)
     model, count = problem.model, dataset.num_frames
     base = jnp.asarray(start)
 
     def frame_residual(xi, a, frame):
-        return _target_residual(problem, a, frame._replace(base_pose=_perturbed(base, xi)))
+        return objective_residual(a, (problem.model, problem.prior, frame._replace(base_pose=_perturbed(base, xi))))
+
+    def moved_frame_residual(a, data):
+        xi, frame = data
+        return frame_residual(xi, a, frame)
 
     @jax.jit
     def resolve(xi, coefficients):
-        solve = jax.vmap(lambda a, f: levenberg_marquardt(lambda x, g: frame_residual(xi, x, g), a, f,
-                                                          max_iterations=30))
+        solve = jax.vmap(lambda a, f: levenberg_marquardt(moved_frame_residual, a, (xi, f), max_iterations=30))
         solution = solve(coefficients, frames)
         return solution.x, jnp.sum(solution.residuals**2)
 
@@ -356,7 +362,8 @@ def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: 
         dataset: the frames; ``frames_used`` ``(F,)`` bool selects the ``U`` frames ``sensed`` belongs to.
         base_pose: ``(4, 4)`` camera-from-base.
     """
-    problem, frames = _setup(dataset, ROLL_BASIS, base_pose=base_pose, strain_prior=ROLL_STRAIN_PRIOR)
+    problem, frames = make_problem(dataset, ROLL_BASIS, ReconstructConfig(strain_prior=ROLL_STRAIN_PRIOR),
+                                   base_pose=base_pose)
     frames = jax.tree_util.tree_map(lambda x: jnp.asarray(x[frames_used]), frames)
     model = problem.model
 
@@ -366,7 +373,7 @@ def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: 
     def residual(a, data):
         frame, tracked = data
         tip = poses_single(model, a, frame.base_pose)[-1]
-        return jnp.concatenate([_target_residual(problem, a, frame),
+        return jnp.concatenate([objective_residual(a, (model, problem.prior, frame)),
                                 (tip[:3, 0] - tracked[:3, 0]) / TRACKER_DIRECTION_RAD,
                                 (tip[:3, 3] - tracked[:3, 3]) / TRACKER_POSITION_MM])
 

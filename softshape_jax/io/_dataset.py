@@ -21,9 +21,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ._arm import Arm
-from ._camera import load_camera
-from ._errors import InputError
+from .._errors import InputError
+from ..camera import load_camera
+from ..model import Arm
 
 DATASET_FORMAT = "softshape-dataset/1"
 """The value of a dataset's ``format`` key."""

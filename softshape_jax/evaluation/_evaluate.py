@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from ._bases import basis as make_basis
-from ._calibrate import Calibration, calibrate, tracker_poses
-from ._dataset import load_dataset
-from ._errors import InputError
+from .._errors import InputError
+from ..calibration import Calibration, calibrate, tracker_poses
+from ..io import load_dataset
+from ..model import basis as make_basis
+from ..reconstruction import Result, reconstruct
 from ._figures import error_map, overlay, shapes_figure
-from ._reconstruct import Result, reconstruct
 
 SUMMARY_KEYS = ("E1_mean", "E1_std", "E1_max", "E2_mean", "E2_std", "E2_max")
 

@@ -15,8 +15,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-jax.config.update("jax_enable_x64", True)
-
 
 def silhouette(poses: jax.Array, radius_mm: float | jax.Array) -> jax.Array:
     """Left and right silhouette points of cross-sections at ``poses``.

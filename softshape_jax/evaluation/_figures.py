@@ -15,7 +15,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from ._envelope import silhouette
+from ..model import silhouette
 
 BASIS_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75)]
 """RGB colours, one per basis."""

@@ -39,10 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._errors import InputError
 from ._arm import STRAIN_NAMES, Arm
-from ._errors import InputError
-
-jax.config.update("jax_enable_x64", True)
 
 FAMILIES = ("pwc", "poly", "cheb", "fourier", "lin")
 BASIS_FORMAT = "softshape-basis/1"

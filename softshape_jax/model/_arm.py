@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from ._errors import InputError
+from .._errors import InputError
 
 STRAIN_NAMES = ("twist", "bend_y", "bend_z")
 """Names of the three components of ``kappa``, in order."""

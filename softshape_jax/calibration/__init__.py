@@ -1,0 +1,14 @@
+"""Stage: calibrate. The base pose from the frames, and an external tracker's ``X_mag_cam`` and ``X_tip_sen``."""
+
+from ._calibrate import (
+    Calibration,
+    calibrate,
+    calibrate_base_pose,
+    calibrate_tracker,
+    initial_base_pose,
+    sensor_roll,
+    tracker_poses,
+)
+
+__all__ = ["Calibration", "calibrate", "calibrate_base_pose", "calibrate_tracker", "initial_base_pose",
+           "sensor_roll", "tracker_poses"]

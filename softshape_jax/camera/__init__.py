@@ -1,0 +1,15 @@
+"""Stage: camera. Camera-frame points <-> pixels for OCamCalib (fisheye), pinhole and Kannala-Brandt models.
+
+One module per model (``_ocamcalib``, ``_pinhole``, ``_kannala_brandt``) on a shared base (``_common``: the
+interface, the image rectangle, the implicit-derivative Newton polish); ``_files`` reads a dataset's camera object.
+"""
+
+from ._common import CameraBase
+from ._files import Camera, camera_to_dict, load_camera
+from ._kannala_brandt import KannalaBrandt, kannala_brandt_from_opencv
+from ._ocamcalib import OCamCalib, ocamcalib_from_polynomial, read_ocamcalib, write_ocamcalib
+from ._pinhole import Pinhole, pinhole_from_opencv
+
+__all__ = ["Camera", "CameraBase", "KannalaBrandt", "OCamCalib", "Pinhole", "camera_to_dict",
+           "kannala_brandt_from_opencv", "load_camera", "ocamcalib_from_polynomial", "pinhole_from_opencv",
+           "read_ocamcalib", "write_ocamcalib"]

@@ -1,0 +1,6 @@
+"""Stage: evaluate. The seed's Table II (E1, E2 against the tracker) and its figures."""
+
+from ._evaluate import Evaluation, evaluate, evaluate_to_folder, region_a, table_markdown, tip_errors, tracked_tips
+
+__all__ = ["Evaluation", "evaluate", "evaluate_to_folder", "region_a", "table_markdown", "tip_errors",
+           "tracked_tips"]

@@ -1,0 +1,48 @@
+"""The observation model of marker edges: one frame's observed left/right edge pixels at the markers, and the
+weighted pixel residuals of a predicted shape against them (seed eq. for ``f(A; I, X0)``, Sec. III-B)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._forward import ShapeModel, edge_points, poses_single
+
+
+class FrameData(NamedTuple):
+    """One frame's observations, as the residual sees them (all traced).
+
+    Attributes:
+        pixels: ``(M, 2, 2)`` observed ``[marker, side, uv]``, 0 where unobserved.
+        observed: ``(M, 2)`` bool mask.
+        sqrt_weights: ``(M,)`` square roots of the marker weights.
+        base_pose: ``(4, 4)`` camera-from-base ``X0``.
+    """
+
+    pixels: jax.Array
+    observed: jax.Array
+    sqrt_weights: jax.Array
+    base_pose: jax.Array
+
+
+def default_weights(markers_s_mm: np.ndarray, length_mm: float) -> np.ndarray:
+    """The paper's linearly growing marker weights: ``0.1 + s / L``; ``(M,) -> (M,)``."""
+    return 0.1 + np.asarray(markers_s_mm, np.float64) / length_mm
+
+
+def edge_residuals(model: ShapeModel, coefficients: jax.Array, frame: FrameData) -> jax.Array:
+    """Weighted pixel residuals ``(M * 2 * 2,)``: ``sqrt(w_m) (P_k(X(s_m)) - y_k(s_m))``, 0 where unobserved.
+
+    ``model`` reports poses at the markers first (it may report more points after them, e.g. the tip).
+    """
+    return edge_residuals_from_poses(model, poses_single(model, coefficients, frame.base_pose), frame)
+
+
+def edge_residuals_from_poses(model: ShapeModel, poses: jax.Array, frame: FrameData) -> jax.Array:
+    """:func:`edge_residuals` from the model's poses ``(Q, 4, 4)``, markers first."""
+    predicted = model.camera.project(edge_points(model, poses[:frame.pixels.shape[0]]))
+    difference = jnp.where(frame.observed[..., None], predicted - frame.pixels, 0.0)
+    return (frame.sqrt_weights[:, None, None] * difference).reshape(-1)

@@ -1,0 +1,80 @@
+"""Batches of problems through the compiled solver: fixed-size slots, the stragglers gathered into slots of their
+own (:class:`BatchPolicy` says how big)."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import numpy as np
+
+from ..model import FrameData, ShapeModel
+from ..solve import Solution, SolverOptions, Status, levenberg_marquardt
+from ._config import BatchPolicy
+from ._problem import Problem, objective_and_tip
+
+
+@functools.partial(jax.jit, static_argnames=("loss",))
+def solve_batch(model: ShapeModel, prior: jax.Array, options: SolverOptions, starts: jax.Array,
+                frames: FrameData, max_iterations: jax.Array, *, loss: str) -> Solution:
+    """Levenberg-Marquardt on every frame of a batch ``(B, ...)`` from ``starts (B, n)``; the residual sees
+    ``(model, prior, frame)`` as data.
+
+    The iteration cap is traced, so the short screening solves and the final solve are one compiled program.
+    """
+    def single(x0, frame):
+        return levenberg_marquardt(objective_and_tip, x0, (model, prior, frame), options,
+                                   max_iterations=max_iterations, loss=loss, with_outputs=True)
+
+    return jax.vmap(single)(starts, frames)
+
+
+def padded(x: np.ndarray, size: int) -> np.ndarray:
+    """Pad the leading axis to ``size`` by repeating the last row (so the compiled shape never changes)."""
+    x = np.asarray(x)
+    if x.shape[0] == size:
+        return x
+    return np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], axis=0)])
+
+
+def rows(tree: Any, index: np.ndarray) -> Any:
+    """The rows ``index`` of every leaf of ``tree`` (numpy)."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[index], tree)
+
+
+def _with_rows(whole: np.ndarray, index: np.ndarray, values: np.ndarray) -> np.ndarray:
+    out = np.array(whole)
+    out[index] = values
+    return out
+
+
+def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_iterations: int, *,
+                   slot: int, loss: str) -> Solution:
+    """The target-basis solve of ``P`` problems ``starts (P, n)``, ``frames (P, ...)``, ``slot`` at a time.
+
+    Every call has the same shape, so one compiled program serves the screening, the final solve and its
+    stragglers. All slots are dispatched before any result is read, so Python overlaps the computation.
+    Returns numpy arrays.
+    """
+    count = starts.shape[0]
+    pending = []
+    for begin in range(0, count, slot):
+        part = jax.tree_util.tree_map(lambda x, b=begin: padded(x[b:b + slot], slot), (starts, frames))
+        pending.append(solve_batch(problem.model, problem.prior, problem.options, *part, max_iterations,
+                                   loss=loss))
+    return jax.tree_util.tree_map(lambda *parts: np.concatenate([np.asarray(x) for x in parts])[:count], *pending)
+
+
+def final_solve(problem: Problem, frames: FrameData, start: np.ndarray, *, max_iterations: int, slot: int,
+                policy: BatchPolicy, loss: str) -> Solution:
+    """Solve every frame from ``start (B, n)`` to convergence: a first round for all, then the stragglers."""
+    first = min(max_iterations, policy.first_round_iterations)
+    solution = solve_in_slots(problem, start, frames, first, slot=slot, loss=loss)
+    late = np.flatnonzero(solution.status == Status.MAX_ITERATIONS) if max_iterations > first else np.zeros(0, int)
+    if late.size == 0:
+        return solution
+    rest = solve_in_slots(problem, solution.x[late], rows(frames, late), max_iterations - first, slot=slot,
+                          loss=loss)
+    rest = rest._replace(iterations=rest.iterations + first)
+    return jax.tree_util.tree_map(lambda whole, part: _with_rows(whole, late, part), solution, rest)

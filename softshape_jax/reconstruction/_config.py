@@ -1,0 +1,111 @@
+"""What a reconstruction may be told: the settings (:class:`ReconstructConfig`) and how batches are split
+(:class:`BatchPolicy`)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+
+from ..solve import SolverOptions, check_loss
+
+DEFAULT_MAX_RMS_PX = 5.0
+DEFAULT_STRAIN_PRIOR = 1.0
+"""px^2 per rad^2: small against the pixel cost (tens of px^2 per frame at 1 px noise; it moves a simulated BR2
+tip by hundredths of a millimetre), but it pins directions the image cannot see (the twist of a straight arm),
+which otherwise drift and take the solver a hundred iterations (measured: max 100 -> 25 iterations, warm
+100-frame batch 625 -> 385 ms, against 0.01)."""
+DEFAULT_LOSS_SCALE_PX = 1.0
+"""Pixels where a robust loss starts to bend: about the edge noise of a hand-picked or extracted edge."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchPolicy:
+    """How a batch of frames is split into compiled calls (host-side integers: a change re-slices, and a new
+    slot size compiles the solver once for that size).
+
+    A vmapped while loop runs until its slowest problem stops and its cost grows with the batch, so on a CPU
+    small slots keep a slow frame from holding up many fast ones; on an accelerator the lanes are idle otherwise,
+    so one slot per chunk is the default there (a choice, not yet measured on a GPU).
+
+    Attributes:
+        chunk_frames: frames per chunk of the constant-strain stage and the summary; longer batches go chunk by
+            chunk behind a progress bar.
+        slot_problems: problems per call of the target-basis solver (measured on 2 CPU cores, final solve of 100
+            frames at steps=50: 40 ms in slots of 12 or 20, 54 ms in slots of 25, 75 ms in one call).
+        first_round_iterations: steps of the final solve before the problems still running are gathered into
+            slots of their own (most frames converge in 4-7 steps; a straight arm, whose twist only the prior
+            sees, takes up to 30; 6 and 8 steps measured 40 and 42 ms on the set above).
+    """
+
+    chunk_frames: int = 256
+    slot_problems: int = 20
+    first_round_iterations: int = 6
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"BatchPolicy.{field.name} must be a positive whole number, got {value!r}")
+
+    @classmethod
+    def for_backend(cls, backend: str | None = None) -> BatchPolicy:
+        """The default policy for ``backend`` (``"cpu"``, ``"gpu"``, ``"tpu"``; default: JAX's default backend)."""
+        backend = backend or jax.default_backend()
+        if backend == "cpu":
+            return cls()
+        return cls(chunk_frames=4096, slot_problems=4096, first_round_iterations=100)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReconstructConfig:
+    """Settings of :func:`reconstruct`, :func:`reconstruct_sequence` and :class:`Tracker`.
+
+    Static (a change compiles new programs): ``integrator``, ``steps``, ``loss``, ``lifts``, ``batching``.
+    Traced (change them freely): ``loss_scale``, ``max_iterations`` (the batch solver's cap; the tracker's is
+    static), ``max_rms_px``, ``strain_prior``, ``options``.
+
+    Attributes:
+        integrator: ``"magnus4"``, ``"magnus2"`` or ``"poe"`` (see ``softshape_jax.geometry``).
+        steps: integration steps; ``None`` integrates piecewise-constant bases exactly and others with 48 steps.
+        loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` on pixel residuals.
+        loss_scale: pixels where a robust loss bends.
+        max_iterations: cap per solve.
+        lifts: how many of each frame's best constant-strain grid minima are solved and seed the final basis.
+        max_rms_px: a converged frame with a larger reprojection RMS is flagged ``HIGH_RESIDUAL``.
+        strain_prior: weight (px^2 per rad^2) of the prior ``L int |kappa|^2 ds``; 0 turns it off.
+        options: solver tolerances (:class:`SolverOptions`; its ``loss_scale`` is replaced by ``loss_scale``).
+        batching: how batches are split (:class:`BatchPolicy`; default: :meth:`BatchPolicy.for_backend`).
+        progress: draw a progress bar on stderr.
+    """
+
+    integrator: str = "magnus4"
+    steps: int | None = None
+    loss: str = "linear"
+    loss_scale: float = DEFAULT_LOSS_SCALE_PX
+    max_iterations: int = 100
+    lifts: int = 2
+    max_rms_px: float = DEFAULT_MAX_RMS_PX
+    strain_prior: float = DEFAULT_STRAIN_PRIOR
+    options: SolverOptions = SolverOptions()
+    batching: BatchPolicy | None = None
+    progress: bool = False
+
+    def __post_init__(self):
+        check_loss(self.loss)
+        if self.batching is None:
+            object.__setattr__(self, "batching", BatchPolicy.for_backend())
+
+    def solver_options(self) -> SolverOptions:
+        """``options`` with this configuration's loss scale."""
+        return self.options._replace(loss_scale=self.loss_scale)
+
+
+def configured(config: ReconstructConfig | None, overrides: dict) -> ReconstructConfig:
+    """``config`` (default ``ReconstructConfig()``) with ``overrides`` of its fields; unknown names refused."""
+    config = ReconstructConfig() if config is None else config
+    names = {field.name for field in dataclasses.fields(ReconstructConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise TypeError(f"unknown reconstruction setting(s) {unknown}; ReconstructConfig has {sorted(names)}")
+    return dataclasses.replace(config, **overrides) if overrides else config

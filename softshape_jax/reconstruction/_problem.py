@@ -1,0 +1,197 @@
+"""The reconstruction problem: the objective (seed eq. for ``f(A; I, X0)``, Sec. III-B) and everything a compiled
+call needs besides the frames, built from a dataset (or plain arrays) and a configuration.
+
+Per frame the solver minimises
+
+    sum_m sum_{k in {l, r}} w_m || y_k(s_m) - P_k(X(s_m; a, X0)) ||^2  +  lambda L int_0^L |kappa(s)|^2 ds
+
+over the observed edges, with the base pose ``X0`` fixed. The strain prior (``lambda = 1`` px^2 per rad^2 by
+default) only matters in directions the image cannot see. Weights default to ``w_m = 0.1 + s_m / L`` (the paper
+weights the tip more). Missing edges are masked residuals (exactly zero), never NaNs.
+
+The lift matrix (constant strain into the target basis) and the strain-prior factor are computed in
+``jax.numpy`` from the basis, so gradients reach a trainable basis's weights through them.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..model import (
+    Arm,
+    Basis,
+    FrameData,
+    ShapeModel,
+    basis,
+    default_weights,
+    edge_residuals_from_poses,
+    make_model,
+    poses_single,
+)
+from ..solve import SolverOptions
+from ._config import ReconstructConfig
+
+CONSTANT_GRID_POINTS = {1: 61, 2: 31, 3: 11}
+"""Points per active strain of the constant-strain search grid, by the number of active strains (the grid has
+``points^C`` entries; 31 x 31 spaces a two-strain grid 0.3 rad apart)."""
+CONSTANT_GRID_TURNS = 0.75
+"""Half-width of the constant-strain search grid, in turns over the arm (a simulated BR2 bends 3.4 rad at 25
+psi; 0.75 turns is 4.7 rad)."""
+BASIS_SAMPLES = 513
+"""Arc-length samples (plus the knots) of the integrals over ``[0, L]`` behind the lift and the prior."""
+
+
+class Problem(NamedTuple):
+    """What one compiled reconstruction call needs besides the frames (a pytree; all leaves traced).
+
+    Attributes:
+        model: the target basis's forward model at the markers and the tip.
+        prior: ``(n, n)`` the strain prior's factor times ``sqrt(strain_prior)``.
+        constant_model: the constant-strain (``pwc1``) model that seeds the solve.
+        constant_prior: ``(C, C)`` its prior factor.
+        lift: ``(n, C)`` constant strains into target coefficients.
+        constant_grid: ``(G, C)`` the constant strains searched first.
+        options: solver settings.
+        max_rms_px: the fit-quality threshold.
+    """
+
+    model: ShapeModel
+    prior: jax.Array
+    constant_model: ShapeModel
+    constant_prior: jax.Array
+    lift: jax.Array
+    constant_grid: jax.Array
+    options: SolverOptions
+    max_rms_px: jax.Array
+
+
+def _basis_samples(*bases: Basis) -> np.ndarray:
+    """Arc lengths ``(S,)`` for integrals over ``[0, L]``: even samples plus every knot of ``bases``."""
+    length = bases[0].length_mm
+    return np.union1d(np.linspace(0.0, length, BASIS_SAMPLES), np.concatenate([b.knots_mm for b in bases]))
+
+
+def lift_matrix(source: Basis, target: Basis) -> jax.Array:
+    """``T (n_target, n_source)`` with ``Phi_target T ~= Phi_source`` in least squares over ``[0, L]``.
+
+    Exact when the source span lies inside the target span (``pwc1`` into any basis with constants).
+    Differentiable in both bases' traced values (a pseudo-inverse, not a host ``lstsq``).
+    """
+    s = jnp.asarray(_basis_samples(source, target))
+    phi_source = source.matrix(s).reshape(-1, source.num_coefficients)
+    phi_target = target.matrix(s).reshape(-1, target.num_coefficients)
+    return jnp.linalg.pinv(phi_target) @ phi_source
+
+
+def strain_prior_factor(basis_: Basis) -> jax.Array:
+    """Upper-triangular ``R (n, n)`` with ``|R a|^2 = L int_0^L |kappa(s; a)|^2 ds`` (radians squared).
+
+    The strain prior's residuals are ``sqrt(strain_prior) R a``: a bend or twist of one radian over the arm
+    costs ``strain_prior`` px^2. ``R`` is the Cholesky factor of the Gram matrix (trapezoid rule over
+    ``[0, L]``), regularised by ``1e-12`` of its mean diagonal so that a basis with dependent functions still
+    has one; unlike an eigendecomposition it is differentiable where eigenvalues repeat (every ``pwcN``).
+    """
+    s = jnp.asarray(_basis_samples(basis_))
+    phi = basis_.matrix(s)  # (S, 3, n)
+    gram = basis_.length_mm * jnp.trapezoid(jnp.einsum("sri,srj->sij", phi, phi), s, axis=0)
+    n = gram.shape[0]
+    jitter = 1e-12 * jnp.maximum(jnp.trace(gram) / n, jnp.finfo(jnp.float64).tiny)
+    return jnp.linalg.cholesky(gram + jitter * jnp.eye(n)).T
+
+
+def constant_strain_grid(arm: Arm) -> np.ndarray:
+    """The constant strains ``(G, C)`` searched before any solve: every active strain evenly from
+    ``-CONSTANT_GRID_TURNS`` to ``+CONSTANT_GRID_TURNS`` turns over the arm, zero included (1/mm)."""
+    points = CONSTANT_GRID_POINTS[len(arm.strains)]
+    values = np.linspace(-1.0, 1.0, points) * (2.0 * np.pi * CONSTANT_GRID_TURNS / arm.length_mm)
+    return np.array(list(itertools.product(values, repeat=len(arm.strains))), dtype=np.float64)
+
+
+def objective_and_tip(a: jax.Array, data: tuple[ShapeModel, jax.Array, FrameData]) -> tuple[jax.Array, jax.Array]:
+    """The solver's residual function: weighted edge residuals then the strain prior's ``sqrt(lambda) R a``
+    ``(4 M + n,)``, and the tip position ``(3,)`` (the model's last query point), from one integration.
+
+    ``data = (model, prior, frame)``: everything traced reaches the residual here, so the solution can be
+    differentiated with respect to the model (camera, basis), the prior and the frame (pixels, base pose).
+    """
+    model, prior, frame = data
+    poses = poses_single(model, a, frame.base_pose)
+    return jnp.concatenate([edge_residuals_from_poses(model, poses, frame), prior @ a]), poses[-1, :3, 3]
+
+
+def objective_residual(a: jax.Array, data: tuple[ShapeModel, jax.Array, FrameData]) -> jax.Array:
+    """:func:`objective_and_tip`'s residuals alone: ``(4 M + n,)``."""
+    return objective_and_tip(a, data)[0]
+
+
+def masked(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """NaN-marked pixels ``(..., M, 2, 2)`` -> pixels with 0 where unobserved, and the mask ``(..., M, 2)``."""
+    observed = np.all(np.isfinite(pixels), axis=-1)
+    return np.where(observed[..., None], pixels, 0.0), observed
+
+
+def _frames_from(dataset: Any, arm, camera, markers_s_mm, base_pose):
+    """Normalise a Dataset or plain arrays into (arm, camera, markers, pixels, observed, base pose)."""
+    if hasattr(dataset, "observations"):
+        arm, camera = arm or dataset.arm, camera or dataset.camera
+        markers_s_mm = dataset.markers_s_mm if markers_s_mm is None else markers_s_mm
+        base_pose = dataset.base_pose if base_pose is None else base_pose
+        pixels, observed = np.asarray(dataset.observations), np.asarray(dataset.observed)
+    else:
+        pixels, observed = masked(np.asarray(dataset, np.float64))
+    missing = [name for name, value in (("arm", arm), ("camera", camera), ("markers_s_mm", markers_s_mm),
+                                        ("base_pose", base_pose)) if value is None]
+    if missing:
+        raise ValueError(f"reconstruct needs {', '.join(missing)}: pass them, or a dataset that has them")
+    if pixels.ndim != 4 or pixels.shape[1:] != (len(markers_s_mm), 2, 2):
+        raise ValueError(f"observations must be (F, {len(markers_s_mm)}, 2, 2), got {pixels.shape}")
+    return arm, camera, np.asarray(markers_s_mm, np.float64), pixels, observed, np.asarray(base_pose, np.float64)
+
+
+def make_problem(
+    dataset: Any,
+    basis_: str | Basis,
+    config: ReconstructConfig,
+    *,
+    arm: Arm | None = None,
+    camera: Any = None,
+    markers_s_mm: Sequence[float] | None = None,
+    base_pose: Any = None,
+    weights: Sequence[float] | None = None,
+) -> tuple[Problem, FrameData]:
+    """The compiled calls' inputs: the :class:`Problem` and the frames ``(F, ...)`` (numpy).
+
+    Args:
+        dataset: a :class:`~softshape_jax.io.Dataset`, or plain observations ``(F, M, 2, 2)`` with NaN where an
+            edge was not seen (then ``arm``, ``camera``, ``markers_s_mm`` and ``base_pose`` are required).
+        basis_: a basis name, a basis JSON path, or a :class:`Basis`.
+        config: the settings.
+        arm, camera, markers_s_mm: override (or, for plain arrays, supply) the dataset's.
+        base_pose: ``(4, 4)`` or per-frame ``(F, 4, 4)`` camera-from-base, default the dataset's.
+        weights: ``(M,)`` marker weights, default ``0.1 + s_m / L``.
+    """
+    arm, camera, markers, pixels, observed, base_pose = _frames_from(dataset, arm, camera, markers_s_mm,
+                                                                     base_pose)
+    target = basis_ if isinstance(basis_, Basis) else basis(basis_, arm)
+    constant = basis("pwc1", arm)
+    query = np.concatenate([markers, [arm.length_mm]])
+    model = make_model(arm, target, camera, query, integrator=config.integrator, steps=config.steps)
+    constant_model = make_model(arm, constant, camera, query, integrator=config.integrator)
+    weights = default_weights(markers, arm.length_mm) if weights is None else np.asarray(weights, np.float64)
+    if weights.shape != markers.shape or np.any(~(weights > 0)):
+        raise ValueError(f"weights must be {markers.shape[0]} positive numbers, got {weights}")
+    prior_scale = np.sqrt(config.strain_prior)
+    problem = Problem(model, prior_scale * strain_prior_factor(target), constant_model,
+                      prior_scale * strain_prior_factor(constant), lift_matrix(constant, target),
+                      jnp.asarray(constant_strain_grid(arm)), config.solver_options(),
+                      jnp.asarray(config.max_rms_px, jnp.float64))
+    count = pixels.shape[0]
+    frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, markers.size)),
+                       np.broadcast_to(base_pose, (count, 4, 4)))
+    return problem, frames

@@ -1,0 +1,76 @@
+"""Shape reconstruction of a batch of frames: seeds (``_seeding``), the final solve in slots (``_batching``) and
+the per-frame summary (``_summary``), chunk by chunk behind a progress bar."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from ..model import Basis, FrameData
+from ._batching import final_solve, padded
+from ._config import BatchPolicy, ReconstructConfig, configured
+from ._problem import Problem, make_problem
+from ._result import Result
+from ._seeding import screen, seeds
+from ._summary import FrameSummary, summarise_batch
+
+
+def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int,
+                 policy: BatchPolicy) -> FrameSummary:
+    """Reconstruct a batch of frames ``(B, ...)`` (numpy); returns their summaries ``(B, ...)``.
+
+    Four compiled programs, each compiled once per problem shape: the constant-strain grid search, the
+    constant-strain solve, the target-basis solve (screening, final solve and stragglers alike) and the
+    summary.
+    """
+    slot = min(frames.pixels.shape[0], policy.slot_problems)
+    settings = dict(max_iterations=max_iterations, slot=slot, loss=loss)
+    candidates, distinct = seeds(problem, frames, max_iterations=max_iterations, loss=loss, lifts=lifts)
+    start = screen(problem, frames, candidates, distinct, **settings)
+    best = final_solve(problem, frames, start, policy=policy, **settings)
+    return summarise_batch(problem, best, frames, loss=loss)
+
+
+def reconstruct(
+    dataset: Any,
+    basis: str | Basis = "pwc2",
+    config: ReconstructConfig | None = None,
+    *,
+    arm: Any = None,
+    camera: Any = None,
+    markers_s_mm: Any = None,
+    base_pose: Any = None,
+    weights: Any = None,
+    **settings: Any,
+) -> Result:
+    """Reconstruct every frame of ``dataset`` independently (batched).
+
+    Args:
+        dataset: what :func:`~softshape_jax.io.load_dataset` returns, or plain observations ``(F, M, 2, 2)``
+            with NaN where an edge was not seen (then ``arm``, ``camera``, ``markers_s_mm`` and ``base_pose``
+            are required).
+        basis: a basis name (``"pwc2"``, ``"poly3"``, ...), a basis JSON path, or a :class:`Basis`.
+        config: the settings (:class:`ReconstructConfig`; default ``ReconstructConfig()``).
+        arm, camera, markers_s_mm: override (or, for plain arrays, supply) the dataset's.
+        base_pose: ``(4, 4)`` or per-frame ``(F, 4, 4)`` camera-from-base, default the dataset's.
+        weights: ``(M,)`` marker weights, default ``0.1 + s_m / L``.
+        **settings: fields of :class:`ReconstructConfig` to override (``loss="huber"``, ``steps=50``, ...).
+    """
+    config = configured(config, settings)
+    problem, frames = make_problem(dataset, basis, config, arm=arm, camera=camera, markers_s_mm=markers_s_mm,
+                                   base_pose=base_pose, weights=weights)
+    count = frames.pixels.shape[0]
+    chunk = min(count, config.batching.chunk_frames)
+    pieces = []
+    with tqdm(total=count, unit="frame", disable=not config.progress, desc="reconstruct") as bar:
+        for start in range(0, count, chunk):
+            part = jax.tree_util.tree_map(lambda x, s=start: padded(x[s:s + chunk], chunk), frames)
+            out = solve_frames(problem, part, max_iterations=config.max_iterations, loss=config.loss,
+                               lifts=config.lifts, policy=config.batching)
+            pieces.append(jax.tree_util.tree_map(lambda x, s=start: np.asarray(x)[: min(chunk, count - s)], out))
+            bar.update(min(chunk, count - start))
+    summary = jax.tree_util.tree_map(lambda *parts: np.concatenate(parts), *pieces)
+    return Result.from_summary(summary, frames.base_pose, problem.model)

@@ -1,0 +1,141 @@
+"""Initialisation: seeds that avoid the wrong minima the paper's zero start can fall into (mirrored or
+over-twisted shapes).
+
+The constant-strain (``pwc1``) objective is searched on a dense grid of constant strains (one forward pass per
+grid point, shared by all frames), the best local minima of the grid are solved in ``pwc1`` and lifted into the
+requested basis (the least-squares map between the two spans, exact when ``pwc1``'s span is inside the
+target's); where a second minimum or zero strain comes close in cost, the richer basis takes a few steps from
+each (screening), and the cheapest is solved to convergence.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..model import FrameData, pixels_single
+from ..solve import robust_loss
+from ._batching import rows, solve_batch, solve_in_slots
+from ._problem import CONSTANT_GRID_POINTS, Problem
+
+STAGE1_ITERATIONS = 3
+"""Constant-strain steps from each grid minimum: stage 1 only seeds stage 2 (measured on three simulated
+100-frame sets: final costs with 3 steps equal those with 5 to 2e-11 relative)."""
+SCREEN_ITERATIONS = 3
+"""Steps every stage-2 seed takes before only the cheapest goes on (measured on three simulated 100-frame sets:
+the pick ends within 2e-11 relative cost of the best of all seeds run to convergence; 1 step missed by 4 %)."""
+SEED_TOLERANCE = 1e-3
+"""Radians over the arm: constant-strain seeds of a frame closer than this are the same seed."""
+SEED_COST_RATIO = 4.0
+"""A constant-strain minimum costlier than this times the frame's cheapest seeds nothing (measured on three
+simulated 100-frame sets: a second minimum never ended cheaper than the first; where it survives this test it is a
+near tie, like a mirrored shape)."""
+
+
+@functools.partial(jax.jit, static_argnames=("count", "loss"))
+def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, *, count: int,
+                 loss: str) -> tuple[jax.Array, jax.Array]:
+    """Each frame's ``count`` cheapest local minima of the constant-strain objective on the search grid
+    (``constant_strain_grid``; no neighbour, diagonals included, is cheaper), cheapest first, as strains
+    ``(B, count, C)`` (a frame with fewer minima repeats its cheapest), and the objective at zero strain ``(B,)``.
+
+    The frames ``(B, ...)`` share ``base_pose (4, 4)``, so the grid costs one forward pass per point, none per frame.
+    """
+    model, grid = problem.constant_model, problem.constant_grid
+    frame_count, markers = frames.pixels.shape[:2]
+    predicted = jax.vmap(pixels_single, in_axes=(None, 0, None))(model, grid, base_pose)[:, :markers]
+    row_weights = jnp.where(frames.observed[..., None], frames.sqrt_weights[:, :, None, None], 0.0)
+    row_weights = jnp.broadcast_to(row_weights, frames.pixels.shape).reshape(frame_count, 1, -1)
+    prior, _ = robust_loss(loss, (grid @ problem.constant_prior.T) ** 2, problem.options.loss_scale)
+    if loss == "linear":  # |w (p - y)|^2 expanded: two matrix products instead of a (B, G, 4M) array
+        weights_sq, observed = row_weights[:, 0] ** 2, frames.pixels.reshape(frame_count, -1)
+        flat = predicted.reshape(grid.shape[0], -1)
+        edges = (jnp.sum(weights_sq * observed**2, axis=1)[:, None] - 2.0 * (weights_sq * observed) @ flat.T
+                 + weights_sq @ (flat**2).T)
+    else:
+        difference = predicted.reshape(1, grid.shape[0], -1) - frames.pixels.reshape(frame_count, 1, -1)
+        edges = jnp.sum(robust_loss(loss, (row_weights * difference) ** 2, problem.options.loss_scale)[0], axis=2)
+    costs = 0.5 * (edges + jnp.sum(prior, axis=1)[None])  # (B, G)
+
+    points, dims = CONSTANT_GRID_POINTS[grid.shape[1]], grid.shape[1]
+    cube = jnp.where(jnp.isfinite(costs), costs, jnp.inf).reshape((frame_count,) + (points,) * dims)
+    padded = jnp.pad(cube, [(0, 0)] + [(1, 1)] * dims, constant_values=jnp.inf)
+    minimum = jnp.ones(cube.shape, dtype=bool)
+    for offset in itertools.product((-1, 0, 1), repeat=dims):
+        if any(offset):
+            minimum &= cube <= padded[(slice(None),) + tuple(slice(1 + o, 1 + o + points) for o in offset)]
+    ranked = jnp.where(minimum, cube, jnp.inf).reshape(frame_count, -1)
+    picks = []
+    for _ in range(count):  # count is small: repeated argmin beats a sort (lax.top_k is slow on CPU)
+        picks.append(jnp.argmin(ranked, axis=1))
+        ranked = ranked.at[jnp.arange(frame_count), picks[-1]].set(jnp.inf)
+    index = jnp.stack(picks, axis=1)
+    found = jnp.isfinite(jnp.take_along_axis(jnp.where(minimum.reshape(frame_count, -1), costs, jnp.inf), index, 1))
+    return grid[jnp.where(found, index, index[:, :1])], costs[:, grid.shape[0] // 2]
+
+
+def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str,
+           lifts: int) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 1: target-basis seeds ``(B, lifts + 1, n)`` of a batch of frames ``(B, ...)`` and which of them
+    are distinct ``(B, lifts + 1)`` bool.
+
+    The constant-strain objective is evaluated on a grid (``constant_strain_grid``: a forward pass per grid
+    point, shared by the frames with the same base pose); each frame's ``lifts`` cheapest local minima of the grid
+    are solved in constant strain (``B * lifts`` problems; they only seed stage 2, so they stop early) and lifted
+    into the target basis, and zero strain (the prior's minimum, which wins on some near-straight frames) is
+    added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is not distinct.
+    """
+    count, grid = frames.pixels.shape[0], np.asarray(problem.constant_grid)
+    starts, zero_cost = np.empty((count, lifts, grid.shape[1])), np.empty(count)
+    poses, group = np.unique(np.asarray(frames.base_pose).reshape(count, 16), axis=0, return_inverse=True)
+    for index, pose in enumerate(poses):
+        members = np.flatnonzero(group.reshape(-1) == index)
+        starts[members], zero_cost[members] = grid_search(problem, pose.reshape(4, 4), rows(frames, members),
+                                                           count=lifts, loss=loss)
+    repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, lifts, axis=0), frames)
+    stage1 = solve_batch(problem.constant_model, problem.constant_prior, problem.options,
+                          starts.reshape(count * lifts, -1), repeated, min(max_iterations, STAGE1_ITERATIONS),
+                          loss=loss)
+    cost = np.asarray(stage1.cost).reshape(count, lifts)
+    order = np.argsort(np.where(np.isfinite(cost), cost, np.inf), axis=1)
+    best = np.take_along_axis(np.asarray(stage1.x).reshape(count, lifts, -1), order[..., None], axis=1)
+    constant = np.concatenate([best, np.zeros_like(best[:, :1])], axis=1)  # (B, K, C), zero strain last
+    gap = np.max(np.abs(constant[:, :, None] - constant[:, None, :]), axis=-1) * problem.model.arm.length_mm
+    earlier = np.tril(np.ones(gap.shape[1:], dtype=bool), k=-1)
+    distinct = ~np.any((gap <= SEED_TOLERANCE) & earlier, axis=2)
+    # Seeds whose constant-strain cost (zero strain's is on the grid) is far above the best are dropped.
+    seed_cost = np.concatenate([np.take_along_axis(cost, order, axis=1), zero_cost[:, None]], axis=1)
+    distinct[:, 1:] &= seed_cost[:, 1:] <= SEED_COST_RATIO * seed_cost[:, :1]
+    return constant @ np.asarray(problem.lift).T, distinct
+
+
+def screen(problem: Problem, frames: FrameData, seeds: np.ndarray, distinct: np.ndarray, *,
+            max_iterations: int, slot: int, loss: str) -> np.ndarray:
+    """Stage 2's start ``(B, n)``: the distinct seeds ``(B, K, n)`` of each frame take a few steps and the
+    cheapest goes on (a frame with one distinct seed starts from it).
+
+    A seed that loses early rarely wins late, and one that wanders (the zero seed takes up to 100 steps) would
+    hold up the whole batch's while loop.
+    """
+    start = seeds[:, 0].copy()
+    contested = np.flatnonzero(distinct.sum(axis=1) > 1)
+    frame_of, seed_of = np.nonzero(distinct[contested])
+    if frame_of.size == 0:
+        return start
+    frame_of = contested[frame_of]
+    screened = solve_in_slots(problem, seeds[frame_of, seed_of], rows(frames, frame_of),
+                               min(max_iterations, SCREEN_ITERATIONS), slot=slot, loss=loss)
+    cost = np.full(distinct.shape, np.inf)
+    cost[frame_of, seed_of] = np.where(np.isfinite(screened.cost), screened.cost, np.inf)
+    reached = np.zeros(seeds.shape)
+    reached[frame_of, seed_of] = screened.x
+    pick = np.argmin(cost[contested], axis=1)
+    # Where every seed of a frame went non-finite, the final solve starts from (and reports on) a seed itself.
+    usable = np.isfinite(cost[contested, pick])[:, None]
+    start[contested] = np.where(usable, reached[contested, pick], seeds[contested, pick])
+    return start
+

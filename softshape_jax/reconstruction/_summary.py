@@ -1,0 +1,103 @@
+"""After the solve: what each frame's solution says (a :class:`FrameSummary`).
+
+The Gauss-Newton covariance of the coefficients for equal pixel noise (the sandwich
+``sigma^2 A^+ J^T W^2 J A^+``, ``A = J^T W J``, ``sigma^2 = sum r^2 / (m - n)``) is propagated to the tip
+position; frames whose reprojection RMS stays above ``max_rms_px`` (over the inlier edges, with a robust loss)
+are flagged ``HIGH_RESIDUAL`` and not reported as converged; frames with too few observed edges (or a
+Jacobian whose null directions move the tip) are ``UNDERDETERMINED`` and are not reported. A null
+direction that leaves the tip in place, like the twist of a straight arm, is harmless: the shape is determined.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..model import FrameData, edge_points, poses_single
+from ..solve import Solution, Status, converged
+from ._problem import Problem
+
+
+class FrameSummary(NamedTuple):
+    """One frame's reconstruction (a pytree; batched ``(F, ...)`` leaves for many frames).
+
+    Attributes:
+        coefficients: ``(n,)`` strain coefficients (NaN where underdetermined).
+        tip_pose: ``(4, 4)`` camera-from-tip ``X(L)``.
+        cost: the minimised objective (weighted squared pixel residuals, robust with a robust loss, plus the
+            strain prior's share).
+        rms_px: unweighted RMS of the pixel distances over observed edges.
+        iterations: Jacobian evaluations in the final solve.
+        status: a :class:`~softshape_jax.solve.Status` code.
+        tip_covariance: ``(3, 3)`` Gauss-Newton covariance of the tip position (mm^2).
+    """
+
+    coefficients: jax.Array
+    tip_pose: jax.Array
+    cost: jax.Array
+    rms_px: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+    tip_covariance: jax.Array
+
+
+@functools.partial(jax.jit, static_argnames=("loss",))
+def summarise_batch(problem: Problem, solutions: Solution, frames: FrameData, *, loss: str) -> FrameSummary:
+    """:func:`summarise` of every frame of a batch ``(B, ...)``."""
+    return jax.vmap(functools.partial(summarise, problem, loss=loss))(solutions, frames)
+
+
+def summarise(problem: Problem, solution: Solution, frame: FrameData, *, loss: str) -> FrameSummary:
+    """Per-frame outputs: tip pose, weighted cost, RMS, tip covariance, final status.
+
+    The fit-quality flag uses the RMS over all observed edges, or with a robust loss over its inliers (edges
+    within three loss scales), so that outliers the loss rejected do not condemn a good fit.
+    """
+    model = problem.model
+    markers = frame.pixels.shape[0]
+    a = solution.x
+
+    poses = poses_single(model, a, frame.base_pose)
+    tip_pose, tip_jacobian = poses[-1], solution.outputs_jacobian  # the solver's Jacobian of the tip position
+    predicted = model.camera.project(edge_points(model, poses[:markers]))
+    distance_sq = jnp.sum((predicted - frame.pixels) ** 2, axis=-1)
+    edges = jnp.sum(frame.observed)
+    rms = jnp.sqrt(jnp.sum(jnp.where(frame.observed, distance_sq, 0.0)) / jnp.maximum(edges, 1))
+    if loss == "linear":
+        quality = rms
+    else:
+        inlier = frame.observed & (distance_sq <= (3.0 * problem.options.loss_scale) ** 2)
+        quality = jnp.sqrt(jnp.sum(jnp.where(inlier, distance_sq, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
+
+    # Gauss-Newton covariance for equal, independent pixel noise: the weights shape the estimator, not the
+    # noise, so it is the sandwich sigma^2 A^+ (J_w^T W J_w) A^+ with A = J_w^T J_w, and sigma^2 comes from the
+    # unweighted residuals. A^+ inverts only the directions the data determine.
+    n = a.shape[0]
+    data_rows = 4 * markers
+    jac = solution.jacobian[:data_rows]
+    row_weights = jnp.repeat(frame.sqrt_weights**2, 4)
+    dof = 2 * edges - n
+    sigma_sq = jnp.sum(solution.residuals[:data_rows] ** 2 / row_weights) / jnp.where(dof > 0, dof, 1)
+    eigenvalues, eigenvectors = jnp.linalg.eigh(jac.T @ jac)
+    determined = eigenvalues > 1e-14 * jnp.maximum(eigenvalues[-1], jnp.finfo(jnp.float64).tiny)
+    inverse = jnp.where(determined, 1.0 / jnp.where(determined, eigenvalues, 1.0), 0.0)
+    pseudo_inverse = (eigenvectors * inverse) @ eigenvectors.T
+    coefficient_cov = sigma_sq * pseudo_inverse @ (jac.T @ (row_weights[:, None] * jac)) @ pseudo_inverse
+    tip_cov = jnp.where(dof > 0, tip_jacobian @ coefficient_cov @ tip_jacobian.T, jnp.nan)
+    # An undetermined direction matters only if it moves the tip (twist of a straight arm does not).
+    tip_motion = jnp.linalg.norm(tip_jacobian @ eigenvectors, axis=0)
+    rank_deficient = jnp.any(~determined & (tip_motion > 1e-6 * jnp.max(tip_motion)))
+
+    status = jnp.where(rank_deficient | (2 * edges < n), Status.UNDERDETERMINED, solution.status)
+    status = jnp.where(converged(status) & (quality > problem.max_rms_px), Status.HIGH_RESIDUAL, status)
+    unsolved = status == Status.UNDERDETERMINED
+    status = jnp.where(~unsolved & ~jnp.all(jnp.isfinite(a)), Status.NON_FINITE, status)
+    nan_if_unsolved = functools.partial(jnp.where, unsolved, jnp.nan)
+    return FrameSummary(
+        coefficients=nan_if_unsolved(a), tip_pose=nan_if_unsolved(tip_pose), cost=2.0 * solution.cost,
+        rms_px=nan_if_unsolved(rms), iterations=solution.iterations, status=status,
+        tip_covariance=nan_if_unsolved(tip_cov),
+    )

@@ -1,0 +1,153 @@
+"""Video and control loops: each frame warm-started from the previous frame's solution."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..model import Basis, FrameData
+from ..solve import Status, converged, levenberg_marquardt
+from ._batching import rows
+from ._config import ReconstructConfig, configured
+from ._problem import Problem, make_problem, masked, objective_and_tip
+from ._reconstruct import solve_frames
+from ._result import Result
+from ._summary import FrameSummary, summarise
+
+
+class Estimate(NamedTuple):
+    """What :meth:`Tracker.step` returns for one frame: its :class:`FrameSummary` fields, then two flags.
+
+    Attributes:
+        coefficients, tip_pose, cost, rms_px, iterations, status, tip_covariance: as :class:`FrameSummary`.
+        converged: a convergence test passed.
+        recovered: the frame was solved from scratch after the warm start failed.
+    """
+
+    coefficients: jax.Array
+    tip_pose: jax.Array
+    cost: jax.Array
+    rms_px: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+    tip_covariance: jax.Array
+    converged: bool
+    recovered: bool
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))
+def track_step(problem: Problem, previous: jax.Array, frame: FrameData, *, max_iterations: int,
+               loss: str) -> tuple[jax.Array, FrameSummary]:
+    """One tracking step: solve ``frame`` from ``previous`` coefficients; returns (next start, summary)."""
+    solution = levenberg_marquardt(objective_and_tip, previous, (problem.model, problem.prior, frame),
+                                   problem.options, max_iterations=max_iterations, loss=loss, with_outputs=True)
+    summary = summarise(problem, solution, frame, loss=loss)
+    return jnp.where(converged(summary.status), solution.x, previous), summary
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))
+def _track_frames(problem: Problem, initial: jax.Array, frames: FrameData, *, max_iterations: int, loss: str):
+    def advance(previous, frame):
+        return track_step(problem, previous, frame, max_iterations=max_iterations, loss=loss)
+
+    return jax.lax.scan(advance, initial, frames)[1]
+
+
+def reconstruct_sequence(dataset: Any, basis: str | Basis = "pwc2", config: ReconstructConfig | None = None, *,
+                         initial: Any = None, max_iterations: int = 30, **settings: Any) -> Result:
+    """Reconstruct frames of a video in order, each warm-started from the previous frame's solution.
+
+    The first frame (unless ``initial`` coefficients ``(n,)`` are given) is solved as :func:`reconstruct`
+    does, with restarts; a frame that fails to converge hands on the last good solution. ``max_iterations``
+    caps each warm-started step (static); ``config`` and ``settings`` as for :func:`reconstruct` (the inputs
+    ``arm``, ``camera``, ``markers_s_mm``, ``base_pose``, ``weights`` among them). The whole sequence is one
+    compiled ``lax.scan``.
+    """
+    config, inputs = _split(config, settings)
+    problem, frames = make_problem(dataset, basis, config, **inputs)
+    if initial is None:
+        first = jax.tree_util.tree_map(lambda x: x[:1], frames)
+        initial = _from_scratch(problem, first, config).coefficients[0]
+        initial = jnp.nan_to_num(initial)
+    summary = _track_frames(problem, jnp.asarray(initial, jnp.float64), frames, max_iterations=max_iterations,
+                            loss=config.loss)
+    return Result.from_summary(summary, frames.base_pose, problem.model)
+
+
+_INPUTS = ("arm", "camera", "markers_s_mm", "base_pose", "weights")
+
+
+def _split(config: ReconstructConfig | None, settings: dict) -> tuple[ReconstructConfig, dict]:
+    """Keyword settings as (configuration, problem inputs)."""
+    inputs = {key: settings.pop(key) for key in _INPUTS if key in settings}
+    return configured(config, settings), inputs
+
+
+def _from_scratch(problem: Problem, frames: FrameData, config: ReconstructConfig) -> FrameSummary:
+    return solve_frames(problem, frames, max_iterations=config.max_iterations, loss=config.loss,
+                        lifts=config.lifts, policy=config.batching)
+
+
+class Tracker:
+    """Online reconstruction for a control loop: ``step`` solves one frame from the previous solution.
+
+    ``Tracker(dataset, "pwc2")`` takes the same ``config`` and settings as :func:`reconstruct` (a dataset supplies
+    the arm, camera, markers and base pose; its frames are not used). Each ``step`` is one compiled call that
+    takes the raw pixels: the fixed problem (models, camera, priors) is baked into it as constants, so nothing is
+    flattened or masked eagerly per frame (measured on 2 cores: 1.09 -> about 0.7 ms per frame).
+
+    With ``recover=True`` a frame the warm start does not solve (the arm moved too far since the last frame, so
+    the step stops at its iteration cap, goes non-finite or ends at a poor fit) is solved again from scratch as
+    :func:`reconstruct` does (grid search and seeds), and its estimate has ``recovered=True``. The programs for
+    that are compiled when the tracker is built, so a jump costs one batch solve of one frame, not a compile.
+    """
+
+    def __init__(self, dataset: Any, basis: str | Basis = "pwc2", config: ReconstructConfig | None = None, *,
+                 initial: Any = None, max_iterations: int = 30, recover: bool = True, **settings: Any):
+        config, inputs = _split(config, settings)
+        if not hasattr(dataset, "observations"):
+            dataset = np.full((1, len(inputs["markers_s_mm"]), 2, 2), np.nan)
+        self.problem, frames = make_problem(dataset, basis, config, **inputs)
+        self.config = config
+        problem = self.problem
+        self._frame = rows(frames, np.zeros(1, dtype=int))  # a one-frame batch: the recovery's template
+        self._markers = frames.pixels.shape[1]
+        template = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), frames)
+        n = problem.model.basis.num_coefficients
+        self.coefficients = jnp.zeros(n) if initial is None else jnp.asarray(initial, jnp.float64)
+        self._recover = recover
+
+        def advance(previous, pixels):
+            observed = jnp.all(jnp.isfinite(pixels), axis=-1)
+            frame = template._replace(pixels=jnp.where(observed[..., None], pixels, 0.0), observed=observed)
+            return track_step(problem, previous, frame, max_iterations=max_iterations, loss=config.loss)
+
+        self._step = jax.jit(advance)
+        if recover:
+            self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan))  # compile it now
+
+    def step(self, pixels: Any) -> Estimate:
+        """Solve one frame: ``pixels (M, 2, 2)`` with NaN for unseen edges; returns its :class:`Estimate`."""
+        pixels = np.asarray(pixels, np.float64)
+        if pixels.shape != (self._markers, 2, 2):
+            raise ValueError(f"Tracker.step expects pixels of shape ({self._markers}, 2, 2) "
+                             f"([marker, left/right, u/v], NaN where unseen), got {pixels.shape}")
+        self.coefficients, summary = self._step(self.coefficients, pixels)
+        status = int(summary.status)
+        recovered = self._recover and not (converged(status) or status == Status.UNDERDETERMINED)
+        if recovered:
+            summary = self._solve_from_scratch(pixels)
+            status = int(summary.status)
+            if converged(status):
+                self.coefficients = summary.coefficients
+        return Estimate(*summary, converged=bool(converged(status)), recovered=recovered)
+
+    def _solve_from_scratch(self, pixels: np.ndarray) -> FrameSummary:
+        pixels, observed = masked(pixels[None])
+        frame = self._frame._replace(pixels=pixels, observed=observed)
+        summary = _from_scratch(self.problem, frame, self.config)
+        return jax.tree_util.tree_map(lambda value: jnp.asarray(value[0]), summary)

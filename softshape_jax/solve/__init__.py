@@ -1,0 +1,16 @@
+"""Stage: solve. Batched, differentiable Levenberg-Marquardt for small dense least-squares problems.
+
+``levenberg_marquardt(residual_fn, x0, data, options, *, max_iterations, loss, adjoint)`` solves one problem
+(``vmap`` it for many) and returns a :class:`Solution`; its pieces :func:`init`, :func:`step` and
+:func:`terminate` are public for callers that drive their own loop. Gradients of anything computed from the
+solution flow to ``data`` through the implicit function theorem (:class:`ImplicitAdjoint`).
+"""
+
+from ._adjoint import HESSIANS, ImplicitAdjoint
+from ._lm import LMState, Problem, Solution, SolverOptions, init, levenberg_marquardt, step, terminate
+from ._losses import LOSSES, check_loss, robust_loss
+from ._status import Status, converged, status_words
+
+__all__ = ["HESSIANS", "LOSSES", "ImplicitAdjoint", "LMState", "Problem", "Solution", "SolverOptions", "Status",
+           "check_loss", "converged", "init", "levenberg_marquardt", "robust_loss", "status_words", "step",
+           "terminate"]
