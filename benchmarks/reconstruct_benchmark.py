@@ -14,7 +14,6 @@ start (the screened seed), so both are timed on the same final solve.
 from __future__ import annotations
 
 import argparse
-import functools
 import os
 import statistics
 import tempfile
@@ -25,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares
 
-from softshape_jax import _reconstruct as R
+from softshape_jax import reconstruction as R
 from softshape_jax.io import load_dataset
 from softshape_jax.simulation import RigConfig, simulate
 
@@ -41,8 +40,11 @@ def _timed(fn, repeats):
 
 
 def _scipy(problem, frames, seeds, use_jacobian):
-    residual = jax.jit(functools.partial(R._target_residual, problem))
-    jacobian = jax.jit(jax.jacfwd(functools.partial(R._target_residual, problem)))
+    def target(a, frame):
+        return R.objective_residual(a, (problem.model, problem.prior, frame))
+
+    residual = jax.jit(target)
+    jacobian = jax.jit(jax.jacfwd(target))
     costs = []
     count = frames.pixels.shape[0]
     frame_list = [jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x[i]), frames) for i in range(count)]
@@ -81,23 +83,25 @@ def _benchmark(dataset, steps, repeats):
     for frame_pixels in pixels:
         start = time.perf_counter()
         outputs = tracker.step(frame_pixels)
-        jax.block_until_ready(outputs["cost"])
+        jax.block_until_ready(outputs.cost)
         latencies.append(time.perf_counter() - start)
-        recovered += bool(outputs["recovered"])
+        recovered += outputs.recovered
     print(f"  Tracker.step latency: median {statistics.median(latencies) * 1e3:.2f} ms, "
           f"max {max(latencies) * 1e3:.2f} ms, {recovered} frames solved from scratch after a jump "
           f"(construction and first step, with their compiles: {track_compile:.2f} s)")
 
-    problem, frames = R._setup(dataset, "pwc2", steps=steps)
+    config = R.ReconstructConfig(steps=steps)
+    problem, frames = R.make_problem(dataset, "pwc2", config)
     settings = dict(max_iterations=100, loss="linear")
-    slotted = dict(settings, slot=min(count, R.SLOT_PROBLEMS))
+    slotted = dict(settings, slot=min(count, config.batching.slot_problems))
     stages = {}
     stages["constant-strain stage"], (seeds, distinct) = _timed(
-        lambda: R._seeds(problem, frames, lifts=2, **settings), repeats)
-    stages["screening"], start = _timed(lambda: R._screen(problem, frames, seeds, distinct, **slotted), repeats)
+        lambda: R.seeds(problem, frames, lifts=2, **settings), repeats)
+    stages["screening"], start = _timed(lambda: R.screen(problem, frames, seeds, distinct, **slotted), repeats)
     print(f"  distinct seeds per frame: mean {distinct.sum(axis=1).mean():.2f}")
-    stages["final solve"], final = _timed(lambda: R._final_solve(problem, frames, start, **slotted), repeats)
-    stages["summary"], _ = _timed(lambda: R._summarise_batch(problem, final, frames, loss="linear"), repeats)
+    stages["final solve"], final = _timed(
+        lambda: R.final_solve(problem, frames, start, policy=config.batching, **slotted), repeats)
+    stages["summary"], _ = _timed(lambda: R.summarise_batch(problem, final, frames, loss="linear"), repeats)
     print("  where the warm time goes: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in stages.items()))
     ours = np.asarray(result)
     for name, use_jacobian in (("scipy TRF, 2-point finite differences", False),

@@ -24,10 +24,9 @@ DEMO_DATASET = "br2_demo"
 
 
 def _reconstruct_and_report(dataset_dir: Path, out: Path, args: argparse.Namespace) -> None:
-    from ._bases import basis as make_basis
-    from ._dataset import load_dataset
-    from ._reconstruct import reconstruct
-    from ._results import write_results
+    from .io import load_dataset, write_results
+    from .model import basis as make_basis
+    from .reconstruction import reconstruct
 
     dataset = load_dataset(dataset_dir)
     if dataset.base_pose is None:
@@ -90,9 +89,8 @@ def _report_truth(truth_path: Path, results_path: Path) -> None:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> None:
-    from ._calibrate import calibrate
-    from ._dataset import load_dataset, save_dataset
-    from ._results import write_json_atomically
+    from .calibration import calibrate
+    from .io import load_dataset, save_dataset, write_json_atomically
 
     dataset = load_dataset(args.dataset)
     start = time.perf_counter()
@@ -106,7 +104,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> None:
-    from ._evaluate import evaluate_to_folder
+    from .evaluation import evaluate_to_folder
 
     bases = [name.strip() for name in args.bases.split(",") if name.strip()]
     evaluation, out = evaluate_to_folder(args.dataset, bases, args.out, truth_path=args.truth,
@@ -122,7 +120,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:
-    from ._simulate import RigConfig, simulate
+    from .simulation import RigConfig, simulate
 
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
                        seed=args.seed, images=args.images)

@@ -19,9 +19,11 @@ shapes), the image size and mode flags are static. The methods are jitted, so th
 once per kind and shapes.
 
 Iterative inverses (OCamCalib's projection, the undistortion of the others) run a fixed number of Newton
-steps with every input under ``stop_gradient`` and then take one more Newton step with gradients flowing. At a
-converged root that step leaves the value unchanged and its derivative is exactly the implicit-function
-theorem's ``-(dF/dinput) / (dF/dx)``, with respect to the point and the camera parameters alike.
+steps with every input under ``stop_gradient`` and then take two more Newton steps with gradients flowing. At a
+converged root they leave the value unchanged; one step's derivative is exactly the implicit-function theorem's
+``-(dF/dinput) / (dF/dx)``, with respect to the point and the camera parameters alike, and the second makes the
+second derivatives exact too (a Newton step squares the error as a function of the inputs), which the exact
+Hessian of the solver's implicit adjoint needs (with one step, gradients through a solve were off by 4e-4).
 """
 
 from __future__ import annotations
@@ -76,13 +78,13 @@ def safe_hypot(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def polish(step: Callable, camera, start: jax.Array, *args: jax.Array) -> jax.Array:
-    """Iterate ``x <- step(camera, x, *args)`` from ``start`` with gradients stopped, then once with them.
+    """Iterate ``x <- step(camera, x, *args)`` from ``start`` with gradients stopped, then twice with them.
 
-    The last step at the converged ``x`` has the implicit-function derivatives (see the module docstring).
+    The steps at the converged ``x`` have the implicit-function derivatives (see the module docstring).
     """
     frozen_camera, frozen_start, frozen_args = jax.tree.map(lax.stop_gradient, (camera, start, args))
     x = lax.fori_loop(0, NEWTON_STEPS, lambda _, x: step(frozen_camera, x, *frozen_args), frozen_start)
-    return step(camera, x, *args)
+    return step(camera, step(camera, x, *args), *args)
 
 
 def increasing_up_to(slope: Callable[[jax.Array], jax.Array], extent: jax.Array) -> jax.Array:

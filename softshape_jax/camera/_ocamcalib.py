@@ -122,9 +122,12 @@ class OCamCalib(CameraBase):
         frozen = lax.stop_gradient
         r = _solve_sensor_radius(*map(frozen, (self.ss, self.lut_theta, self.lut_r, rho, z)))
         t_start = jnp.where(on_axis, frozen(-self.ss[0] / z_front), r / jnp.where(on_axis, 1.0, frozen(rho)))
-        residual = t_start * z + polyval(self.ss, t_start * rho)
-        slope = z + rho * polyval(polyder(self.ss), t_start * rho)
-        t = t_start - residual / jnp.where(in_view, slope, 1.0)
+        def newton(t):
+            residual = t * z + polyval(self.ss, t * rho)
+            slope = z + rho * polyval(polyder(self.ss), t * rho)
+            return t - residual / jnp.where(in_view, slope, 1.0)
+
+        t = newton(newton(t_start))
         t_clamped = self.r_max / jnp.where(on_axis, 1.0, rho)
         return jnp.where(in_view, t, t_clamped)
 

@@ -2,7 +2,18 @@
 coefficients to pixels, with the observation model the solver fits (marker edges)."""
 
 from ._arm import BR2, STRAIN_NAMES, Arm
-from ._bases import BASIS_FORMAT, FAMILIES, Basis, basis, load_basis, save_basis
+from ._bases import (
+    BASIS_FORMAT,
+    DICTIONARIES,
+    FAMILIES,
+    Basis,
+    basis,
+    dictionary_functions,
+    dictionary_weights,
+    load_basis,
+    save_basis,
+    trainable_basis,
+)
 from ._forward import (
            DEFAULT_STEPS,
            Projection,
@@ -16,7 +27,8 @@ from ._forward import (
 from ._markers import FrameData, default_weights, edge_residuals, edge_residuals_from_poses
 from ._silhouette import silhouette
 
-__all__ = ["BASIS_FORMAT", "BR2", "DEFAULT_STEPS", "FAMILIES", "STRAIN_NAMES", "Arm", "Basis", "FrameData",
-           "Projection", "ShapeModel", "basis", "default_weights", "edge_points", "edge_residuals",
-           "edge_residuals_from_poses", "forward", "load_basis", "make_model", "pixels_single", "poses_single",
-           "save_basis", "silhouette"]
+__all__ = ["BASIS_FORMAT", "BR2", "DEFAULT_STEPS", "DICTIONARIES", "FAMILIES", "STRAIN_NAMES", "Arm", "Basis",
+           "FrameData", "Projection", "ShapeModel", "basis", "default_weights", "dictionary_functions",
+           "dictionary_weights", "edge_points", "edge_residuals", "edge_residuals_from_poses", "forward",
+           "load_basis", "make_model", "pixels_single", "poses_single", "save_basis", "silhouette",
+           "trainable_basis"]

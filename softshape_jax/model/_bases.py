@@ -17,6 +17,13 @@ name          functions                                                  count p
 ``linN``      ``N >= 2`` piecewise-linear hats on equally spaced nodes   ``N``
 ============  =========================================================  ===================
 
+A *trainable* basis (:func:`trainable_basis`, family ``"dictionary"``) is ``k`` vector functions given as weights
+``W (k, C, D)`` over a fixed smooth dictionary of ``D`` scalar functions on ``[0, L]``:
+``Phi(s)[c, j] = sum_d W[j, c, d] b_d(s)``. The dictionary is ``"bspline3"`` (uniform cubic B-splines, ``C^2``,
+a partition of unity on ``[0, L]``; ``D >= 4``) or ``"hat"`` (piecewise-linear hats on ``D`` equally spaced
+nodes, ``D >= 2``). The weights are traced, so gradients reach them through the solve; the dictionary's joins
+are the basis's knots, which every integration grid contains.
+
 ``polyN`` spans the same functions as the seed's monomials ``1, s, ..., s^N`` (Table II's "order"), but its
 Legendre form keeps the normal equations well conditioned. A *custom* basis (e.g. a learned one) is a
 ``softshape-basis/1`` JSON file of vector-valued functions sampled on an arc-length grid and interpolated
@@ -43,6 +50,7 @@ from .._errors import InputError
 from ._arm import STRAIN_NAMES, Arm
 
 FAMILIES = ("pwc", "poly", "cheb", "fourier", "lin")
+DICTIONARIES = ("bspline3", "hat")
 BASIS_FORMAT = "softshape-basis/1"
 _NAME = re.compile(r"^(pwc|poly|cheb|fourier|lin)(\d+)$")
 
@@ -62,6 +70,8 @@ class Basis:
         knots_mm: interior arc lengths where ``Phi`` is not smooth; integration grids must contain them.
         samples_s_mm: custom only, ``(S,)`` sample arc lengths.
         samples: custom only, ``(n, S, C)`` function values at the samples, ``C`` active strains.
+        dictionary: trainable only, the dictionary's kind (``DICTIONARIES``).
+        weights: trainable only, ``(n, C, D)`` weights over the dictionary's ``D`` functions.
     """
 
     name: str = dataclasses.field(metadata=dict(static=True))
@@ -73,11 +83,13 @@ class Basis:
     knots_mm: tuple[float, ...] = dataclasses.field(metadata=dict(static=True))
     samples_s_mm: jax.Array | None = None
     samples: jax.Array | None = None
+    dictionary: str | None = dataclasses.field(default=None, metadata=dict(static=True))
+    weights: jax.Array | None = None
 
     @property
     def num_coefficients(self) -> int:
         """Length ``n`` of the coefficient vector ``a``."""
-        if self.family == "custom":
+        if self.family in ("custom", "dictionary"):
             return self.num_functions
         return self.num_functions * len(self.strain_indices)
 
@@ -116,6 +128,9 @@ class Basis:
         select[list(self.strain_indices), np.arange(len(self.strain_indices))] = 1.0
         if self.family == "custom":
             return jnp.einsum("rc,...cn->...rn", select, self._interpolated_samples(s))
+        if self.family == "dictionary":
+            atoms = dictionary_functions(self.dictionary, self.weights.shape[-1], self.length_mm, s)
+            return jnp.einsum("rc,...d,ncd->...rn", select, atoms, self.weights)
         phi = self.functions(s)
         return jnp.einsum("...i,rc->...ric", phi, select).reshape(s.shape + (3, self.num_coefficients))
 
@@ -131,6 +146,56 @@ class Basis:
     def strain(self, s: jax.Array, coefficients: jax.Array) -> jax.Array:
         """``kappa(s) = Phi(s) a``: arc lengths ``(...,)``, coefficients ``(n,)`` -> ``(..., 3)`` (1/mm)."""
         return jnp.einsum("...rn,n->...r", self.matrix(s), coefficients)
+
+
+def dictionary_functions(kind: str, size: int, length_mm: float, s: jax.Array) -> jax.Array:
+    """The dictionary's ``size`` scalar functions at arc lengths ``s``: ``(...,) -> (..., size)``.
+
+    ``bspline3``: ``b_d(s) = B((s - (d - 1) h) / h)``, ``h = L / (size - 3)``, with the cardinal cubic B-spline
+    ``B(x) = 2/3 - x^2 + |x|^3 / 2`` for ``|x| < 1``, ``(2 - |x|)^3 / 6`` for ``1 <= |x| < 2``, else 0.
+    ``hat``: ``b_d(s) = max(0, 1 - |s / h - d|)``, ``h = L / (size - 1)``.
+    """
+    s = jnp.asarray(s, jnp.float64)[..., None]
+    index = jnp.arange(size)
+    if kind == "hat":
+        return jnp.maximum(0.0, 1.0 - jnp.abs(s * ((size - 1) / length_mm) - index))
+    if kind != "bspline3":
+        raise ValueError(f"unknown dictionary {kind!r}; choose one of {DICTIONARIES}")
+    x = jnp.abs(s * ((size - 3) / length_mm) - (index - 1))
+    near = 2.0 / 3.0 - x**2 + 0.5 * x**3
+    far = jnp.maximum(2.0 - x, 0.0) ** 3 / 6.0
+    return jnp.where(x < 1.0, near, far)
+
+
+def _dictionary_knots(kind: str, size: int, length_mm: float) -> tuple[float, ...]:
+    """Interior arc lengths where the dictionary's pieces join."""
+    pieces = size - 3 if kind == "bspline3" else size - 1
+    return tuple(length_mm * j / pieces for j in range(1, pieces))
+
+
+def trainable_basis(arm: Arm, weights, kind: str = "bspline3", name: str = "trainable") -> Basis:
+    """A basis of ``k`` vector functions given by weights ``(k, C, D)`` over a dictionary of ``D`` functions
+    (see the module docstring); ``C`` is the arm's number of active strains. The weights stay traced."""
+    weights = jnp.asarray(weights, jnp.float64)
+    if kind not in DICTIONARIES:
+        raise InputError(f"unknown dictionary {kind!r}; choose one of {list(DICTIONARIES)}", key="dictionary")
+    minimum = 4 if kind == "bspline3" else 2
+    if weights.ndim != 3 or weights.shape[1] != len(arm.strains) or weights.shape[2] < minimum:
+        raise InputError(f"weights must have shape (k, {len(arm.strains)}, D) with D >= {minimum}, got "
+                         f"{weights.shape}", key="weights")
+    size = weights.shape[2]
+    return Basis(name, "dictionary", 0, arm.length_mm, arm.strain_indices, weights.shape[0],
+                 _dictionary_knots(kind, size, arm.length_mm), dictionary=kind, weights=weights)
+
+
+def dictionary_weights(basis_: Basis, size: int, kind: str = "bspline3", samples: int = 513) -> jax.Array:
+    """Weights ``(n, C, size)`` of the dictionary's least-squares fit to ``basis_``'s functions over ``[0, L]``
+    (exact where ``basis_`` lies in the dictionary's span): a trainable start that looks like ``basis_``."""
+    s = jnp.asarray(np.union1d(np.linspace(0.0, basis_.length_mm, samples), basis_.knots_mm))
+    atoms = dictionary_functions(kind, size, basis_.length_mm, s)  # (S, D)
+    phi = basis_.matrix(s)[:, list(basis_.strain_indices), :]  # (S, C, n)
+    fit = jnp.linalg.pinv(atoms) @ phi.reshape(s.shape[0], -1)  # (D, C * n)
+    return jnp.transpose(fit.reshape(size, len(basis_.strain_indices), -1), (2, 1, 0))
 
 
 def _family_basis(family: str, order: int, arm: Arm) -> Basis:
@@ -206,6 +271,8 @@ def load_basis(path: str | Path, arm: Arm) -> Basis:
     if not np.all(np.isfinite(values)):
         raise fail("functions contain a non-finite number", "functions")
     name = doc.get("name") or path.stem
+    if "dictionary" in doc:
+        return _dictionary_from(doc["dictionary"], arm, str(name), fail)
     return Basis(str(name), "custom", 0, arm.length_mm, arm.strain_indices, values.shape[0],
                  tuple(float(x) for x in s[1:-1]), jnp.asarray(s), jnp.asarray(values))
 
@@ -226,7 +293,26 @@ def save_basis(
         "s_mm": [float(x) for x in s_mm],
         "functions": np.transpose(phi, (2, 0, 1)).tolist(),
     }
+    if basis_.family == "dictionary":
+        doc["dictionary"] = {"kind": basis_.dictionary, "size": int(basis_.weights.shape[-1]),
+                             "weights": np.asarray(basis_.weights).tolist()}
     Path(path).write_text(json.dumps(doc))
+
+
+def _dictionary_from(entry, arm: Arm, name: str, fail) -> Basis:
+    """A trainable basis from a file's ``dictionary`` entry ``{"kind", "size", "weights"}``."""
+    if not isinstance(entry, dict) or entry.get("kind") not in DICTIONARIES:
+        raise fail(f"dictionary must be an object with kind one of {list(DICTIONARIES)}", "dictionary.kind")
+    try:
+        weights = np.asarray(entry.get("weights"), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise fail("weights must be a nested list of numbers", "dictionary.weights") from None
+    if weights.ndim != 3 or weights.shape[2] != entry.get("size") or not np.all(np.isfinite(weights)):
+        raise fail(f"weights must be finite with shape (k, {len(arm.strains)}, size)", "dictionary.weights")
+    try:
+        return trainable_basis(arm, weights, entry["kind"], name)
+    except InputError as error:
+        raise fail(error.reason, "dictionary.weights") from None
 
 
 def _refuse_constant(token: str):

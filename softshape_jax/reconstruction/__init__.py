@@ -7,7 +7,7 @@ blocks: :func:`make_problem` (the objective's inputs), :func:`objective_and_tip`
 basis), and :func:`solve_frames` (seeding, slotted solve and summary of one batch).
 """
 
-from ._batching import solve_batch
+from ._batching import final_solve, solve_batch, solve_in_slots
 from ._config import (
     DEFAULT_LOSS_SCALE_PX,
     DEFAULT_MAX_RMS_PX,
@@ -34,6 +34,7 @@ from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
 __all__ = ["DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX", "DEFAULT_STRAIN_PRIOR", "BatchPolicy", "Estimate",
            "FrameSummary", "Problem", "ReconstructConfig", "Result", "Tracker", "configured",
+           "final_solve", "solve_in_slots",
            "constant_strain_grid", "grid_search", "lift_matrix", "make_problem", "masked", "objective_and_tip",
            "objective_residual", "reconstruct", "reconstruct_sequence", "screen", "seeds", "solve_batch",
            "solve_frames", "strain_prior_factor", "summarise", "summarise_batch", "track_step"]
