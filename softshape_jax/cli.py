@@ -13,14 +13,11 @@ import argparse
 import os
 import sys
 import time
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from ._errors import InputError
-
-DEMO_DATASET = "br2_demo"
 
 
 def _reconstruct_and_report(dataset_dir: Path, out: Path, args: argparse.Namespace) -> None:
@@ -69,12 +66,12 @@ def _cmd_reconstruct(args: argparse.Namespace) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> None:
-    example = resources.files("softshape_jax") / "data" / DEMO_DATASET
-    with resources.as_file(example) as folder:
-        out = Path(args.out) / "results.json"
-        print(f"Reconstructing the bundled simulated BR2 example ({folder.name}) with basis {args.basis}")
-        _reconstruct_and_report(folder, out, args)
-        _report_truth(folder / "truth.json", out)
+    from .io import demo_folder
+
+    folder, out = demo_folder(), Path(args.out) / "results.json"
+    print(f"Reconstructing the bundled simulated BR2 example ({folder.name}) with basis {args.basis}")
+    _reconstruct_and_report(folder, out, args)
+    _report_truth(folder / "truth.json", out)
 
 
 def _report_truth(truth_path: Path, results_path: Path) -> None:

@@ -3,13 +3,14 @@
 One frame of the bundled BR2 example is solved in a trainable (cubic B-spline dictionary) basis; the solution,
 the tip position and the solved cost are differentiated with respect to the basis weights, the base pose, one
 camera parameter and one observed pixel, by ``jax.grad`` (reverse mode through the custom JVP) and compared with
-``(F(theta + h d) - F(theta - h d)) / 2h`` where every ``F`` is a fresh solve to machine precision.
+central differences ``(F(theta + h d) - F(theta - h d)) / 2h`` (Richardson-extrapolated) where every ``F``
+is a fresh solve to machine precision.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from importlib import resources
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -30,17 +31,21 @@ from softshape_jax.reconstruction import objective_and_tip, strain_prior_factor
 from softshape_jax.solve import ImplicitAdjoint, SolverOptions, Status, levenberg_marquardt
 
 FRAME = 9
-TIGHT = SolverOptions(ftol=1e-15, xtol=1e-15, gtol=1e-15)
+TIGHT = SolverOptions(ftol=0.0, xtol=1e-15, gtol=1e-15)
+"""Solves to machine precision: no stop on a small cost reduction (``ftol`` leaves ``x`` ~ sqrt(ftol) from the
+minimum, which the comparisons below would see)."""
+pytestmark = pytest.mark.slow
 STEP = 1e-2
-"""Central-difference step along directions scaled to move the fit by about a pixel per unit: truncation
-~ h^2, re-solve noise ~ 1e-15 / h."""
+"""Central-difference step along directions scaled to move the fit by about a pixel per unit, extrapolated
+(Richardson, steps h and h/2) so that truncation is ~ h^4; a smaller step drowns in the re-solves' own noise
+(their stopping tests end them ~1e-12 from the exact minimum)."""
 STEPS = 12
 """Integration steps of the trainable basis: the test is of derivatives, not of the integrator's accuracy."""
 
 
 @pytest.fixture(scope="module")
 def setting():
-    dataset = ss.load_dataset(resources.files("softshape_jax") / "data" / "br2_demo")
+    dataset = ss.load_dataset(ss.io.demo_folder())
     arm = dataset.arm
     weights = dictionary_weights(ss.basis("poly1", arm), 8)
     start = ss.reconstruct(dataset, trainable_basis(arm, weights), steps=STEPS).coefficients[FRAME]
@@ -91,8 +96,12 @@ OUTPUTS = {"solution": lambda x, tip, cost: x @ jnp.array([1.0, -2.0, 0.5, 3.0])
 
 
 @pytest.fixture(scope="module")
-def measured(setting):
-    solve = _solver(setting)
+def solve(setting):
+    return _solver(setting)
+
+
+@pytest.fixture(scope="module")
+def measured(setting, solve):
     dataset = setting["dataset"]
     pixels, observed = jnp.asarray(dataset.observations[FRAME]), jnp.asarray(dataset.observed[FRAME])
     theta = _theta(setting)
@@ -106,7 +115,10 @@ def measured(setting):
         def moved(t, d=direction):
             return outputs(jax.tree_util.tree_map(lambda a, b: a + t * b, theta, d))
 
-        numeric = (moved(STEP) - moved(-STEP)) / (2 * STEP)
+        def central(h):
+            return (moved(h) - moved(-h)) / (2 * h)
+
+        numeric = (4.0 * central(STEP / 2) - central(STEP)) / 3.0
         analytic = sum(jnp.tensordot(g, d, axes=d.ndim) for g, d in zip(gradients, direction, strict=True))
         for index, out_name in enumerate(OUTPUTS):
             rows[out_name, direction_name] = float(analytic[index]), float(numeric[index])
@@ -121,8 +133,7 @@ def test_gradient_through_the_solve_matches_central_differences_of_re_solves(mea
     assert abs(analytic - numeric) <= 1e-5 * abs(numeric), (analytic, numeric)
 
 
-def test_forward_mode_agrees_with_reverse_mode(setting):
-    solve = _solver(setting)
+def test_forward_mode_agrees_with_reverse_mode(setting, solve):
     dataset = setting["dataset"]
     pixels, observed = jnp.asarray(dataset.observations[FRAME]), jnp.asarray(dataset.observed[FRAME])
     theta = _theta(setting)
@@ -130,13 +141,12 @@ def test_forward_mode_agrees_with_reverse_mode(setting):
     _, tangent = jax.jvp(lambda t: solve(t, pixels, observed)[1], (theta,), (direction,))
     _, pullback = jax.vjp(lambda t: solve(t, pixels, observed)[1], theta)
     for axis in range(3):
-        cotangent = pullback(jnp.eye(3)[axis])
+        (cotangent,) = pullback(jnp.eye(3)[axis])
         reverse = sum(float(jnp.sum(g * d)) for g, d in zip(cotangent, direction, strict=True))
         np.testing.assert_allclose(float(tangent[axis]), reverse, rtol=1e-10, atol=1e-12)
 
 
-def test_gradient_under_vmap_over_frames_equals_frame_by_frame(setting):
-    solve = _solver(setting)
+def test_gradient_under_vmap_over_frames_equals_frame_by_frame(setting, solve):
     dataset = setting["dataset"]
     frames = [FRAME, FRAME + 1]
     pixels, observed = jnp.asarray(dataset.observations[frames]), jnp.asarray(dataset.observed[frames])
@@ -147,9 +157,12 @@ def test_gradient_under_vmap_over_frames_equals_frame_by_frame(setting):
 
     batched = jax.jit(jax.vmap(jax.grad(tip_x), in_axes=(None, 0, 0)))(theta, pixels, observed)
     for row in range(2):
-        single = jax.grad(tip_x)(theta, pixels[row], observed[row])
+        single = jax.jit(jax.grad(tip_x))(theta, pixels[row], observed[row])
         for b, s in zip(batched, single, strict=True):
-            np.testing.assert_allclose(np.asarray(b[row]), np.asarray(s), rtol=1e-9, atol=1e-14)
+            # Batched and single solves take different rounding paths and stop ~1e-10 apart (xtol), which
+            # moves the gradient by ~1e-8 of its size.
+            scale = float(np.max(np.abs(np.asarray(s))))
+            np.testing.assert_allclose(np.asarray(b[row]), np.asarray(s), rtol=1e-6, atol=1e-7 * scale)
 
 
 def test_gauss_newton_adjoint_is_exact_for_noise_free_data(setting):
@@ -191,3 +204,14 @@ def test_undetermined_twist_of_a_straight_arm_gives_a_finite_gradient(setting):
     gradient = jax.grad(lambda p: tip_height(p)[0])(pixels)
     assert Status(int(tip_height(pixels)[1])).converged
     assert np.all(np.isfinite(np.asarray(gradient))) and np.any(np.asarray(gradient) != 0.0)
+
+
+def test_the_readme_example_differentiates_a_held_out_tip_error():
+    """The README's example runs as written and its gradient is finite and not zero."""
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    section = readme[readme.index("## Differentiate through the solution"):]
+    code = section[section.index("```python") + len("```python"):section.index("```", section.index("```python") + 9)]
+    namespace: dict = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    gradient = np.asarray(namespace["gradient"])
+    assert gradient.shape == (4, 2, 8) and np.all(np.isfinite(gradient)) and np.any(gradient != 0.0)

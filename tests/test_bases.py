@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from numpy.polynomial import chebyshev, legendre
 
-from softshape_jax import Arm, InputError, basis, load_basis, save_basis
+from softshape_jax import BR2, Arm, InputError, basis, load_basis, reconstruct, save_basis
+from softshape_jax.model import dictionary_functions, dictionary_weights, trainable_basis
+from softshape_jax.reconstruction import lift_matrix, strain_prior_factor
 
 ARM = Arm(length_mm=287.0, radius_mm=12.0, strains=("twist", "bend_y"))
 S = jnp.linspace(0.0, 287.0, 57)
@@ -140,3 +142,92 @@ def test_non_finite_values_in_custom_basis_are_refused(tmp_path):
                                                       "[1.0, 0.0], [NaN, 0.0], [1.0, 0.0]"))
     with pytest.raises(InputError, match="non-finite"):
         load_basis(path, ARM)
+
+
+# --- the trainable basis ------------------------------------------------------------------------------------------
+
+
+def _demo():
+    from softshape_jax import load_dataset
+    from softshape_jax.io import demo_folder
+
+    return load_dataset(demo_folder())
+
+
+def test_cubic_b_spline_dictionary_is_a_partition_of_unity_and_holds_the_quadratics():
+    s = jnp.linspace(0.0, BR2.length_mm, 1001)
+    atoms = np.asarray(dictionary_functions("bspline3", 12, BR2.length_mm, s))
+    np.testing.assert_allclose(atoms.sum(axis=1), 1.0, atol=1e-14)
+    assert atoms.min() >= 0.0
+    poly2 = basis("poly2", BR2)
+    fitted = trainable_basis(BR2, dictionary_weights(poly2, 12))
+    np.testing.assert_allclose(np.asarray(fitted.matrix(s)), np.asarray(poly2.matrix(s)), atol=1e-12)
+    pwc2 = basis("pwc2", BR2)  # not in the span: the fit is only close
+    approximate = trainable_basis(BR2, dictionary_weights(pwc2, 12))
+    assert np.max(np.abs(np.asarray(approximate.matrix(s) - pwc2.matrix(s)))) > 0.1
+
+
+def test_trainable_hat_basis_reconstructs_like_the_custom_basis_of_its_samples(tmp_path):
+    """Hats on D equally spaced nodes are exactly the linear interpolation of their node values."""
+
+    dataset = _demo()
+    arm = dataset.arm
+    nodes = np.linspace(0.0, arm.length_mm, 9)
+    rng = np.random.default_rng(4)
+    functions = np.stack([np.stack([1.0 + 0.3 * rng.normal(size=9), 0.2 * rng.normal(size=9)], -1),
+                          np.stack([0.2 * rng.normal(size=9), 1.0 + 0.3 * rng.normal(size=9)], -1),
+                          np.stack([np.zeros(9), nodes / arm.length_mm], -1)])  # (3, S, C)
+    path = tmp_path / "custom.json"
+    path.write_text(json.dumps({"format": "softshape-basis/1", "name": "custom", "length_mm": arm.length_mm,
+                                "strains": list(arm.strains), "s_mm": nodes.tolist(),
+                                "functions": functions.tolist()}))
+    custom = load_basis(path, arm)
+    trainable = trainable_basis(arm, np.transpose(functions, (0, 2, 1)), kind="hat")
+    s = jnp.linspace(0.0, arm.length_mm, 777)
+    np.testing.assert_allclose(np.asarray(trainable.matrix(s)), np.asarray(custom.matrix(s)), atol=1e-15)
+    ours, theirs = reconstruct(dataset, trainable), reconstruct(dataset, custom)
+    np.testing.assert_allclose(np.asarray(ours.cost), np.asarray(theirs.cost), rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(ours.coefficients), np.asarray(theirs.coefficients), rtol=1e-9,
+                               atol=1e-12)
+
+
+def test_trainable_basis_file_round_trip_keeps_its_dictionary(tmp_path):
+    weights = np.asarray(dictionary_weights(basis("poly1", BR2), 10))
+    weights = weights + 1e-3 * np.random.default_rng(2).normal(size=weights.shape)
+    original = trainable_basis(BR2, weights, name="learned")
+    save_basis(tmp_path / "learned.json", original)
+    document = json.loads((tmp_path / "learned.json").read_text())
+    assert document["dictionary"]["kind"] == "bspline3" and document["dictionary"]["size"] == 10
+    loaded = load_basis(tmp_path / "learned.json", BR2)
+    assert loaded.family == "dictionary" and loaded.name == "learned" and loaded.knots_mm == original.knots_mm
+    np.testing.assert_array_equal(np.asarray(loaded.weights), weights)
+    document["dictionary"]["weights"] = document["dictionary"]["weights"][:1]
+    document["dictionary"]["size"] = 3
+    (tmp_path / "bad.json").write_text(json.dumps(document))
+    with pytest.raises(InputError, match="dictionary.weights"):
+        load_basis(tmp_path / "bad.json", BR2)
+
+
+def test_lift_and_prior_are_differentiable_in_the_basis_weights():
+    """The prior's factor satisfies |R a|^2 = L int |kappa|^2 ds, and its gradient in the weights matches central
+    differences (a Cholesky factor, so the repeated eigenvalues of pwc-like Gram matrices do no harm)."""
+    weights = jnp.asarray(dictionary_weights(basis("poly1", BR2), 8))
+    a = jnp.array([0.01, -0.02, 0.005, 0.003])
+    s = np.linspace(0.0, BR2.length_mm, 20001)
+    kappa = np.asarray(trainable_basis(BR2, weights).strain(jnp.asarray(s), a))
+    quadrature = BR2.length_mm * np.trapezoid(np.sum(kappa**2, axis=1), s)
+    factor = strain_prior_factor(trainable_basis(BR2, weights))
+    np.testing.assert_allclose(float(jnp.sum((factor @ a) ** 2)), quadrature, rtol=1e-6)
+
+    def prior_cost(w):
+        return jnp.sum((strain_prior_factor(trainable_basis(BR2, w)) @ a) ** 2)
+
+    def lift_entry(w):
+        return lift_matrix(basis("pwc1", BR2), trainable_basis(BR2, w))[1, 1]
+
+    direction = jnp.asarray(np.random.default_rng(1).normal(size=weights.shape))
+    for function in (prior_cost, lift_entry):
+        analytic = float(jnp.sum(jax.grad(function)(weights) * direction))
+        h = 1e-6
+        numeric = float((function(weights + h * direction) - function(weights - h * direction)) / (2 * h))
+        assert np.isfinite(analytic) and abs(analytic - numeric) <= 1e-6 * max(abs(numeric), 1e-8)

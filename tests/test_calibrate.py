@@ -8,7 +8,6 @@ import pytest
 from softshape_jax import InputError, load_dataset
 from softshape_jax.calibration import calibrate, calibrate_base_pose, calibrate_tracker
 from softshape_jax.cli import main
-from softshape_jax.simulation import RigConfig, simulate
 
 
 def _errors(estimate, truth):
@@ -19,13 +18,21 @@ def _errors(estimate, truth):
 
 
 @pytest.fixture(scope="module")
-def rig(tmp_path_factory):
-    folder = simulate(tmp_path_factory.mktemp("rig"), RigConfig(grid=6, seed=3))
+def data(simulated_rig):
+    """The shared 6 x 6 simulated rig (seed 3), its dataset without a base pose and its truth."""
+    folder = simulated_rig(6, 3)
     truth = json.loads((folder / "truth.json").read_text())
     dataset = load_dataset(folder).with_base_pose(None)
-    return folder, dataset, truth, calibrate(dataset)
+    return folder, dataset, truth
 
 
+@pytest.fixture(scope="module")
+def rig(data):
+    _, dataset, _ = data
+    return (*data, calibrate(dataset))
+
+
+@pytest.mark.slow  # the first user of ``rig``: ``calibrate`` on 36 frames
 def test_base_pose_is_recovered_from_the_frames(rig):
     _, _, truth, found = rig
     angle, distance = _errors(found.base_pose, truth["base_pose"])
@@ -33,6 +40,7 @@ def test_base_pose_is_recovered_from_the_frames(rig):
     assert found.base_rms_px < 2.0  # 1 px noise per coordinate
 
 
+@pytest.mark.slow
 def test_tracker_transforms_are_recovered(rig):
     _, _, truth, found = rig
     angle, distance = _errors(found.X_mag_cam, truth["X_mag_cam"])
@@ -45,11 +53,13 @@ def test_tracker_transforms_are_recovered(rig):
     np.testing.assert_allclose(sensor[0, :3], [1.0, 0.0, 0.0], atol=1e-12)  # rotation about body x only
 
 
-def test_seed_experiment_calibration_on_a_10x10_set(tmp_path):
+@pytest.mark.slow
+def test_seed_experiment_calibration_on_a_10x10_set(rig_10x10):
     """The issue's acceptance set: 100 frames, 1 px noise. Measured on seeds 0 / 1 / 2: X_mag_cam 0.12 / 0.21 /
     0.17 deg and 0.6-1.1 mm, X_tip_sen 0.49 / 0.38 / 0.19 deg and 0.2-0.5 mm, base pose 0.06 / 1.90 / 0.85 deg
-    (roll about the base tangent, see ``_joint_fit``) and 0.05 mm."""
-    folder = simulate(tmp_path, RigConfig(grid=10, seed=0))
+    (roll about the base tangent, see ``_joint_fit``) and 0.05 mm. The set is the shared ``rig_10x10``
+    (``RigConfig(grid=10, seed=0)``, also solved by the reconstruction tests)."""
+    folder = rig_10x10
     truth = json.loads((folder / "truth.json").read_text())
     found = calibrate(load_dataset(folder).with_base_pose(None))
     for name in ("X_mag_cam", "X_tip_sen", "base_pose"):
@@ -57,23 +67,24 @@ def test_seed_experiment_calibration_on_a_10x10_set(tmp_path):
         assert angle < 1.0 and distance < 2.0, (name, angle, distance)
 
 
-def test_base_pose_fit_refuses_too_few_frames(rig):
-    _, dataset, _, _ = rig
+def test_base_pose_fit_refuses_too_few_frames(data):
+    _, dataset, _ = data
     two = type(dataset)(**{**dataset.__dict__, "frame_ids": dataset.frame_ids[:2],
                            "observations": dataset.observations[:2], "observed": dataset.observed[:2]})
     with pytest.raises(InputError, match="at least 3 frames"):
         calibrate_base_pose(two)
 
 
-def test_tracker_fit_refuses_a_dataset_without_tracker_data(rig):
-    _, dataset, truth, _ = rig
+def test_tracker_fit_refuses_a_dataset_without_tracker_data(data):
+    _, dataset, truth = data
     silent = type(dataset)(**{**dataset.__dict__, "has_tracker": np.zeros_like(dataset.has_tracker)})
     with pytest.raises(InputError, match="no frame has tracker data"):
         calibrate_tracker(silent, np.asarray(truth["base_pose"]))
 
 
-def test_cli_writes_the_calibrated_copy_and_calibration_json(rig, tmp_path, capsys):
-    folder, _, _, _ = rig
+@pytest.mark.slow
+def test_cli_writes_the_calibrated_copy_and_calibration_json(data, tmp_path, capsys):
+    folder, _, _ = data
     doc = json.loads((folder / "dataset.json").read_text())
     doc["base_pose"] = None
     source = tmp_path / "uncalibrated"

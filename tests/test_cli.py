@@ -122,6 +122,7 @@ def custom_basis_file(simulated):
     return path
 
 
+@pytest.mark.slow  # one compilation per basis: ~20 s each on two cores
 @pytest.mark.parametrize("name", ["pwc1", "pwc3", "poly2", "cheb2", "fourier1", "lin3", "custom"])
 def test_basis_option_accepts_every_family_and_a_basis_file(simulated, custom_basis_file, tmp_path, name):
     arm = load_dataset(simulated).arm

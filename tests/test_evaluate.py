@@ -7,20 +7,25 @@ import pytest
 from softshape_jax import InputError
 from softshape_jax.cli import main
 from softshape_jax.evaluation import evaluate_to_folder, table_markdown
-from softshape_jax.simulation import RigConfig, simulate
 
 KEYS = {"E1_mean", "E1_std", "E1_max", "E2_mean", "E2_std", "E2_max"}
 
 
 @pytest.fixture(scope="module")
-def evaluated(tmp_path_factory):
-    folder = simulate(tmp_path_factory.mktemp("rig"), RigConfig(grid=5, seed=11))
+def folder(simulated_rig):
+    """The shared 5 x 5 simulated rig (seed 11): read only, the refusal tests copy what they change."""
+    return simulated_rig(5, 11)
+
+
+@pytest.fixture(scope="module")
+def evaluated(folder, tmp_path_factory):
     out = tmp_path_factory.mktemp("evaluation") / "out"
     evaluation, written = evaluate_to_folder(folder, ["pwc1", "pwc2", "poly2"], out,
                                              truth_path=folder / "truth.json")
     return folder, evaluation, written
 
 
+@pytest.mark.slow  # ``evaluated`` calibrates and solves three bases: ~5 min on two busy cores
 def test_table_json_has_every_basis_with_both_regions(evaluated):
     _, _, out = evaluated
     rows = json.loads((out / "table.json").read_text())["rows"]
@@ -31,6 +36,7 @@ def test_table_json_has_every_basis_with_both_regions(evaluated):
         assert row["region_a"]["E1_max"] <= row["all"]["E1_max"]
 
 
+@pytest.mark.slow
 def test_tracker_errors_agree_with_truth_errors_within_tracker_noise(evaluated):
     _, evaluation, _ = evaluated
     for row in evaluation.rows:
@@ -39,11 +45,13 @@ def test_tracker_errors_agree_with_truth_errors_within_tracker_noise(evaluated):
         assert abs(row["all"]["E2_mean"] - row["truth_all"]["E2_mean"]) < 1.5
 
 
+@pytest.mark.slow
 def test_region_a_is_the_more_bent_half(evaluated):
     _, evaluation, _ = evaluated
     assert evaluation.region_a.sum() == evaluation.region_a.size // 2
 
 
+@pytest.mark.slow
 def test_markdown_bolds_the_best_row(evaluated):
     _, evaluation, out = evaluated
     best = min(evaluation.rows, key=lambda row: row["all"]["E1_mean"])["basis"]
@@ -53,6 +61,7 @@ def test_markdown_bolds_the_best_row(evaluated):
     assert len(bold_rows) == 1 and bold_rows[0].startswith(f"| {best} |")
 
 
+@pytest.mark.slow
 def test_figures_are_written_as_png(evaluated):
     _, _, out = evaluated
     names = sorted(p.name for p in out.glob("*.png"))
@@ -71,9 +80,7 @@ def _copy_with(folder, tmp_path, change):
     return target
 
 
-def test_refuses_a_dataset_without_tracker_data(evaluated, tmp_path, capsys):
-    folder, _, _ = evaluated
-
+def test_refuses_a_dataset_without_tracker_data(folder, tmp_path, capsys):
     def drop_tracker(doc):
         for frame in doc["frames"]:
             frame.pop("tracker")
@@ -84,8 +91,7 @@ def test_refuses_a_dataset_without_tracker_data(evaluated, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_refuses_an_unknown_basis_and_a_two_frame_dataset(evaluated, tmp_path):
-    folder, _, _ = evaluated
+def test_refuses_an_unknown_basis_and_a_two_frame_dataset(folder, tmp_path):
     with pytest.raises(InputError, match="unknown basis 'spline9'"):
         evaluate_to_folder(folder, ["pwc2", "spline9"], tmp_path / "o1")
 

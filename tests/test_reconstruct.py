@@ -27,7 +27,6 @@ from softshape_jax.reconstruction import (
     reconstruct_sequence,
     strain_prior_factor,
 )
-from softshape_jax.simulation import RigConfig, simulate
 from softshape_jax.solve import Status
 
 GRID = 10
@@ -39,9 +38,10 @@ BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
 
 
 @pytest.fixture(scope="module")
-def rig(tmp_path_factory):
-    """A 100-frame simulated dataset (1 px noise) with its truth and the pieces plain-array calls need."""
-    folder = simulate(tmp_path_factory.mktemp("rig"), RigConfig(grid=GRID, pixel_noise=1.0, seed=0))
+def rig(rig_10x10):
+    """A 100-frame simulated dataset (1 px noise, seed 0: the shared ``rig_10x10``) with its truth and the pieces
+    plain-array calls need."""
+    folder = rig_10x10
     dataset = load_dataset(folder)
     truth = json.loads((folder / "truth.json").read_text())
     assert [f["id"] for f in truth["frames"]] == list(dataset.frame_ids)
@@ -167,6 +167,7 @@ def scipy_fits(rig):
     return dict(costs=costs, statuses=statuses, residual=residual)
 
 
+@pytest.mark.slow  # ``scipy_fits``: eleven scipy fits per frame, 100 frames
 def test_result_cost_is_the_sum_of_squares_of_the_objective(rig, batch, scipy_fits):
     """``Result.cost`` is twice the solver's ``0.5 sum r^2``: the plain sum of squares of the residuals that
     the comparison with scipy rebuilds (so the two are compared like with like)."""
@@ -189,10 +190,12 @@ def _check_against_scipy(batch, scipy_fits, frames):
     assert np.all(ours <= 1.01 * best), f"worst cost / best {np.max(ours / best):.4f}"
 
 
+@pytest.mark.slow
 def test_costs_match_or_beat_scipy_on_every_bent_frame(rig, batch, scipy_fits):
     _check_against_scipy(batch, scipy_fits, rig["bend_psi"] > 0)
 
 
+@pytest.mark.slow
 def test_costs_match_or_beat_scipy_on_every_frame(rig, batch, scipy_fits):
     _check_against_scipy(batch, scipy_fits, np.ones(FRAMES, dtype=bool))
 
@@ -200,6 +203,7 @@ def test_costs_match_or_beat_scipy_on_every_frame(rig, batch, scipy_fits):
 # --- 2. exact recovery inside a basis span ----------------------------------------------------------------------
 
 
+@pytest.mark.slow  # one compilation per basis and arm (single-frame batches)
 @pytest.mark.parametrize(("basis_name", "coefficients"), [
     ("pwc2", [0.004, 0.006, 0.007, 0.012]),
     ("poly2", [0.004, 0.008, -0.001, 0.003, 0.0005, 0.001]),
@@ -215,6 +219,7 @@ def test_recovers_shapes_inside_the_basis_span(rig, basis_name, coefficients):
     assert float(result.rms_px[0]) < 1e-6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("strains", "coefficients"), [
     (("bend_y",), [0.004, 0.009]),
     (("twist", "bend_y", "bend_z"), [0.004, 0.006, 0.0015, 0.007, 0.012, -0.002]),
@@ -317,6 +322,7 @@ def outliers(rig):
     return dict(pixels=pixels, linear=reconstruct(pixels, "pwc2", loss_scale=2.0, **rig["settings"]))
 
 
+@pytest.mark.slow  # one compilation per loss
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_robust_loss_resists_outliers(rig, batch, outliers, loss):
     robust = reconstruct(outliers["pixels"], "pwc2", loss=loss, loss_scale=2.0, **rig["settings"])
@@ -437,7 +443,7 @@ def test_tracker_steps_give_finite_converged_output(rig, batch):
     for k in _snake(descending=True)[:5]:
         out = tracker.step(rig["pixels"][k])
         assert out.converged and Status(int(out.status)).word == "converged"
-        for value in out.values():
+        for value in out._asdict().values():
             assert np.all(np.isfinite(np.asarray(value)))
         assert float(out.cost) <= float(batch.cost[k]) * (1 + 1e-6)
         np.testing.assert_allclose(np.asarray(out.tip_pose)[:3, 3], _tips(batch)[k], atol=1e-3)
@@ -479,8 +485,8 @@ def test_grid_search_brackets_a_constant_strain_shape(rig, twist_rad, bend_rad):
     np.testing.assert_allclose(zero_cost, 0.5 * np.sum(np.asarray(zero_residual) ** 2), rtol=1e-10)
 
 
-def test_second_dataset_of_the_same_shape_does_not_recompile(batch, tmp_path):
-    other = load_dataset(simulate(tmp_path, RigConfig(grid=GRID, pixel_noise=0.5, seed=1)))
+def test_second_dataset_of_the_same_shape_does_not_recompile(batch, simulated_rig):
+    other = load_dataset(simulated_rig(GRID, 1, pixel_noise=0.5))
     compiled = (reconstruction.grid_search, reconstruction.solve_batch, reconstruction.summarise_batch)
     before = [fn._cache_size() for fn in compiled]
     with _CompileCounter() as counter:

@@ -8,12 +8,12 @@ import pytest
 
 from softshape_jax import InputError, load_dataset
 from softshape_jax.calibration import tracker_poses
-from softshape_jax.simulation import RigConfig, simulate
+from softshape_jax.simulation import RigConfig
 
 
 @pytest.fixture(scope="module")
-def rig(tmp_path_factory):
-    folder = simulate(tmp_path_factory.mktemp("sim"), RigConfig(grid=3, seed=5, images=True, pixel_noise=0.5))
+def rig(simulated_rig):
+    folder = simulated_rig(3, 5, images=True, pixel_noise=0.5)
     return folder, load_dataset(folder), json.loads((folder / "truth.json").read_text())
 
 
@@ -60,10 +60,10 @@ def test_images_show_white_bands_at_the_marker_edges(rig):
     assert np.median(band_levels) > 200 and min(band_levels) > 125, band_levels
 
 
-def test_images_do_not_change_the_edges_or_the_readings(rig, tmp_path):
+def test_images_do_not_change_the_edges_or_the_readings(rig, simulated_rig):
     """The images' noise is drawn from a stream of its own: a seed gives the same data with or without them."""
     folder, dataset, _ = rig
-    plain = load_dataset(simulate(tmp_path, RigConfig(grid=3, seed=5, images=False, pixel_noise=0.5)))
+    plain = load_dataset(simulated_rig(3, 5, images=False, pixel_noise=0.5))
     np.testing.assert_array_equal(plain.observations, dataset.observations)
     np.testing.assert_array_equal(plain.observed, dataset.observed)
     np.testing.assert_array_equal(plain.tracker_position_mm, dataset.tracker_position_mm)

@@ -155,14 +155,43 @@ def _roll(pose: np.ndarray, angle: float) -> np.ndarray:
     return pose @ np.asarray(se3_exp(jnp.asarray([angle, 0.0, 0.0, 0.0, 0.0, 0.0])))
 
 
+def _moved_frame_residual(a: jax.Array, data) -> jax.Array:
+    """One frame's objective residuals with its base pose moved to ``X0 exp(xi)``; ``data = (xi, model, prior,
+    frame)``."""
+    xi, model, prior, frame = data
+    return objective_residual(a, (model, prior, frame._replace(base_pose=_perturbed(frame.base_pose, xi))))
+
+
+def _reduced_residual(xi: jax.Array, data) -> jax.Array:
+    """Variable projection: every frame's residuals ``(F * m,)`` at its coefficients re-solved for the base pose
+    ``X0 exp(xi)``; ``data = (model, prior, frames, starts)``.
+
+    Its Jacobian in ``xi`` comes from the inner solves' implicit adjoint with the Gauss-Newton Hessian:
+    ``dr/dxi = J_xi + J_a da*/dxi`` with ``da*/dxi = -(J_a^T J_a)^+ d(J_a^T r)/dxi``, Kaufman's projected Jacobian
+    ``(I - J_a J_a^+) J_xi`` plus the second-order term of the residuals left at the optimum.
+    """
+    model, prior, frames, starts = data
+
+    def solved(a, frame):
+        return levenberg_marquardt(_moved_frame_residual, a, (xi, model, prior, frame), max_iterations=30,
+                                   adjoint="gauss_newton").residuals
+
+    return jax.vmap(solved)(starts, frames).reshape(-1)
+
+
+@functools.partial(jax.jit, static_argnames=("max_iterations",))
+def _joint_solution(data, *, max_iterations: int):
+    return levenberg_marquardt(_reduced_residual, jnp.zeros(6), data, max_iterations=max_iterations)
+
+
 def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.ndarray,
                strain_prior: float, max_iterations: int = 40) -> tuple[np.ndarray, float]:
     """``X0`` and every frame's coefficients together, by variable projection; returns ``X0`` and the RMS (px).
 
     The joint problem is block-structured (six shared unknowns, ``n`` per frame), so it is solved on the base
-    pose alone: for a trial ``X0`` every frame's coefficients are re-solved (batched), and the Gauss-Newton
-    step in ``X0`` uses each frame's Jacobian with the coefficient directions projected out,
-    ``(I - J_a J_a^+) J_xi`` (Kaufman's form of variable projection). The minimum is the joint minimum.
+    pose alone: the package's Levenberg-Marquardt minimises the reduced residual (:func:`_reduced_residual`),
+    whose every evaluation re-solves all frames (batched) and whose Jacobian the inner solves' implicit adjoint
+    gives. The minimum is the joint minimum.
 
     What the images cannot separate is the roll about the base tangent from a twist concentrated at the base
     (a tube rolled at its base looks the same): only the shape model's regularity and the bending plane near
@@ -173,53 +202,16 @@ def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.
     problem, frames = make_problem(dataset, basis_, ReconstructConfig(strain_prior=strain_prior), base_pose=start,
                                    weights=np.ones(dataset.num_markers))
     frames = jax.tree_util.tree_map(jnp.asarray, frames)
-    model, count = problem.model, dataset.num_frames
-    base = jnp.asarray(start)
-
-    def frame_residual(xi, a, frame):
-        return objective_residual(a, (problem.model, problem.prior, frame._replace(base_pose=_perturbed(base, xi))))
-
-    def moved_frame_residual(a, data):
-        xi, frame = data
-        return frame_residual(xi, a, frame)
-
-    @jax.jit
-    def resolve(xi, coefficients):
-        solve = jax.vmap(lambda a, f: levenberg_marquardt(moved_frame_residual, a, (xi, f), max_iterations=30))
-        solution = solve(coefficients, frames)
-        return solution.x, jnp.sum(solution.residuals**2)
-
-    @jax.jit
-    def reduced_step(xi, coefficients, damping):
-        def pieces(a, frame):
-            r = frame_residual(xi, a, frame)
-            jac_xi, jac_a = jax.jacfwd(frame_residual, argnums=(0, 1))(xi, a, frame)
-            projected = jac_xi - jac_a @ jnp.linalg.lstsq(jac_a, jac_xi)[0]
-            return projected.T @ projected, projected.T @ r
-
-        hessians, gradients = jax.vmap(pieces)(coefficients, frames)
-        hessian, gradient = jnp.sum(hessians, axis=0), jnp.sum(gradients, axis=0)
-        return jnp.linalg.solve(hessian + damping * jnp.diag(jnp.diag(hessian)), -gradient)
-
-    xi = jnp.zeros(6)
-    coefficients, cost = resolve(xi, jnp.asarray(coefficients))
-    damping = 1e-3
-    for _ in range(max_iterations):
-        step = reduced_step(xi, coefficients, damping)
-        trial_coefficients, trial_cost = resolve(xi + step, coefficients)
-        if trial_cost < cost:
-            converged = cost - trial_cost < 1e-10 * cost
-            xi, coefficients, cost, damping = xi + step, trial_coefficients, trial_cost, damping / 3.0
-            if converged or float(jnp.linalg.norm(step)) < 1e-10:
-                break
-        else:
-            damping *= 4.0
-            if damping > 1e8:
-                break
-    pose = np.asarray(_perturbed(base, xi))
-    predicted = jax.vmap(lambda a, f: edge_residuals(model, a, f._replace(base_pose=jnp.asarray(pose))))(
-        coefficients, frames)
-    pixel_error = np.asarray(predicted).reshape(count, -1, 2, 2) / np.asarray(frames.sqrt_weights)[..., None, None]
+    data = (problem.model, problem.prior, frames, jnp.asarray(coefficients))
+    xi = _joint_solution(data, max_iterations=max_iterations).x
+    pose = np.asarray(_perturbed(jnp.asarray(start), xi))
+    moved = frames._replace(base_pose=jnp.broadcast_to(jnp.asarray(pose), frames.base_pose.shape))
+    inner = jax.vmap(lambda a, f: levenberg_marquardt(_moved_frame_residual, a, (jnp.zeros(6), problem.model,
+                                                                                 problem.prior, f),
+                                                      max_iterations=30))
+    coefficients = inner(jnp.asarray(coefficients), moved).x
+    predicted = jax.vmap(lambda a, f: edge_residuals(problem.model, a, f))(coefficients, moved)
+    pixel_error = np.asarray(predicted).reshape(dataset.num_frames, -1, 2, 2)
     distance_sq = np.sum(pixel_error**2, axis=-1)[np.asarray(dataset.observed)]
     return pose, float(np.sqrt(np.mean(distance_sq)))
 

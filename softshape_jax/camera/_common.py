@@ -28,8 +28,6 @@ Hessian of the solver's implicit adjoint needs (with one step, gradients through
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import numbers
 from collections.abc import Callable
 
@@ -47,7 +45,6 @@ NEWTON_STEPS = 10
 MONOTONE_SAMPLES = 32
 """Radii at which the distortion of the OpenCV models is checked to be increasing, out to a point's own."""
 
-static_field = functools.partial(dataclasses.field, metadata={"static": True})
 
 
 # ------------------------------------------------------------------------------------------------------------

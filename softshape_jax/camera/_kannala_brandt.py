@@ -8,6 +8,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
+from .._pytree import static_field
 from ._common import (
     CameraBase,
     apply_K,
@@ -18,7 +19,6 @@ from ._common import (
     polish,
     positive_int,
     safe_hypot,
-    static_field,
 )
 
 

@@ -21,6 +21,7 @@ import numpy as np
 from jax import lax
 
 from .._errors import InputError
+from .._pytree import static_field
 from ._common import (
     CameraBase,
     checked_numbers,
@@ -29,7 +30,6 @@ from ._common import (
     polyval,
     positive_int,
     safe_hypot,
-    static_field,
 )
 
 _LUT_SIZE = 1024

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._pytree import static_field
 from ._common import (
     CameraBase,
     apply_K,
@@ -18,7 +19,6 @@ from ._common import (
     invert_K,
     polish,
     positive_int,
-    static_field,
 )
 
 

@@ -30,6 +30,7 @@ from ..calibration import Calibration, calibrate, tracker_poses
 from ..io import load_dataset
 from ..model import basis as make_basis
 from ..reconstruction import Result, reconstruct
+from ..simulation import truth_tip_poses
 from ._figures import error_map, overlay, shapes_figure
 
 SUMMARY_KEYS = ("E1_mean", "E1_std", "E1_max", "E2_mean", "E2_std", "E2_max")
@@ -137,19 +138,6 @@ def table_markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _truth_tips(path: str | Path, frame_ids: Sequence[str]) -> np.ndarray:
-    """True tip poses ``(F, 4, 4)`` from a simulator ``truth.json``, in the dataset's frame order."""
-    path = Path(path)
-    try:
-        frames = {frame["id"]: frame["tip_pose"] for frame in json.loads(path.read_text())["frames"]}
-    except (OSError, ValueError, KeyError, TypeError) as error:
-        raise InputError(f"not a readable truth file ({error})", file=str(path)) from None
-    missing = [i for i in frame_ids if i not in frames]
-    if missing:
-        raise InputError("the truth has no pose for this frame", file=str(path), frame=missing[0])
-    return np.asarray([frames[i] for i in frame_ids], np.float64)
-
-
 def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str | Path, *,
                        truth_path: str | Path | None = None, calibration_basis: str = "poly3"
                        ) -> tuple[Evaluation, Path]:
@@ -173,7 +161,7 @@ def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str 
     if out.exists() and any(out.iterdir()) and not (out / "table.json").exists():
         raise InputError("refusing to write into a non-empty folder that is not an earlier evaluation",
                          file=str(out))
-    truth = None if truth_path is None else _truth_tips(truth_path, dataset.frame_ids)
+    truth = None if truth_path is None else truth_tip_poses(truth_path, dataset.frame_ids)
     calibration = calibrate(dataset, calibration_basis)
     evaluation = evaluate(dataset, calibration, bases, truth)
 
@@ -207,9 +195,12 @@ def _write_outputs(dataset: Any, calibration: Calibration, evaluation: Evaluatio
     backbones = {name: np.asarray(result.poses(s)[..., :3, 3])[shown]
                  for name, result in evaluation.results.items()}
     shapes_figure(backbones, tracked[shown, :3, 3], folder / "shapes_3d.png")
+    # One colour scale for every basis, so that their maps compare at a glance.
+    shared = tuple(max(float(np.nanmax(errors[i], initial=0.0)) for errors in evaluation.errors.values()) or 1.0
+                   for i in range(2))
     for name, (e1, e2) in evaluation.errors.items():
         error_map(tracked[:, :3, 3], e1, e2, f"{name}: tip errors over the workspace",
-                  folder / f"error_map_{name}.png")
+                  folder / f"error_map_{name}.png", limits=shared)
     best = min(evaluation.rows, key=lambda row: row["all"]["E1_mean"])["basis"]
     result = evaluation.results[best]
     dense = np.asarray(result.poses(np.linspace(0.0, length, 60)))

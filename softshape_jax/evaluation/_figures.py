@@ -1,173 +1,198 @@
-"""Figures as PNG, drawn with OpenCV (no plotting dependency): the seed's Figs. 3, 4 and 5.
+"""Figures as PNG, drawn with matplotlib (Agg, no display needed): the seed's Figs. 3, 4 and 5.
 
-- :func:`overlay`: the estimated silhouette edges (green) and the observed edge points (red) over a frame's
-  image, the tracker's tip (blue) when known (Fig. 3);
-- :func:`shapes_figure`: backbones of several bases for a few frames, seen from the side and from above, with
-  the tracker's tip (Fig. 4);
+- :func:`overlay`: the estimated silhouette edges and the observed edge points over a frame's image, in pixel
+  coordinates, with the tracker's tip when known (Fig. 3);
+- :func:`shapes_figure`: backbones of several bases for a few frames on 3-D axes in the camera frame, with the
+  tracker's tips (Fig. 4);
 - :func:`error_map`: tracked tip positions over the workspace coloured by E1 and by E2 (Fig. 5).
+
+Figures are made with :class:`matplotlib.figure.Figure` and an explicit Agg canvas, never through ``pyplot``:
+no global backend is chosen or changed, and nothing opens a window. matplotlib is imported only when a figure
+is drawn, so importing the package does not pay for it.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import jax.numpy as jnp
 import numpy as np
 
 from ..model import silhouette
 
-BASIS_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75)]
-"""RGB colours, one per basis."""
-TRACKER_BGR = (255, 170, 60)
+BASIS_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]
+"""One colour per basis (matplotlib's first six), repeated when there are more bases."""
+ESTIMATED_COLOUR = "#39ff14"
+"""The estimated edges in image overlays: a bright green that reads on the dark background and the arm."""
+OBSERVED_COLOUR = "#ff2a2a"
+TRACKER_COLOUR = "#3cb4ff"
 """The tracker's tip in image overlays: a light blue that reads on a dark background."""
+DPI = 100
 
 
-def _bgr(rgb):
-    return tuple(int(c) for c in rgb[::-1])
+def _new_figure(width_px: float, height_px: float, layout: str | None = None):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(width_px / DPI, height_px / DPI), dpi=DPI, layout=layout)
+    FigureCanvasAgg(figure)  # attaches itself: savefig renders with Agg whatever pyplot's backend is
+    return figure
 
 
-def _write_png(path: Path, image: np.ndarray) -> Path:
+def _save(figure, path: Path) -> Path:
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), image):
-        raise OSError(f"could not write {path}")
+    figure.savefig(path, dpi=DPI, bbox_inches="tight", pad_inches=0.1)
     return path
 
 
 def overlay(image_path: Path, camera, poses: np.ndarray, radius_mm: float, observed_px: np.ndarray,
             observed: np.ndarray, tracker_tip: np.ndarray | None, out: Path, title: str = "") -> Path:
-    """Draw estimated edges (poses ``(S, 4, 4)`` densely along the arm) and observed edges ``(M, 2, 2)``, with a
-    legend under ``title``."""
+    """Draw estimated edges (poses ``(S, 4, 4)`` densely along the arm) and observed edges ``(M, 2, 2)`` (where
+    ``observed`` ``(M, 2)`` is True) over the image, in pixels, titled ``title``."""
+    import cv2  # imported where images are touched: `import softshape_jax` does not load OpenCV
+
     image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
     if image is None:
         raise OSError(f"could not read image {image_path}")
+    image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    height, width = image.shape[:2]
     edges = np.asarray(camera.project(silhouette(jnp.asarray(poses), radius_mm)))  # (S, 2, 2)
+    points = np.asarray(observed_px)[np.asarray(observed, bool)].reshape(-1, 2)
+
+    # The axes get exactly the image's pixels (one figure pixel per image pixel at DPI); the margins hold the
+    # ticks, the title and, on the right, the legend, so that nothing is drawn over the arm.
+    margin_left, margin_bottom, margin_top, margin_right = 60, 45, 40, 190
+    figure = _new_figure(width + margin_left + margin_right, height + margin_bottom + margin_top)
+    size = figure.get_size_inches() * DPI
+    axes = figure.add_axes((margin_left / size[0], margin_bottom / size[1], width / size[0], height / size[1]))
+    # Pixel centres at whole numbers, the top-left one at (0, 0): the convention of the cameras' project().
+    axes.imshow(image, extent=(-0.5, width - 0.5, height - 0.5, -0.5), interpolation="nearest")
     for side in range(2):
-        cv2.polylines(image, [np.round(edges[:, side]).astype(np.int32)], False, (0, 200, 0), 2, cv2.LINE_AA)
-    for point in observed_px[observed]:
-        cv2.circle(image, tuple(int(v) for v in np.round(point)), 6, (0, 0, 255), 2, cv2.LINE_AA)
+        axes.plot(edges[:, side, 0], edges[:, side, 1], "-", color=ESTIMATED_COLOUR, linewidth=1.6,
+                  label="estimated edges" if side == 0 else None)
+    axes.plot(points[:, 0], points[:, 1], "o", markersize=9, markerfacecolor="none", markeredgewidth=1.6,
+              color=OBSERVED_COLOUR, label=f"observed edges ({len(points)})", linestyle="none")
     if tracker_tip is not None and np.all(np.isfinite(tracker_tip)):
         tip = np.asarray(camera.project(jnp.asarray(tracker_tip)))
-        cv2.circle(image, tuple(int(v) for v in np.round(tip)), 7, TRACKER_BGR, -1, cv2.LINE_AA)
-    legend = [(title, (255, 255, 255))] + [(text, colour) for text, colour in (
-        ("estimated edges", (0, 200, 0)), ("observed edges", (0, 0, 255)), ("tracker tip", TRACKER_BGR))]
-    for row, (text, colour) in enumerate(legend):
-        _text(image, text, (16, 30 + 24 * row), 0.6, colour)
-    return _write_png(out, image)
+        axes.plot(tip[0], tip[1], marker="*", markersize=16, color=TRACKER_COLOUR, markeredgecolor="black",
+                  markeredgewidth=0.8, linestyle="none", label="tracker tip")
+    # Edges that leave the image (a fisheye clamps, a pinhole does not) must not rescale the axes.
+    axes.set_xlim(-0.5, width - 0.5)
+    axes.set_ylim(height - 0.5, -0.5)
+    axes.set_xlabel("u (px)")
+    axes.set_ylabel("v (px)")
+    if title:
+        axes.set_title(title)
+    axes.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False)
+    return _save(figure, out)
 
 
-class _Panel:
-    """Maps two world coordinates (mm) into a rectangle of a canvas, equal scale on both axes."""
+def _equal_box(axes, points: np.ndarray) -> None:
+    """Limits just around ``points`` ``(N, 3)`` (plot axes order) with one scale and one tick step on all three
+    axes, few enough ticks that their labels do not run into each other."""
+    from matplotlib.ticker import MultipleLocator
 
-    def __init__(self, points: np.ndarray, origin: tuple[int, int], size: tuple[int, int], margin: int = 40):
-        finite = points[np.all(np.isfinite(points), axis=1)]
-        self.low, high = finite.min(axis=0), finite.max(axis=0)
-        span = np.maximum(high - self.low, 1e-9)
-        self.scale = min((size[0] - 2 * margin) / span[0], (size[1] - 2 * margin) / span[1])
-        self.origin, self.size, self.margin = np.asarray(origin), size, margin
-
-    def __call__(self, xy: np.ndarray) -> np.ndarray:
-        pixel = (xy - self.low) * self.scale
-        pixel[..., 1] = self.size[1] - 2 * self.margin - pixel[..., 1]  # world "up" is up on screen
-        return np.round(self.origin + self.margin + pixel).astype(np.int32)
-
-    def frame(self, canvas: np.ndarray, title: str, x_label: str, y_label: str) -> None:
-        """The panel's box, title, axis names and tick marks with their values (mm) on the bottom and left."""
-        x0, y0 = self.origin
-        cv2.rectangle(canvas, (int(x0) + 5, int(y0) + 5), (int(x0) + self.size[0] - 5, int(y0) + self.size[1] - 5),
-                      (200, 200, 200), 1)
-        _text(canvas, title, (int(x0) + 12, int(y0) + 24), 0.6)
-        x_name = f"{x_label} (mm)"
-        width = cv2.getTextSize(x_name, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0]
-        _text(canvas, x_name, (int(x0) + self.size[0] - 14 - width, int(y0) + self.size[1] - 12), 0.45)
-        _text(canvas, f"{y_label} (mm)", (int(x0) + 12, int(y0) + 44), 0.45)
-        # Light grid lines at round values, labelled along the bottom and the left.
-        extent = (np.asarray(self.size) - 2 * self.margin) / self.scale  # world span shown on each axis
-        top_left = self(self.low + np.array([0.0, extent[1]]))
-        bottom_right = self(self.low + np.array([extent[0], 0.0]))
-        for axis in range(2):
-            for value in _ticks(self.low[axis], self.low[axis] + extent[axis]):
-                world = self.low.copy()
-                world[axis] = value
-                at = self(world)
-                if axis == 0:
-                    cv2.line(canvas, (int(at[0]), int(top_left[1])), (int(at[0]), int(bottom_right[1])),
-                             (232, 232, 232), 1)
-                    _text(canvas, f"{value:g}", (int(at[0]) - 10, int(bottom_right[1]) + 18), 0.4, (90, 90, 90))
-                else:
-                    cv2.line(canvas, (int(top_left[0]), int(at[1])), (int(bottom_right[0]), int(at[1])),
-                             (232, 232, 232), 1)
-                    _text(canvas, f"{value:g}", (int(top_left[0]) - 30, int(at[1]) + 4), 0.4, (90, 90, 90))
+    finite = points[np.all(np.isfinite(points), axis=1)]
+    low, high = finite.min(axis=0), finite.max(axis=0)
+    pad = 0.04 * max(float(np.max(high - low)), 1.0)
+    low, high = low - pad, high + pad
+    axes.set_xlim(low[0], high[0])
+    axes.set_ylim(low[1], high[1])
+    axes.set_zlim(high[2], low[2])  # camera y points down: larger y lower on the page
+    axes.set_box_aspect(tuple(high - low), zoom=0.95)
+    step = _round_step(float(np.max(high - low)) / 8)
+    for axis in (axes.xaxis, axes.yaxis, axes.zaxis):
+        axis.set_major_locator(MultipleLocator(step))
 
 
-def _ticks(low: float, high: float, count: int = 5) -> np.ndarray:
-    """Round values (1, 2 or 5 times a power of ten apart) inside ``[low, high]``, about ``count`` of them."""
-    raw = max((high - low) / count, 1e-12)
-    power = 10.0 ** np.floor(np.log10(raw))
-    step = power * min((m for m in (1.0, 2.0, 5.0, 10.0) if m * power >= raw), default=10.0)
-    return np.arange(np.ceil(low / step), np.floor(high / step) + 1) * step + 0.0  # + 0.0: no "-0" label
-
-
-def _text(canvas, text, at, scale=0.5, colour=(0, 0, 0)):
-    cv2.putText(canvas, text, at, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+def _round_step(raw: float) -> float:
+    """The smallest of 1, 2 or 5 times a power of ten that is at least ``raw``."""
+    power = 10.0 ** np.floor(np.log10(max(raw, 1e-12)))
+    return float(power * min(m for m in (1.0, 2.0, 5.0, 10.0) if m * power >= raw))
 
 
 def shapes_figure(backbones: dict[str, np.ndarray], tracker_tips: np.ndarray, out: Path,
                   size: tuple[int, int] = (1200, 600)) -> Path:
-    """Backbones ``{basis: (K, S, 3)}`` of ``K`` frames, in the camera frame, from the side (z, -y) and from
-    above (z, x); tracker tips ``(K, 3)`` as black crosses."""
-    canvas = np.full((size[1], size[0], 3), 255, np.uint8)
-    everything = np.concatenate([b.reshape(-1, 3) for b in backbones.values()] + [tracker_tips])
-    views = [("side view", (2, 1), -1.0, "z", "-y"), ("top view", (2, 0), 1.0, "z", "x")]
-    for k, (title, axes, sign, x_label, y_label) in enumerate(views):
-        def pick(p, axes=axes, sign=sign):
-            return np.stack([p[..., axes[0]], sign * p[..., axes[1]]], axis=-1)
+    """Backbones ``{basis: (K, S, 3)}`` of ``K`` frames and tracker tips ``(K, 3)`` (black crosses), camera frame
+    (mm), on 3-D axes. ``size`` is the figure's size in pixels before the tight crop."""
+    from matplotlib.lines import Line2D
 
-        panel = _Panel(pick(everything), (k * size[0] // 2, 0), (size[0] // 2, size[1]))
-        panel.frame(canvas, title, x_label, y_label)
-        for colour, (name, curves) in zip(BASIS_COLOURS, backbones.items(), strict=False):
-            for curve in curves:
-                if np.all(np.isfinite(curve)):
-                    cv2.polylines(canvas, [panel(pick(curve))], False, _bgr(colour), 2, cv2.LINE_AA)
-            if k == 0:
-                row = 70 + 22 * list(backbones).index(name)
-                cv2.line(canvas, (20, row - 5), (50, row - 5), _bgr(colour), 3)
-                _text(canvas, name, (58, row))
-        for tip in panel(pick(tracker_tips)):
-            cv2.drawMarker(canvas, tuple(int(v) for v in tip), (0, 0, 0), cv2.MARKER_CROSS, 14, 2)
-    row = 70 + 22 * len(backbones)
-    cv2.drawMarker(canvas, (35, row - 5), (0, 0, 0), cv2.MARKER_CROSS, 14, 2)
-    _text(canvas, f"tracker tip ({len(tracker_tips)} frames)", (58, row))
-    return _write_png(out, canvas)
+    figure = _new_figure(*size)
+    axes = figure.add_subplot(projection="3d")
+
+    # Camera frame (x right, y down, z forward) drawn as x across, z into the page and y vertical (down), so that
+    # the arm reaching forward from the camera looks as it does on the rig.
+    def plotted(p):
+        return np.stack([p[..., 0], p[..., 2], p[..., 1]], axis=-1)
+
+    handles = []
+    for k, (name, curves) in enumerate(backbones.items()):
+        colour = BASIS_COLOURS[k % len(BASIS_COLOURS)]
+        for curve in np.asarray(curves):
+            xyz = plotted(curve)
+            axes.plot(xyz[:, 0], xyz[:, 1], xyz[:, 2], color=colour, linewidth=2.0)
+        handles.append(Line2D([], [], color=colour, linewidth=2.0, label=name))
+    tips = plotted(np.asarray(tracker_tips).reshape(-1, 3))
+    axes.scatter(tips[:, 0], tips[:, 1], tips[:, 2], marker="x", s=60, color="black", linewidths=2, depthshade=False)
+    handles.append(Line2D([], [], marker="x", color="black", linestyle="none", markersize=8, markeredgewidth=2,
+                          label=f"tracker tip ({len(tips)} frames)"))
+    everything = np.concatenate([plotted(np.asarray(b).reshape(-1, 3)) for b in backbones.values()] + [tips])
+    _equal_box(axes, everything)
+    axes.set_xlabel("x, right (mm)", labelpad=8)
+    axes.set_ylabel("z, forward (mm)", labelpad=8)
+    axes.set_zlabel("y, down (mm)", labelpad=22)
+    axes.view_init(elev=20, azim=-60)
+    axes.set_title("backbones in the camera frame")
+    # From this view the vertical axis is on the right: its labels start at the tick, where centred ones would
+    # run their minus signs into the tick marks.
+    axes.zaxis.set_tick_params(pad=0)
+    for tick in axes.zaxis.get_major_ticks():
+        tick.label1.set_horizontalalignment("left")
+    # The legend just right of what the 3-D box really covers (much less than its axes' rectangle, with equal
+    # aspect), so that neither it covers a backbone nor a wide empty strip separates them.
+    box = axes.get_tightbbox(figure.canvas.get_renderer()).transformed(figure.transFigure.inverted())
+    figure.legend(handles=handles, loc="upper left", bbox_to_anchor=(box.x1 + 0.01, box.y1 - 0.05), frameon=False)
+    return _save(figure, out)
 
 
 def error_map(positions: np.ndarray, e1: np.ndarray, e2: np.ndarray, title: str, out: Path,
-              size: tuple[int, int] = (1200, 560)) -> Path:
-    """Tip positions ``(F, 3)`` projected on their two principal directions, coloured by E1 (left) and E2."""
+              size: tuple[int, int] = (1200, 560), limits: tuple[float, float] | None = None) -> Path:
+    """Tip positions ``(F, 3)`` projected on their two principal directions, coloured by E1 (left) and E2.
+
+    ``limits`` ``(e1_max, e2_max)`` fixes the top of the colour scales (mm, degrees), so that several bases'
+    maps can share them; by default each scale runs to its own panel's largest error.
+    """
+    if limits is not None and not (len(limits) == 2 and all(np.isfinite(v) and v > 0 for v in limits)):
+        raise ValueError(f"limits must be two positive numbers (e1_max in mm, e2_max in degrees), not {limits!r}")
+    positions = np.asarray(positions, np.float64)
     finite = np.all(np.isfinite(positions), axis=1)
-    centred = positions - positions[finite].mean(axis=0)
-    _, _, axes = np.linalg.svd(centred[finite], full_matrices=False)
-    plane = centred @ axes[:2].T
-    canvas = np.full((size[1], size[0], 3), 255, np.uint8)
-    _text(canvas, title, (20, 24), 0.65)
-    for k, (values, label) in enumerate(((e1, "E1 tip position error (mm)"), (e2, "E2 tip direction error (deg)"))):
-        panel = _Panel(plane, (k * size[0] // 2, 30), (size[0] // 2, size[1] - 90))
-        panel.frame(canvas, label, "principal axis 1", "principal axis 2")
+    centre = positions[finite].mean(axis=0)
+    _, _, directions = np.linalg.svd(positions[finite] - centre, full_matrices=False)
+    plane = (positions - centre) @ directions[:2].T
+    figure = _new_figure(*size, layout="constrained")  # room for both colour bars and the suptitle
+    panels = figure.subplots(1, 2)
+    figure.suptitle(title)
+    labels = (("E1 tip position error", "mm"), ("E2 tip direction error", "deg"))
+    for k, (axes, values, (label, unit)) in enumerate(zip(panels, (e1, e2), labels, strict=True)):
+        values = np.asarray(values, np.float64)
         ok = finite & np.isfinite(values)
-        top = float(np.max(values[ok])) if ok.any() else 1.0
-        levels = np.clip(np.nan_to_num(values) / max(top, 1e-9) * 255, 0, 255).astype(np.uint8)
-        colours = cv2.applyColorMap(levels.reshape(-1, 1), cv2.COLORMAP_VIRIDIS).reshape(-1, 3)
-        for point, colour, good in zip(panel(plane), colours, ok, strict=True):
-            if good:
-                cv2.circle(canvas, tuple(int(v) for v in point), 9, tuple(int(c) for c in colour), -1, cv2.LINE_AA)
-                cv2.circle(canvas, tuple(int(v) for v in point), 9, (60, 60, 60), 1, cv2.LINE_AA)
-        # Colour bar with its range.
-        bar = cv2.applyColorMap(np.linspace(0, 255, 200).astype(np.uint8).reshape(1, -1), cv2.COLORMAP_VIRIDIS)
-        x0 = k * size[0] // 2 + 60
-        canvas[size[1] - 45:size[1] - 30, x0:x0 + 200] = np.repeat(bar, 15, axis=0)
-        for value in _ticks(0.0, top, 4):
-            at = x0 + int(round(200 * value / max(top, 1e-9)))
-            cv2.line(canvas, (at, size[1] - 30), (at, size[1] - 26), (60, 60, 60), 1)
-            _text(canvas, f"{value:g}", (at - 8, size[1] - 12), 0.4)
-        _text(canvas, f"max {top:.1f}", (x0 + 208, size[1] - 33), 0.45)
-    return _write_png(out, canvas)
+        own_top = float(np.max(values[ok])) if ok.any() else 1.0
+        top = own_top if limits is None else float(limits[k])
+        dots = axes.scatter(plane[ok, 0], plane[ok, 1], c=values[ok], cmap="viridis", vmin=0.0,
+                            vmax=max(top, 1e-9), s=70, edgecolors="0.25", linewidths=0.6)
+        if (~ok & finite).any():  # frames without an error (no tracker) still show where they were
+            axes.scatter(plane[~ok & finite, 0], plane[~ok & finite, 1], marker="x", s=30, color="0.5",
+                         label="no error")
+            axes.legend(loc="upper right", framealpha=0.7)
+        # An arrow at the top says that some errors lie beyond a scale fixed by ``limits``.
+        beyond = bool(ok.any() and own_top > top)
+        bar = figure.colorbar(dots, ax=axes, fraction=0.05, pad=0.03, extend="max" if beyond else "neither")
+        bar.set_label(f"{label.split()[0]} ({unit})")
+        axes.set_title(f"{label} ({unit})")
+        axes.set_aspect("equal", adjustable="datalim")
+        axes.set_xlabel("principal direction 1 (mm)")
+        axes.set_ylabel("principal direction 2 (mm)")
+        axes.grid(True, color="0.9", linewidth=0.6)
+        axes.set_axisbelow(True)
+    return _save(figure, out)

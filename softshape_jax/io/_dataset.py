@@ -16,6 +16,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Iterator
+from importlib import resources
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -100,6 +101,12 @@ class Dataset:
 
     def __repr__(self) -> str:
         return f"Dataset({str(self.path)!r}, num_frames={self.num_frames}, num_markers={self.num_markers})"
+
+
+def demo_folder() -> Path:
+    """The bundled example: a simulated BR2 dataset of 16 frames with its ``truth.json`` (what ``softshape demo``
+    reconstructs)."""
+    return Path(str(resources.files("softshape_jax") / "data" / "br2_demo"))
 
 
 def load_dataset(path: str | os.PathLike) -> Dataset:

@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import InputError
+from .._pytree import static_field
 from ._arm import STRAIN_NAMES, Arm
 
 FAMILIES = ("pwc", "poly", "cheb", "fourier", "lin")
@@ -74,16 +75,16 @@ class Basis:
         weights: trainable only, ``(n, C, D)`` weights over the dictionary's ``D`` functions.
     """
 
-    name: str = dataclasses.field(metadata=dict(static=True))
-    family: str = dataclasses.field(metadata=dict(static=True))
-    order: int = dataclasses.field(metadata=dict(static=True))
-    length_mm: float = dataclasses.field(metadata=dict(static=True))
-    strain_indices: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))
-    num_functions: int = dataclasses.field(metadata=dict(static=True))
-    knots_mm: tuple[float, ...] = dataclasses.field(metadata=dict(static=True))
+    name: str = static_field()
+    family: str = static_field()
+    order: int = static_field()
+    length_mm: float = static_field()
+    strain_indices: tuple[int, ...] = static_field()
+    num_functions: int = static_field()
+    knots_mm: tuple[float, ...] = static_field()
     samples_s_mm: jax.Array | None = None
     samples: jax.Array | None = None
-    dictionary: str | None = dataclasses.field(default=None, metadata=dict(static=True))
+    dictionary: str | None = static_field(default=None)
     weights: jax.Array | None = None
 
     @property

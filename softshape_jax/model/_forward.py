@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .._pytree import static_field
 from ..geometry import INTEGRATORS, Grid, PieceGrid, integrate, make_grid, piece_grid
 from ._arm import Arm
 from ._bases import Basis
@@ -39,11 +40,11 @@ class ShapeModel:
         integrator: ``"poe"``, ``"magnus2"`` or ``"magnus4"`` (static).
     """
 
-    arm: Arm = dataclasses.field(metadata=dict(static=True))
+    arm: Arm = static_field()
     basis: Basis
     camera: Any
     grid: Grid | PieceGrid
-    integrator: str = dataclasses.field(metadata=dict(static=True))
+    integrator: str = static_field()
 
     @property
     def s_mm(self) -> jax.Array:

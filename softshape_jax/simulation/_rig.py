@@ -18,9 +18,10 @@ The simulated tracker reports ``X_sen^mag = (X_mag^cam)^-1 X_tip (X_tip^sen)^-1`
 from __future__ import annotations
 
 import dataclasses
+import json
+from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -186,7 +187,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
                 image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
                                      arm.radius_mm, config.band_mm, image_rng)
                 (out / "images").mkdir(exist_ok=True)
-                cv2.imwrite(str(out / _image_name(frame_id)), image, [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])
+                _write_jpeg(str(out / _image_name(frame_id)), image, config.jpeg_quality)
             reading = x_cam_mag @ tip @ x_sen_tip
             reading[:3, :3] = reading[:3, :3] @ _random_small_rotation(rng, config.tracker_noise_deg)
             reading[:3, 3] += rng.normal(scale=config.tracker_noise_mm / np.sqrt(3.0), size=3)
@@ -222,6 +223,13 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
     return out
 
 
+def _write_jpeg(path: str, image: np.ndarray, quality: int) -> None:
+    import cv2
+
+    if not cv2.imwrite(path, image, [cv2.IMWRITE_JPEG_QUALITY, quality]):
+        raise OSError(f"could not write {path}")
+
+
 def _image_name(frame_id: str) -> str:
     """A frame's image, relative to the dataset folder."""
     return f"images/{frame_id}.jpg"
@@ -234,6 +242,8 @@ def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.n
     The tube is drawn as quadrilaterals between consecutive cross-sections' silhouette points (poses
     ``(S, 4, 4)`` at ``s_mm``), farthest first so nearer parts cover farther ones.
     """
+    import cv2  # imported where images are touched: `import softshape_jax` does not load OpenCV
+
     height, width = camera.height, camera.width
     image = np.clip(45.0 + rng.normal(scale=6.0, size=(height, width, 1)), 0, 255).repeat(3, axis=2)
     image = image.astype(np.uint8)
@@ -251,3 +261,16 @@ def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.n
         cv2.fillPoly(image, [np.round(quad * 16).astype(np.int32)], shade, cv2.LINE_AA, shift=4)
     image = cv2.GaussianBlur(image, (3, 3), 0.8)
     return np.clip(image + rng.normal(scale=3.0, size=image.shape), 0, 255).astype(np.uint8)
+
+
+def truth_tip_poses(path: str | Path, frame_ids: Sequence[str]) -> np.ndarray:
+    """True tip poses ``(F, 4, 4)`` from a simulator ``truth.json``, in the order of ``frame_ids``."""
+    path = Path(path)
+    try:
+        frames = {frame["id"]: frame["tip_pose"] for frame in json.loads(path.read_text())["frames"]}
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise InputError(f"not a readable truth file ({error})", file=str(path)) from None
+    missing = [i for i in frame_ids if i not in frames]
+    if missing:
+        raise InputError("the truth has no pose for this frame", file=str(path), frame=missing[0])
+    return np.asarray([frames[i] for i in frame_ids], np.float64)
