@@ -77,7 +77,7 @@ def _benchmark(dataset, steps, repeats):
     start = time.perf_counter()
     tracker = R.Tracker(dataset, "pwc2", steps=steps)
     pixels = np.where(np.asarray(dataset.observed)[..., None], np.asarray(dataset.observations), np.nan)
-    jax.block_until_ready(tracker.step(pixels[0])["cost"])
+    jax.block_until_ready(tracker.step(pixels[0]).cost)
     track_compile = time.perf_counter() - start
     latencies, recovered = [], 0
     for frame_pixels in pixels:
