@@ -36,7 +36,7 @@ import numpy as np
 
 from .._errors import InputError
 from ..geometry import se3_exp
-from ..model import Basis, edge_residuals, poses_single, silhouette
+from ..model import Basis, poses_single, silhouette
 from ..model import basis as make_basis
 from ..reconstruction import (
     DEFAULT_STRAIN_PRIOR,
@@ -203,16 +203,13 @@ def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.
                                    weights=np.ones(dataset.num_markers))
     frames = jax.tree_util.tree_map(jnp.asarray, frames)
     data = (problem.model, problem.prior, frames, jnp.asarray(coefficients))
-    xi = _joint_solution(data, max_iterations=max_iterations).x
-    pose = np.asarray(_perturbed(jnp.asarray(start), xi))
-    moved = frames._replace(base_pose=jnp.broadcast_to(jnp.asarray(pose), frames.base_pose.shape))
-    inner = jax.vmap(lambda a, f: levenberg_marquardt(_moved_frame_residual, a, (jnp.zeros(6), problem.model,
-                                                                                 problem.prior, f),
-                                                      max_iterations=30))
-    coefficients = inner(jnp.asarray(coefficients), moved).x
-    predicted = jax.vmap(lambda a, f: edge_residuals(problem.model, a, f))(coefficients, moved)
-    pixel_error = np.asarray(predicted).reshape(dataset.num_frames, -1, 2, 2)
-    distance_sq = np.sum(pixel_error**2, axis=-1)[np.asarray(dataset.observed)]
+    solution = _joint_solution(data, max_iterations=max_iterations)
+    pose = np.asarray(_perturbed(jnp.asarray(start), solution.x))
+    # The reduced residual at the solution holds every frame's re-solved edge residuals (unit weights: pixels),
+    # then its prior's; no second solve is needed for the RMS.
+    edges = 4 * dataset.num_markers
+    pixel_error = np.asarray(solution.residuals).reshape(dataset.num_frames, -1)[:, :edges]
+    distance_sq = np.sum(pixel_error.reshape(dataset.num_frames, -1, 2, 2) ** 2, axis=-1)[np.asarray(dataset.observed)]
     return pose, float(np.sqrt(np.mean(distance_sq)))
 
 
