@@ -10,6 +10,7 @@ The pipeline, one subpackage per stage (each uses the earlier ones only through 
     reconstruction  configuration, seeding, batching policy, summary, tracking ─▶ Result
     calibration  base pose, tracker transforms
     evaluation   Table II, figures
+    learning     a strain basis learned by gradient descent through the solve (optax)
     simulation   a BR2 rig with truth and rendered images
 
 Everything is float64: importing the package switches on ``jax_enable_x64`` for the whole process (JAX has no
@@ -20,12 +21,13 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import calibration, camera, evaluation, geometry, io, model, reconstruction, simulation, solve  # noqa: E402
+from . import calibration, camera, evaluation, geometry, io, learning, model, reconstruction, simulation, solve  # noqa: E402
 from ._errors import InputError  # noqa: E402
 from .calibration import Calibration, calibrate  # noqa: E402
 from .camera import KannalaBrandt, OCamCalib, Pinhole, load_camera  # noqa: E402
 from .evaluation import Evaluation, evaluate, evaluate_to_folder  # noqa: E402
 from .io import Dataset, load_dataset, save_dataset, write_results  # noqa: E402
+from .learning import LearnConfig, learn_basis, save_learned  # noqa: E402
 from .model import (  # noqa: E402
     BR2,
     STRAIN_NAMES,
@@ -53,6 +55,7 @@ __all__ = [
     "ImplicitAdjoint",
     "InputError",
     "KannalaBrandt",
+    "LearnConfig",
     "OCamCalib",
     "Pinhole",
     "Projection",
@@ -74,6 +77,8 @@ __all__ = [
     "forward",
     "geometry",
     "io",
+    "learn_basis",
+    "learning",
     "levenberg_marquardt",
     "load_basis",
     "load_camera",
@@ -85,6 +90,7 @@ __all__ = [
     "reconstruction",
     "save_basis",
     "save_dataset",
+    "save_learned",
     "simulate",
     "simulation",
     "solve",

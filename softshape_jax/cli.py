@@ -125,6 +125,40 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
 
+def _cmd_learn_basis(args: argparse.Namespace) -> None:
+    from .evaluation import basis_functions, learning_curve
+    from .io import load_dataset
+    from .learning import LearnConfig, learn_basis, save_learned
+    from .model import basis as make_basis
+    from .reconstruction import ReconstructConfig
+
+    out = Path(args.out)
+    if out.is_dir() or not out.parent.is_dir():
+        raise InputError("--out takes the path of the basis file to write, in an existing folder", file=str(out))
+    folders = [Path(d) if Path(d).is_dir() else Path(d).parent for d in args.dataset]
+    truths = args.truth or ([str(f / "truth.json") for f in folders] if args.method in ("supervised", "pca") else [])
+    calibrations = args.calibration or ([str(f / "calibration.json") for f in folders]
+                                        if args.method == "tracker" else [])
+    given = {name: getattr(args, option) for name, option in (
+        ("dim", "dim"), ("coupling", "coupling"), ("size", "dictionary_size"), ("learning_rate", "learning_rate"),
+        ("max_steps", "max_steps"), ("roughness", "roughness")) if getattr(args, option) is not None}
+    config = LearnConfig(method=args.method, **given,
+                         reconstruct=ReconstructConfig(integrator=args.integrator, steps=args.steps, progress=False))
+    datasets = [load_dataset(d) for d in args.dataset]
+    learned = learn_basis(datasets, config, truths=truths, calibrations=calibrations)
+    save_learned(out, learned)
+    figures = out.parent / f"{out.stem}_figures"
+    learning_curve({args.method: learned.history}, figures / "learning_curve.png",
+                   title=f"learn-basis --method {args.method} --dim {config.dim}")
+    reference = {name: make_basis(name, datasets[0].arm) for name in ("pwc2", "poly1")}
+    basis_functions({"learned": learned.basis, **reference}, figures / "functions.png")
+    final, seconds = learned.about["final"], learned.about["seconds"]
+    validation = f", validation {final['validation']:.4g}" if final["validation"] is not None else ""
+    print(f"learned {learned.layout.num_coefficients} coefficients ({config.dim} per strain, {args.method}) in "
+          f"{seconds['total']:.1f} s: training loss {final['train']:.4g}{validation} per frame after "
+          f"{learned.about['steps']} steps -> {out}, {figures / 'learning_curve.png'}, {figures / 'functions.png'}")
+
+
 def _number(kind: type, accept, expected: str):
     """An argparse type: ``kind(text)``, refused with ``expected`` unless ``accept(value)``."""
     def parse(text: str):
@@ -206,6 +240,29 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--truth", help="a simulator truth.json, to also score against the true tips")
     ev.add_argument("--calibration-basis", default="poly3", help="shape model used while calibrating")
     ev.set_defaults(run=_cmd_evaluate)
+
+    learn = command("learn-basis", "learn a strain basis by gradient descent through the reconstruction")
+    learn.add_argument("dataset", nargs="+", help="training dataset folders (or their dataset.json)")
+    learn.add_argument("--out", required=True, help="basis file to write (figures go beside it)")
+    learn.add_argument("--dim", type=_positive_int, help="functions per active strain (default 2)")
+    learn.add_argument("--method", default="bilevel", choices=["bilevel", "joint", "tracker", "supervised", "pca"],
+                       help="outer loss: solved reprojection cost, the same with free coefficients, tip error "
+                            "against the tracker, or the simulator's true strains (supervised; pca in closed form)")
+    learn.add_argument("--coupling", choices=["per-strain", "shared"],
+                       help="functions of one strain each (default), or vector functions of all strains")
+    learn.add_argument("--dictionary-size", type=_positive_int, help="cubic B-splines under the basis (default 12)")
+    learn.add_argument("--learning-rate", type=_positive_float, help="Adam's initial step size (default 0.02)")
+    learn.add_argument("--max-steps", type=_number(int, lambda v: v >= 0, "a non-negative whole number"),
+                       help="optimiser steps at most, with early stopping on the validation loss (default 150)")
+    learn.add_argument("--roughness", type=_non_negative_float, help="weight of the P-spline penalty (default 1)")
+    learn.add_argument("--truth", nargs="+", help="supervised, pca: a truth.json per dataset "
+                                                  "(default: DATASET/truth.json)")
+    learn.add_argument("--calibration", nargs="+", help="tracker: a JSON file with X_mag_cam and X_tip_sen per "
+                                                        "dataset (default: DATASET/calibration.json)")
+    learn.add_argument("--integrator", default="magnus4", choices=["poe", "magnus2", "magnus4"],
+                       help="backbone integrator")
+    learn.add_argument("--steps", type=_positive_int, default=None, help="integration steps (default: 48)")
+    learn.set_defaults(run=_cmd_learn_basis)
 
     sim = command("simulate", "write a simulated BR2 dataset")
     sim.add_argument("out", help="output folder")

@@ -4,7 +4,9 @@
   coordinates, with the tracker's tip when known (Fig. 3);
 - :func:`shapes_figure`: backbones of several bases for a few frames on 3-D axes in the camera frame, with the
   tracker's tips (Fig. 4);
-- :func:`error_map`: tracked tip positions over the workspace coloured by E1 and by E2 (Fig. 5).
+- :func:`error_map`: tracked tip positions over the workspace coloured by E1 and by E2 (Fig. 5);
+- :func:`learning_curve` and :func:`basis_functions`: a learned basis's training and validation losses, and its
+  functions beside hand-made bases'.
 
 Figures are made with :class:`matplotlib.figure.Figure` and an explicit Agg canvas, never through ``pyplot``:
 no global backend is chosen or changed, and nothing opens a window. matplotlib is imported only when a figure
@@ -18,7 +20,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from ..model import silhouette
+from ..model import STRAIN_NAMES, silhouette
 
 BASIS_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]
 """One colour per basis (matplotlib's first six), repeated when there are more bases."""
@@ -195,4 +197,53 @@ def error_map(positions: np.ndarray, e1: np.ndarray, e2: np.ndarray, title: str,
         axes.set_ylabel("principal direction 2 (mm)")
         axes.grid(True, color="0.9", linewidth=0.6)
         axes.set_axisbelow(True)
+    return _save(figure, out)
+
+
+def learning_curve(histories: dict[str, list[dict]], out: Path, title: str = "") -> Path:
+    """Training (solid) and validation (dashed, markers) loss per optimiser step of one or more learning runs
+    (``name -> history``, as :class:`~softshape_jax.learning.Learned` keeps it), on a log scale."""
+    figure = _new_figure(720, 440, layout="constrained")
+    axes = figure.add_subplot()
+    for i, (name, history) in enumerate(histories.items()):
+        colour = BASIS_COLOURS[i % len(BASIS_COLOURS)]
+        steps = [h["step"] for h in history]
+        axes.plot(steps, [h["train"] for h in history], color=colour, label=f"{name}: training")
+        validated = [h for h in history if h.get("validation") is not None]
+        if validated:
+            axes.plot([h["step"] for h in validated], [h["validation"] for h in validated], "o--", color=colour,
+                      markersize=3, label=f"{name}: validation")
+    axes.set_yscale("log")
+    axes.set_xlabel("optimiser step")
+    axes.set_ylabel("loss per frame")
+    axes.set_title(title or "learning curve")
+    axes.grid(True, which="both", alpha=0.3)
+    axes.legend(fontsize="small")
+    return _save(figure, out)
+
+
+def basis_functions(bases: dict[str, object], out: Path, samples: int = 400) -> Path:
+    """Every basis's functions (``name -> Basis``), one column per basis and one row per active strain, each
+    orthonormalised in ``L2([0, L])`` within its span (so that spans, not scalings, are compared)."""
+    names = list(bases)
+    first = bases[names[0]]
+    strains = list(first.strain_indices)
+    s = np.linspace(0.0, first.length_mm, samples)
+    figure = _new_figure(300 * len(names), 230 * len(strains), layout="constrained")
+    grid = figure.subplots(len(strains), len(names), squeeze=False, sharex=True)
+    for column, name in enumerate(names):
+        phi = np.asarray(bases[name].matrix(jnp.asarray(s)))[:, strains, :]  # (S, C, n)
+        flat = phi.reshape(samples * len(strains), -1) / np.sqrt(samples)
+        q, r = np.linalg.qr(flat)  # the span's orthonormal functions (discrete L2 with equal weights)
+        q = q[:, np.abs(np.diag(r)) > 1e-9 * np.max(np.abs(np.diag(r)))] * np.sqrt(samples)
+        q = (q * np.where(np.sum(q, axis=0) < 0, -1.0, 1.0)).reshape(samples, len(strains), -1)  # QR's signs
+        for row, strain in enumerate(strains):
+            axes = grid[row, column]
+            for j in range(q.shape[2]):
+                if np.max(np.abs(q[:, row, j])) > 1e-9:
+                    axes.plot(s, q[:, row, j], color=BASIS_COLOURS[j % len(BASIS_COLOURS)], linewidth=1.2)
+            axes.axhline(0.0, color="0.6", linewidth=0.6)
+            axes.set_title(f"{name}: {STRAIN_NAMES[strain]}", fontsize="medium")
+            if row == len(strains) - 1:
+                axes.set_xlabel("s (mm)")
     return _save(figure, out)

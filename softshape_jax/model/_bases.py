@@ -279,9 +279,11 @@ def load_basis(path: str | Path, arm: Arm) -> Basis:
 
 
 def save_basis(
-    path: str | Path, basis_: Basis, s_mm: np.ndarray | None = None, name: str | None = None
+    path: str | Path, basis_: Basis, s_mm: np.ndarray | None = None, name: str | None = None,
+    about: dict | None = None,
 ) -> None:
-    """Write ``basis_`` sampled at ``s_mm`` (default: 129 points, plus its knots) as ``softshape-basis/1``."""
+    """Write ``basis_`` sampled at ``s_mm`` (default: 129 points, plus its knots) as ``softshape-basis/1``;
+    ``about`` (how a learned basis was learned) is kept as the file's ``learning`` entry, which readers ignore."""
     if s_mm is None:
         s_mm = np.union1d(np.linspace(0.0, basis_.length_mm, 129), basis_.knots_mm)
     s = jnp.asarray(s_mm, dtype=jnp.float64)
@@ -297,6 +299,8 @@ def save_basis(
     if basis_.family == "dictionary":
         doc["dictionary"] = {"kind": basis_.dictionary, "size": int(basis_.weights.shape[-1]),
                              "weights": np.asarray(basis_.weights).tolist()}
+    if about is not None:
+        doc["learning"] = about
     Path(path).write_text(json.dumps(doc))
 
 

@@ -1,6 +1,15 @@
 """Stage: simulate. A BR2 rig with truth: strains outside every basis, edges with noise, tracker readings, images."""
 
-from ._rig import RigConfig, default_base_pose, default_camera, render_frame, simulate, true_strain, truth_tip_poses
+from ._rig import (
+                   RigConfig,
+                   default_base_pose,
+                   default_camera,
+                   render_frame,
+                   simulate,
+                   true_strain,
+                   truth_strains,
+                   truth_tip_poses,
+)
 
 __all__ = ["RigConfig", "default_base_pose", "default_camera", "render_frame", "simulate", "true_strain",
-           "truth_tip_poses"]
+           "truth_strains", "truth_tip_poses"]

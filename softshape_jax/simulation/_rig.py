@@ -7,6 +7,10 @@ The truth is deliberately outside every basis the package offers, so comparing b
 - twist ``kappa_t(s) = K_t(P_t) g(s) + c kappa_b(s)`` tapers along the arm and couples a little to bending;
 - an optional small out-of-plane bend ``kappa_z`` that a ``["twist", "bend_y"]`` estimator cannot represent.
 
+Two stiffness profiles (``PROFILES``): ``rising`` (the default: bending grows towards the softer tip) and
+``falling`` (a second arm, stiffer towards the tip: bending concentrates near the base), so that what is learned
+on one arm can be tested on another.
+
 Shapes are integrated with the fourth-order Magnus rule on 2000 steps, far finer than the estimator's.
 The camera sits beside the base looking along the arm (as on the seed's rig): the base is ~40 mm below the
 optical centre and ~17 mm in front of it, the arm's tangent along the optical axis.
@@ -33,6 +37,7 @@ from ..io import write_json_atomically
 from ..model import BR2, Arm, silhouette
 
 TRUTH_STEPS = 2000
+PROFILES = ("rising", "falling")
 RENDER_SECTIONS = 400
 
 
@@ -49,6 +54,7 @@ class RigConfig:
         out_of_plane: amplitude of the unmodelled ``bend_z`` strain (1/mm).
         tracker_noise_mm, tracker_noise_deg: tracker position and orientation noise.
         seed: random seed.
+        profile: the arm's stiffness profile, one of ``PROFILES`` (see the module docstring).
         images: also render a JPEG per frame (``images/<id>.jpg``, named by each frame's ``image``).
         band_mm: width of the white marker bands in the images.
         jpeg_quality: JPEG quality of the images (0-100).
@@ -65,6 +71,7 @@ class RigConfig:
     tracker_noise_mm: float = 1.0
     tracker_noise_deg: float = 0.5
     seed: int = 0
+    profile: str = "rising"
     images: bool = False
     band_mm: float = 6.0
     jpeg_quality: int = 90
@@ -77,6 +84,7 @@ class RigConfig:
                   ("tracker_noise_mm", self.tracker_noise_mm >= 0, "a non-negative number of mm"),
                   ("tracker_noise_deg", self.tracker_noise_deg >= 0, "a non-negative number of degrees"),
                   ("band_mm", self.band_mm > 0, "a positive width in mm"),
+                  ("profile", self.profile in PROFILES, f"one of {list(PROFILES)}"),
                   ("jpeg_quality", 0 <= self.jpeg_quality <= 100, "a quality from 0 to 100")]
         for name, ok, expected in checks:
             if not ok:
@@ -84,14 +92,18 @@ class RigConfig:
 
 
 def true_strain(s: jax.Array, bend_psi: float, twist_psi: float, length_mm: float,
-                out_of_plane: float) -> jax.Array:
+                out_of_plane: float, profile: str = "rising") -> jax.Array:
     """Ground-truth ``kappa(s)`` ``(..., 3)`` (1/mm) for pressures in psi (see the module docstring)."""
     x = s / length_mm
     # Profiles of unit-order mean over [0, 1]: about 3.2 rad of bending at 25 psi, 2 rad of twist at 20 psi.
     bend_total = 3.4 * (bend_psi / 25.0) ** 1.3
     twist_total = 2.0 * (twist_psi / 20.0) ** 1.1
-    profile_b = 0.55 + 0.9 * x**1.5 + 0.08 * jnp.sin(3.0 * jnp.pi * x)
-    profile_t = 1.25 - 0.5 * x + 0.1 * jnp.cos(2.0 * jnp.pi * x)
+    if profile == "rising":
+        profile_b = 0.55 + 0.9 * x**1.5 + 0.08 * jnp.sin(3.0 * jnp.pi * x)
+        profile_t = 1.25 - 0.5 * x + 0.1 * jnp.cos(2.0 * jnp.pi * x)
+    else:
+        profile_b = 1.5 - 1.1 * x**1.2 + 0.06 * jnp.sin(4.0 * jnp.pi * x)
+        profile_t = 0.8 + 0.4 * x**2
     kappa_b = bend_total / length_mm * profile_b
     kappa_t = twist_total / length_mm * profile_t + 0.08 * kappa_b
     kappa_z = out_of_plane * (bend_psi / 25.0) * jnp.sin(jnp.pi * x)
@@ -169,7 +181,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
 
     @jax.jit
     def shape(bend, twist):
-        poses = integrate(lambda s: true_strain(s, bend, twist, arm.length_mm, config.out_of_plane),
+        poses = integrate(lambda s: true_strain(s, bend, twist, arm.length_mm, config.out_of_plane, config.profile),
                           jnp.asarray(base_pose), grid, "magnus4")
         edges = silhouette(poses[: markers.size], arm.radius_mm)
         return poses, camera.project(edges), camera.visible(edges)
@@ -204,7 +216,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
                 "id": frame_id, "marker_poses": poses[: markers.size].tolist(), "tip_pose": tip.tolist(),
                 "backbone_mm": poses[markers.size:, :3, 3].tolist(), "strain_s_mm": strain_s.tolist(),
                 "strain": np.asarray(true_strain(jnp.asarray(strain_s), bend, twist, arm.length_mm,
-                                                 config.out_of_plane)).tolist(),
+                                                 config.out_of_plane, config.profile)).tolist(),
             })
 
     write_ocamcalib(camera, out / "calib_results.txt")
@@ -263,14 +275,26 @@ def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.n
     return np.clip(image + rng.normal(scale=3.0, size=image.shape), 0, 255).astype(np.uint8)
 
 
-def truth_tip_poses(path: str | Path, frame_ids: Sequence[str]) -> np.ndarray:
-    """True tip poses ``(F, 4, 4)`` from a simulator ``truth.json``, in the order of ``frame_ids``."""
+def _truth_frames(path: str | Path, frame_ids: Sequence[str], keys: Sequence[str]) -> list[list]:
+    """Per key, the values of a simulator ``truth.json``'s frames in the order of ``frame_ids``."""
     path = Path(path)
     try:
-        frames = {frame["id"]: frame["tip_pose"] for frame in json.loads(path.read_text())["frames"]}
+        frames = {frame["id"]: [frame[key] for key in keys] for frame in json.loads(path.read_text())["frames"]}
     except (OSError, ValueError, KeyError, TypeError) as error:
         raise InputError(f"not a readable truth file ({error})", file=str(path)) from None
     missing = [i for i in frame_ids if i not in frames]
     if missing:
-        raise InputError("the truth has no pose for this frame", file=str(path), frame=missing[0])
-    return np.asarray([frames[i] for i in frame_ids], np.float64)
+        raise InputError("the truth has no entry for this frame", file=str(path), frame=missing[0])
+    return [[frames[i][k] for i in frame_ids] for k in range(len(keys))]
+
+
+def truth_tip_poses(path: str | Path, frame_ids: Sequence[str]) -> np.ndarray:
+    """True tip poses ``(F, 4, 4)`` from a simulator ``truth.json``, in the order of ``frame_ids``."""
+    return np.asarray(_truth_frames(path, frame_ids, ["tip_pose"])[0], np.float64)
+
+
+def truth_strains(path: str | Path, frame_ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """True strain samples from a simulator ``truth.json``: arc lengths ``(S,)`` and ``kappa (F, S, 3)``
+    (1/mm), in the order of ``frame_ids``."""
+    s_mm, strains = _truth_frames(path, frame_ids, ["strain_s_mm", "strain"])
+    return np.asarray(s_mm[0], np.float64), np.asarray(strains, np.float64)
