@@ -2,7 +2,8 @@
 
 Simulates three 10 x 10 BR2 sets: training (seed 1), held-out (seed 2, pressures between the training grid's,
 new noise) and a second arm (stiffness falling towards the tip, seed 3, the held-out pressures). Learns a basis
-with every method for ``--dims`` functions per strain on the training set (``tracker`` with the simulator's true
+with every method for ``--dims`` functions per strain on the training set (and ``bilevel`` once more with
+vector functions shared across strains) (``tracker`` with the simulator's true
 ``X_mag_cam`` / ``X_tip_sen``; ``supervised`` and ``pca`` from its true strains), reconstructs both test sets
 with each learned and each hand-made basis, and writes the mean tip error against the truth, with the time each
 learning took, to ``OUT/learn_basis.md`` and ``OUT/learn_basis.json``. A last measurement splits one optimiser
@@ -137,6 +138,14 @@ def main() -> None:
                          "steps": learned.about["steps"], "integration": learned.about["integration"],
                          "history": learned.history})
             print({k: v for k, v in rows[-1].items() if k != "history"}, flush=True)
+        if "bilevel" in args.methods.split(","):  # the other coupling, same number of coefficients
+            learned = learn_basis([data["train"]], LearnConfig(dim=dim, coupling="shared", progress=False))
+            path = save_learned(out / f"bilevel_shared{dim}.json", learned)
+            errors = {t: tip_error(data[t], str(path), out / t / "truth.json") for t in tests}
+            rows.append({"dim": dim, "basis": "learned (bilevel, shared)", **errors,
+                         "seconds": learned.about["seconds"], "loss": learned.about["final"],
+                         "steps": learned.about["steps"], "integration": learned.about["integration"]})
+            print(rows[-1], flush=True)
     for dim in {row["dim"] for row in rows}:
         curves = {row["basis"]: row["history"] for row in rows if row["dim"] == dim and row.get("history")
                   and len(row["history"]) > 1}

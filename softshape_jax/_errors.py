@@ -26,3 +26,10 @@ class InputError(ValueError):
             parts.append(f"key {key!r}")
         parts.append(message)
         super().__init__(": ".join(parts))
+
+
+def check_fields(settings, checks) -> None:
+    """Refuse the first failed check of a settings object: ``checks`` are ``(field name, passed, expected)``."""
+    for name, passed, expected in checks:
+        if not passed:
+            raise InputError(f"{name} must be {expected}, got {getattr(settings, name)!r}", key=name)

@@ -120,7 +120,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     from .simulation import RigConfig, simulate
 
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
-                       seed=args.seed, images=args.images)
+                       seed=args.seed, profile=args.profile, images=args.images)
     out = simulate(args.out, config)
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
@@ -272,6 +272,8 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--noise", type=_non_negative_float, default=1.0, help="pixel noise (px)")
     sim.add_argument("--dropout", type=_probability, default=0.0, help="probability an edge is occluded")
     sim.add_argument("--seed", type=int, default=0, help="random seed (noise, base pose)")
+    sim.add_argument("--profile", default="rising", choices=["rising", "falling"],
+                     help="stiffness profile: bending grows towards the tip (the BR2-like arm) or towards the base")
     sim.add_argument("--images", action="store_true", help="also render a JPEG image per frame")
     sim.set_defaults(run=_cmd_simulate)
     return parser

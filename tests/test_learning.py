@@ -230,3 +230,15 @@ def test_orthonormal_weights_are_differentiable():
     h = 1e-6
     expected = (float(first_weight(raw + h * direction)) - float(first_weight(raw - h * direction))) / (2 * h)
     np.testing.assert_allclose(grad, expected, rtol=1e-6)
+
+
+def test_the_second_arm_bends_most_near_its_base(tmp_path):
+    """``simulate --profile falling``: the second arm's bending decreases along it, the default's increases."""
+    strains = {}
+    for profile in ("rising", "falling"):
+        code, _, stderr = _main(["simulate", tmp_path / profile, "--grid", "2", "--profile", profile])
+        assert code == 0, stderr
+        ids = ss.load_dataset(tmp_path / profile).frame_ids
+        strains[profile] = ss.simulation.truth_strains(tmp_path / profile / "truth.json", ids)[1][-1, :, 1]
+    assert strains["rising"][-1] > 1.5 * strains["rising"][0]
+    assert strains["falling"][0] > 1.5 * strains["falling"][-1]

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._errors import InputError
+from .._errors import InputError, check_fields
 from ..model import DICTIONARIES, Arm, Basis, basis, dictionary_functions, dictionary_weights, trainable_basis
 
 COUPLINGS = ("per-strain", "shared")
@@ -58,9 +58,7 @@ class BasisLayout:
                   ("coupling", self.coupling in COUPLINGS, f"one of {list(COUPLINGS)}"),
                   ("dictionary", self.dictionary in DICTIONARIES, f"one of {list(DICTIONARIES)}"),
                   ("size", self.size >= max(minimum, self.dim), f"at least {max(minimum, self.dim)}")]
-        for name, ok, expected in checks:
-            if not ok:
-                raise InputError(f"{name} must be {expected}, got {getattr(self, name)!r}", key=name)
+        check_fields(self, checks)
 
     @property
     def num_coefficients(self) -> int:

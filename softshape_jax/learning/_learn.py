@@ -22,7 +22,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from .._errors import InputError
+from .._errors import InputError, check_fields
 from ..evaluation import tracked_tips
 from ..io import Dataset, load_dataset
 from ..model import DEFAULT_STEPS, Basis, make_model, poses_single
@@ -101,9 +101,7 @@ class LearnConfig:
                   ("roughness", self.roughness >= 0, "non-negative"),
                   ("validation_fraction", 0 <= self.validation_fraction < 1, "in [0, 1)"),
                   ("chunk_frames", self.chunk_frames >= 1, "a positive whole number")]
-        for name, ok, expected in checks:
-            if not ok:
-                raise InputError(f"{name} must be {expected}, got {getattr(self, name)!r}", key=name)
+        check_fields(self, checks)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -334,44 +332,28 @@ def _optimizer(config: LearnConfig) -> optax.GradientTransformation:
     return optax.adam(optax.cosine_decay_schedule(config.learning_rate, max(config.max_steps, 1), alpha=0.1))
 
 
-def _learn_from_images(arm, layout, gram, raw, train_parts, valid_parts, config, timings):
-    """Adam on ``bilevel``, ``tracker`` or ``joint``; validation by the solved loss of the held-out frames."""
-    train_count = max(sum(float(np.sum(np.asarray(c.mask))) for p in train_parts for c in p.chunks), 1.0)
-    valid_count = max(sum(float(np.sum(np.asarray(c.mask))) for p in valid_parts for c in p.chunks), 1.0)
+def _descend(params, train_step, validate, raw_of, config: LearnConfig, timings: dict, label: str):
+    """Adam steps on ``params``, validating every ``validate_every`` steps and stopping after ``patience``
+    validations without improvement; returns the best raw weights (``raw_of(params)``) and the history.
+
+    ``train_step(params, with_gradient) -> (mean loss per frame, gradient)``, penalty included (its time is
+    ``timings[label]``); ``validate(raw) -> mean loss per validation frame`` or None without validation frames.
+    """
     optimizer = _optimizer(config)
-    joint = config.method == "joint"
-    settings = dict(layout=layout, loss=config.reconstruct.loss)
-    params = (raw, [jnp.asarray(p.starts) * arm.length_mm for p in train_parts]) if joint else raw
     state = optimizer.init(params)
-    history, best = [], (np.inf, np.asarray(raw))
-    started, waited = time.perf_counter(), 0
-
-    def validate(current):
-        if not valid_parts:
-            return None
-        with _timed(timings, "validation"):
-            value, _ = _evaluate_parts(valid_parts, current, gram, config, layout, gradient=False)
-        return float(value) / valid_count + float(_penalty(current, layout, gram, config.roughness))
-
+    history, best, waited, started = [], (np.inf, np.asarray(raw_of(params))), 0, time.perf_counter()
     with tqdm(total=config.max_steps, desc=f"learn-basis ({config.method})", unit="step",
               disable=not config.progress) as bar:
         for step in range(config.max_steps + 1):
-            current = params[0] if joint else params
-            with _timed(timings, "solves_and_adjoint"):
-                if joint:
-                    value, grads = _joint_step(params, train_parts, gram, config, settings)
-                else:
-                    value, grads = _evaluate_parts(train_parts, current, gram, config, layout,
-                                                   gradient=step < config.max_steps)
-                value = float(value)
-            penalty, penalty_grad = _penalty_and_gradient(current, layout, gram, config.roughness)
-            train = value / train_count + float(penalty)
+            with _timed(timings, label):
+                train, grads = train_step(params, step < config.max_steps)
             entry = {"step": step, "train": train, "seconds": round(time.perf_counter() - started, 3)}
             if step % config.validate_every == 0 or step == config.max_steps:
-                entry["validation"] = validate(current)
+                with _timed(timings, "validation"):
+                    entry["validation"] = validate(raw_of(params))
                 score = entry["validation"] if entry["validation"] is not None else train
                 if score < best[0] * (1.0 - config.min_improvement):
-                    best, waited = (score, np.asarray(current)), 0
+                    best, waited = (score, np.asarray(raw_of(params))), 0
                 else:
                     waited += 1
             history.append(entry)
@@ -379,17 +361,42 @@ def _learn_from_images(arm, layout, gram, raw, train_parts, valid_parts, config,
             if step == config.max_steps or waited >= config.patience:
                 break
             with _timed(timings, "optimizer"):
-                if joint:
-                    grads = (grads[0] / train_count + penalty_grad, [g / train_count for g in grads[1]])
-                else:
-                    grads = grads / train_count + penalty_grad
                 updates, state = optimizer.update(grads, state, params)
                 params = jax.block_until_ready(optax.apply_updates(params, updates))
             bar.update(1)
     return best[1], history
 
 
-def _joint_step(params, train_parts, gram, config, settings):
+def _learn_from_images(arm, layout, gram, raw, train_parts, valid_parts, config, timings):
+    """Adam on ``bilevel``, ``tracker`` or ``joint``; validation by the solved loss of the held-out frames."""
+    train_count = max(sum(float(np.sum(np.asarray(c.mask))) for p in train_parts for c in p.chunks), 1.0)
+    valid_count = max(sum(float(np.sum(np.asarray(c.mask))) for p in valid_parts for c in p.chunks), 1.0)
+    joint = config.method == "joint"
+
+    def train_step(params, with_gradient):
+        current = params[0] if joint else params
+        if joint:
+            value, (grad_raw, grad_coefficients) = _joint_step(params, train_parts, gram, config, layout)
+        else:
+            value, grad_raw = _evaluate_parts(train_parts, current, gram, config, layout, gradient=with_gradient)
+        penalty, penalty_grad = _penalty_and_gradient(current, layout, gram, config.roughness)
+        grad_raw = grad_raw / train_count + penalty_grad
+        grads = (grad_raw, [g / train_count for g in grad_coefficients]) if joint else grad_raw
+        return float(value) / train_count + float(penalty), grads
+
+    def validate(current):
+        if not valid_parts:
+            return None
+        value, _ = _evaluate_parts(valid_parts, current, gram, config, layout, gradient=False)
+        return float(value) / valid_count + float(_penalty(current, layout, gram, config.roughness))
+
+    params = (raw, [jnp.asarray(p.starts) * arm.length_mm for p in train_parts]) if joint else raw
+    return _descend(params, train_step, validate, (lambda p: p[0]) if joint else (lambda p: p), config, timings,
+                    "solves_and_adjoint")
+
+
+def _joint_step(params, train_parts, gram, config, layout):
+    """The joint loss summed over the training parts and its gradient ``(raw, [L a per part])``."""
     raw, coefficients = params
     total, grad_raw, grad_coefficients = 0.0, jnp.zeros_like(raw), []
     size = config.chunk_frames
@@ -397,7 +404,7 @@ def _joint_step(params, train_parts, gram, config, settings):
         grads = []
         for i, chunk in enumerate(part.chunks):
             value, (g_raw, g_a) = joint_loss_and_gradient((raw, scaled[i * size:(i + 1) * size]), chunk, gram,
-                                                          **settings)
+                                                          layout=layout, loss=config.reconstruct.loss)
             total, grad_raw = total + value, grad_raw + g_raw
             grads.append(g_a)
         grad_coefficients.append(jnp.concatenate(grads))
@@ -423,37 +430,20 @@ def _learn_from_truth(arm, layout, gram, raw, every, splits, truths, config, tim
                                                                         gram, config) if parts["validation"] else None,
                  "seconds": 0.0}
         return found, [entry]
-    optimizer = _optimizer(config)
-    state, params = optimizer.init(raw), raw
-    history, best, waited, started = [], (np.inf, np.asarray(raw)), 0, time.perf_counter()
     train_count = sum(t.strains.shape[0] for t in parts["train"])
-    with tqdm(total=config.max_steps, desc="learn-basis (supervised)", unit="step",
-              disable=not config.progress) as bar:
-        for step in range(config.max_steps + 1):
-            value, grads = 0.0, jnp.zeros_like(params)
-            for truth in parts["train"]:
-                v, g = supervised_loss_and_gradient(params, truth, gram, layout=layout, arm=arm)
-                value, grads = value + v, grads + g
-            penalty, penalty_grad = _penalty_and_gradient(params, layout, gram, config.roughness)
-            entry = {"step": step, "train": float(value) / train_count + float(penalty),
-                     "seconds": round(time.perf_counter() - started, 3)}
-            if step % config.validate_every == 0 or step == config.max_steps:
-                entry["validation"] = (_truth_loss(params, parts["validation"], arm, layout, gram, config)
-                                       if parts["validation"] else None)
-                score = entry["validation"] if entry["validation"] is not None else entry["train"]
-                if score < best[0] * (1.0 - config.min_improvement):
-                    best, waited = (score, np.asarray(params)), 0
-                else:
-                    waited += 1
-            history.append(entry)
-            bar.set_postfix(train=f"{entry['train']:.4g}", validation=f"{best[0]:.4g}")
-            if step == config.max_steps or waited >= config.patience:
-                break
-            with _timed(timings, "optimizer"):
-                updates, state = optimizer.update(grads / train_count + penalty_grad, state, params)
-                params = jax.block_until_ready(optax.apply_updates(params, updates))
-            bar.update(1)
-    return best[1], history
+
+    def train_step(params, with_gradient):
+        value, grads = 0.0, jnp.zeros_like(params)
+        for truth in parts["train"]:
+            v, g = supervised_loss_and_gradient(params, truth, gram, layout=layout, arm=arm)
+            value, grads = value + v, grads + g
+        penalty, penalty_grad = _penalty_and_gradient(params, layout, gram, config.roughness)
+        return float(value) / train_count + float(penalty), grads / train_count + penalty_grad
+
+    def validate(current):
+        return _truth_loss(current, parts["validation"], arm, layout, gram, config) if parts["validation"] else None
+
+    return _descend(raw, train_step, validate, lambda p: p, config, timings, "loss_and_gradient")
 
 
 def _truth_loss(raw, truths, arm, layout, gram, config) -> float:

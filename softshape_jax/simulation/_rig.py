@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._errors import InputError
+from .._errors import InputError, check_fields
 from ..camera import ocamcalib_from_polynomial, write_ocamcalib
 from ..geometry import integrate, make_grid, se3_exp
 from ..io import write_json_atomically
@@ -86,9 +86,7 @@ class RigConfig:
                   ("band_mm", self.band_mm > 0, "a positive width in mm"),
                   ("profile", self.profile in PROFILES, f"one of {list(PROFILES)}"),
                   ("jpeg_quality", 0 <= self.jpeg_quality <= 100, "a quality from 0 to 100")]
-        for name, ok, expected in checks:
-            if not ok:
-                raise InputError(f"{name} must be {expected}, got {getattr(self, name)}", key=name)
+        check_fields(self, checks)
 
 
 def true_strain(s: jax.Array, bend_psi: float, twist_psi: float, length_mm: float,
