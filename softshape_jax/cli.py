@@ -20,12 +20,12 @@ import numpy as np
 from ._errors import InputError
 
 
-def _reconstruct_and_report(dataset_dir: Path, out: Path, args: argparse.Namespace) -> None:
-    from .io import load_dataset, write_results
+def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> None:
+    from .io import write_results
     from .model import basis as make_basis
     from .reconstruction import reconstruct
 
-    dataset = load_dataset(dataset_dir)
+    _check_output_file(out, dataset.input_files)
     if dataset.base_pose is None:
         raise InputError("base_pose is null: the camera-from-base pose is unknown. Calibrate it from the frames "
                          "first (softshape calibrate DATASET --out CALIBRATED) and reconstruct CALIBRATED",
@@ -36,9 +36,10 @@ def _reconstruct_and_report(dataset_dir: Path, out: Path, args: argparse.Namespa
         raise InputError("this frame has no left_px/right_px; extracting edges from images is not available "
                          "yet", file=str(dataset.path / "dataset.json"), frame=missing, key="left_px")
     start = time.perf_counter()
+    # Options left out keep ReconstructConfig's defaults: one default, in one place.
+    given = {name: value for name, value in (("loss_scale", args.loss_scale),) if value is not None}
     result = reconstruct(dataset, chosen, integrator=args.integrator, steps=args.steps, loss=args.loss,
-                         loss_scale=args.loss_scale, max_iterations=args.max_iterations,
-                         progress=dataset.num_frames > 20)
+                         max_iterations=args.max_iterations, progress=dataset.num_frames > 20, **given)
     result.coefficients.block_until_ready()
     elapsed = time.perf_counter() - start
     write_results(result, out, dataset.frame_ids, chosen.name)
@@ -55,23 +56,58 @@ def _reconstruct_and_report(dataset_dir: Path, out: Path, args: argparse.Namespa
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> None:
-    dataset_dir = Path(args.dataset)
-    out = Path(args.out) if args.out else (dataset_dir if dataset_dir.is_dir() else dataset_dir.parent) / \
-        "results.json"
-    if out.is_dir():
-        raise InputError("is a folder: --out takes the path of the results file to write", file=str(out))
-    if not out.parent.is_dir():
-        raise InputError(f"the folder for --out does not exist: {out.parent}", file=str(out))
-    _reconstruct_and_report(dataset_dir, out, args)
+    from .io import load_dataset
+
+    dataset = load_dataset(args.dataset)  # a missing or malformed input is named before any output is
+    _reconstruct_and_report(dataset, Path(args.out) if args.out else dataset.path / "results.json", args)
 
 
 def _cmd_demo(args: argparse.Namespace) -> None:
-    from .io import demo_folder
+    from .io import demo_folder, load_dataset
 
-    folder, out = demo_folder(), Path(args.out) / "results.json"
+    folder = demo_folder()
+    _check_output_folder(Path(args.out))
     print(f"Reconstructing the bundled simulated BR2 example ({folder.name}) with basis {args.basis}")
-    _reconstruct_and_report(folder, out, args)
-    _report_truth(folder / "truth.json", out)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    _reconstruct_and_report(load_dataset(folder), Path(args.out) / "results.json", args)
+    _report_truth(folder / "truth.json", Path(args.out) / "results.json")
+
+
+def _check_output_file(out: Path, inputs=()) -> None:
+    """Refuse, before any work, an output file that is a folder, would replace an input of the run, or lies in a
+    folder that is missing or cannot be written."""
+    if out.is_dir():
+        raise InputError("is a folder: --out takes the path of the file to write", file=str(out.absolute()))
+    if any(out.resolve() == Path(p).resolve() for p in inputs):
+        raise InputError("--out would overwrite an input of this run", file=str(out.absolute()))
+    if not out.parent.is_dir():
+        raise InputError("the folder for --out does not exist", file=str(out.parent.absolute()))
+    _check_writable(out.parent)
+
+
+def _check_output_folder(out: Path, inputs=()) -> None:
+    """Refuse, before any work, an output folder that is a file, is or holds an input folder, or cannot be
+    created or written (the nearest existing folder above it is tested)."""
+    resolved = out.resolve()
+    for folder in inputs:
+        folder = Path(folder).resolve()
+        if resolved == folder or resolved in folder.parents:
+            raise InputError("--out would replace the input folder of this run", file=str(out.absolute()))
+    existing = next(p for p in (resolved, *resolved.parents) if p.exists())
+    if not existing.is_dir():
+        raise InputError("a file is in the way: --out takes a folder", file=str(existing))
+    _check_writable(existing)
+
+
+def _check_writable(folder: Path) -> None:
+    """Refuse a folder in which no file can be created (read-only, immutable, full), by trying to create one."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as error:
+        raise InputError(f"cannot write here ({error.strerror})", file=str(folder.absolute())) from None
 
 
 def _report_truth(truth_path: Path, results_path: Path) -> None:
@@ -90,6 +126,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     from .io import load_dataset, save_dataset, write_json_atomically
 
     dataset = load_dataset(args.dataset)
+    _check_output_folder(Path(args.out), [dataset.path])
     start = time.perf_counter()
     found = calibrate(dataset, args.basis)
     out = save_dataset(dataset, args.out, base_pose=found.base_pose)
@@ -103,7 +140,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
 def _cmd_evaluate(args: argparse.Namespace) -> None:
     from .evaluation import evaluate_to_folder
 
-    bases = [name.strip() for name in args.bases.split(",") if name.strip()]
+    bases = list(dict.fromkeys(name.strip() for name in args.bases.split(",") if name.strip()))  # once each
+    _check_output_folder(Path(args.out), [Path(args.dataset) if Path(args.dataset).is_dir() else
+                                          Path(args.dataset).parent])
     evaluation, out = evaluate_to_folder(args.dataset, bases, args.out, truth_path=args.truth,
                                          calibration_basis=args.calibration_basis)
     print((out / "table.md").read_text(), end="")
@@ -119,9 +158,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 def _cmd_simulate(args: argparse.Namespace) -> None:
     from .simulation import RigConfig, simulate
 
+    out = Path(args.out)
+    _check_output_folder(out)
+    if out.is_dir() and any(out.iterdir()) and not (out / "truth.json").exists() and not args.force:
+        raise InputError("refusing to write into a non-empty folder that is not an earlier simulation (--force "
+                         "writes there anyway)", file=str(out.absolute()))
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
                        seed=args.seed, profile=args.profile, images=args.images)
-    out = simulate(args.out, config)
+    out = simulate(out, config)
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
 
@@ -133,8 +177,8 @@ def _cmd_learn_basis(args: argparse.Namespace) -> None:
     from .reconstruction import ReconstructConfig
 
     out = Path(args.out)
-    if out.is_dir() or not out.parent.is_dir():
-        raise InputError("--out takes the path of the basis file to write, in an existing folder", file=str(out))
+    datasets = [load_dataset(d) for d in args.dataset]
+    _check_output_file(out, [f for d in datasets for f in d.input_files])
     folders = [Path(d) if Path(d).is_dir() else Path(d).parent for d in args.dataset]
     truths = args.truth or ([str(f / "truth.json") for f in folders] if args.method in ("supervised", "pca") else [])
     calibrations = args.calibration or ([str(f / "calibration.json") for f in folders]
@@ -144,7 +188,6 @@ def _cmd_learn_basis(args: argparse.Namespace) -> None:
         ("max_steps", "max_steps"), ("roughness", "roughness")) if getattr(args, option) is not None}
     config = LearnConfig(method=args.method, **given,
                          reconstruct=ReconstructConfig(integrator=args.integrator, steps=args.steps, progress=False))
-    datasets = [load_dataset(d) for d in args.dataset]
     learned = learn_basis(datasets, config, truths=truths, calibrations=calibrations)
     save_learned(out, learned)
     figures = out.parent / f"{out.stem}_figures"
@@ -178,6 +221,15 @@ _non_negative_float = _number(float, lambda v: 0 <= v < float("inf"), "a non-neg
 _probability = _number(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default where it has one (not ``None``, ``False``, or for a required option)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or action.required:
+            return action.help
+        return super()._get_help_string(action)
+
+
 class _Parser(argparse.ArgumentParser):
     """Refusals in one line (``prog: error: ...``) and exit status 2, like every other refusal of the CLI."""
 
@@ -201,18 +253,18 @@ def _parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     def command(name: str, help: str) -> argparse.ArgumentParser:
-        return commands.add_parser(name, help=help, description=help,
-                                   formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        return commands.add_parser(name, help=help, description=help, formatter_class=_Help)
 
     def solver_options(p: argparse.ArgumentParser) -> None:
         p.add_argument("--basis", default="pwc2", help="pwcN, polyN, chebN, fourierN, linN or a basis JSON file")
         p.add_argument("--integrator", default="magnus4", choices=["poe", "magnus2", "magnus4"],
                        help="backbone integrator: product of exponentials, 2nd- or 4th-order Magnus")
-        p.add_argument("--steps", type=_positive_int, default=None,
-                       help="integration steps (None: exact for pwcN, 48 otherwise)")
+        p.add_argument("--steps", type=_positive_int,
+                       help="integration steps (default: exact for pwcN, 48 otherwise)")
         p.add_argument("--loss", default="linear", choices=["linear", "huber", "cauchy"],
                        help="loss on the pixel residuals (huber and cauchy resist outlier edges)")
-        p.add_argument("--loss-scale", type=_positive_float, default=2.0, help="pixels where a robust loss bends")
+        p.add_argument("--loss-scale", type=_positive_float,
+                       help="pixels where a robust loss bends (default: ReconstructConfig's, 1 px)")
         p.add_argument("--max-iterations", type=_positive_int, default=100,
                        help="Levenberg-Marquardt steps per frame at most")
 
@@ -275,6 +327,8 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--profile", default="rising", choices=["rising", "falling"],
                      help="stiffness profile: bending grows towards the tip (the BR2-like arm) or towards the base")
     sim.add_argument("--images", action="store_true", help="also render a JPEG image per frame")
+    sim.add_argument("--force", action="store_true",
+                     help="write into a non-empty folder that is not an earlier simulation")
     sim.set_defaults(run=_cmd_simulate)
     return parser
 
@@ -296,6 +350,9 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as error:
         print(f"softshape: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # outputs are written atomically: nothing is left half-written
+        print("softshape: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

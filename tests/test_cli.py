@@ -253,3 +253,109 @@ def test_version_is_the_installed_one():
     with pytest.raises(SystemExit) as exit_info, contextlib.redirect_stdout(io.StringIO()) as out:
         cli.main(["--version"])
     assert exit_info.value.code == 0 and out.getvalue().strip() == f"softshape-jax {version('softshape-jax')}"
+
+
+def _one_line_refusal(argv, *words) -> str:
+    code, out, err = _main(argv)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    return lines[0]
+
+
+def _fingerprint(folder: Path) -> dict:
+    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize("victim", ["dataset.json", "calib_results.txt"])
+def test_reconstruct_refuses_an_out_that_would_overwrite_an_input(simulated, tmp_path, victim):
+    folder = tmp_path / "d"
+    shutil.copytree(simulated, folder)
+    before = _fingerprint(folder)
+    _one_line_refusal(["reconstruct", folder, "--out", folder / victim], "overwrite an input", victim)
+    assert _fingerprint(folder) == before
+
+
+def test_a_missing_dataset_is_named_before_any_output(tmp_path):
+    line = _one_line_refusal(["reconstruct", tmp_path / "does_not_exist" / "dataset.json"], "does_not_exist")
+    assert "--out" not in line
+
+
+def test_simulate_refuses_a_folder_of_someone_elses_files_unless_forced(tmp_path):
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "dataset.json").write_text("{}")
+    (folder / "calib_results.txt").write_text("my calibration")
+    before = _fingerprint(folder)
+    _one_line_refusal(["simulate", folder, "--grid", "2"], "not an earlier simulation", "--force")
+    assert _fingerprint(folder) == before
+    code, _, err = _main(["simulate", folder, "--grid", "2", "--force"])
+    assert code == 0, err
+    code, _, err = _main(["simulate", folder, "--grid", "2"])  # an earlier simulation is replaced
+    assert code == 0, err
+
+
+def test_outputs_that_cannot_be_written_are_refused_before_the_work(simulated, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("in the way")
+    _one_line_refusal(["simulate", blocker / "sim"], "a file is in the way")
+    _one_line_refusal(["demo", "--out", blocker], "a file is in the way")
+    _one_line_refusal(["evaluate", simulated, "--out", blocker / "ev"], "a file is in the way")
+    _one_line_refusal(["calibrate", simulated, "--out", simulated], "replace the input folder")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    if subprocess.run(["chattr", "+i", str(locked)], capture_output=True).returncode != 0:
+        pytest.skip("chattr +i is not available to make an unwritable folder")
+    try:
+        _one_line_refusal(["reconstruct", simulated, "--out", locked / "R.json"], "cannot write here")
+        _one_line_refusal(["simulate", locked / "sim"], "cannot write here")
+        _one_line_refusal(["calibrate", simulated, "--out", locked / "cal"], "cannot write here")
+    finally:
+        subprocess.run(["chattr", "-i", str(locked)], check=True)
+
+
+def test_ctrl_c_exits_130_with_one_line(monkeypatch, tmp_path):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_cmd_simulate", interrupted)
+    code, out, err = _main(["simulate", tmp_path / "sim"])
+    assert code == 130 and err.strip() == "softshape: interrupted" and out == ""
+    assert not (tmp_path / "sim").exists()
+
+
+def test_the_command_line_keeps_the_librarys_loss_scale(simulated, monkeypatch, tmp_path):
+    import softshape_jax.reconstruction as reconstruction
+    from softshape_jax._errors import InputError
+
+    seen = {}
+
+    def recording(dataset, basis, **settings):
+        seen.update(settings)
+        raise InputError("stopped by the test")
+
+    monkeypatch.setattr(reconstruction, "reconstruct", recording)
+    _one_line_refusal(["reconstruct", simulated, "--out", tmp_path / "R.json", "--loss", "huber"], "stopped")
+    assert "loss_scale" not in seen and seen["loss"] == "huber"  # ReconstructConfig's default applies
+    _one_line_refusal(["reconstruct", simulated, "--out", tmp_path / "R.json", "--loss-scale", "3"], "stopped")
+    assert seen["loss_scale"] == 3.0
+
+
+def test_help_shows_one_default_per_option_and_none_for_required_ones():
+    for command in ("reconstruct", "calibrate", "learn-basis"):
+        with pytest.raises(SystemExit), contextlib.redirect_stdout(io.StringIO()) as out:
+            cli.main([command, "--help"])
+        text = " ".join(out.getvalue().split())
+        assert "(default: None)" not in text and "None:" not in text, text
+        out_help = text.split("--out OUT")[-1].split(" --")[0]
+        assert out_help.count("default") <= 1, out_help
+
+
+def test_an_edge_far_outside_the_image_is_refused_with_its_frame_and_key(simulated, tmp_path):
+    def far(document):
+        document["frames"][2]["right_px"][4] = [1e9, 1e9]
+
+    folder = _copy_with(simulated, tmp_path / "far", far)
+    frame_id = json.loads((folder / "dataset.json").read_text())["frames"][2]["id"]
+    _refused(["reconstruct", folder], tmp_path / "R.json", "right_px[4]", frame_id, "outside the")

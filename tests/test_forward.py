@@ -130,3 +130,14 @@ def test_jitted_forward_does_not_recompile_for_new_values():
     moved = jnp.asarray(BASE).at[0, 3].set(1.0)
     pixels(make_model(ARM, basis("pwc2", ARM), other_camera, MARKERS), jnp.asarray(np.full(4, 1e-3)), moved)
     assert len(traces) == 1
+
+
+def test_forward_names_the_expected_shapes():
+    from softshape_jax import BR2
+    from softshape_jax.simulation import default_camera
+
+    model = make_model(BR2, basis("poly2", BR2), default_camera(), [0.0, 287.0])
+    with pytest.raises(ValueError, match=r"coefficients must have shape \(\.\.\., 6\) for basis poly2"):
+        forward(model, [0.0, 0.01], np.eye(4))
+    with pytest.raises(ValueError, match=r"base_pose must have shape \(\.\.\., 4, 4\)"):
+        forward(model, np.zeros(6), np.eye(3))

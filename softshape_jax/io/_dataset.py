@@ -78,6 +78,13 @@ class Dataset:
     raw: dict
 
     @property
+    def input_files(self) -> tuple[Path, ...]:
+        """The files this dataset is read from: its dataset.json, its camera file and its frames' images."""
+        camera = self.camera_spec.get("file")
+        files = [self.path / "dataset.json"] + ([self.path / camera] if isinstance(camera, str) else [])
+        return tuple(files + [image for image in self.images if image is not None])
+
+    @property
     def num_frames(self) -> int:
         return len(self.frame_ids)
 
@@ -224,6 +231,7 @@ def _parse_dataset(doc: Any, folder: Path, where: _Where) -> Dataset:
     markers_s_mm = _parse_markers(_required(doc, "markers_s_mm", where), arm.length_mm, where)
     base_pose = _parse_base_pose(doc.get("base_pose"), where)
     frames = _parse_frames(_required(doc, "frames", where), len(markers_s_mm), folder, where)
+    _refuse_far_edges(frames, camera, where)
     input_names = dict.fromkeys(name for frame in frames for name in frame.inputs)
     return Dataset(
         path=folder,
@@ -338,6 +346,18 @@ def _checked_pose(pose: np.ndarray, where: _Where) -> np.ndarray:
         raise where.refuse("base_pose", f"the top-left 3x3 block is not a rotation: max |R^T R - I| = "
                                         f"{error:.3g}, det R = {det:.9g}")
     return pose
+
+
+def _refuse_far_edges(frames: list[_Frame], camera: Any, where: _Where) -> None:
+    """An edge more than one image size outside the image is a typo or a unit error, not an observation."""
+    size = np.array([camera.width, camera.height], np.float64)
+    for frame in frames:
+        far = frame.observed & np.any((frame.uv < -size) | (frame.uv > 2.0 * size - 1.0), axis=-1)
+        if far.any():
+            marker, side = (int(i) for i in np.argwhere(far)[0])
+            raise where.in_frame(frame.id).refuse(
+                f"{_SIDES[side]}[{marker}]", f"{frame.uv[marker, side].tolist()} lies more than one image size "
+                f"outside the {camera.width} x {camera.height} image")
 
 
 def _parse_frames(value: Any, num_markers: int, folder: Path, where: _Where) -> list[_Frame]:

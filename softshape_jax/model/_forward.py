@@ -113,5 +113,12 @@ def forward(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) ->
         points = edge_points(model, poses)
         return poses, model.camera.project(points), model.camera.visible(points)
 
+    coefficients, base_pose = jnp.asarray(coefficients, jnp.float64), jnp.asarray(base_pose, jnp.float64)
+    expected = model.basis.num_coefficients
+    if coefficients.ndim < 1 or coefficients.shape[-1] != expected:
+        raise ValueError(f"coefficients must have shape (..., {expected}) for basis {model.basis.name}, got "
+                         f"{coefficients.shape}")
+    if base_pose.shape[-2:] != (4, 4):
+        raise ValueError(f"base_pose must have shape (..., 4, 4), got {base_pose.shape}")
     batched = jnp.vectorize(single, signature="(n),(i,j)->(q,i,j),(q,s,u),(q,s)")
-    return Projection(*batched(jnp.asarray(coefficients, jnp.float64), jnp.asarray(base_pose, jnp.float64)))
+    return Projection(*batched(coefficients, base_pose))
