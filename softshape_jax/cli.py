@@ -178,8 +178,9 @@ def _cmd_learn_basis(args: argparse.Namespace) -> None:
 
     out = Path(args.out)
     datasets = [load_dataset(d) for d in args.dataset]
-    _check_output_file(out, [f for d in datasets for f in d.input_files])
-    folders = [Path(d) if Path(d).is_dir() else Path(d).parent for d in args.dataset]
+    validation = [load_dataset(d) for d in args.validation or []]
+    _check_output_file(out, [f for d in datasets + validation for f in d.input_files])
+    folders = [d.path for d in datasets + validation]
     truths = args.truth or ([str(f / "truth.json") for f in folders] if args.method in ("supervised", "pca") else [])
     calibrations = args.calibration or ([str(f / "calibration.json") for f in folders]
                                         if args.method == "tracker" else [])
@@ -188,7 +189,7 @@ def _cmd_learn_basis(args: argparse.Namespace) -> None:
         ("max_steps", "max_steps"), ("roughness", "roughness")) if getattr(args, option) is not None}
     config = LearnConfig(method=args.method, **given,
                          reconstruct=ReconstructConfig(integrator=args.integrator, steps=args.steps, progress=False))
-    learned = learn_basis(datasets, config, truths=truths, calibrations=calibrations)
+    learned = learn_basis(datasets, config, validation=validation, truths=truths, calibrations=calibrations)
     save_learned(out, learned)
     figures = out.parent / f"{out.stem}_figures"
     learning_curve({args.method: learned.history}, figures / "learning_curve.png",
@@ -296,6 +297,8 @@ def _parser() -> argparse.ArgumentParser:
     learn = command("learn-basis", "learn a strain basis by gradient descent through the reconstruction")
     learn.add_argument("dataset", nargs="+", help="training dataset folders (or their dataset.json)")
     learn.add_argument("--out", required=True, help="basis file to write (figures go beside it)")
+    learn.add_argument("--validation", nargs="+", help="datasets to validate on (default: a fifth of the frames "
+                                                       "of the training datasets)")
     learn.add_argument("--dim", type=_positive_int, help="functions per active strain (default 2)")
     learn.add_argument("--method", default="bilevel", choices=["bilevel", "joint", "tracker", "supervised", "pca"],
                        help="outer loss: solved reprojection cost, the same with free coefficients, tip error "
@@ -307,10 +310,11 @@ def _parser() -> argparse.ArgumentParser:
     learn.add_argument("--max-steps", type=_number(int, lambda v: v >= 0, "a non-negative whole number"),
                        help="optimiser steps at most, with early stopping on the validation loss (default 150)")
     learn.add_argument("--roughness", type=_non_negative_float, help="weight of the P-spline penalty (default 1)")
-    learn.add_argument("--truth", nargs="+", help="supervised, pca: a truth.json per dataset "
-                                                  "(default: DATASET/truth.json)")
+    learn.add_argument("--truth", nargs="+", help="supervised, pca: a truth.json per dataset, training then "
+                                                  "validation (default: DATASET/truth.json)")
     learn.add_argument("--calibration", nargs="+", help="tracker: a JSON file with X_mag_cam and X_tip_sen per "
-                                                        "dataset (default: DATASET/calibration.json)")
+                                                        "dataset, training then validation (default: "
+                                                        "DATASET/calibration.json)")
     learn.add_argument("--integrator", default="magnus4", choices=["poe", "magnus2", "magnus4"],
                        help="backbone integrator")
     learn.add_argument("--steps", type=_positive_int, default=None, help="integration steps (default: 48)")

@@ -207,6 +207,7 @@ def test_learn_basis_command_writes_a_basis_that_reconstruct_reads(tmp_path):
     (["--method", "tracker"], "calibration.json"),
     (["--method", "pca", "--truth", "missing.json"], "missing.json"),
     (["--dim", "0"], "--dim"),
+    (["--validation", "no_such_dataset"], "no_such_dataset"),
 ])
 def test_learn_basis_refuses_in_one_line(tmp_path, argv, fragment):
     demo = tmp_path / "demo"
@@ -242,3 +243,16 @@ def test_the_second_arm_bends_most_near_its_base(tmp_path):
         strains[profile] = ss.simulation.truth_strains(tmp_path / profile / "truth.json", ids)[1][-1, :, 1]
     assert strains["rising"][-1] > 1.5 * strains["rising"][0]
     assert strains["falling"][0] > 1.5 * strains["falling"][-1]
+
+
+def test_pca_command_validates_on_a_second_dataset(tmp_path):
+    """``--validation``: every frame of the first dataset trains, every frame of the second validates."""
+    code, _, stderr = _main(["simulate", tmp_path / "second", "--grid", "3", "--seed", "7"])
+    assert code == 0, stderr
+    code, stdout, stderr = _main(["learn-basis", ss.io.demo_folder(), "--validation", tmp_path / "second",
+                                  "--method", "pca", "--out", tmp_path / "pca.json"])
+    assert code == 0, stderr
+    learning = json.loads((tmp_path / "pca.json").read_text())["learning"]
+    assert learning["train_frames"] == 16 and learning["validation_frames"] == 9
+    assert learning["validation_datasets"] == [str((tmp_path / "second").resolve())]
+    assert learning["final"]["validation"] > 0
