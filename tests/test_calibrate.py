@@ -71,8 +71,9 @@ def test_base_pose_fit_refuses_too_few_frames(data):
     _, dataset, _ = data
     two = type(dataset)(**{**dataset.__dict__, "frame_ids": dataset.frame_ids[:2],
                            "observations": dataset.observations[:2], "observed": dataset.observed[:2]})
-    with pytest.raises(InputError, match="at least 3 frames"):
+    with pytest.raises(InputError, match="at least 3 frames") as refusal:
         calibrate_base_pose(two)
+    assert refusal.value.file == str(dataset.path / "dataset.json")  # the refusal names the file
 
 
 def test_tracker_fit_refuses_a_dataset_without_tracker_data(data):
