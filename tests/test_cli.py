@@ -359,3 +359,18 @@ def test_an_edge_far_outside_the_image_is_refused_with_its_frame_and_key(simulat
     folder = _copy_with(simulated, tmp_path / "far", far)
     frame_id = json.loads((folder / "dataset.json").read_text())["frames"][2]["id"]
     _refused(["reconstruct", folder], tmp_path / "R.json", "right_px[4]", frame_id, "outside the")
+
+
+def test_evaluate_scores_each_basis_once(simulated, monkeypatch, tmp_path):
+    import softshape_jax.evaluation as evaluation
+    from softshape_jax._errors import InputError
+
+    seen = []
+
+    def recording(dataset, bases, out, **settings):
+        seen.extend(bases)
+        raise InputError("stopped by the test")
+
+    monkeypatch.setattr(evaluation, "evaluate_to_folder", recording)
+    _one_line_refusal(["evaluate", simulated, "--bases", "pwc2, poly1,pwc2", "--out", tmp_path / "ev"], "stopped")
+    assert seen == ["pwc2", "poly1"]
