@@ -22,6 +22,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from . import calibration, camera, evaluation, geometry, io, learning, model, reconstruction, simulation, solve  # noqa: E402
+from ._cache import use_compilation_cache  # noqa: E402
 from ._errors import InputError  # noqa: E402
 from .calibration import Calibration, calibrate  # noqa: E402
 from .camera import KannalaBrandt, OCamCalib, Pinhole, load_camera  # noqa: E402
@@ -94,6 +95,7 @@ __all__ = [
     "simulate",
     "simulation",
     "solve",
+    "use_compilation_cache",
     "write_results",
 ]
 __version__ = "0.1.0"

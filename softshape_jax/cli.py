@@ -10,7 +10,6 @@ compiling, a warm one loads the programs instead.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -337,18 +336,11 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _use_compilation_cache() -> None:
-    default = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "softshape-jax"
-    path = os.environ.get("SOFTSHAPE_CACHE_DIR", str(default))
-    if path:
-        import jax
-
-        jax.config.update("jax_compilation_cache_dir", path)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    _use_compilation_cache()
+    from ._cache import use_compilation_cache
+
+    use_compilation_cache()
     try:
         args.run(args)
     except InputError as error:

@@ -374,3 +374,20 @@ def test_evaluate_scores_each_basis_once(simulated, monkeypatch, tmp_path):
     monkeypatch.setattr(evaluation, "evaluate_to_folder", recording)
     _one_line_refusal(["evaluate", simulated, "--bases", "pwc2, poly1,pwc2", "--out", tmp_path / "ev"], "stopped")
     assert seen == ["pwc2", "poly1"]
+
+
+def test_python_users_opt_into_the_same_compilation_cache(tmp_path, monkeypatch):
+    import jax
+
+    import softshape_jax as ss
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        assert ss.use_compilation_cache(tmp_path / "cache") == tmp_path / "cache"
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "cache")
+        monkeypatch.setenv("SOFTSHAPE_CACHE_DIR", str(tmp_path / "env"))
+        assert ss.use_compilation_cache() == tmp_path / "env"
+        monkeypatch.setenv("SOFTSHAPE_CACHE_DIR", "")
+        assert ss.use_compilation_cache() is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
