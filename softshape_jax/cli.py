@@ -157,14 +157,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 def _cmd_simulate(args: argparse.Namespace) -> None:
     from .simulation import RigConfig, simulate
 
-    out = Path(args.out)
-    _check_output_folder(out)
-    if out.is_dir() and any(out.iterdir()) and not (out / "truth.json").exists() and not args.force:
-        raise InputError("refusing to write into a non-empty folder that is not an earlier simulation (--force "
-                         "writes there anyway)", file=str(out.absolute()))
+    _check_output_folder(Path(args.out))
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
                        seed=args.seed, profile=args.profile, images=args.images)
-    out = simulate(out, config)
+    out = simulate(args.out, config, force=args.force)
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
 

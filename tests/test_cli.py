@@ -290,6 +290,12 @@ def test_simulate_refuses_a_folder_of_someone_elses_files_unless_forced(tmp_path
     before = _fingerprint(folder)
     _one_line_refusal(["simulate", folder, "--grid", "2"], "not an earlier simulation", "--force")
     assert _fingerprint(folder) == before
+    from softshape_jax import RigConfig, simulate
+    from softshape_jax._errors import InputError
+
+    with pytest.raises(InputError, match="not an earlier simulation"):  # the library refuses too
+        simulate(folder, RigConfig(grid=2))
+    assert _fingerprint(folder) == before
     code, _, err = _main(["simulate", folder, "--grid", "2", "--force"])
     assert code == 0, err
     code, _, err = _main(["simulate", folder, "--grid", "2"])  # an earlier simulation is replaced

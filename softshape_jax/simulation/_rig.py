@@ -149,17 +149,24 @@ def _random_small_rotation(rng: np.random.Generator, degrees: float) -> np.ndarr
                                                           np.zeros(3)]))))[:3, :3]
 
 
-def simulate(out_dir: str | Path, config: RigConfig = RigConfig()) -> Path:
+def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: bool = False) -> Path:
     """Write a softshape-dataset/1 folder (``dataset.json``, ``calib_results.txt``) and ``truth.json`` beside it.
 
     Returns the dataset folder. ``truth.json`` holds ``base_pose``, ``X_mag_cam``, ``X_tip_sen`` and per frame
     ``marker_poses``, ``tip_pose``, ``backbone_mm`` (41 points), ``strain_s_mm`` and ``strain`` samples.
+
+    Raises:
+        InputError: ``out_dir`` is a non-empty folder that is not an earlier simulation (it has no
+            ``truth.json``), unless ``force``: a user's own dataset there is never replaced by accident.
     """
+    out = Path(out_dir)
+    if out.is_dir() and any(out.iterdir()) and not (out / "truth.json").exists() and not force:
+        raise InputError("refusing to write into a non-empty folder that is not an earlier simulation "
+                         "(--force, or force=True, writes there anyway)", file=str(out.absolute()))
     rng = np.random.default_rng(config.seed)
     # The images' noise has a stream of its own, so a seed gives the same edges and readings with or without them.
     image_rng = np.random.default_rng([config.seed, 1])
     arm = config.arm
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     camera = default_camera()
     base_pose = default_base_pose(rng)
