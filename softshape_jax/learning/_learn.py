@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 from .._errors import InputError, check_fields
 from ..evaluation import tracked_tips
 from ..io import Dataset, load_dataset
-from ..model import DEFAULT_STEPS, Basis, make_model, poses_single
+from ..model import DEFAULT_STEPS, Basis, dictionary_functions, make_model, poses_single, save_basis
 from ..reconstruction import BatchPolicy, ReconstructConfig, make_problem, solve_frames
 from ..simulation import truth_strains
 from ..solve import ImplicitAdjoint
@@ -40,6 +40,7 @@ from ._objectives import (
     solved_loss_and_gradient,
     supervised_loss,
     supervised_loss_and_gradient,
+    trapezoid_weights,
 )
 
 INTEGRATION_CHECK_FACTOR = 8
@@ -130,13 +131,13 @@ class _Split:
 
     def __init__(self, problem, frames, coefficients, index, reference, has_reference, raw, config: LearnConfig):
         size = config.chunk_frames
-        self.count, self.problem, self.raw = index.size, problem, raw
+        self.raw = raw
         padded = -(-index.size // size) * size
         take = np.concatenate([index, np.repeat(index[-1:], padded - index.size)])
         mask = np.concatenate([np.ones(index.size), np.zeros(padded - index.size)]) * has_reference[take]
-        self.frames = jax.tree_util.tree_map(lambda x: np.asarray(x)[take], frames)
+        taken = jax.tree_util.tree_map(lambda x: np.asarray(x)[take], frames)
         self.chunks = [Chunk(problem.model, problem.options, jnp.sqrt(config.reconstruct.strain_prior),
-                             jax.tree_util.tree_map(lambda x, b=b: x[b:b + size], self.frames),
+                             jax.tree_util.tree_map(lambda x, b=b: x[b:b + size], taken),
                              jnp.asarray(mask[b:b + size]), jnp.asarray(reference[take][b:b + size]))
                        for b in range(0, padded, size)]
         self.starts = np.asarray(coefficients)[take]
@@ -464,11 +465,8 @@ def pca_raw(arm, layout: BasisLayout, truths: Sequence[Truth], roughness_weight:
     the supervised loss takes them), per strain or, shared, for all strains at once. Where the strains span fewer
     functions than asked for, the penalty picks the smoothest of the rest.
     """
-    from ..model import dictionary_functions
-
     s = np.asarray(truths[0].s_mm)
-    steps = np.diff(s)
-    weights = 0.5 * (np.append(steps, 0.0) + np.insert(steps, 0, 0.0)) / arm.length_mm
+    weights = np.asarray(trapezoid_weights(jnp.asarray(s))) / arm.length_mm
     atoms = np.asarray(dictionary_functions(layout.dictionary, layout.size, arm.length_mm, jnp.asarray(s)))
     strains = np.concatenate([np.asarray(t.strains) for t in truths])  # (F, S, C)
     moments = np.einsum("s,sd,fsc->fcd", weights, atoms, strains)  # (F, C, D)
@@ -526,8 +524,6 @@ def _integration_error(basis_: Basis, arm, config: LearnConfig) -> dict:
 def save_learned(path: str | Path, learned: Learned) -> Path:
     """Write the learned basis as ``softshape-basis/1`` (functions sampled, the dictionary weights, and a
     ``learning`` entry: method, dim, coupling, dictionary, datasets, frames, final losses, integration check)."""
-    from ..model import save_basis
-
     path = Path(path)
     save_basis(path, learned.basis, about=learned.about)
     return path

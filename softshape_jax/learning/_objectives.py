@@ -138,13 +138,18 @@ def joint_loss(params, chunk: Chunk, gram, *, layout: BasisLayout, loss: str):
 joint_loss_and_gradient = jax.jit(jax.value_and_grad(joint_loss), static_argnames=("layout", "loss"))
 
 
+def trapezoid_weights(s_mm: jax.Array) -> jax.Array:
+    """``(S,)`` weights ``w`` with ``int f ds ~= sum_s w_s f(s_s)`` (the trapezoid rule on the samples ``s_mm``)."""
+    steps = jnp.diff(s_mm)
+    return 0.5 * (jnp.concatenate([steps, jnp.zeros(1)]) + jnp.concatenate([jnp.zeros(1), steps]))
+
+
 def projection_residuals(basis_, truth: Truth) -> jax.Array:
     """``(F,)`` each true profile's ``L int |kappa - Phi a*|^2 ds`` (rad^2) after least-squares projection onto
     ``basis_``'s span (trapezoid rule on the truth's samples)."""
     length = basis_.length_mm
     phi = basis_.matrix(truth.s_mm)[:, list(basis_.strain_indices), :]  # (S, C, n)
-    steps = jnp.diff(truth.s_mm)
-    weights = jnp.sqrt(length * 0.5 * (jnp.concatenate([steps, jnp.zeros(1)]) + jnp.concatenate([jnp.zeros(1), steps])))
+    weights = jnp.sqrt(length * trapezoid_weights(truth.s_mm))
     design = (weights[:, None, None] * phi).reshape(-1, phi.shape[-1])
     observed = (weights[None, :, None] * truth.strains).reshape(truth.strains.shape[0], -1)
     q, _ = jnp.linalg.qr(design)
