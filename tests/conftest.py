@@ -24,6 +24,12 @@ def _fingerprint(folder: Path) -> dict[str, str]:
 
 
 @pytest.fixture(scope="session")
+def fingerprint():
+    """``fingerprint(folder)``: the SHA-256 of every file under it, to assert that a refusal changed nothing."""
+    return _fingerprint
+
+
+@pytest.fixture(scope="session")
 def simulated_rig(tmp_path_factory):
     """A factory ``simulated_rig(grid, seed, **config) -> Path``: a simulated dataset folder (with ``truth.json``),
     simulated once per session per configuration. Read-only by contract: copy it before changing it."""

@@ -264,17 +264,13 @@ def _one_line_refusal(argv, *words) -> str:
     return lines[0]
 
 
-def _fingerprint(folder: Path) -> dict:
-    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
-
-
 @pytest.mark.parametrize("victim", ["dataset.json", "calib_results.txt"])
-def test_reconstruct_refuses_an_out_that_would_overwrite_an_input(simulated, tmp_path, victim):
+def test_reconstruct_refuses_an_out_that_would_overwrite_an_input(simulated, tmp_path, victim, fingerprint):
     folder = tmp_path / "d"
     shutil.copytree(simulated, folder)
-    before = _fingerprint(folder)
+    before = fingerprint(folder)
     _one_line_refusal(["reconstruct", folder, "--out", folder / victim], "overwrite an input", victim)
-    assert _fingerprint(folder) == before
+    assert fingerprint(folder) == before
 
 
 def test_a_missing_dataset_is_named_before_any_output(tmp_path):
@@ -282,20 +278,20 @@ def test_a_missing_dataset_is_named_before_any_output(tmp_path):
     assert "--out" not in line
 
 
-def test_simulate_refuses_a_folder_of_someone_elses_files_unless_forced(tmp_path):
+def test_simulate_refuses_a_folder_of_someone_elses_files_unless_forced(tmp_path, fingerprint):
     folder = tmp_path / "mine"
     folder.mkdir()
     (folder / "dataset.json").write_text("{}")
     (folder / "calib_results.txt").write_text("my calibration")
-    before = _fingerprint(folder)
+    before = fingerprint(folder)
     _one_line_refusal(["simulate", folder, "--grid", "2"], "not an earlier simulation", "--force")
-    assert _fingerprint(folder) == before
+    assert fingerprint(folder) == before
     from softshape_jax import RigConfig, simulate
     from softshape_jax._errors import InputError
 
     with pytest.raises(InputError, match="not an earlier simulation"):  # the library refuses too
         simulate(folder, RigConfig(grid=2))
-    assert _fingerprint(folder) == before
+    assert fingerprint(folder) == before
     code, _, err = _main(["simulate", folder, "--grid", "2", "--force"])
     assert code == 0, err
     code, _, err = _main(["simulate", folder, "--grid", "2"])  # an earlier simulation is replaced
