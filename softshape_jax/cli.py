@@ -28,12 +28,12 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     if dataset.base_pose is None:
         raise InputError("base_pose is null: the camera-from-base pose is unknown. Calibrate it from the frames "
                          "first (softshape calibrate DATASET --out CALIBRATED) and reconstruct CALIBRATED",
-                         file=str(dataset.path / "dataset.json"), key="base_pose")
+                         file=str(dataset.file), key="base_pose")
     chosen = make_basis(args.basis, dataset.arm)
     if not np.all(dataset.has_edges):
         missing = dataset.frame_ids[int(np.argmin(dataset.has_edges))]
         raise InputError("this frame has no left_px/right_px; extracting edges from images is not available "
-                         "yet", file=str(dataset.path / "dataset.json"), frame=missing, key="left_px")
+                         "yet", file=str(dataset.file), frame=missing, key="left_px")
     start = time.perf_counter()
     # Options left out keep ReconstructConfig's defaults: one default, in one place.
     given = {name: value for name, value in (("loss_scale", args.loss_scale),) if value is not None}
@@ -64,12 +64,12 @@ def _cmd_reconstruct(args: argparse.Namespace) -> None:
 def _cmd_demo(args: argparse.Namespace) -> None:
     from .io import demo_folder, load_dataset
 
-    folder = demo_folder()
-    _check_output_folder(Path(args.out))
+    folder, out = demo_folder(), Path(args.out)
+    _check_output_folder(out)
     print(f"Reconstructing the bundled simulated BR2 example ({folder.name}) with basis {args.basis}")
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    _reconstruct_and_report(load_dataset(folder), Path(args.out) / "results.json", args)
-    _report_truth(folder / "truth.json", Path(args.out) / "results.json")
+    out.mkdir(parents=True, exist_ok=True)
+    _reconstruct_and_report(load_dataset(folder), out / "results.json", args)
+    _report_truth(folder / "truth.json", out / "results.json")
 
 
 def _check_output_file(out: Path, inputs=()) -> None:
@@ -192,9 +192,9 @@ def _cmd_learn_basis(args: argparse.Namespace) -> None:
     reference = {name: make_basis(name, datasets[0].arm) for name in ("pwc2", "poly1")}
     basis_functions({"learned": learned.basis, **reference}, figures / "functions.png")
     final, seconds = learned.about["final"], learned.about["seconds"]
-    validation = f", validation {final['validation']:.4g}" if final["validation"] is not None else ""
+    validated = f", validation {final['validation']:.4g}" if final["validation"] is not None else ""
     print(f"learned {learned.layout.num_coefficients} coefficients ({config.dim} per strain, {args.method}) in "
-          f"{seconds['total']:.1f} s: training loss {final['train']:.4g}{validation} per frame after "
+          f"{seconds['total']:.1f} s: training loss {final['train']:.4g}{validated} per frame after "
           f"{learned.about['steps']} steps -> {out}, {figures / 'learning_curve.png'}, {figures / 'functions.png'}")
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -86,12 +85,6 @@ class Calibration:
         return doc
 
 
-def _file(dataset) -> str | None:
-    """The dataset's file, for refusals (None for a dataset that was never read from one)."""
-    path = getattr(dataset, "path", None)
-    return None if path is None else str(Path(path) / "dataset.json")
-
-
 def _ray_centres(camera, pixels: np.ndarray, radius_mm: float) -> np.ndarray:
     """Approximate cross-section centres ``(..., 3)`` from left/right edge pixels ``(..., 2, 2)``.
 
@@ -119,11 +112,11 @@ def initial_base_pose(dataset: Any) -> np.ndarray:
     ``L``), the roll about the tangent arbitrary."""
     observed = np.asarray(dataset.observed).all(axis=-1)  # (F, M) both edges seen
     if dataset.markers_s_mm[0] != 0.0:
-        raise InputError("calibrating the base pose needs a marker at s = 0 (the base)", file=_file(dataset),
+        raise InputError("calibrating the base pose needs a marker at s = 0 (the base)", file=str(dataset.file),
                          key="markers_s_mm")
     if not observed[:, 0].any() or not observed[:, -1].any():
         raise InputError("calibrating the base pose needs frames where both edges of the base marker and of the "
-                         "last marker are seen", file=_file(dataset), key="left_px")
+                         "last marker are seen", file=str(dataset.file), key="left_px")
     centres = _ray_centres(dataset.camera, dataset.observations, dataset.arm.radius_mm)  # (F, M, 3)
     base = np.median(centres[observed[:, 0], 0], axis=0)
     reach = np.where(observed[:, -1], np.linalg.norm(centres[:, -1] - base, axis=1), -np.inf)
@@ -227,7 +220,7 @@ def calibrate_base_pose(dataset: Any, basis: str | Basis = "poly3", *,
     basis_ = basis if isinstance(basis, Basis) else make_basis(basis, dataset.arm)
     if dataset.num_frames < 3:
         raise InputError(f"calibration needs at least 3 frames, the dataset has {dataset.num_frames}",
-                         file=_file(dataset), key="frames")
+                         file=str(dataset.file), key="frames")
     pose = _base_only_fit(dataset, initial_base_pose(dataset))
     constant = make_basis("pwc1", dataset.arm)
     candidates = [_roll(pose, angle) for angle in np.linspace(0.0, 2 * np.pi, ROLL_CANDIDATES, endpoint=False)]
@@ -306,15 +299,15 @@ def calibrate_tracker(dataset: Any, base_pose: np.ndarray, basis: str | Basis = 
     """``X_mag^cam``, ``X_tip^sen`` and the tip-edge reprojection RMS (px) from frames with tracker data."""
     has = np.asarray(dataset.has_tracker)
     if not has.any():
-        raise InputError("no frame has tracker data", file=_file(dataset), key="tracker")
+        raise InputError("no frame has tracker data", file=str(dataset.file), key="tracker")
     if dataset.markers_s_mm[-1] != dataset.arm.length_mm:
-        raise InputError("calibrating the tracker needs a marker at the tip (s = length_mm)", file=_file(dataset),
+        raise InputError("calibrating the tracker needs a marker at the tip (s = length_mm)", file=str(dataset.file),
                          key="markers_s_mm")
     result = reconstruct(dataset, basis, base_pose=base_pose)
     usable = has & result.converged
     if usable.sum() < 3:
         raise InputError(f"calibrating the tracker needs 3 or more frames with tracker data that reconstruct; "
-                         f"found {int(usable.sum())}", file=_file(dataset), key="tracker")
+                         f"found {int(usable.sum())}", file=str(dataset.file), key="tracker")
     readings = tracker_poses(dataset)[usable]
     mag_start, sen_start = _initial_tracker_transforms(readings, np.asarray(result.tip_poses)[usable])
 

@@ -153,10 +153,10 @@ def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str 
         make_basis(name, dataset.arm)
     if not np.asarray(dataset.has_tracker).any():
         raise InputError("no frame has tracker data: evaluation scores the tips against a tracker",
-                         file=str(dataset.path / "dataset.json"), key="tracker")
+                         file=str(dataset.file), key="tracker")
     if dataset.num_frames < 3:
         raise InputError(f"evaluation needs at least 3 frames, the dataset has {dataset.num_frames}",
-                         file=str(dataset.path / "dataset.json"), key="frames")
+                         file=str(dataset.file), key="frames")
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not (out / "table.json").exists():
         raise InputError("refusing to write into a non-empty folder that is not an earlier evaluation",

@@ -78,10 +78,15 @@ class Dataset:
     raw: dict
 
     @property
+    def file(self) -> Path:
+        """The dataset.json this dataset is read from (what refusals about it name)."""
+        return self.path / "dataset.json"
+
+    @property
     def input_files(self) -> tuple[Path, ...]:
         """The files this dataset is read from: its dataset.json, its camera file and its frames' images."""
         camera = self.camera_spec.get("file")
-        files = [self.path / "dataset.json"] + ([self.path / camera] if isinstance(camera, str) else [])
+        files = [self.file] + ([self.path / camera] if isinstance(camera, str) else [])
         return tuple(files + [image for image in self.images if image is not None])
 
     @property

@@ -156,7 +156,7 @@ def _check_same_arm(datasets: Sequence[Dataset]):
     for dataset in datasets[1:]:
         if dataset.arm != arm:
             raise InputError(f"every dataset must describe the same arm ({arm}), got {dataset.arm}",
-                             file=str(dataset.path / "dataset.json"), key="arm")
+                             file=str(dataset.file), key="arm")
     return arm
 
 
@@ -258,7 +258,7 @@ def _calibrations(every, calibrations, method):
     for dataset in every:
         if not np.any(dataset.has_tracker):
             raise InputError("the tracker method needs tracker readings; this dataset has none",
-                             file=str(dataset.path / "dataset.json"), key="tracker")
+                             file=str(dataset.file), key="tracker")
     return found
 
 
@@ -290,7 +290,7 @@ def _problems(every, splits, raw, layout, gram, calibrations, config):
     for dataset, (train, valid), calibration in zip(every, splits, calibrations, strict=True):
         if dataset.base_pose is None:
             raise InputError("base_pose is null: calibrate the dataset first (softshape calibrate)",
-                             file=str(dataset.path / "dataset.json"), key="base_pose")
+                             file=str(dataset.file), key="base_pose")
         problem, frames = make_problem(dataset, start_basis, config.reconstruct)
         reference, has = _references(dataset, calibration)
         seeded = solve_frames(problem, frames, max_iterations=config.reconstruct.max_iterations,
