@@ -30,11 +30,17 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
                          "first (softshape calibrate DATASET --out CALIBRATED) and reconstruct CALIBRATED",
                          file=str(dataset.file), key="base_pose")
     chosen = make_basis(args.basis, dataset.arm)
-    if not np.all(dataset.has_edges):
-        missing = dataset.frame_ids[int(np.argmin(dataset.has_edges))]
-        raise InputError("this frame has no left_px/right_px; extracting edges from images is not available "
-                         "yet", file=str(dataset.file), frame=missing, key="left_px")
+    overlay = Path(args.overlay) if getattr(args, "overlay", None) else None
+    if overlay is not None:
+        _check_output_folder(overlay, [dataset.path])
     start = time.perf_counter()
+    extraction = None
+    if not np.all(dataset.has_edges):
+        from .extraction import extract
+
+        extraction = extract(dataset, progress=_interactive())
+        dataset = extraction.dataset
+        _report_extraction(extraction.frames, dataset.frame_ids)
     # Options left out keep ReconstructConfig's defaults: one default, in one place.
     given = {name: value for name, value in (("loss_scale", args.loss_scale),) if value is not None}
     result = reconstruct(dataset, chosen, integrator=args.integrator, steps=args.steps, loss=args.loss,
@@ -52,6 +58,71 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         print(f"  frame {frame_id}: {status}")
     if len(flagged) > 10:
         print(f"  ... and {len(flagged) - 10} more frames not converged")
+    if overlay is not None:
+        _write_overlays(dataset, overlay, extraction.frames if extraction else None, result)
+
+
+def _interactive() -> bool:
+    """Progress bars on a terminal only: a redirected log gets no bar redraws."""
+    return sys.stderr.isatty()
+
+
+def _report_extraction(frames, frame_ids) -> None:
+    extracted = [(i, f) for i, f in zip(frame_ids, frames, strict=True) if f is not None]
+    found = sum(f.markers_found for _, f in extracted)
+    total = sum(f.found.shape[0] for _, f in extracted)
+    flagged = [(i, f) for i, f in extracted if f.status != "ok" or f.note]
+    print(f"extracted {len(extracted)} frames from their images: {found} of {total} markers found")
+    for frame_id, frame in flagged[:10]:
+        print(f"  frame {frame_id}: {frame.status}" + (f" ({frame.note})" if frame.note else ""))
+    if len(flagged) > 10:
+        print(f"  ... and {len(flagged) - 10} more frames with markers missing")
+
+
+def _write_overlays(dataset, folder: Path, frames, result=None) -> None:
+    """One PNG per frame: its image, the detected outline, the markers and (with ``result``) the fitted
+    envelope."""
+    from tqdm.auto import tqdm
+
+    from .extraction import draw_overlay, read_image, write_png
+    from .model import silhouette
+
+    folder.mkdir(parents=True, exist_ok=True)
+    size = (dataset.camera.width, dataset.camera.height)
+    envelopes = None
+    if result is not None:
+        s_mm = np.linspace(0.0, dataset.arm.length_mm, 60)
+        envelopes = np.asarray(dataset.camera.project(silhouette(result.poses(s_mm), dataset.arm.radius_mm)))
+    for index in tqdm(range(dataset.num_frames), desc="overlay", unit="frame", disable=not _interactive()):
+        frame = frames[index] if frames else None
+        image = read_image(dataset.images[index] or dataset.masks[index])
+        caption = dataset.frame_ids[index]
+        if result is not None:
+            caption += f"  {result.status_names[index]}, RMS {float(result.rms_px[index]):.2f} px"
+        picture = draw_overlay(image, size, outline=None if frame is None else frame.outline,
+                               edges=dataset.observations[index], found=dataset.observed[index],
+                               envelope=None if envelopes is None else envelopes[index], caption=caption)
+        write_png(picture, folder / f"{dataset.frame_ids[index]}.png")
+    print(f"wrote {dataset.num_frames} overlays to {folder}")
+
+
+def _cmd_extract(args: argparse.Namespace) -> None:
+    from .extraction import ExtractConfig, extract
+    from .io import load_dataset, save_dataset
+
+    dataset = load_dataset(args.dataset)
+    out, overlay = Path(args.out), Path(args.overlay) if args.overlay else None
+    for folder in (out, overlay) if overlay else (out,):
+        _check_output_folder(folder, [dataset.path])
+    start = time.perf_counter()
+    extraction = extract(dataset, ExtractConfig(band_mm=args.band_mm), replace=args.replace,
+                         progress=_interactive())
+    elapsed = time.perf_counter() - start
+    written = save_dataset(extraction.dataset, out, files="reference")
+    _report_extraction(extraction.frames, dataset.frame_ids)
+    print(f"{elapsed:.2f} s -> {written / 'dataset.json'}")
+    if overlay is not None:
+        _write_overlays(extraction.dataset, overlay, extraction.frames)
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> None:
@@ -159,7 +230,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 
     _check_output_folder(Path(args.out))
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
-                       seed=args.seed, profile=args.profile, images=args.images)
+                       seed=args.seed, profile=args.profile, images=args.images, image_noise=args.image_noise)
     out = simulate(args.out, config, force=args.force)
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
@@ -267,6 +338,7 @@ def _parser() -> argparse.ArgumentParser:
     rec = command("reconstruct", "reconstruct every frame of a dataset")
     rec.add_argument("dataset", help="dataset folder (or its dataset.json)")
     rec.add_argument("--out", help="results file (default: DATASET/results.json)")
+    rec.add_argument("--overlay", help="folder for one PNG per frame: image, markers and the fitted envelope")
     solver_options(rec)
     rec.set_defaults(run=_cmd_reconstruct)
 
@@ -274,6 +346,15 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="softshape-demo", help="folder for results.json")
     solver_options(demo)
     demo.set_defaults(run=_cmd_demo)
+
+    ext = command("extract", "find the markers' edges in a dataset's images")
+    ext.add_argument("dataset", help="dataset folder (or its dataset.json)")
+    ext.add_argument("--out", required=True, help="folder for the new dataset (images referenced, not copied)")
+    ext.add_argument("--overlay", help="folder for one PNG per frame: image, outline and the markers found")
+    ext.add_argument("--replace", action="store_true",
+                     help="also frames that come with edge lists (theirs are replaced by the image's)")
+    ext.add_argument("--band-mm", type=_positive_float, default=6.0, help="width of the marker bands (mm)")
+    ext.set_defaults(run=_cmd_extract)
 
     cal = command("calibrate", "calibrate the base pose and the tracker's transforms")
     cal.add_argument("dataset", help="dataset folder (or its dataset.json)")
@@ -326,6 +407,8 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--profile", default="rising", choices=["rising", "falling"],
                      help="stiffness profile: bending grows towards the tip (the BR2-like arm) or towards the base")
     sim.add_argument("--images", action="store_true", help="also render a JPEG image per frame")
+    sim.add_argument("--image-noise", type=_non_negative_float, default=3.0,
+                     help="grey-level noise of the images (standard deviation)")
     sim.add_argument("--force", action="store_true",
                      help="write into a non-empty folder that is not an earlier simulation")
     sim.set_defaults(run=_cmd_simulate)

@@ -52,6 +52,7 @@ class Dataset:
         observed: ``(F, M, 2)`` bool, True where ``observations`` holds a measured edge.
         has_edges: ``(F,)`` bool, False for frames without ``left_px``/``right_px`` (edges from their image).
         images: ``F`` absolute image paths, None for frames without an image.
+        masks: ``F`` absolute paths of the frames' segmentation masks (non-zero = arm), None where absent.
         tracker_position_mm: ``(F, 3)`` sensor positions in the tracker's own source frame, 0 where absent.
         tracker_quaternion_wxyz: ``(F, 4)`` unit quaternions ``[w, x, y, z]`` of the sensor; 0 where absent.
         has_tracker: ``(F,)`` bool, True for frames with a tracker pose.
@@ -71,6 +72,7 @@ class Dataset:
     observed: np.ndarray
     has_edges: np.ndarray
     images: tuple[Path | None, ...]
+    masks: tuple[Path | None, ...]
     tracker_position_mm: np.ndarray
     tracker_quaternion_wxyz: np.ndarray
     has_tracker: np.ndarray
@@ -84,10 +86,10 @@ class Dataset:
 
     @property
     def input_files(self) -> tuple[Path, ...]:
-        """The files this dataset is read from: its dataset.json, its camera file and its frames' images."""
+        """The files this dataset is read from: its dataset.json, its camera file, its frames' images and masks."""
         camera = self.camera_spec.get("file")
         files = [self.file] + ([self.path / camera] if isinstance(camera, str) else [])
-        return tuple(files + [image for image in self.images if image is not None])
+        return tuple(files + [file for file in self.images + self.masks if file is not None])
 
     @property
     def num_frames(self) -> int:
@@ -138,18 +140,22 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
     return _parse_dataset(_read_json(json_path, where), json_path.parent.resolve(), where)
 
 
-def save_dataset(dataset: Dataset, out_dir: str | os.PathLike, *, base_pose: Any = _KEEP) -> Path:
+def save_dataset(dataset: Dataset, out_dir: str | os.PathLike, *, base_pose: Any = _KEEP,
+                 files: str = "copy") -> Path:
     """Write ``dataset`` as a new dataset folder ``out_dir``, atomically.
 
-    The new dataset.json is ``dataset.raw`` (unknown keys kept) with ``dataset.base_pose`` written in; the
-    camera file and the images are copied to the same relative paths (a file outside the source folder is not
-    copied but referenced by its absolute path). ``out_dir`` may be missing, empty, or a previous dataset
+    The new dataset.json is ``dataset.raw`` (unknown keys kept) with ``dataset.base_pose`` and each frame's
+    edges (``observations`` where ``has_edges``) written in. With ``files="copy"`` the camera file, images and
+    masks are copied to the same relative paths (a file outside the source folder is not copied but referenced
+    by its absolute path); with ``files="reference"`` nothing is copied and the new dataset.json refers to the
+    originals by paths relative to ``out_dir``. ``out_dir`` may be missing, empty, or a previous dataset
     folder, which is replaced as a whole.
 
     Args:
         dataset: the dataset to write.
         out_dir: the folder to create or replace.
         base_pose: ``(4, 4)`` camera-from-base transform (or None) to write instead of ``dataset.base_pose``.
+        files: ``"copy"`` or ``"reference"`` (see above).
 
     Returns:
         ``out_dir``, resolved.
@@ -159,6 +165,8 @@ def save_dataset(dataset: Dataset, out_dir: str | os.PathLike, *, base_pose: Any
             dataset; ``base_pose`` is not a rigid transform; or writing failed. ``out_dir`` is then left as
             it was.
     """
+    if files not in ("copy", "reference"):
+        raise InputError(f"files must be 'copy' or 'reference', got {files!r}", key="files")
     if base_pose is not _KEEP:
         dataset = dataset.with_base_pose(base_pose)
     out = Path(out_dir).resolve()
@@ -168,7 +176,7 @@ def save_dataset(dataset: Dataset, out_dir: str | os.PathLike, *, base_pose: Any
         with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent,
                                          ignore_cleanup_errors=True) as staging:
             built = Path(staging) / "dataset"
-            _write_folder(dataset, built)
+            _write_folder(dataset, built, out if files == "reference" else None)
             _move_into_place(built, out, trash=Path(staging) / "previous")
     except OSError as err:
         raise InputError(f"could not write the dataset: {err}", file=str(out)) from None
@@ -200,6 +208,7 @@ class _Frame(NamedTuple):
     observed: np.ndarray  # (M, 2) bool
     has_edges: bool
     image: Path | None
+    mask: Path | None
     tracker_position_mm: np.ndarray  # (3,)
     tracker_quaternion_wxyz: np.ndarray  # (4,)
     has_tracker: bool
@@ -250,6 +259,7 @@ def _parse_dataset(doc: Any, folder: Path, where: _Where) -> Dataset:
         observed=np.stack([frame.observed for frame in frames]),
         has_edges=np.array([frame.has_edges for frame in frames]),
         images=tuple(frame.image for frame in frames),
+        masks=tuple(frame.mask for frame in frames),
         tracker_position_mm=np.stack([frame.tracker_position_mm for frame in frames]),
         tracker_quaternion_wxyz=np.stack([frame.tracker_quaternion_wxyz for frame in frames]),
         has_tracker=np.array([frame.has_tracker for frame in frames]),
@@ -387,9 +397,11 @@ def _parse_frames(value: Any, num_markers: int, folder: Path, where: _Where) -> 
 def _parse_frame(frame: dict, num_markers: int, folder: Path, where: _Where) -> _Frame:
     """One frame. An optional key set to null counts as absent."""
     edges = _parse_edges(frame, num_markers, where)
-    image = _parse_image(frame.get("image"), folder, where)
-    if edges is None and image is None:
-        raise where.refuse("image", "a frame without left_px/right_px needs an image to take its edges from")
+    image = _parse_file(frame.get("image"), folder, where, "image")
+    mask = _parse_file(frame.get("mask"), folder, where, "mask")
+    if edges is None and image is None and mask is None:
+        raise where.refuse("image", "a frame without left_px/right_px needs an image or a mask to take its "
+                                    "edges from")
     tracker = _parse_tracker(frame.get("tracker"), where)
     uv, observed = edges or (np.zeros((num_markers, 2, 2)), np.zeros((num_markers, 2), dtype=bool))
     position_mm, quaternion_wxyz = tracker or (np.zeros(3), np.zeros(4))
@@ -399,6 +411,7 @@ def _parse_frame(frame: dict, num_markers: int, folder: Path, where: _Where) -> 
         observed=observed,
         has_edges=edges is not None,
         image=image,
+        mask=mask,
         tracker_position_mm=position_mm,
         tracker_quaternion_wxyz=quaternion_wxyz,
         has_tracker=tracker is not None,
@@ -428,15 +441,16 @@ def _parse_edges(frame: dict, num_markers: int, where: _Where) -> tuple[np.ndarr
     return uv, observed
 
 
-def _parse_image(value: Any, folder: Path, where: _Where) -> Path | None:
+def _parse_file(value: Any, folder: Path, where: _Where, key: str) -> Path | None:
+    """A frame's ``image`` or ``mask``: an existing file, by a path relative to the dataset folder."""
     if value is None:
         return None
     if not isinstance(value, str) or not value:
-        raise where.refuse("image", f"expected a path relative to the dataset folder, got {_describe(value)}")
-    image = (folder / value).resolve()
-    if not image.is_file():
-        raise where.refuse("image", f"no such file: {image}")
-    return image
+        raise where.refuse(key, f"expected a path relative to the dataset folder, got {_describe(value)}")
+    file = (folder / value).resolve()
+    if not file.is_file():
+        raise where.refuse(key, f"no such file: {file}")
+    return file
 
 
 def _parse_tracker(value: Any, where: _Where) -> tuple[np.ndarray, np.ndarray] | None:
@@ -540,16 +554,29 @@ def _is_dataset_folder(folder: Path) -> bool:
     return isinstance(doc, dict) and doc.get("format") == DATASET_FORMAT
 
 
-def _write_folder(dataset: Dataset, folder: Path) -> None:
+def _write_folder(dataset: Dataset, folder: Path, referenced_from: Path | None) -> None:
+    """Write the dataset into ``folder``; its files copied, or (``referenced_from``: the folder's final place)
+    referred to by relative paths."""
     folder.mkdir()
+
+    def place(file: Path) -> str:
+        if referenced_from is None:
+            return _copy_file(file, dataset.path, folder)
+        return Path(os.path.relpath(file.resolve(), referenced_from)).as_posix()
+
     doc = copy.deepcopy(dataset.raw)
     doc["base_pose"] = None if dataset.base_pose is None else dataset.base_pose.tolist()
     doc["camera"] = copy.deepcopy(dataset.camera_spec)
     if isinstance(doc["camera"].get("file"), str):
-        doc["camera"]["file"] = _copy_file(dataset.path / doc["camera"]["file"], dataset.path, folder)
-    for frame, image in zip(doc["frames"], dataset.images, strict=True):
-        if image is not None:
-            frame["image"] = _copy_file(image, dataset.path, folder)
+        doc["camera"]["file"] = place(dataset.path / doc["camera"]["file"])
+    for index, frame in enumerate(doc["frames"]):
+        for key, file in (("image", dataset.images[index]), ("mask", dataset.masks[index])):
+            if file is not None:
+                frame[key] = place(file)
+        if dataset.has_edges[index]:
+            for side, key in enumerate(_SIDES):
+                frame[key] = [uv[side].tolist() if seen[side] else None for uv, seen in
+                              zip(dataset.observations[index], dataset.observed[index], strict=True)]
     text = json.dumps(doc, indent=1, allow_nan=False)
     (folder / "dataset.json").write_text(text + "\n", encoding="utf-8")
 

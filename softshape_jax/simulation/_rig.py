@@ -39,6 +39,7 @@ from ..model import BR2, Arm, silhouette
 TRUTH_STEPS = 2000
 PROFILES = ("rising", "falling")
 RENDER_SECTIONS = 400
+RENDER_SUPERSAMPLING = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +58,7 @@ class RigConfig:
         profile: the arm's stiffness profile, one of ``PROFILES`` (see the module docstring).
         images: also render a JPEG per frame (``images/<id>.jpg``, named by each frame's ``image``).
         band_mm: width of the white marker bands in the images.
+        image_noise: grey-level standard deviation of the images' sensor noise.
         jpeg_quality: JPEG quality of the images (0-100).
     """
 
@@ -74,6 +76,7 @@ class RigConfig:
     profile: str = "rising"
     images: bool = False
     band_mm: float = 6.0
+    image_noise: float = 3.0
     jpeg_quality: int = 90
 
     def __post_init__(self):
@@ -84,6 +87,7 @@ class RigConfig:
                   ("tracker_noise_mm", self.tracker_noise_mm >= 0, "a non-negative number of mm"),
                   ("tracker_noise_deg", self.tracker_noise_deg >= 0, "a non-negative number of degrees"),
                   ("band_mm", self.band_mm > 0, "a positive width in mm"),
+                  ("image_noise", self.image_noise >= 0, "a non-negative grey-level deviation"),
                   ("profile", self.profile in PROFILES, f"one of {list(PROFILES)}"),
                   ("jpeg_quality", 0 <= self.jpeg_quality <= 100, "a quality from 0 to 100")]
         check_fields(self, checks)
@@ -202,7 +206,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
             frame_id = f"b{i:02d}_t{j:02d}"
             if config.images:
                 image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
-                                     arm.radius_mm, config.band_mm, image_rng)
+                                     arm.radius_mm, config.band_mm, image_rng, config.image_noise)
                 (out / "images").mkdir(exist_ok=True)
                 _write_jpeg(str(out / _image_name(frame_id)), image, config.jpeg_quality)
             reading = x_cam_mag @ tip @ x_sen_tip
@@ -253,31 +257,50 @@ def _image_name(frame_id: str) -> str:
 
 
 def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.ndarray, radius_mm: float,
-                 band_mm: float, rng: np.random.Generator) -> np.ndarray:
+                 band_mm: float, rng: np.random.Generator, noise: float = 3.0) -> np.ndarray:
     """A BGR image of the tube (grey) with white marker bands on a dark noisy background.
 
     The tube is drawn as quadrilaterals between consecutive cross-sections' silhouette points (poses
-    ``(S, 4, 4)`` at ``s_mm``), farthest first so nearer parts cover farther ones.
+    ``(S, 4, 4)`` at ``s_mm``), farthest first so nearer parts cover farther ones, at ``RENDER_SUPERSAMPLING``
+    times the resolution and averaged down: each pixel's shade is the area it has of each quadrilateral, so
+    edges lie where the projection puts them (OpenCV's anti-aliased fill spreads them ~0.7 px outwards).
+    ``noise`` is the grey-level standard deviation of the sensor noise added last.
     """
     import cv2  # imported where images are touched: `import softshape_jax` does not load OpenCV
 
     height, width = camera.height, camera.width
     image = np.clip(45.0 + rng.normal(scale=6.0, size=(height, width, 1)), 0, 255).repeat(3, axis=2)
-    image = image.astype(np.uint8)
     points = silhouette(jnp.asarray(poses), radius_mm)
     pixels = np.asarray(camera.project(points))  # (S, 2, 2)
     visible = np.asarray(camera.visible(points)).all(axis=1)
     depth = np.linalg.norm(poses[:, :3, 3], axis=1)
     middle = 0.5 * (s_mm[1:] + s_mm[:-1])
     on_band = np.min(np.abs(middle[:, None] - markers_s_mm[None, :]), axis=1) <= band_mm / 2
-    for k in np.argsort(-(depth[1:] + depth[:-1])):
-        if not (visible[k] and visible[k + 1]):
-            continue
-        quad = np.array([pixels[k, 0], pixels[k, 1], pixels[k + 1, 1], pixels[k + 1, 0]])
-        shade = (235, 235, 235) if on_band[k] else (95, 110, 120)
-        cv2.fillPoly(image, [np.round(quad * 16).astype(np.int32)], shade, cv2.LINE_AA, shift=4)
-    image = cv2.GaussianBlur(image, (3, 3), 0.8)
-    return np.clip(image + rng.normal(scale=3.0, size=image.shape), 0, 255).astype(np.uint8)
+    drawn = visible[1:] & visible[:-1]
+    if drawn.any():
+        corners = pixels[1:][drawn].reshape(-1, 2)
+        low = np.clip(np.floor(corners.min(axis=0)).astype(int) - 2, 0, [width - 1, height - 1])
+        high = np.clip(np.ceil(corners.max(axis=0)).astype(int) + 3, low + 1, [width, height])
+        scale = RENDER_SUPERSAMPLING
+        size = (high - low) * scale
+        colour = np.zeros((size[1], size[0], 3), np.float32)
+        cover = np.zeros((size[1], size[0]), np.float32)
+        for k in np.argsort(-(depth[1:] + depth[:-1])):
+            if not drawn[k]:
+                continue
+            quad = np.array([pixels[k, 0], pixels[k, 1], pixels[k + 1, 1], pixels[k + 1, 0]])
+            # Pixel centres at integers: pixel j of the image spans [j - 0.5, j + 0.5], sub-pixels likewise.
+            fine = np.round(((quad - low + 0.5) * scale - 0.5) * 16).astype(np.int32)
+            shade = (235, 235, 235) if on_band[k] else (95, 110, 120)
+            cv2.fillPoly(colour, [fine], shade, cv2.LINE_8, shift=4)
+            cv2.fillPoly(cover, [fine], 1.0, cv2.LINE_8, shift=4)
+        down = (high - low)[0], (high - low)[1]
+        colour = cv2.resize(colour, down, interpolation=cv2.INTER_AREA)
+        cover = cv2.resize(cover, down, interpolation=cv2.INTER_AREA)[..., None]
+        window = image[low[1]:high[1], low[0]:high[0]]
+        image[low[1]:high[1], low[0]:high[0]] = window * (1.0 - cover) + colour
+    image = cv2.GaussianBlur(image.astype(np.float32), (3, 3), 0.8)
+    return np.clip(image + rng.normal(scale=noise, size=image.shape), 0, 255).round().astype(np.uint8)
 
 
 def _truth_frames(path: str | Path, frame_ids: Sequence[str], keys: Sequence[str]) -> list[list]:

@@ -1,0 +1,171 @@
+"""Edges from images: one frame (:func:`extract_frame`) and a whole dataset (:func:`extract`)."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import cv2
+import numpy as np
+from tqdm.auto import tqdm
+
+from .._errors import check_fields
+from ._markers import find_markers
+from ._segment import grey_image, largest_or_nearest_region, on_border, outline, segment_arm
+
+FRAME_STATUSES = ("ok", "no image", "unreadable image", "unreadable mask", "arm not found")
+"""A frame's extraction status: ``ok`` (the arm was found; its markers may still be partly missing), or why not."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ExtractConfig:
+    """How markers are found in images (all static).
+
+    Attributes:
+        band_mm: width of the marker bands along the arm (mm).
+        min_arm_px: the smallest region (pixels) taken for the arm.
+        min_band_px: the smallest bright region (pixels) taken for a band.
+    """
+
+    band_mm: float = 6.0
+    min_arm_px: int = 200
+    min_band_px: int = 3
+
+    def __post_init__(self):
+        check_fields(self, [("band_mm", self.band_mm > 0, "a positive width in mm"),
+                            ("min_arm_px", self.min_arm_px >= 1, "a positive number of pixels"),
+                            ("min_band_px", self.min_band_px >= 1, "a positive number of pixels")])
+
+
+class FrameExtraction(NamedTuple):
+    """What one frame's image (and mask) gave.
+
+    Attributes:
+        edges: ``(M, 2, 2)`` marker edge pixels, side 0 left and 1 right; 0 where not found.
+        found: ``(M, 2)`` bool.
+        outline: ``(K, 2)`` the arm's outline (pixel centres, a closed loop, border pixels included), or None.
+        border: ``(K,)`` bool, outline points on the image's border (not the arm's edge).
+        status: one of ``FRAME_STATUSES``.
+        note: what the image showed where markers are missing (empty when nothing needs saying).
+    """
+
+    edges: np.ndarray
+    found: np.ndarray
+    outline: np.ndarray | None
+    border: np.ndarray | None
+    status: str
+    note: str
+
+    @property
+    def markers_found(self) -> int:
+        """Markers with both edges found."""
+        return int(self.found.all(axis=1).sum())
+
+
+def read_image(path: str | Path | None, *, grey: bool = False) -> np.ndarray | None:
+    """An image file as a BGR (or, with ``grey``, single-channel) uint8 array; None when unreadable."""
+    if path is None:
+        return None
+    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR)
+
+
+def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_mm: np.ndarray, length_mm: float,
+                  base_px: np.ndarray | None = None, config: ExtractConfig = ExtractConfig()) -> FrameExtraction:
+    """Find the arm and its marker edges in one frame.
+
+    Args:
+        image: ``(H, W, 3)`` BGR or ``(H, W)`` grey uint8, or None (then only the mask's outline is found).
+        mask: ``(H, W)`` segmentation (non-zero = arm), or None (then the arm is segmented from the image).
+        markers_s_mm: ``(M,)`` the markers' arc lengths.
+        length_mm: the arm's length.
+        base_px: ``(2,)`` where the base projects (picks the arm among bright regions), or None.
+        config: :class:`ExtractConfig`.
+    """
+    num = len(markers_s_mm)
+    none = np.zeros((num, 2, 2)), np.zeros((num, 2), dtype=bool)
+    grey = None if image is None else grey_image(image)
+    if mask is not None:
+        region = largest_or_nearest_region(mask, base_px, config.min_arm_px)
+    elif grey is not None:
+        region = segment_arm(grey, base_px, config.min_arm_px)
+    else:
+        return FrameExtraction(*none, None, None, "no image", "")
+    if region is None:
+        return FrameExtraction(*none, None, None, "arm not found", "")
+    loop = outline(region)
+    border = on_border(loop, region.shape)
+    if grey is None:
+        return FrameExtraction(*none, loop, border, "ok", "a mask alone shows no markers")
+    markers = find_markers(grey, region, np.asarray(markers_s_mm, np.float64), length_mm, config.band_mm,
+                           base_px, config.min_band_px)
+    return FrameExtraction(markers.edges, markers.found, loop, border, "ok", markers.note)
+
+
+class Extraction(NamedTuple):
+    """A dataset with its frames' edges filled in from their images, and what each frame's image gave.
+
+    Attributes:
+        dataset: the dataset, frames that had no edge lists now holding the extracted ones (``has_edges`` True
+            for every frame that was extracted, even where nothing was found: its edges are all null); each
+            such frame's ``raw`` entry gains an ``extraction`` report (``status``, ``markers_found``, ``note``),
+            which :func:`~softshape_jax.io.save_dataset` writes with it.
+        frames: one :class:`FrameExtraction` per frame, None for frames that came with edge lists.
+    """
+
+    dataset: Any
+    frames: list[FrameExtraction | None]
+
+
+def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: Any = None, replace: bool = False,
+            progress: bool = False) -> Extraction:
+    """Extract the edges of every frame of ``dataset`` that has no edge lists (with ``replace``, of every frame
+    with an image or mask), from its image or mask.
+
+    The base's pixel (where ``base_pose``'s origin projects through the camera, when the base pose is known)
+    picks the arm among bright regions and the end its chain of bands starts from. A frame whose image or mask
+    cannot be read, or in which no arm is found, gets that status and all-null edges; the other frames go on.
+
+    Args:
+        dataset: a :class:`~softshape_jax.io.Dataset`.
+        config: :class:`ExtractConfig`.
+        camera: the camera model to project the base with (default the dataset's).
+        replace: also extract frames that came with edge lists (theirs are replaced).
+        progress: show a progress bar.
+    """
+    camera = dataset.camera if camera is None else camera
+    base_px = None
+    if dataset.base_pose is not None:
+        base_px = np.asarray(camera.project(np.asarray(dataset.base_pose)[:3, 3]), np.float64)
+    observations, observed = dataset.observations.copy(), dataset.observed.copy()
+    raw = copy.deepcopy(dataset.raw)
+    frames: list[FrameExtraction | None] = []
+    for index in tqdm(range(dataset.num_frames), desc="extract", unit="frame", disable=not progress):
+        if dataset.has_edges[index] and not (replace and (dataset.images[index] or dataset.masks[index])):
+            frames.append(None)
+            continue
+        frame = _extract_file(dataset.images[index], dataset.masks[index], dataset, base_px, config)
+        observations[index], observed[index] = frame.edges, frame.found
+        raw["frames"][index]["extraction"] = {"status": frame.status, "markers_found": frame.markers_found,
+                                              **({"note": frame.note} if frame.note else {})}
+        frames.append(frame)
+    filled = dataclasses.replace(dataset, observations=observations, observed=observed,
+                                 has_edges=np.ones(dataset.num_frames, dtype=bool), raw=raw)
+    return Extraction(filled, frames)
+
+
+def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtraction:
+    none = np.zeros((dataset.num_markers, 2, 2)), np.zeros((dataset.num_markers, 2), dtype=bool)
+    image, mask = read_image(image_path), read_image(mask_path, grey=True)
+    if image_path is not None and image is None:
+        return FrameExtraction(*none, None, None, "unreadable image", f"cannot read {image_path}")
+    if mask_path is not None and mask is None:
+        return FrameExtraction(*none, None, None, "unreadable mask", f"cannot read {mask_path}")
+    size = (dataset.camera.height, dataset.camera.width)
+    for name, array in (("image", image), ("mask", mask)):
+        if array is not None and array.shape[:2] != size:
+            return FrameExtraction(*none, None, None, f"unreadable {name}",
+                                   f"{array.shape[1]} x {array.shape[0]} {name}, the camera's is {size[1]} x "
+                                   f"{size[0]}")
+    return extract_frame(image, mask, dataset.markers_s_mm, dataset.arm.length_mm, base_px, config)

@@ -1,0 +1,300 @@
+"""Marker bands in an image of the arm: found, ordered from base to tip, and measured where their centre lines
+cross the arm's outline (the contract's left/right edge points).
+
+A marker is a bright band around the arm centred on its arc length ``s_m``, ``band_mm`` wide (clipped to the arm
+at its ends). Within the arm's region the bands are the bright class (Otsu's threshold over the arm's pixels);
+the bands and the tube segments between them form a chain, walked from the end nearest the base. Along the
+outline, each band touches each side of the arm in one run of pixels whose ends are the band's boundaries
+``s_m -+ band_mm / 2``: the edge point at ``s_m`` is interpolated between them along the outline (for a band cut
+by an end of the arm, extrapolated from the neighbouring band's boundary, whose spacing gives the outline's local
+scale), then refined to sub-pixel accuracy where the intensity profile across the edge crosses half-way between
+the band's and the background's levels. A band that is not found, a side whose run is missing or cut by the
+border of the image, or a chain that branches (the arm crossing itself) gives ``null``: nothing is guessed.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from ._segment import on_border, outline, subpixel_outline
+
+_ZONE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+_RUN_GAP = 3  # outline pixels a run may skip (a speckle on the edge) and stay one run
+_BAND_LEVEL = 0.3  # where between the tube's and the bands' levels a pixel counts as a band
+_MIN_CONTRAST = 40.0  # grey levels between bands and tube for bands to exist at all
+
+
+class Markers(NamedTuple):
+    """Marker edges found in one image.
+
+    Attributes:
+        edges: ``(M, 2, 2)`` edge pixels ``[marker, side, (u, v)]``, side 0 left and 1 right; 0 where not found.
+        found: ``(M, 2)`` bool.
+        bands: the number of bands seen in the image (found markers or not).
+        note: why markers are missing where the image explains it (empty when none is).
+    """
+
+    edges: np.ndarray
+    found: np.ndarray
+    bands: int
+    note: str
+
+
+def find_markers(grey: np.ndarray, region: np.ndarray, markers_s_mm: np.ndarray, length_mm: float,
+                 band_mm: float, base_px: np.ndarray | None, min_band_px: int) -> Markers:
+    """The left/right edge points of the markers in ``grey`` ``(H, W)`` within the arm's ``region``."""
+    num = len(markers_s_mm)
+    nothing = np.zeros((num, 2, 2)), np.zeros((num, 2), dtype=bool)
+    inside = grey[region > 0]
+    level, _ = cv2.threshold(inside.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    bright, dark = inside[inside > level], inside[inside <= level]
+    if bright.size == 0 or dark.size == 0 or np.median(bright) - np.median(dark) < _MIN_CONTRAST:
+        return Markers(*nothing, 0, "no marker bands in the image")
+    # Below Otsu's split, so that bands thinner than the blur (far from the camera) still pass.
+    level = np.median(dark) + _BAND_LEVEL * (np.median(bright) - np.median(dark))
+    # Everything below works within the arm's bounding box; ``corner`` is its top-left pixel.
+    left, top, width, height = cv2.boundingRect(region)
+    corner = np.array([left, top], np.float64)
+    crop = (slice(top, top + height), slice(left, left + width))
+    arm = region[crop] > 0
+    band_binary = _without_specks(((grey[crop] > level) & arm).astype(np.uint8), min_band_px, connectivity=8)
+    # A band's zone takes in the partly covered pixels at its rim (so the tube segments on either side of a band
+    # do not join along the outline) and the pieces a thin far band breaks into.
+    zone_binary = cv2.dilate(band_binary, _ZONE) & arm
+    count, zone, _, zone_centres = cv2.connectedComponentsWithStats(zone_binary, connectivity=8)
+    tube = _without_specks((arm & (zone == 0)).astype(np.uint8), 4 * min_band_px, connectivity=4)
+    _, tube_labels, _, tube_centres = cv2.connectedComponentsWithStats(tube, connectivity=4)
+    nodes = np.where(zone > 0, zone, np.where(tube_labels > 0, tube_labels + count, 0))
+    chain = _walk(nodes, count, None if base_px is None else base_px - corner)
+    if not chain:
+        return Markers(*nothing, count - 1, "the arm's bands do not form a chain")
+    bands = [(k, node) for k, node in enumerate(chain) if node < count]
+    first = 0 if chain[0] < count else int(np.sum(markers_s_mm - band_mm / 2 <= 0))
+    if first + len(bands) > num:
+        return Markers(*nothing, len(bands), f"{len(bands)} bands for {num} markers")
+    pixels = outline(region)
+    local = (pixels - corner).astype(int)
+    loop_zone = np.where(on_border(pixels, grey.shape), -1, zone[local[:, 1], local[:, 0]])
+    loop = subpixel_outline(grey, pixels)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(loop, axis=0, append=loop[:1]), axis=1))])
+    centres = np.concatenate([zone_centres, tube_centres]) + corner
+    centroid = {node: centres[node] for node in chain}
+    edges, found = nothing
+    closed = np.vstack([loop, loop[:1]])
+    for marker, (k, node) in enumerate(bands, start=first):
+        before = centroid[chain[k - 1]] if k > 0 else centroid[node]
+        after = centroid[chain[k + 1]] if k + 1 < len(chain) else centroid[node]
+        s_m = markers_s_mm[marker]
+        at_base, at_tip = s_m - band_mm / 2 < 0, s_m + band_mm / 2 > length_mm
+        ends = _band_knots(loop, loop_zone, arc, node, centroid[node], after - before, max(s_m - band_mm / 2, 0.0),
+                           min(s_m + band_mm / 2, length_mm), at_base=at_base, at_tip=at_tip)
+        if at_base or at_tip:
+            sides = _end_corners(closed, arc, ends)
+        else:
+            sides = [_on_outline(closed, arc, _between(s_m, ends[side], arc[-1])) for side in range(2)]
+        for side, located in enumerate(sides):
+            if located is not None and not on_border(located[0][None], grey.shape)[0]:
+                edges[marker, side], found[marker, side] = located[0], True
+    note = "" if found.all() else _missing_note(chain, nodes, region.shape, corner, first, len(bands), num)
+    return Markers(edges, found, len(bands), note)
+
+
+def _without_specks(binary: np.ndarray, min_area: int, connectivity: int) -> np.ndarray:
+    """``binary`` without its connected pieces of fewer than ``min_area`` pixels."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=connectivity)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
+    keep[0] = False
+    return keep[labels].astype(np.uint8)
+
+
+def _walk(nodes: np.ndarray, count: int, base_px: np.ndarray | None) -> list[int]:
+    """The chain of bands and tube segments (node labels) from the end nearest the base; empty if it branches."""
+    pairs = set()
+    height, width = nodes.shape
+    for rows, cols in ((0, 1), (1, 0), (1, 1), (1, -1)):  # each pair of 8-neighbours once
+        a = nodes[rows:, max(cols, 0): width + min(cols, 0)]
+        b = nodes[: height - rows, max(-cols, 0): width - max(cols, 0)]
+        touching = (a != b) & (a > 0) & (b > 0)
+        pairs.update(zip(a[touching].tolist(), b[touching].tolist(), strict=True))
+    labels = np.unique(nodes[nodes > 0]).tolist()
+    neighbours: dict[int, set[int]] = {node: set() for node in labels}
+    for a, b in pairs:
+        if (a < count) != (b < count):  # a band meets tube segments only
+            neighbours[a].add(b)
+            neighbours[b].add(a)
+    if not labels or any(len(n) > 2 for n in neighbours.values()):
+        return []
+    ends = [node for node in labels if len(neighbours[node]) <= 1]
+    if not ends:
+        return []
+    rows, cols = np.nonzero(nodes)
+    if base_px is None:
+        area = {node: np.count_nonzero(nodes == node) for node in ends}
+        start = max(ends, key=area.__getitem__)
+    else:
+        near = np.hypot(cols - base_px[0], rows - base_px[1])
+        hit = nodes[rows, cols]
+        start = min(ends, key=lambda node: near[hit == node].min())
+    chain, previous = [start], None
+    while True:
+        onward = neighbours[chain[-1]] - {previous}
+        if len(onward) != 1:
+            return chain
+        previous = chain[-1]
+        chain.append(onward.pop())
+        if chain[-1] in chain[:-1]:
+            return []
+
+
+def _runs(indices: np.ndarray, length: int) -> list[np.ndarray]:
+    """Runs of consecutive outline indices (cyclic over ``length``; gaps up to ``_RUN_GAP`` bridged)."""
+    if indices.size == 0:
+        return []
+    breaks = np.nonzero(np.diff(indices) > _RUN_GAP)[0]
+    runs = np.split(indices, breaks + 1)
+    if len(runs) > 1 and runs[0][0] + length - runs[-1][-1] <= _RUN_GAP:
+        runs = [np.concatenate([runs[-1], runs[0] + length])] + runs[1:-1]
+    return [run % length for run in runs]
+
+
+def _band_knots(loop, loop_zone, arc, node, centre, direction, s_lo, s_hi, *, at_base, at_tip):
+    """Per side, the band's boundaries on the outline ``[(s, position), ...]``: both for a band within the arm,
+    the inner one for a band cut by an end of the arm; a run touching the image border gives none."""
+    ends: list[list[tuple[float, float]]] = [[], []]
+    indices = np.nonzero(loop_zone == node)[0]
+    border = np.nonzero(loop_zone < 0)[0]
+    for run in _runs(indices, len(loop)):
+        if border.size and np.any(np.isin(np.concatenate([run - 1, run + 1]) % len(loop), border)):
+            continue
+        first, last = run[0], run[-1]
+        along = [float(np.dot(loop[i] - centre, direction)) for i in (first, last)]
+        proximal, distal = (first, last) if along[0] <= along[1] else (last, first)
+        if at_base or at_tip:
+            # Cut by an end of the arm: one run may wrap round the end; each of its ends is an inner boundary.
+            inner_s = s_hi if at_base else s_lo
+            candidates = (first, last) if _sides(loop, (first, last), centre, direction) == {0, 1} else \
+                ((distal,) if at_base else (proximal,))
+            for i in candidates:
+                ends[_side(loop[i], centre, direction)].append((inner_s, float(arc[i])))
+        elif _sides(loop, (first, run[len(run) // 2], last), centre, direction) in ({0}, {1}):
+            # (A run from one side to the other goes round something that cuts the band: an occluder.)
+            side = _side(loop[run[len(run) // 2]], centre, direction)
+            ends[side] += [(s_lo, float(arc[proximal])), (s_hi, float(arc[distal]))]
+    return [side_ends if len(side_ends) in ((1,) if at_base or at_tip else (2,)) else [] for side_ends in ends]
+
+
+def _side(point, centre, direction) -> int:
+    """0 (left) or 1 (right) of ``direction`` (base to tip) at ``centre``: the right side is on the walker's right
+    in the image (x right, y down)."""
+    offset = point - centre
+    return int(direction[0] * offset[1] - direction[1] * offset[0] > 0)
+
+
+def _sides(loop, indices, centre, direction) -> set[int]:
+    return {_side(loop[i], centre, direction) for i in indices}
+
+
+def _between(s, own, total) -> float | None:
+    """The outline position of arc length ``s`` on one side, between the band's two boundaries there."""
+    if len(own) != 2:
+        return None
+    (s0, a0), (s1, a1) = own
+    return a0 + (s - s0) / (s1 - s0) * _wrapped(a1 - a0, total)
+
+
+def _on_outline(closed, arc, position) -> tuple[np.ndarray, np.ndarray] | None:
+    """The outline's point and unit tangent at arc-length ``position`` (the tangent over +-2 px)."""
+    if position is None:
+        return None
+    total = arc[-1]
+    tangent = _along(closed, arc, (position + 2.0) % total) - _along(closed, arc, (position - 2.0) % total)
+    norm = np.linalg.norm(tangent)
+    return None if norm == 0 else (_along(closed, arc, position % total), tangent / norm)
+
+
+def _end_corners(closed, arc, ends) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """Per side, the point where a band cut by an end of the arm meets that end, and the side's direction.
+
+    Beyond the band's inner boundary the outline follows each side's straight line, then the end's rim, an
+    ellipse in the image to which both side lines are tangent at the silhouette points: the rim is fitted to the
+    outline between the two lines (points more than 1.5 px from both) and each corner is the rim's point whose
+    tangent is parallel to that side's line.
+    """
+    if any(len(own) != 1 for own in ends):
+        return [None, None]
+    total = arc[-1]
+    knots = [own[0][1] for own in ends]
+    # Walk from each inner boundary away from the other one's side of the loop: into the tube.
+    span = _wrapped(knots[1] - knots[0], total)
+    sign = [-np.sign(span), np.sign(span)]
+    lines = []
+    for side in range(2):
+        behind = _along(closed, arc, (knots[side] + sign[side] * np.arange(0.0, 12.01, 1.0)) % total)
+        centre = behind.mean(axis=0)
+        lines.append((centre, np.linalg.svd(behind - centre)[2][0]))
+    rim = _along(closed, arc, (knots[0] + np.arange(0.0, abs(span), 0.5) * np.sign(span)) % total)
+    far = np.ones(len(rim), dtype=bool)
+    for centre, direction in lines:
+        far &= _distance(rim, centre, direction) > 1.0
+    if far.sum() < 6:
+        return [None, None]
+    fitted = cv2.fitEllipse(rim[far].astype(np.float32))
+    corners = []
+    for centre, direction in lines:
+        if min(fitted[1]) < 0.3 * max(fitted[1]):
+            # The rim seen nearly edge-on, a line: the corner is where the side's line meets it.
+            end_centre = rim[far].mean(axis=0)
+            end_direction = np.linalg.svd(rim[far] - end_centre)[2][0]
+            denominator = _cross(direction, end_direction)
+            if abs(denominator) < 0.2:
+                corners.append(None)
+                continue
+            along = _cross(end_centre - centre, end_direction) / denominator
+            corners.append((centre + along * direction, direction))
+            continue
+        (cx, cy), (width, height), angle = fitted
+        theta = np.radians(angle)
+        axes = np.array([[np.cos(theta), np.sin(theta)], [-np.sin(theta), np.cos(theta)]])
+        half = np.array([width, height]) / 2
+        # The rim's tangent -a sin(t) e1 + b cos(t) e2 parallel to the side's line.
+        t0 = np.arctan2(half[1] * _cross(axes[1], direction), half[0] * _cross(axes[0], direction))
+        candidates = [np.array([cx, cy]) + half[0] * np.cos(t) * axes[0] + half[1] * np.sin(t) * axes[1]
+                      for t in (t0, t0 + np.pi)]
+        distance = [abs(_cross(direction, c - centre)) for c in candidates]
+        corners.append((candidates[int(np.argmin(distance))], direction))
+    # A corner nearer the other side's boundary than its own is a misfit, not a measurement.
+    inner = [_along(closed, arc, knot % total) for knot in knots]
+    return [corner if corner is not None and np.linalg.norm(corner[0] - inner[side])
+            < np.linalg.norm(corner[0] - inner[1 - side]) else None for side, corner in enumerate(corners)]
+
+
+def _distance(points, centre, direction) -> np.ndarray:
+    """Distances of points ``(N, 2)`` from the line through ``centre`` along unit ``direction``."""
+    offset = points - centre
+    return np.abs(direction[0] * offset[:, 1] - direction[1] * offset[:, 0])
+
+
+def _cross(a, b) -> float:
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+def _wrapped(delta: float, total: float) -> float:
+    """An outline distance taken the short way round the loop."""
+    return (delta + total / 2) % total - total / 2
+
+
+def _along(closed: np.ndarray, arc: np.ndarray, position) -> np.ndarray:
+    """The points ``(..., 2)`` at arc-lengths ``position`` ``(...)`` along the closed outline ``(K + 1, 2)``."""
+    return np.stack([np.interp(position, arc, closed[:, 0]), np.interp(position, arc, closed[:, 1])], axis=-1)
+
+
+def _missing_note(chain, nodes, shape, corner, first, bands, num) -> str:
+    rows, cols = np.nonzero(nodes == chain[-1])
+    if on_border(np.stack([cols, rows], axis=1) + corner, shape).any():
+        return "the arm leaves the image"
+    if first + bands < num:
+        return f"{num - first - bands} markers beyond the last band seen"
+    return ""

@@ -1,0 +1,111 @@
+"""The arm's region and outline in one image (OpenCV; numpy arrays in, numpy arrays out).
+
+Pixel convention: pixel ``(row i, column j)`` has its centre at ``(u, v) = (j, i)``, as everywhere in the
+package and in OpenCV.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+MIN_CONTRAST = 20.0
+"""Grey levels by which the arm must stand out from the background."""
+
+
+def grey_image(image: np.ndarray) -> np.ndarray:
+    """``(H, W)`` uint8 intensity of an ``(H, W)`` or ``(H, W, 3)`` BGR image."""
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def segment_arm(grey: np.ndarray, base_px: np.ndarray | None, min_area_px: int) -> np.ndarray | None:
+    """The arm's region ``(H, W)`` uint8 (255 on the arm), or None where no region of ``min_area_px`` is found.
+
+    The arm is brighter than the background: Otsu's threshold splits the intensities, an opening removes the
+    speckle that passes it and a closing fills pinholes; of the connected regions, the arm is the one nearest the
+    base's pixel ``base_px`` (``(2,)``; where the known base pose projects), else the largest.
+    """
+    level, binary = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    above, below = grey[binary > 0], grey[binary == 0]
+    if above.size == 0 or below.size == 0 or float(above.mean()) - float(below.mean()) < MIN_CONTRAST:
+        return None  # one shade throughout: nothing stands out from the background
+    binary = cv2.morphologyEx(binary, cv2.MORPH_OPEN, _KERNEL)
+    return largest_or_nearest_region(cv2.morphologyEx(binary, cv2.MORPH_CLOSE, _KERNEL), base_px, min_area_px)
+
+
+def largest_or_nearest_region(binary: np.ndarray, base_px: np.ndarray | None, min_area_px: int) -> np.ndarray | None:
+    """The connected region of ``binary`` (non-zero) nearest ``base_px`` (else the largest) among those of at
+    least ``min_area_px`` pixels, as a uint8 mask; None when there is none. Holes in it are filled."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats((binary > 0).astype(np.uint8), connectivity=8)
+    candidates = [k for k in range(1, count) if stats[k, cv2.CC_STAT_AREA] >= min_area_px]
+    if not candidates:
+        return None
+    if base_px is None:
+        chosen = max(candidates, key=lambda k: stats[k, cv2.CC_STAT_AREA])
+    else:
+        chosen = min(candidates, key=lambda k: _distance_to(labels, k, stats[k], base_px))
+    region = (labels == chosen).astype(np.uint8) * 255
+    contours, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    filled = np.zeros_like(region)
+    cv2.drawContours(filled, contours, -1, 255, thickness=cv2.FILLED)
+    return filled
+
+
+def _distance_to(labels: np.ndarray, label: int, stats: np.ndarray, point: np.ndarray) -> float:
+    """Distance from ``point`` to the nearest pixel of region ``label`` (searched within its bounding box)."""
+    left, top, width, height = stats[:4]
+    rows, cols = np.nonzero(labels[top:top + height, left:left + width] == label)
+    return float(np.min(np.hypot(cols + left - point[0], rows + top - point[1])))
+
+
+def outline(region: np.ndarray) -> np.ndarray:
+    """The region's outer boundary as an ordered closed loop of pixel centres ``(K, 2)`` float64 ``(u, v)``
+    (OpenCV's border following, every boundary pixel; the longest loop where the region has several)."""
+    contours, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return max(contours, key=len)[:, 0, :].astype(np.float64)
+
+
+def subpixel_outline(grey: np.ndarray, loop: np.ndarray, reach: float = 3.0) -> np.ndarray:
+    """The outline ``loop`` ``(K, 2)`` moved to sub-pixel accuracy: each point along its normal to where the
+    intensity profile across the edge crosses half-way between its inside and outside levels (the centre of an
+    anti-aliased, blurred edge, whatever the arm's brightness there); points whose profile does not cross stay.
+    """
+    tangent = np.roll(loop, -2, axis=0) - np.roll(loop, 2, axis=0)
+    norm = np.linalg.norm(tangent, axis=1, keepdims=True)
+    normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1) / np.where(norm > 0, norm, 1.0)
+    if np.sum(normal * (loop - loop.mean(axis=0))) < 0:
+        normal = -normal  # outwards
+    steps = np.arange(-reach, reach + 1e-9, 0.25)
+    profile = bilinear(grey, loop[:, None, :] + steps[None, :, None] * normal[:, None, :])  # (K, T)
+    half = 0.5 * (profile.max(axis=1, keepdims=True) + profile.min(axis=1, keepdims=True))
+    above = profile >= half
+    falling = above[:, :-1] & ~above[:, 1:]
+    # The crossing nearest the pixel itself.
+    rank = np.where(falling, np.abs(steps[:-1])[None, :], np.inf)
+    i = np.argmin(rank, axis=1)
+    rows = np.arange(len(loop))
+    p0, p1, h = profile[rows, i], profile[rows, i + 1], half[:, 0]
+    fraction = np.where(p0 != p1, (p0 - h) / np.where(p0 != p1, p0 - p1, 1.0), 0.5)
+    offset = steps[i] + fraction * (steps[1] - steps[0])
+    moved = np.isfinite(rank[rows, i]) & (norm[:, 0] > 0)
+    return loop + np.where(moved, offset, 0.0)[:, None] * normal
+
+
+def on_border(points: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """``(K,)`` bool: which outline points ``(K, 2)`` lie on the image's border rows or columns (where the
+    region is cut by the frame of the image, not bounded by the arm's edge)."""
+    height, width = shape
+    u, v = points[:, 0], points[:, 1]
+    return (u <= 0) | (v <= 0) | (u >= width - 1) | (v >= height - 1)
+
+
+def bilinear(grey: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Intensities ``(...)`` of ``grey`` at sub-pixel points ``(..., 2)`` (bilinear; edge pixels repeat)."""
+    height, width = grey.shape
+    u = np.clip(points[..., 0], 0, width - 1.000001)
+    v = np.clip(points[..., 1], 0, height - 1.000001)
+    j, i = np.floor(u).astype(int), np.floor(v).astype(int)
+    fu, fv = u - j, v - i
+    g = grey.astype(np.float64)
+    return ((1 - fv) * ((1 - fu) * g[i, j] + fu * g[i, j + 1]) + fv * ((1 - fu) * g[i + 1, j] + fu * g[i + 1, j + 1]))
