@@ -34,17 +34,20 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     if overlay is not None:
         _check_output_folder(overlay, [dataset.path])
     start = time.perf_counter()
-    extraction = None
-    if not np.all(dataset.has_edges):
+    extraction, outlines = None, None
+    if not np.all(dataset.has_edges) or args.cost != "markers" or overlay is not None:
         from .extraction import extract
 
-        extraction = extract(dataset, progress=_interactive())
+        extraction = extract(dataset, outlines=args.cost != "markers" or overlay is not None,
+                             progress=_interactive())
         dataset = extraction.dataset
-        _report_extraction(extraction.frames, dataset.frame_ids)
+        _report_extraction(extraction)
+        outlines = extraction.outlines
     # Options left out keep ReconstructConfig's defaults: one default, in one place.
     given = {name: value for name, value in (("loss_scale", args.loss_scale),) if value is not None}
     result = reconstruct(dataset, chosen, integrator=args.integrator, steps=args.steps, loss=args.loss,
-                         max_iterations=args.max_iterations, progress=dataset.num_frames > 20, **given)
+                         max_iterations=args.max_iterations, cost=args.cost, progress=_interactive(),
+                         outlines=outlines if args.cost != "markers" else None, **given)
     result.coefficients.block_until_ready()
     elapsed = time.perf_counter() - start
     write_results(result, out, dataset.frame_ids, chosen.name)
@@ -52,7 +55,8 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     rms = np.asarray(result.rms_px)
     median = float(np.nanmedian(rms[converged])) if converged.any() else float("nan")
     print(f"{dataset.num_frames} frames, {int(converged.sum())} converged, median RMS {median:.3f} px, "
-          f"{elapsed:.2f} s (basis {chosen.name}, {chosen.num_coefficients} coefficients) -> {out}")
+          f"{elapsed:.2f} s (basis {chosen.name}, {chosen.num_coefficients} coefficients, cost {args.cost}) "
+          f"-> {out}")
     flagged = [(i, s) for i, s in zip(dataset.frame_ids, result.status_names, strict=True) if s != "converged"]
     for frame_id, status in flagged[:10]:
         print(f"  frame {frame_id}: {status}")
@@ -67,12 +71,18 @@ def _interactive() -> bool:
     return sys.stderr.isatty()
 
 
-def _report_extraction(frames, frame_ids) -> None:
-    extracted = [(i, f) for i, f in zip(frame_ids, frames, strict=True) if f is not None]
-    found = sum(f.markers_found for _, f in extracted)
-    total = sum(f.found.shape[0] for _, f in extracted)
-    flagged = [(i, f) for i, f in extracted if f.status != "ok" or f.note]
-    print(f"extracted {len(extracted)} frames from their images: {found} of {total} markers found")
+def _report_extraction(extraction) -> None:
+    frame_ids = extraction.dataset.frame_ids
+    filled = [(i, f) for i, f, taken in zip(frame_ids, extraction.frames, extraction.filled, strict=True) if taken]
+    outlined = sum(f is not None and f.outline is not None for f in extraction.frames)
+    if filled:
+        found = sum(f.markers_found for _, f in filled)
+        total = sum(f.found.shape[0] for _, f in filled)
+        print(f"extracted {len(filled)} frames from their images: {found} of {total} markers found")
+    if outlined > len(filled):
+        print(f"outlines of {outlined} frames from their images or masks")
+    flagged = [(i, f) for i, f in zip(frame_ids, extraction.frames, strict=True)
+               if f is not None and f.status != "ok"] + [(i, f) for i, f in filled if f.status == "ok" and f.note]
     for frame_id, frame in flagged[:10]:
         print(f"  frame {frame_id}: {frame.status}" + (f" ({frame.note})" if frame.note else ""))
     if len(flagged) > 10:
@@ -119,7 +129,7 @@ def _cmd_extract(args: argparse.Namespace) -> None:
                          progress=_interactive())
     elapsed = time.perf_counter() - start
     written = save_dataset(extraction.dataset, out, files="reference")
-    _report_extraction(extraction.frames, dataset.frame_ids)
+    _report_extraction(extraction)
     print(f"{elapsed:.2f} s -> {written / 'dataset.json'}")
     if overlay is not None:
         _write_overlays(extraction.dataset, overlay, extraction.frames)
@@ -334,6 +344,8 @@ def _parser() -> argparse.ArgumentParser:
                        help="pixels where a robust loss bends (default: ReconstructConfig's, 1 px)")
         p.add_argument("--max-iterations", type=_positive_int, default=100,
                        help="Levenberg-Marquardt steps per frame at most")
+        p.add_argument("--cost", default="markers", choices=["markers", "contour", "markers+contour"],
+                       help="fit the marker edges, the arm's whole outline in the images or masks, or both")
 
     rec = command("reconstruct", "reconstruct every frame of a dataset")
     rec.add_argument("dataset", help="dataset folder (or its dataset.json)")

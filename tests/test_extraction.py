@@ -82,9 +82,13 @@ def test_mask_frames_give_an_outline_and_no_invented_markers():
     mask = read_image(dataset.masks[0], grey=True)
     alone = extract_frame(None, mask, dataset.markers_s_mm, dataset.arm.length_mm)
     assert alone.status == "ok" and not alone.found.any()
-    # The outline is the mask's boundary: every point is an arm pixel with a background pixel beside it.
-    u, v = alone.outline[:, 0].astype(int), alone.outline[:, 1].astype(int)
-    assert (mask[v, u] > 0).all() and len(alone.outline) > 500
+    # The outline is the mask's boundary, to sub-pixel accuracy: where the mask, interpolated, is half-way.
+    u, v = alone.outline[:, 0], alone.outline[:, 1]
+    j, i = np.floor(u).astype(int), np.floor(v).astype(int)
+    fu, fv = u - j, v - i
+    level = ((1 - fv) * ((1 - fu) * (mask[i, j] > 0) + fu * (mask[i, j + 1] > 0))
+             + fv * ((1 - fu) * (mask[i + 1, j] > 0) + fu * (mask[i + 1, j + 1] > 0)))
+    assert len(alone.outline) > 500 and np.mean(np.abs(level - 0.5) < 0.05) > 0.95
     # The real image has no marker bands: extraction with it reports none rather than guessing.
     with_image = extract(dataset, replace=True).frames[0]
     assert with_image.status == "ok" and not with_image.found.any() and with_image.note

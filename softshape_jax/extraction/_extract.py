@@ -13,7 +13,7 @@ from tqdm.auto import tqdm
 
 from .._errors import check_fields
 from ._markers import find_markers
-from ._segment import grey_image, largest_or_nearest_region, on_border, outline, segment_arm
+from ._segment import grey_image, largest_or_nearest_region, on_border, outline, segment_arm, subpixel_outline
 
 FRAME_STATUSES = ("ok", "no image", "unreadable image", "unreadable mask", "arm not found")
 """A frame's extraction status: ``ok`` (the arm was found; its markers may still be partly missing), or why not."""
@@ -45,7 +45,7 @@ class FrameExtraction(NamedTuple):
     Attributes:
         edges: ``(M, 2, 2)`` marker edge pixels, side 0 left and 1 right; 0 where not found.
         found: ``(M, 2)`` bool.
-        outline: ``(K, 2)`` the arm's outline (pixel centres, a closed loop, border pixels included), or None.
+        outline: ``(K, 2)`` the arm's outline (a closed loop, sub-pixel, border points included), or None.
         border: ``(K,)`` bool, outline points on the image's border (not the arm's edge).
         status: one of ``FRAME_STATUSES``.
         note: what the image showed where markers are missing (empty when nothing needs saying).
@@ -94,8 +94,10 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
         return FrameExtraction(*none, None, None, "no image", "")
     if region is None:
         return FrameExtraction(*none, None, None, "arm not found", "")
-    loop = outline(region)
-    border = on_border(loop, region.shape)
+    pixels = outline(region)
+    border = on_border(pixels, region.shape)
+    # Sub-pixel: where the image's (else the mask's) intensity crosses half-way across the edge.
+    loop = subpixel_outline(grey if grey is not None else region, pixels)
     if grey is None:
         return FrameExtraction(*none, loop, border, "ok", "a mask alone shows no markers")
     markers = find_markers(grey, region, np.asarray(markers_s_mm, np.float64), length_mm, config.band_mm,
@@ -111,15 +113,23 @@ class Extraction(NamedTuple):
             for every frame that was extracted, even where nothing was found: its edges are all null); each
             such frame's ``raw`` entry gains an ``extraction`` report (``status``, ``markers_found``, ``note``),
             which :func:`~softshape_jax.io.save_dataset` writes with it.
-        frames: one :class:`FrameExtraction` per frame, None for frames that came with edge lists.
+        frames: one :class:`FrameExtraction` per frame, None for frames not looked at (they came with edge lists
+            and no outline was asked for, or have neither image nor mask).
+        filled: ``(F,)`` bool, the frames whose edges now come from their image.
     """
 
     dataset: Any
     frames: list[FrameExtraction | None]
+    filled: np.ndarray
+
+    @property
+    def outlines(self) -> list[tuple[np.ndarray, np.ndarray] | None]:
+        """Per frame, its outline ``(K, 2)`` and border flags ``(K,)``, or None: what the contour cost fits."""
+        return [None if f is None or f.outline is None else (f.outline, f.border) for f in self.frames]
 
 
 def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: Any = None, replace: bool = False,
-            progress: bool = False) -> Extraction:
+            outlines: bool = False, progress: bool = False) -> Extraction:
     """Extract the edges of every frame of ``dataset`` that has no edge lists (with ``replace``, of every frame
     with an image or mask), from its image or mask.
 
@@ -132,6 +142,8 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
         config: :class:`ExtractConfig`.
         camera: the camera model to project the base with (default the dataset's).
         replace: also extract frames that came with edge lists (theirs are replaced).
+        outlines: also find the outline of frames that keep their edge lists (their ``frames`` entry is then a
+            :class:`FrameExtraction`, its edges unused).
         progress: show a progress bar.
     """
     camera = dataset.camera if camera is None else camera
@@ -141,18 +153,23 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
     observations, observed = dataset.observations.copy(), dataset.observed.copy()
     raw = copy.deepcopy(dataset.raw)
     frames: list[FrameExtraction | None] = []
+    filled = np.zeros(dataset.num_frames, dtype=bool)
     for index in tqdm(range(dataset.num_frames), desc="extract", unit="frame", disable=not progress):
-        if dataset.has_edges[index] and not (replace and (dataset.images[index] or dataset.masks[index])):
+        pictured = dataset.images[index] is not None or dataset.masks[index] is not None
+        keep = dataset.has_edges[index] and not (replace and pictured)
+        if keep and not (outlines and pictured):
             frames.append(None)
             continue
         frame = _extract_file(dataset.images[index], dataset.masks[index], dataset, base_px, config)
-        observations[index], observed[index] = frame.edges, frame.found
+        frames.append(frame)
+        if keep:
+            continue
+        observations[index], observed[index], filled[index] = frame.edges, frame.found, True
         raw["frames"][index]["extraction"] = {"status": frame.status, "markers_found": frame.markers_found,
                                               **({"note": frame.note} if frame.note else {})}
-        frames.append(frame)
-    filled = dataclasses.replace(dataset, observations=observations, observed=observed,
-                                 has_edges=np.ones(dataset.num_frames, dtype=bool), raw=raw)
-    return Extraction(filled, frames)
+    with_edges = dataclasses.replace(dataset, observations=observations, observed=observed,
+                                     has_edges=np.ones(dataset.num_frames, dtype=bool), raw=raw)
+    return Extraction(with_edges, frames, filled)
 
 
 def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtraction:

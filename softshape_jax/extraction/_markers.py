@@ -25,6 +25,7 @@ _ZONE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _RUN_GAP = 3  # outline pixels a run may skip (a speckle on the edge) and stay one run
 _BAND_LEVEL = 0.3  # where between the tube's and the bands' levels a pixel counts as a band
 _MIN_CONTRAST = 40.0  # grey levels between bands and tube for bands to exist at all
+_EDGE_ON = 0.3  # a rim ellipse thinner than this (minor / major axis) is a face seen edge-on: a line
 
 
 class Markers(NamedTuple):
@@ -92,7 +93,7 @@ def find_markers(grey: np.ndarray, region: np.ndarray, markers_s_mm: np.ndarray,
         ends = _band_knots(loop, loop_zone, arc, node, centroid[node], after - before, max(s_m - band_mm / 2, 0.0),
                            min(s_m + band_mm / 2, length_mm), at_base=at_base, at_tip=at_tip)
         if at_base or at_tip:
-            sides = _end_corners(closed, arc, ends)
+            sides = _end_corners(closed, arc, ends, face=at_tip)
         else:
             sides = [_on_outline(closed, arc, _between(s_m, ends[side], arc[-1])) for side in range(2)]
         for side, located in enumerate(sides):
@@ -215,13 +216,14 @@ def _on_outline(closed, arc, position) -> tuple[np.ndarray, np.ndarray] | None:
     return None if norm == 0 else (_along(closed, arc, position % total), tangent / norm)
 
 
-def _end_corners(closed, arc, ends) -> list[tuple[np.ndarray, np.ndarray] | None]:
+def _end_corners(closed, arc, ends, *, face: bool) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """Per side, the point where a band cut by an end of the arm meets that end, and the side's direction.
 
-    Beyond the band's inner boundary the outline follows each side's straight line, then the end's rim, an
-    ellipse in the image to which both side lines are tangent at the silhouette points: the rim is fitted to the
-    outline between the two lines (points more than 1.5 px from both) and each corner is the rim's point whose
-    tangent is parallel to that side's line.
+    Beyond the band's inner boundary the outline follows each side's straight line, then the end (the outline
+    between the two lines: points more than 1 px from both). The tip's end is its face's rim (``face``), an
+    ellipse in the image to which both side lines are tangent at the silhouette points: the rim is fitted and each
+    corner is the rim's point whose tangent is parallel to that side's line. The base's end is cut straight (it
+    sits on its mount; so is a face seen edge-on): each corner is where the side's line meets the end's line.
     """
     if any(len(own) != 1 for own in ends):
         return [None, None]
@@ -241,18 +243,21 @@ def _end_corners(closed, arc, ends) -> list[tuple[np.ndarray, np.ndarray] | None
         far &= _distance(rim, centre, direction) > 1.0
     if far.sum() < 6:
         return [None, None]
-    fitted = cv2.fitEllipse(rim[far].astype(np.float32))
+    end = rim[far]
+    middle = end[len(end) // 4: len(end) - len(end) // 4]  # the end's line, away from its rounded corners
+    end_centre = middle.mean(axis=0)
+    axes = np.linalg.svd(middle - end_centre, full_matrices=False)[2]
+    fitted = cv2.fitEllipse(end.astype(np.float32)) if face else None
+    if fitted is not None and min(fitted[1]) < _EDGE_ON * max(fitted[1]):
+        fitted = None
     corners = []
     for centre, direction in lines:
-        if min(fitted[1]) < 0.3 * max(fitted[1]):
-            # The rim seen nearly edge-on, a line: the corner is where the side's line meets it.
-            end_centre = rim[far].mean(axis=0)
-            end_direction = np.linalg.svd(rim[far] - end_centre)[2][0]
-            denominator = _cross(direction, end_direction)
+        if fitted is None:
+            denominator = _cross(direction, axes[0])
             if abs(denominator) < 0.2:
                 corners.append(None)
                 continue
-            along = _cross(end_centre - centre, end_direction) / denominator
+            along = _cross(end_centre - centre, axes[0]) / denominator
             corners.append((centre + along * direction, direction))
             continue
         (cx, cy), (width, height), angle = fitted

@@ -1,5 +1,5 @@
 """Stage: model. The arm, its strain basis ``kappa(s) = Phi(s) a``, the silhouette, and the forward model from
-coefficients to pixels, with the observation model the solver fits (marker edges)."""
+coefficients to pixels, with the observation models the solver fits (marker edges, the whole outline)."""
 
 from ._arm import BR2, STRAIN_NAMES, Arm
 from ._bases import (
@@ -14,21 +14,40 @@ from ._bases import (
     save_basis,
     trainable_basis,
 )
-from ._forward import (
-           DEFAULT_STEPS,
-           Projection,
-           ShapeModel,
-           edge_points,
-           forward,
-           make_model,
-           pixels_single,
-           poses_single,
+from ._contour import (
+    CAP_SAMPLES,
+    CONTOUR_SAMPLES,
+    MAX_OUTLINE_POINTS,
+    Outline,
+    contour_pixels,
+    contour_residuals,
+    contour_s,
+    outline_from_points,
 )
-from ._markers import FrameData, default_weights, edge_residuals, edge_residuals_from_poses
+from ._forward import (
+    DEFAULT_STEPS,
+    Projection,
+    ShapeModel,
+    edge_points,
+    forward,
+    make_model,
+    pixels_single,
+    poses_single,
+)
+from ._markers import (
+    FrameData,
+    default_weights,
+    edge_residuals,
+    edge_residuals_from_poses,
+    observation_counts,
+    observation_residuals,
+)
 from ._silhouette import silhouette
 
-__all__ = ["BASIS_FORMAT", "BR2", "DEFAULT_STEPS", "DICTIONARIES", "FAMILIES", "STRAIN_NAMES", "Arm", "Basis",
-           "FrameData", "Projection", "ShapeModel", "basis", "default_weights", "dictionary_functions",
-           "dictionary_weights", "edge_points", "edge_residuals", "edge_residuals_from_poses", "forward",
-           "load_basis", "make_model", "pixels_single", "poses_single", "save_basis", "silhouette",
-           "trainable_basis"]
+__all__ = ["BASIS_FORMAT", "BR2", "CAP_SAMPLES", "CONTOUR_SAMPLES", "DEFAULT_STEPS", "DICTIONARIES", "FAMILIES",
+           "MAX_OUTLINE_POINTS", "STRAIN_NAMES", "Arm", "Basis", "FrameData", "Outline", "Projection",
+           "ShapeModel", "basis", "contour_pixels", "contour_residuals", "contour_s", "default_weights",
+           "dictionary_functions", "dictionary_weights", "edge_points", "edge_residuals",
+           "edge_residuals_from_poses", "forward", "load_basis", "make_model", "observation_counts",
+           "observation_residuals", "outline_from_points", "pixels_single", "poses_single", "save_basis",
+           "silhouette", "trainable_basis"]

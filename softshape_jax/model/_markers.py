@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._contour import Outline, contour_pixels, contour_residuals
 from ._forward import ShapeModel, edge_points, poses_single
 
 
@@ -20,12 +21,15 @@ class FrameData(NamedTuple):
         observed: ``(M, 2)`` bool mask.
         sqrt_weights: ``(M,)`` square roots of the marker weights.
         base_pose: ``(4, 4)`` camera-from-base ``X0``.
+        outline: the detected outline the contour is fitted to (:class:`Outline`), or None (markers only; a
+            static choice: frames with and without one are different programs).
     """
 
     pixels: jax.Array
     observed: jax.Array
     sqrt_weights: jax.Array
     base_pose: jax.Array
+    outline: Outline | None = None
 
 
 def default_weights(markers_s_mm: np.ndarray, length_mm: float) -> np.ndarray:
@@ -39,6 +43,31 @@ def edge_residuals(model: ShapeModel, coefficients: jax.Array, frame: FrameData)
     ``model`` reports poses at the markers first (it may report more points after them, e.g. the tip).
     """
     return edge_residuals_from_poses(model, poses_single(model, coefficients, frame.base_pose), frame)
+
+
+def observation_residuals(model: ShapeModel, poses: jax.Array, frame: FrameData) -> jax.Array:
+    """Every weighted residual of the image observations from the model's poses ``(Q, 4, 4)``: the marker edges
+    ``(4 M,)``, then, where the frame has an outline, the contour points ``(2 P,)`` (``model`` then reports
+    markers, contour arc lengths and the tip, in that order)."""
+    markers = edge_residuals_from_poses(model, poses, frame)
+    if frame.outline is None:
+        return markers
+    pixels, visible = contour_pixels(model, poses, frame.pixels.shape[0])
+    return jnp.concatenate([markers, contour_residuals(pixels, visible, frame.outline)])
+
+
+def observation_counts(model: ShapeModel, poses: jax.Array, frame: FrameData) -> tuple[jax.Array, jax.Array]:
+    """Per residual row ``(R,)`` of :func:`observation_residuals`, its weight (square of its ``sqrt`` weight) and
+    whether it is an observation (an observed edge or a visible contour point with an outline to meet)."""
+    markers = frame.pixels.shape[0]
+    weights = jnp.repeat(frame.sqrt_weights**2, 4)
+    counted = jnp.repeat(frame.observed.reshape(-1), 2)
+    if frame.outline is None:
+        return weights, counted
+    _, visible = contour_pixels(model, poses, markers)
+    seen = visible & jnp.any(frame.outline.valid)
+    return (jnp.concatenate([weights, jnp.full(2 * seen.shape[0], frame.outline.sqrt_weight**2)]),
+            jnp.concatenate([counted, jnp.repeat(seen, 2)]))
 
 
 def edge_residuals_from_poses(model: ShapeModel, poses: jax.Array, frame: FrameData) -> jax.Array:

@@ -15,6 +15,10 @@ DEFAULT_STRAIN_PRIOR = 1.0
 tip by hundredths of a millimetre), but it pins directions the image cannot see (the twist of a straight arm),
 which otherwise drift and take the solver a hundred iterations (measured: max 100 -> 25 iterations, warm
 100-frame batch 625 -> 385 ms, against 0.01)."""
+COSTS = ("markers", "contour", "markers+contour")
+"""What a frame's objective measures: the marker edges, the whole outline, or both."""
+DEFAULT_CONTOUR_WEIGHT = 1.0
+"""A contour point's weight against a marker edge of weight 1 (``w_m`` runs from 0.1 at the base to 1.1)."""
 DEFAULT_LOSS_SCALE_PX = 1.0
 """Pixels where a robust loss starts to bend: about the edge noise of a hand-picked or extracted edge."""
 
@@ -61,15 +65,17 @@ class BatchPolicy:
 class ReconstructConfig:
     """Settings of :func:`reconstruct`, :func:`reconstruct_sequence` and :class:`Tracker`.
 
-    Static (a change compiles new programs): ``integrator``, ``steps``, ``loss``, ``lifts``, ``batching``.
-    Traced (change them freely): ``loss_scale``, ``max_iterations`` (the batch solver's cap; the tracker's is
-    static), ``max_rms_px``, ``strain_prior``, ``options``.
+    Static (a change compiles new programs): ``integrator``, ``steps``, ``loss``, ``cost``, ``lifts``,
+    ``batching``. Traced (change them freely): ``loss_scale``, ``contour_weight``, ``max_iterations`` (the batch
+    solver's cap; the tracker's is static), ``max_rms_px``, ``strain_prior``, ``options``.
 
     Attributes:
         integrator: ``"magnus4"``, ``"magnus2"`` or ``"poe"`` (see ``softshape_jax.geometry``).
         steps: integration steps; ``None`` integrates piecewise-constant bases exactly and others with 48 steps.
         loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` on pixel residuals.
         loss_scale: pixels where a robust loss bends.
+        cost: ``"markers"``, ``"contour"`` or ``"markers+contour"`` (``COSTS``): what the objective measures.
+        contour_weight: a contour point's weight against a marker edge's.
         max_iterations: cap per solve.
         lifts: how many of each frame's best constant-strain grid minima are solved and seed the final basis.
         max_rms_px: a converged frame with a larger reprojection RMS is flagged ``HIGH_RESIDUAL``.
@@ -83,6 +89,8 @@ class ReconstructConfig:
     steps: int | None = None
     loss: str = "linear"
     loss_scale: float = DEFAULT_LOSS_SCALE_PX
+    cost: str = "markers"
+    contour_weight: float = DEFAULT_CONTOUR_WEIGHT
     max_iterations: int = 100
     lifts: int = 2
     max_rms_px: float = DEFAULT_MAX_RMS_PX
@@ -93,6 +101,8 @@ class ReconstructConfig:
 
     def __post_init__(self):
         check_loss(self.loss)
+        if self.cost not in COSTS:
+            raise ValueError(f"unknown cost {self.cost!r}; choose one of {COSTS}")
         if self.batching is None:
             object.__setattr__(self, "batching", BatchPolicy.for_backend())
 

@@ -24,14 +24,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..model import (
+    MAX_OUTLINE_POINTS,
     Arm,
     Basis,
     FrameData,
     ShapeModel,
     basis,
+    contour_s,
     default_weights,
-    edge_residuals_from_poses,
     make_model,
+    observation_residuals,
+    outline_from_points,
     poses_single,
 )
 from ..solve import SolverOptions
@@ -114,19 +117,20 @@ def constant_strain_grid(arm: Arm) -> np.ndarray:
 
 
 def objective_and_tip(a: jax.Array, data: tuple[ShapeModel, jax.Array, FrameData]) -> tuple[jax.Array, jax.Array]:
-    """The solver's residual function: weighted edge residuals then the strain prior's ``sqrt(lambda) R a``
-    ``(4 M + n,)``, and the tip position ``(3,)`` (the model's last query point), from one integration.
+    """The solver's residual function: weighted edge residuals (and contour residuals where the frame has an
+    outline) then the strain prior's ``sqrt(lambda) R a`` ``(4 M [+ 2 P] + n,)``, and the tip position ``(3,)``
+    (the model's last query point), from one integration.
 
     ``data = (model, prior, frame)``: everything traced reaches the residual here, so the solution can be
     differentiated with respect to the model (camera, basis), the prior and the frame (pixels, base pose).
     """
     model, prior, frame = data
     poses = poses_single(model, a, frame.base_pose)
-    return jnp.concatenate([edge_residuals_from_poses(model, poses, frame), prior @ a]), poses[-1, :3, 3]
+    return jnp.concatenate([observation_residuals(model, poses, frame), prior @ a]), poses[-1, :3, 3]
 
 
 def objective_residual(a: jax.Array, data: tuple[ShapeModel, jax.Array, FrameData]) -> jax.Array:
-    """:func:`objective_and_tip`'s residuals alone: ``(4 M + n,)``."""
+    """:func:`objective_and_tip`'s residuals alone: ``(4 M [+ 2 P] + n,)``."""
     return objective_and_tip(a, data)[0]
 
 
@@ -164,6 +168,7 @@ def make_problem(
     markers_s_mm: Sequence[float] | None = None,
     base_pose: Any = None,
     weights: Sequence[float] | None = None,
+    outlines: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
 ) -> tuple[Problem, FrameData]:
     """The compiled calls' inputs: the :class:`Problem` and the frames ``(F, ...)`` (numpy).
 
@@ -175,12 +180,15 @@ def make_problem(
         arm, camera, markers_s_mm: override (or, for plain arrays, supply) the dataset's.
         base_pose: ``(4, 4)`` or per-frame ``(F, 4, 4)`` camera-from-base, default the dataset's.
         weights: ``(M,)`` marker weights, default ``0.1 + s_m / L``.
+        outlines: per frame, the detected outline ``(K, 2)`` and which of its points lie on the image border
+            ``(K,)``, or None (that frame has none); required when ``config.cost`` uses the contour.
     """
     arm, camera, markers, pixels, observed, base_pose = _frames_from(dataset, arm, camera, markers_s_mm,
                                                                      base_pose)
     target = basis_ if isinstance(basis_, Basis) else basis(basis_, arm)
     constant = basis("pwc1", arm)
-    query = np.concatenate([markers, [arm.length_mm]])
+    contour = config.cost != "markers"
+    query = np.concatenate([markers, contour_s(arm.length_mm) if contour else [], [arm.length_mm]])
     model = make_model(arm, target, camera, query, integrator=config.integrator, steps=config.steps)
     constant_model = make_model(arm, constant, camera, query, integrator=config.integrator)
     weights = default_weights(markers, arm.length_mm) if weights is None else np.asarray(weights, np.float64)
@@ -192,6 +200,16 @@ def make_problem(
                       jnp.asarray(constant_strain_grid(arm)), config.solver_options(),
                       jnp.asarray(config.max_rms_px, jnp.float64))
     count = pixels.shape[0]
+    outline = None
+    if contour:
+        if outlines is None or len(outlines) != count:
+            raise ValueError(f"cost {config.cost!r} needs an outline (or None) for each of the {count} frames")
+        size = min(MAX_OUTLINE_POINTS, max([len(o[0]) for o in outlines if o is not None] + [3]))
+        per_frame = [outline_from_points(*(o if o is not None else (None, None)), size,
+                                         np.sqrt(config.contour_weight)) for o in outlines]
+        outline = jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *per_frame)
+        if config.cost == "contour":
+            observed = np.zeros_like(observed)
     frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, markers.size)),
-                       np.broadcast_to(base_pose, (count, 4, 4)))
+                       np.broadcast_to(base_pose, (count, 4, 4)), outline)
     return problem, frames

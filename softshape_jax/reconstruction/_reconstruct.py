@@ -9,8 +9,9 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from ..extraction import extract
 from ..model import Basis, FrameData
-from ._batching import final_solve, padded
+from ._batching import final_solve, padded, rows
 from ._config import BatchPolicy, ReconstructConfig, configured
 from ._problem import Problem, make_problem
 from ._result import Result
@@ -24,14 +25,37 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
 
     Four compiled programs, each compiled once per problem shape: the constant-strain grid search, the
     constant-strain solve, the target-basis solve (screening, final solve and stragglers alike) and the
-    summary.
+    summary. With outlines, frames that also have marker edges are solved on their markers first and refined
+    with the contour from there (the contour's nearest-segment matching has local minima far from the solution:
+    measured, seeding the combined cost directly ended two strongly bent frames of 16 in minima 3x costlier);
+    frames without markers are seeded by their outline.
     """
     slot = min(frames.pixels.shape[0], policy.slot_problems)
     settings = dict(max_iterations=max_iterations, slot=slot, loss=loss)
-    candidates, distinct = seeds(problem, frames, max_iterations=max_iterations, loss=loss, lifts=lifts)
-    start = screen(problem, frames, candidates, distinct, **settings)
+
+    def start_of(batch: FrameData) -> np.ndarray:
+        candidates, distinct = seeds(problem, batch, max_iterations=max_iterations, loss=loss, lifts=lifts)
+        return screen(problem, batch, candidates, distinct, **settings)
+
+    marked = np.any(frames.observed, axis=(1, 2))
+    if frames.outline is None or not marked.any():
+        start = start_of(frames)
+    else:
+        on_markers = frames._replace(outline=None)
+        start = final_solve(problem, on_markers, start_of(on_markers), policy=policy, **settings).x
+        if not marked.all():
+            start[~marked] = start_of(rows(frames, np.flatnonzero(~marked)))
     best = final_solve(problem, frames, start, policy=policy, **settings)
     return summarise_batch(problem, best, frames, loss=loss)
+
+
+def with_extraction(dataset: Any, *, contour: bool, progress: bool = False) -> tuple[Any, list | None]:
+    """``dataset`` with the edges of frames that have none extracted from their images, and (with ``contour``)
+    every frame's outline and border flags (None for frames without image or mask); plain arrays pass through."""
+    if not hasattr(dataset, "has_edges") or (np.all(dataset.has_edges) and not contour):
+        return dataset, None
+    extraction = extract(dataset, outlines=contour, progress=progress)
+    return extraction.dataset, extraction.outlines if contour else None
 
 
 def reconstruct(
@@ -44,9 +68,13 @@ def reconstruct(
     markers_s_mm: Any = None,
     base_pose: Any = None,
     weights: Any = None,
+    outlines: Any = None,
     **settings: Any,
 ) -> Result:
     """Reconstruct every frame of ``dataset`` independently (batched).
+
+    Frames of a dataset that have no edge lists get them from their images (``softshape_jax.extraction``);
+    with a contour cost, every frame's outline comes from its image or mask unless ``outlines`` are given.
 
     Args:
         dataset: what :func:`~softshape_jax.io.load_dataset` returns, or plain observations ``(F, M, 2, 2)``
@@ -57,11 +85,16 @@ def reconstruct(
         arm, camera, markers_s_mm: override (or, for plain arrays, supply) the dataset's.
         base_pose: ``(4, 4)`` or per-frame ``(F, 4, 4)`` camera-from-base, default the dataset's.
         weights: ``(M,)`` marker weights, default ``0.1 + s_m / L``.
+        outlines: per frame, a detected outline ``(K, 2)`` and which of its points lie on the image border
+            ``(K,)``, or None; for ``cost="contour"`` or ``"markers+contour"`` (default: from the images).
         **settings: fields of :class:`ReconstructConfig` to override (``loss="huber"``, ``steps=50``, ...).
     """
     config = configured(config, settings)
+    dataset, found = with_extraction(dataset, contour=config.cost != "markers" and outlines is None,
+                                     progress=config.progress)
     problem, frames = make_problem(dataset, basis, config, arm=arm, camera=camera, markers_s_mm=markers_s_mm,
-                                   base_pose=base_pose, weights=weights)
+                                   base_pose=base_pose, weights=weights,
+                                   outlines=found if outlines is None else outlines)
     count = frames.pixels.shape[0]
     chunk = min(count, config.batching.chunk_frames)
     pieces = []

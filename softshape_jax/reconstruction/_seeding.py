@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model import FrameData, pixels_single
+from ..model import FrameData, contour_pixels, pixels_single, poses_single
 from ..solve import robust_loss
 from ._batching import rows, solve_batch, solve_in_slots
 from ._problem import CONSTANT_GRID_POINTS, Problem
@@ -28,6 +28,8 @@ STAGE1_ITERATIONS = 3
 SCREEN_ITERATIONS = 3
 """Steps every stage-2 seed takes before only the cheapest goes on (measured on three simulated 100-frame sets:
 the pick ends within 2e-11 relative cost of the best of all seeds run to convergence; 1 step missed by 4 %)."""
+COARSE_OUTLINE_STRIDE = 4
+"""Outline points (of up to ``MAX_OUTLINE_POINTS``) skipped between those the grid search's contour term uses."""
 SEED_TOLERANCE = 1e-3
 """Radians over the arm: constant-strain seeds of a frame closer than this are the same seed."""
 SEED_COST_RATIO = 4.0
@@ -59,6 +61,11 @@ def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, *, co
     else:
         difference = predicted.reshape(1, grid.shape[0], -1) - frames.pixels.reshape(frame_count, 1, -1)
         edges = jnp.sum(robust_loss(loss, (row_weights * difference) ** 2, problem.options.loss_scale)[0], axis=2)
+    if frames.outline is not None:
+        # Only frames without marker edges search by their outline: the coarse contour term ranks the grid worse
+        # than the markers do (measured: seeds from it end in costlier minima on strongly bent arms).
+        marked = jnp.any(frames.observed, axis=(1, 2))[:, None]
+        edges = edges + jnp.where(marked, 0.0, _coarse_contour_cost(model, grid, base_pose, frames))
     costs = 0.5 * (edges + jnp.sum(prior, axis=1)[None])  # (B, G)
 
     points, dims = CONSTANT_GRID_POINTS[grid.shape[1]], grid.shape[1]
@@ -76,6 +83,25 @@ def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, *, co
     index = jnp.stack(picks, axis=1)
     found = jnp.isfinite(jnp.take_along_axis(jnp.where(minimum.reshape(frame_count, -1), costs, jnp.inf), index, 1))
     return grid[jnp.where(found, index, index[:, :1])], costs[:, grid.shape[0] // 2]
+
+
+def _coarse_contour_cost(model, grid: jax.Array, base_pose: jax.Array, frames: FrameData) -> jax.Array:
+    """``(B, G)`` the contour term on the search grid, coarsely: the model's contour points against every
+    ``COARSE_OUTLINE_STRIDE``-th outline point (nearest point, not segment), frame by frame to bound memory."""
+    markers = frames.pixels.shape[1]
+    pixels, visible = jax.vmap(lambda a: contour_pixels(model, poses_single(model, a, base_pose), markers))(grid)
+
+    outline = frames.outline
+
+    def one(frame_outline):
+        points, valid, sqrt_weight = frame_outline
+        points, valid = points[::COARSE_OUTLINE_STRIDE], valid[::COARSE_OUTLINE_STRIDE]
+        distance_sq = jnp.sum((pixels[:, :, None, :] - points[None, None]) ** 2, axis=-1)
+        nearest = jnp.min(jnp.where(valid[None, None], distance_sq, jnp.inf), axis=-1)
+        counted = visible & jnp.any(valid)
+        return sqrt_weight**2 * jnp.sum(jnp.where(counted, nearest, 0.0), axis=1)
+
+    return jax.lax.map(one, (outline.points, outline.valid, outline.sqrt_weight))
 
 
 def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str,

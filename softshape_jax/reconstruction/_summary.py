@@ -16,7 +16,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..model import FrameData, edge_points, poses_single
+from ..model import FrameData, observation_counts, observation_residuals, poses_single
 from ..solve import Solution, Status, converged
 from ._problem import Problem
 
@@ -29,7 +29,8 @@ class FrameSummary(NamedTuple):
         tip_pose: ``(4, 4)`` camera-from-tip ``X(L)``.
         cost: the minimised objective (weighted squared pixel residuals, robust with a robust loss, plus the
             strain prior's share).
-        rms_px: unweighted RMS of the pixel distances over observed edges.
+        rms_px: unweighted RMS of the pixel distances over the observations (observed edges, and visible
+            contour points where the frame has an outline).
         iterations: Jacobian evaluations in the final solve.
         status: a :class:`~softshape_jax.solve.Status` code.
         tip_covariance: ``(3, 3)`` Gauss-Newton covariance of the tip position (mm^2).
@@ -57,30 +58,31 @@ def summarise(problem: Problem, solution: Solution, frame: FrameData, *, loss: s
     within three loss scales), so that outliers the loss rejected do not condemn a good fit.
     """
     model = problem.model
-    markers = frame.pixels.shape[0]
     a = solution.x
+    n = a.shape[0]
 
     poses = poses_single(model, a, frame.base_pose)
     tip_pose, tip_jacobian = poses[-1], solution.outputs_jacobian  # the solver's Jacobian of the tip position
-    predicted = model.camera.project(edge_points(model, poses[:markers]))
-    distance_sq = jnp.sum((predicted - frame.pixels) ** 2, axis=-1)
-    edges = jnp.sum(frame.observed)
-    rms = jnp.sqrt(jnp.sum(jnp.where(frame.observed, distance_sq, 0.0)) / jnp.maximum(edges, 1))
+    row_weights, counted = observation_counts(model, poses, frame)
+    data_rows = row_weights.shape[0]
+    # Unweighted squared pixel distances of the observations: edges and contour points, (u, v) rows in pairs.
+    safe_weights = jnp.where(row_weights > 0, row_weights, 1.0)
+    unweighted = (observation_residuals(model, poses, frame) ** 2 / safe_weights).reshape(-1, 2).sum(axis=1)
+    counted_points = counted[::2]
+    points = jnp.sum(counted_points)
+    rms = jnp.sqrt(jnp.sum(jnp.where(counted_points, unweighted, 0.0)) / jnp.maximum(points, 1))
     if loss == "linear":
         quality = rms
     else:
-        inlier = frame.observed & (distance_sq <= (3.0 * problem.options.loss_scale) ** 2)
-        quality = jnp.sqrt(jnp.sum(jnp.where(inlier, distance_sq, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
+        inlier = counted_points & (unweighted <= (3.0 * problem.options.loss_scale) ** 2)
+        quality = jnp.sqrt(jnp.sum(jnp.where(inlier, unweighted, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
 
     # Gauss-Newton covariance for equal, independent pixel noise: the weights shape the estimator, not the
     # noise, so it is the sandwich sigma^2 A^+ (J_w^T W J_w) A^+ with A = J_w^T J_w, and sigma^2 comes from the
     # unweighted residuals. A^+ inverts only the directions the data determine.
-    n = a.shape[0]
-    data_rows = 4 * markers
     jac = solution.jacobian[:data_rows]
-    row_weights = jnp.repeat(frame.sqrt_weights**2, 4)
-    dof = 2 * edges - n
-    sigma_sq = jnp.sum(solution.residuals[:data_rows] ** 2 / row_weights) / jnp.where(dof > 0, dof, 1)
+    dof = 2 * points - n
+    sigma_sq = jnp.sum(solution.residuals[:data_rows] ** 2 / safe_weights) / jnp.where(dof > 0, dof, 1)
     eigenvalues, eigenvectors = jnp.linalg.eigh(jac.T @ jac)
     determined = eigenvalues > 1e-14 * jnp.maximum(eigenvalues[-1], jnp.finfo(jnp.float64).tiny)
     inverse = jnp.where(determined, 1.0 / jnp.where(determined, eigenvalues, 1.0), 0.0)
@@ -91,7 +93,7 @@ def summarise(problem: Problem, solution: Solution, frame: FrameData, *, loss: s
     tip_motion = jnp.linalg.norm(tip_jacobian @ eigenvectors, axis=0)
     rank_deficient = jnp.any(~determined & (tip_motion > 1e-6 * jnp.max(tip_motion)))
 
-    status = jnp.where(rank_deficient | (2 * edges < n), Status.UNDERDETERMINED, solution.status)
+    status = jnp.where(rank_deficient | (2 * points < n), Status.UNDERDETERMINED, solution.status)
     status = jnp.where(converged(status) & (quality > problem.max_rms_px), Status.HIGH_RESIDUAL, status)
     unsolved = status == Status.UNDERDETERMINED
     status = jnp.where(~unsolved & ~jnp.all(jnp.isfinite(a)), Status.NON_FINITE, status)

@@ -261,9 +261,10 @@ def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.n
     """A BGR image of the tube (grey) with white marker bands on a dark noisy background.
 
     The tube is drawn as quadrilaterals between consecutive cross-sections' silhouette points (poses
-    ``(S, 4, 4)`` at ``s_mm``), farthest first so nearer parts cover farther ones, at ``RENDER_SUPERSAMPLING``
-    times the resolution and averaged down: each pixel's shade is the area it has of each quadrilateral, so
-    edges lie where the projection puts them (OpenCV's anti-aliased fill spreads them ~0.7 px outwards).
+    ``(S, 4, 4)`` at ``s_mm``) and the tip's end face as a disc, farthest first so nearer parts cover farther ones,
+    at ``RENDER_SUPERSAMPLING`` times the resolution and averaged down: each pixel's shade is the area it has of
+    each polygon, so edges lie where the projection puts them (OpenCV's anti-aliased fill spreads
+    them ~0.7 px outwards).
     ``noise`` is the grey-level standard deviation of the sensor noise added last.
     """
     import cv2  # imported where images are touched: `import softshape_jax` does not load OpenCV
@@ -277,21 +278,29 @@ def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.n
     middle = 0.5 * (s_mm[1:] + s_mm[:-1])
     on_band = np.min(np.abs(middle[:, None] - markers_s_mm[None, :]), axis=1) <= band_mm / 2
     drawn = visible[1:] & visible[:-1]
-    if drawn.any():
-        corners = pixels[1:][drawn].reshape(-1, 2)
+    band, tube = (235, 235, 235), (95, 110, 120)
+    # (depth, polygon, shade), drawn farthest first: the quadrilaterals, then the tip's end face just in front of
+    # its last quadrilateral where the camera sees the face, just behind it where the tube hides the face (the
+    # base's face is on the mount, not seen).
+    pieces = [(0.5 * (depth[k] + depth[k + 1]), np.array([pixels[k, 0], pixels[k, 1], pixels[k + 1, 1],
+                                                          pixels[k + 1, 0]]), band if on_band[k] else tube)
+              for k in np.flatnonzero(drawn)]
+    rim = _end_face(poses[-1], radius_mm)
+    if drawn.size and drawn[-1] and np.asarray(camera.visible(jnp.asarray(rim))).all():
+        facing = float(np.dot(-poses[-1][:3, 3], poses[-1][:3, 0])) > 0
+        key = 0.5 * (depth[-2] + depth[-1]) + (-1e-6 if facing else 1e-6)
+        pieces.append((key, np.asarray(camera.project(jnp.asarray(rim))), band if on_band[-1] else tube))
+    if pieces:
+        corners = np.concatenate([polygon for _, polygon, _ in pieces])
         low = np.clip(np.floor(corners.min(axis=0)).astype(int) - 2, 0, [width - 1, height - 1])
         high = np.clip(np.ceil(corners.max(axis=0)).astype(int) + 3, low + 1, [width, height])
         scale = RENDER_SUPERSAMPLING
         size = (high - low) * scale
         colour = np.zeros((size[1], size[0], 3), np.float32)
         cover = np.zeros((size[1], size[0]), np.float32)
-        for k in np.argsort(-(depth[1:] + depth[:-1])):
-            if not drawn[k]:
-                continue
-            quad = np.array([pixels[k, 0], pixels[k, 1], pixels[k + 1, 1], pixels[k + 1, 0]])
+        for _, polygon, shade in sorted(pieces, key=lambda piece: -piece[0]):
             # Pixel centres at integers: pixel j of the image spans [j - 0.5, j + 0.5], sub-pixels likewise.
-            fine = np.round(((quad - low + 0.5) * scale - 0.5) * 16).astype(np.int32)
-            shade = (235, 235, 235) if on_band[k] else (95, 110, 120)
+            fine = np.round(((polygon - low + 0.5) * scale - 0.5) * 16).astype(np.int32)
             cv2.fillPoly(colour, [fine], shade, cv2.LINE_8, shift=4)
             cv2.fillPoly(cover, [fine], 1.0, cv2.LINE_8, shift=4)
         down = (high - low)[0], (high - low)[1]
@@ -301,6 +310,14 @@ def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.n
         image[low[1]:high[1], low[0]:high[0]] = window * (1.0 - cover) + colour
     image = cv2.GaussianBlur(image.astype(np.float32), (3, 3), 0.8)
     return np.clip(image + rng.normal(scale=noise, size=image.shape), 0, 255).round().astype(np.uint8)
+
+
+def _end_face(pose: np.ndarray, radius_mm: float, count: int = 64) -> np.ndarray:
+    """``count`` points ``(count, 3)`` of the rim of the cross-section at ``pose`` (the tube's end face)."""
+    angle = np.linspace(0.0, 2.0 * np.pi, count, endpoint=False)
+    normal_plane = pose[:3, 1:3]
+    return pose[:3, 3] + radius_mm * (np.cos(angle)[:, None] * normal_plane[:, 0] + np.sin(angle)[:, None]
+                                      * normal_plane[:, 1])
 
 
 def _truth_frames(path: str | Path, frame_ids: Sequence[str], keys: Sequence[str]) -> list[list]:

@@ -1,0 +1,111 @@
+"""The whole-outline cost: the residual against closed forms and finite differences, its place in the solver
+(statuses, seeding), and what it buys on rendered images and on the real MoSS mask."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softshape_jax.io import load_dataset
+from softshape_jax.model import contour_residuals, outline_from_points
+from softshape_jax.reconstruction import (
+    ReconstructConfig,
+    make_problem,
+    objective_residual,
+    reconstruct,
+    with_extraction,
+)
+from softshape_jax.simulation import truth_tip_poses
+from softshape_jax.solve import Status
+
+REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "moss_mask"
+
+
+def _circle(count: int, radius: float = 50.0, centre=(300.0, 200.0)) -> np.ndarray:
+    angle = np.linspace(0.0, 2.0 * np.pi, count, endpoint=False)
+    return np.stack([centre[0] + radius * np.cos(angle), centre[1] + radius * np.sin(angle)], axis=1)
+
+
+def test_contour_residual_is_the_distance_to_the_outline():
+    """Against the closed form: distance to a circle (up to the polyline's chord error), none to border parts."""
+    rng = np.random.default_rng(3)
+    points = np.array([300.0, 200.0]) + rng.uniform(-90, 90, size=(200, 2))
+    outline = outline_from_points(_circle(2000), np.zeros(2000, dtype=bool), 400, 1.0)
+    offsets = np.asarray(contour_residuals(jnp.asarray(points), jnp.ones(200, bool), outline)).reshape(-1, 2)
+    exact = np.abs(np.linalg.norm(points - [300.0, 200.0], axis=1) - 50.0)
+    np.testing.assert_allclose(np.linalg.norm(offsets, axis=1), exact, atol=0.02)  # chord sag 50(1-cos(pi/400))
+    # The right half of the circle lies on the image border: points nearest it now go to the left half.
+    border = _circle(2000)[:, 0] > 300.0
+    cut = outline_from_points(_circle(2000), border, 400, 1.0)
+    far = np.asarray(contour_residuals(jnp.asarray([[360.0, 200.0]]), jnp.ones(1, bool), cut)).reshape(-1, 2)
+    assert np.linalg.norm(far) > 50.0
+    # Invisible points and frames without an outline cost nothing.
+    assert not np.any(contour_residuals(jnp.asarray(points), jnp.zeros(200, bool), outline))
+    empty = outline_from_points(None, None, 400, 1.0)
+    assert not np.any(contour_residuals(jnp.asarray(points), jnp.ones(200, bool), empty))
+
+
+@pytest.fixture(scope="module")
+def rendered(simulated_rig):
+    """A rendered 9-frame rig, its edges and outlines extracted from the images."""
+    folder = simulated_rig(3, 14, images=True)
+    dataset = load_dataset(folder)
+    from_images = dataclasses.replace(dataset, has_edges=np.zeros(dataset.num_frames, dtype=bool))
+    extracted, outlines = with_extraction(from_images, contour=True)
+    return folder, extracted, outlines
+
+
+def test_contour_jacobian_matches_finite_differences(rendered):
+    _, dataset, outlines = rendered
+    problem, frames = make_problem(dataset, "poly3", ReconstructConfig(cost="markers+contour"), outlines=outlines)
+    frame = jax.tree_util.tree_map(lambda x: jnp.asarray(x[4]), frames)
+    a = jnp.asarray(reconstruct(dataset, "poly3").coefficients[4]) + 1e-3
+    data = (problem.model, problem.prior, frame)
+    exact = np.asarray(jax.jacfwd(objective_residual)(a, data))
+    step = 1e-6
+    numeric = np.stack([(np.asarray(objective_residual(a + step * e, data))
+                         - np.asarray(objective_residual(a - step * e, data))) / (2 * step)
+                        for e in np.eye(a.shape[0])], axis=1)
+    close = np.isclose(exact, numeric, rtol=1e-5, atol=1e-5 * np.abs(exact).max())
+    # Rows whose nearest outline segment switches within the step differ; they are a handful at most.
+    assert close.mean() > 0.99, close.mean()
+    assert exact.shape[0] == 4 * dataset.num_markers + 2 * (2 * 32 + 7) + a.shape[0]
+
+
+def test_a_contour_frame_without_an_outline_is_underdetermined(rendered):
+    _, dataset, outlines = rendered
+    missing = [None] + outlines[1:3]
+    result = reconstruct(dataset.observations[:3], "pwc2", arm=dataset.arm, camera=dataset.camera,
+                         markers_s_mm=dataset.markers_s_mm, base_pose=dataset.base_pose, cost="contour",
+                         outlines=missing)
+    assert Status(int(result.status[0])) == Status.UNDERDETERMINED
+    assert all(name == "converged" for name in result.status_names[1:])
+
+
+@pytest.mark.slow
+def test_the_outline_improves_the_tip_beyond_the_markers(rendered):
+    folder, dataset, outlines = rendered
+    truth = truth_tip_poses(folder / "truth.json", dataset.frame_ids)[:, :3, 3]
+    results = {cost: reconstruct(dataset, "pwc8", cost=cost, outlines=outlines)
+               for cost in ("markers", "markers+contour")}
+    # Straight arms hide their distal bands: markers alone cannot determine pwc8 there, the outline can.
+    both = results["markers"].converged
+    assert results["markers+contour"].converged.all() and 3 <= both.sum() < dataset.num_frames
+    errors = {cost: np.linalg.norm(np.asarray(result.tip_poses)[both, :3, 3] - truth[both], axis=1).mean()
+              for cost, result in results.items()}
+    assert errors["markers+contour"] < 0.8 * errors["markers"], errors
+
+
+@pytest.mark.slow
+def test_the_real_frame_from_its_mask_alone():
+    if not REALDATA.is_dir():
+        pytest.skip("shared/realdata is not beside the project")
+    dataset = load_dataset(REALDATA)
+    tip = np.array(json.loads((REALDATA / "truth.json").read_text())["tip_pose_position_mm"])
+    result = reconstruct(dataset, "pwc2", cost="contour", loss="huber")
+    assert result.status_names == ["converged"]
+    assert np.linalg.norm(np.asarray(result.tip_poses)[0, :3, 3] - tip) < 5.0
