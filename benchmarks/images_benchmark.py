@@ -44,7 +44,7 @@ def main() -> None:
     parser.add_argument("--out", default="bench-images", help="folder for the data and tables")
     parser.add_argument("--grid", type=int, default=6, help="pressures per actuator")
     parser.add_argument("--noise", default="3,10", help="comma-separated grey-level image noise")
-    parser.add_argument("--bases", default="pwc2,poly3,pwc8,poly5", help="comma-separated bases")
+    parser.add_argument("--bases", default="pwc2,pwc8,poly5", help="comma-separated bases")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

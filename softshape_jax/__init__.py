@@ -3,6 +3,7 @@
 The pipeline, one subpackage per stage (each uses the earlier ones only through their public names)::
 
     io           load_dataset ─▶ observations (F, M, 2, 2) + mask; write_results
+    extraction   images / masks ─▶ arm outline, marker edges (OpenCV; loaded on first use)
     model        Arm + basis(name) ─▶ kappa(s) = Phi(s) a; silhouette; forward / make_model ─▶ pixels
     geometry     integrate dX/ds = X [[hat(kappa), e1], [0, 0]] (PoE / Magnus / exact pwc)
     camera       project / unproject (OCamCalib, pinhole, Kannala-Brandt)
@@ -46,6 +47,16 @@ from .reconstruction import Result, Tracker, reconstruct, reconstruct_sequence  
 from .simulation import RigConfig, simulate  # noqa: E402
 from .solve import ImplicitAdjoint, Solution, SolverOptions, Status, levenberg_marquardt  # noqa: E402
 
+
+def __getattr__(name: str):
+    """``softshape_jax.extraction`` on first use: it loads OpenCV, which ``import softshape_jax`` does not."""
+    if name == "extraction":
+        import importlib
+
+        return importlib.import_module(".extraction", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __all__ = [
     "Arm",
     "BR2",
@@ -75,6 +86,7 @@ __all__ = [
     "evaluate",
     "evaluate_to_folder",
     "evaluation",
+    "extraction",
     "forward",
     "geometry",
     "io",

@@ -146,3 +146,11 @@ def test_cli_extracts_and_reconstructs_frames_that_have_only_images(simulated_ri
     assert code == 0, err
     assert "extracted 9 frames" in out and "9 converged" in out
     assert len(list((tmp_path / "fitted").glob("*.png"))) == 9
+
+
+def test_importing_the_package_does_not_load_opencv():
+    import subprocess
+    import sys
+
+    code = "import sys, softshape_jax; sys.exit(1 if 'cv2' in sys.modules else 0)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

@@ -100,8 +100,8 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
     loop = subpixel_outline(grey if grey is not None else region, pixels)
     if grey is None:
         return FrameExtraction(*none, loop, border, "ok", "a mask alone shows no markers")
-    markers = find_markers(grey, region, np.asarray(markers_s_mm, np.float64), length_mm, config.band_mm,
-                           base_px, config.min_band_px)
+    markers = find_markers(grey, region, pixels, loop, np.asarray(markers_s_mm, np.float64), length_mm,
+                           config.band_mm, base_px, config.min_band_px)
     return FrameExtraction(markers.edges, markers.found, loop, border, "ok", markers.note)
 
 

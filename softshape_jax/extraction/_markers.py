@@ -19,7 +19,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from ._segment import on_border, outline, subpixel_outline
+from ._segment import on_border
 
 _ZONE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _RUN_GAP = 3  # outline pixels a run may skip (a speckle on the edge) and stay one run
@@ -44,9 +44,11 @@ class Markers(NamedTuple):
     note: str
 
 
-def find_markers(grey: np.ndarray, region: np.ndarray, markers_s_mm: np.ndarray, length_mm: float,
-                 band_mm: float, base_px: np.ndarray | None, min_band_px: int) -> Markers:
-    """The left/right edge points of the markers in ``grey`` ``(H, W)`` within the arm's ``region``."""
+def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop: np.ndarray,
+                 markers_s_mm: np.ndarray, length_mm: float, band_mm: float, base_px: np.ndarray | None,
+                 min_band_px: int) -> Markers:
+    """The left/right edge points of the markers in ``grey`` ``(H, W)`` within the arm's ``region``, whose outline
+    is ``pixels`` ``(K, 2)`` (its boundary pixels, in order) and ``loop`` (the same, sub-pixel)."""
     num = len(markers_s_mm)
     nothing = np.zeros((num, 2, 2)), np.zeros((num, 2), dtype=bool)
     inside = grey[region > 0]
@@ -76,10 +78,8 @@ def find_markers(grey: np.ndarray, region: np.ndarray, markers_s_mm: np.ndarray,
     first = 0 if chain[0] < count else int(np.sum(markers_s_mm - band_mm / 2 <= 0))
     if first + len(bands) > num:
         return Markers(*nothing, len(bands), f"{len(bands)} bands for {num} markers")
-    pixels = outline(region)
     local = (pixels - corner).astype(int)
     loop_zone = np.where(on_border(pixels, grey.shape), -1, zone[local[:, 1], local[:, 0]])
-    loop = subpixel_outline(grey, pixels)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(loop, axis=0, append=loop[:1]), axis=1))])
     centres = np.concatenate([zone_centres, tube_centres]) + corner
     centroid = {node: centres[node] for node in chain}

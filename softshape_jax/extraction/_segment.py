@@ -24,14 +24,36 @@ def segment_arm(grey: np.ndarray, base_px: np.ndarray | None, min_area_px: int) 
 
     The arm is brighter than the background: Otsu's threshold splits the intensities, an opening removes the
     speckle that passes it and a closing fills pinholes; of the connected regions, the arm is the one nearest the
-    base's pixel ``base_px`` (``(2,)``; where the known base pose projects), else the largest.
+    base's pixel ``base_px`` (``(2,)``; where the known base pose projects), else the largest. The region is
+    found at half resolution first and then cut out at full resolution within its bounding box (padded), so the
+    whole image is labelled only once, at a quarter of the pixels.
     """
-    level, binary = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    above, below = grey[binary > 0], grey[binary == 0]
+    small = cv2.resize(grey, (grey.shape[1] // 2, grey.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    level, binary = cv2.threshold(small, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    above, below = small[binary > 0], small[binary == 0]
     if above.size == 0 or below.size == 0 or float(above.mean()) - float(below.mean()) < MIN_CONTRAST:
         return None  # one shade throughout: nothing stands out from the background
-    binary = cv2.morphologyEx(binary, cv2.MORPH_OPEN, _KERNEL)
-    return largest_or_nearest_region(cv2.morphologyEx(binary, cv2.MORPH_CLOSE, _KERNEL), base_px, min_area_px)
+    coarse = largest_or_nearest_region(_cleaned(binary), None if base_px is None else base_px / 2,
+                                       max(1, min_area_px // 4))
+    if coarse is None:
+        return None
+    left, top, width, height = cv2.boundingRect(coarse)
+    pad = 8
+    rows = slice(max(2 * top - pad, 0), min(2 * (top + height) + pad, grey.shape[0]))
+    cols = slice(max(2 * left - pad, 0), min(2 * (left + width) + pad, grey.shape[1]))
+    window = _cleaned(((grey[rows, cols] > level) * 255).astype(np.uint8))
+    offset = None if base_px is None else base_px - np.array([cols.start, rows.start])
+    found = largest_or_nearest_region(window, offset, min_area_px)
+    if found is None:
+        return None
+    region = np.zeros_like(grey)
+    region[rows, cols] = found
+    return region
+
+
+def _cleaned(binary: np.ndarray) -> np.ndarray:
+    """``binary`` opened (speckle out) and closed (pinholes filled) by a 3 x 3 disc."""
+    return cv2.morphologyEx(cv2.morphologyEx(binary, cv2.MORPH_OPEN, _KERNEL), cv2.MORPH_CLOSE, _KERNEL)
 
 
 def largest_or_nearest_region(binary: np.ndarray, base_px: np.ndarray | None, min_area_px: int) -> np.ndarray | None:

@@ -9,7 +9,6 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..extraction import extract
 from ..model import Basis, FrameData
 from ._batching import final_solve, padded, rows
 from ._config import BatchPolicy, ReconstructConfig, configured
@@ -54,6 +53,8 @@ def with_extraction(dataset: Any, *, contour: bool, progress: bool = False) -> t
     every frame's outline and border flags (None for frames without image or mask); plain arrays pass through."""
     if not hasattr(dataset, "has_edges") or (np.all(dataset.has_edges) and not contour):
         return dataset, None
+    from ..extraction import extract  # loads OpenCV: only for datasets that need it
+
     extraction = extract(dataset, outlines=contour, progress=progress)
     return extraction.dataset, extraction.outlines if contour else None
 
