@@ -33,6 +33,10 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     overlay = Path(args.overlay) if getattr(args, "overlay", None) else None
     if overlay is not None:
         _check_output_folder(overlay, [dataset.path])
+    if args.cost != "markers" and all(i is None and m is None for i, m in zip(dataset.images, dataset.masks,
+                                                                             strict=True)):
+        raise InputError(f"--cost {args.cost} fits the arm's outline, and no frame has an image or a mask",
+                         file=str(dataset.file))
     start = time.perf_counter()
     extraction, outlines = None, None
     if not np.all(dataset.has_edges) or args.cost != "markers" or overlay is not None:

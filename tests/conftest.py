@@ -23,6 +23,15 @@ def _fingerprint(folder: Path) -> dict[str, str]:
             for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _private_compilation_cache(tmp_path_factory):
+    """The CLI turns on JAX's persistent compilation cache (process-wide): the tests give it a fresh folder of
+    their own, so they never load programs another process or session wrote (nor leave theirs in the user's)."""
+    import os
+
+    os.environ["SOFTSHAPE_CACHE_DIR"] = str(tmp_path_factory.mktemp("compilation-cache"))
+
+
 @pytest.fixture(scope="session")
 def fingerprint():
     """``fingerprint(folder)``: the SHA-256 of every file under it, to assert that a refusal changed nothing."""

@@ -154,3 +154,10 @@ def test_importing_the_package_does_not_load_opencv():
 
     code = "import sys, softshape_jax; sys.exit(1 if 'cv2' in sys.modules else 0)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_a_contour_cost_without_images_is_refused(simulated_rig, capsys):
+    folder = simulated_rig(3, 14)
+    code, _, err = _main(["reconstruct", folder, "--cost", "contour", "--out", folder / "never.json"], capsys)
+    assert code == 2 and "no frame has an image or a mask" in err and len(err.strip().splitlines()) == 1
+    assert not (folder / "never.json").exists()
