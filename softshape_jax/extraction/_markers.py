@@ -2,14 +2,14 @@
 cross the arm's outline (the contract's left/right edge points).
 
 A marker is a bright band around the arm centred on its arc length ``s_m``, ``band_mm`` wide (clipped to the arm
-at its ends). Within the arm's region the bands are the bright class (Otsu's threshold over the arm's pixels);
-the bands and the tube segments between them form a chain, walked from the end nearest the base. Along the
-outline, each band touches each side of the arm in one run of pixels whose ends are the band's boundaries
-``s_m -+ band_mm / 2``: the edge point at ``s_m`` is interpolated between them along the outline (for a band cut
-by an end of the arm, extrapolated from the neighbouring band's boundary, whose spacing gives the outline's local
-scale), then refined to sub-pixel accuracy where the intensity profile across the edge crosses half-way between
-the band's and the background's levels. A band that is not found, a side whose run is missing or cut by the
-border of the image, or a chain that branches (the arm crossing itself) gives ``null``: nothing is guessed.
+at its ends). Within the arm's region the bands are the pixels brighter than the tube by a share of the bands'
+contrast (Otsu's split of the arm's pixels gives the two levels); the bands and the tube segments between them
+form a chain, walked from the end nearest the base. Along the (sub-pixel) outline, each band touches each side of
+the arm in one run whose ends are the band's boundaries ``s_m -+ band_mm / 2``, and the edge point at ``s_m`` is
+interpolated between them. A band cut by an end of the arm has one boundary on each side: its edge points are the
+end's corners (see :func:`_end_corners`). A band that is not found, a side whose run is missing, goes round an
+occluder or touches the border of the image, or a chain that branches (the arm crossing itself) gives ``null``:
+nothing is guessed.
 """
 
 from __future__ import annotations
