@@ -32,6 +32,21 @@ def _private_compilation_cache(tmp_path_factory):
     os.environ["SOFTSHAPE_CACHE_DIR"] = str(tmp_path_factory.mktemp("compilation-cache"))
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+    """After each test module, JAX's in-memory compiled programs are dropped (later modules reload theirs from the
+    private persistent cache). Why: the whole suite in one process twice segfaulted inside XLA while compiling, at
+    the same test, after some thousand programs (each holds memory mappings; the kernel allows 65530), and the
+    same test passes in a shorter run."""
+    yield
+    import gc
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()
+
+
 @pytest.fixture(scope="session")
 def fingerprint():
     """``fingerprint(folder)``: the SHA-256 of every file under it, to assert that a refusal changed nothing."""
