@@ -12,7 +12,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .._errors import check_fields
-from ._markers import find_markers
+from ._markers import find_markers, no_markers
 from ._segment import grey_image, largest_or_nearest_region, on_border, outline, segment_arm, subpixel_outline
 
 FRAME_STATUSES = ("ok", "no image", "unreadable image", "unreadable mask", "arm not found")
@@ -84,7 +84,7 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
         config: :class:`ExtractConfig`.
     """
     num = len(markers_s_mm)
-    none = np.zeros((num, 2, 2)), np.zeros((num, 2), dtype=bool)
+    none = no_markers(num)
     grey = None if image is None else grey_image(image)
     if mask is not None:
         region = largest_or_nearest_region(mask, base_px, config.min_arm_px)
@@ -173,7 +173,7 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
 
 
 def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtraction:
-    none = np.zeros((dataset.num_markers, 2, 2)), np.zeros((dataset.num_markers, 2), dtype=bool)
+    none = no_markers(dataset.num_markers)
     image, mask = read_image(image_path), read_image(mask_path, grey=True)
     if image_path is not None and image is None:
         return FrameExtraction(*none, None, None, "unreadable image", f"cannot read {image_path}")

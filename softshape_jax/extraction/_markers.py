@@ -44,13 +44,18 @@ class Markers(NamedTuple):
     note: str
 
 
+def no_markers(num: int) -> tuple[np.ndarray, np.ndarray]:
+    """All-null edges ``(M, 2, 2)`` and their ``(M, 2)`` found flags for ``num`` markers."""
+    return np.zeros((num, 2, 2)), np.zeros((num, 2), dtype=bool)
+
+
 def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop: np.ndarray,
                  markers_s_mm: np.ndarray, length_mm: float, band_mm: float, base_px: np.ndarray | None,
                  min_band_px: int) -> Markers:
     """The left/right edge points of the markers in ``grey`` ``(H, W)`` within the arm's ``region``, whose outline
     is ``pixels`` ``(K, 2)`` (its boundary pixels, in order) and ``loop`` (the same, sub-pixel)."""
     num = len(markers_s_mm)
-    nothing = np.zeros((num, 2, 2)), np.zeros((num, 2), dtype=bool)
+    nothing = no_markers(num)
     inside = grey[region > 0]
     level, _ = cv2.threshold(inside.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     bright, dark = inside[inside > level], inside[inside <= level]
