@@ -21,10 +21,11 @@ import numpy as np
 
 from ._segment import on_border
 
-_ZONE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+_ZONE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 _RUN_GAP = 3  # outline pixels a run may skip (a speckle on the edge) and stay one run
 _BAND_LEVEL = 0.3  # where between the tube's and the bands' levels a pixel counts as a band
 _MIN_CONTRAST = 40.0  # grey levels between bands and tube for bands to exist at all
+_OFF_OUTLINE = 1.5  # pixels from the outline beyond which an end corner is a misfit
 _EDGE_ON = 0.3  # a rim ellipse thinner than this (minor / major axis) is a face seen edge-on: a line
 
 
@@ -84,7 +85,10 @@ def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop:
     if first + len(bands) > num:
         return Markers(*nothing, len(bands), f"{len(bands)} bands for {num} markers")
     local = (pixels - corner).astype(int)
-    loop_zone = np.where(on_border(pixels, grey.shape), -1, zone[local[:, 1], local[:, 0]])
+    # Along the outline, each band also takes in the partly covered pixels at its rim, so that its runs do not
+    # stop short of where its edge blurs into the tube's (a label wins where two bands' rims meet).
+    rim = np.where((zone == 0) & arm, cv2.dilate(zone.astype(np.float32), _ZONE).astype(zone.dtype), zone)
+    loop_zone = np.where(on_border(pixels, grey.shape), -1, rim[local[:, 1], local[:, 0]])
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(loop, axis=0, append=loop[:1]), axis=1))])
     centres = np.concatenate([zone_centres, tube_centres]) + corner
     centroid = {node: centres[node] for node in chain}
@@ -275,10 +279,12 @@ def _end_corners(closed, arc, ends, *, face: bool) -> list[tuple[np.ndarray, np.
                       for t in (t0, t0 + np.pi)]
         distance = [abs(_cross(direction, c - centre)) for c in candidates]
         corners.append((candidates[int(np.argmin(distance))], direction))
-    # A corner nearer the other side's boundary than its own is a misfit, not a measurement.
+    # A corner off the outline, or nearer the other side's boundary than its own, is a misfit, not a measurement.
     inner = [_along(closed, arc, knot % total) for knot in knots]
-    return [corner if corner is not None and np.linalg.norm(corner[0] - inner[side])
-            < np.linalg.norm(corner[0] - inner[1 - side]) else None for side, corner in enumerate(corners)]
+    return [corner if corner is not None
+            and np.min(np.linalg.norm(closed - corner[0], axis=1)) <= _OFF_OUTLINE
+            and np.linalg.norm(corner[0] - inner[side]) < np.linalg.norm(corner[0] - inner[1 - side]) else None
+            for side, corner in enumerate(corners)]
 
 
 def _distance(points, centre, direction) -> np.ndarray:
