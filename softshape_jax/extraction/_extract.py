@@ -96,8 +96,9 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
         return FrameExtraction(*none, None, None, "arm not found", "")
     pixels = outline(region)
     border = on_border(pixels, region.shape)
-    # Sub-pixel: where the image's (else the mask's) intensity crosses half-way across the edge.
-    loop = subpixel_outline(grey if grey is not None else region, pixels)
+    # Sub-pixel: where the intensity crosses half-way across the edge; a given mask is the authority on where the
+    # arm ends (the image's own edge there may be a shadow or the background's), so its boundary is taken.
+    loop = subpixel_outline(region if mask is not None or grey is None else grey, pixels)
     if grey is None:
         return FrameExtraction(*none, loop, border, "ok", "a mask alone shows no markers")
     markers = find_markers(grey, region, pixels, loop, np.asarray(markers_s_mm, np.float64), length_mm,
@@ -174,7 +175,7 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
 
 def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtraction:
     none = no_markers(dataset.num_markers)
-    image, mask = read_image(image_path), read_image(mask_path, grey=True)
+    image, mask = read_image(image_path, grey=True), read_image(mask_path, grey=True)  # grey decodes faster
     if image_path is not None and image is None:
         return FrameExtraction(*none, None, None, "unreadable image", f"cannot read {image_path}")
     if mask_path is not None and mask is None:

@@ -57,25 +57,26 @@ def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop:
     is ``pixels`` ``(K, 2)`` (its boundary pixels, in order) and ``loop`` (the same, sub-pixel)."""
     num = len(markers_s_mm)
     nothing = no_markers(num)
-    inside = grey[region > 0]
-    level, _ = cv2.threshold(inside.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    bright, dark = inside[inside > level], inside[inside <= level]
-    if bright.size == 0 or dark.size == 0 or np.median(bright) - np.median(dark) < _MIN_CONTRAST:
-        return Markers(*nothing, 0, "no marker bands in the image")
-    # Below Otsu's split, so that bands thinner than the blur (far from the camera) still pass.
-    level = np.median(dark) + _BAND_LEVEL * (np.median(bright) - np.median(dark))
     # Everything below works within the arm's bounding box; ``corner`` is its top-left pixel.
     left, top, width, height = cv2.boundingRect(region)
     corner = np.array([left, top], np.float64)
     crop = (slice(top, top + height), slice(left, left + width))
     arm = region[crop] > 0
+    inside = grey[crop][arm]
+    level, _ = cv2.threshold(inside.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    counts = np.bincount(inside, minlength=256)
+    dark, bright = _median(counts[: int(level) + 1]), _median(counts[int(level) + 1:])
+    if dark is None or bright is None or bright + int(level) + 1 - dark < _MIN_CONTRAST:
+        return Markers(*nothing, 0, "no marker bands in the image")
+    # Below Otsu's split, so that bands thinner than the blur (far from the camera) still pass.
+    bright += int(level) + 1
+    level = dark + _BAND_LEVEL * (bright - dark)
     band_binary = _without_specks(((grey[crop] > level) & arm).astype(np.uint8), min_band_px, connectivity=8)
     # A band's zone takes in the partly covered pixels at its rim (so the tube segments on either side of a band
     # do not join along the outline) and the pieces a thin far band breaks into.
     zone_binary = cv2.dilate(band_binary, _ZONE) & arm
     count, zone, _, zone_centres = cv2.connectedComponentsWithStats(zone_binary, connectivity=8)
-    tube = _without_specks((arm & (zone == 0)).astype(np.uint8), 4 * min_band_px, connectivity=4)
-    _, tube_labels, _, tube_centres = cv2.connectedComponentsWithStats(tube, connectivity=4)
+    tube_labels, tube_centres = _pieces((arm & (zone == 0)).astype(np.uint8), 4 * min_band_px, connectivity=4)
     nodes = np.where(zone > 0, zone, np.where(tube_labels > 0, tube_labels + count, 0))
     chain = _walk(nodes, count, None if base_px is None else base_px - corner)
     if not chain:
@@ -117,37 +118,56 @@ def _without_specks(binary: np.ndarray, min_area: int, connectivity: int) -> np.
     count, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=connectivity)
     keep = stats[:, cv2.CC_STAT_AREA] >= min_area
     keep[0] = False
-    return keep[labels].astype(np.uint8)
+    return keep.astype(np.uint8)[labels]
+
+
+def _pieces(binary: np.ndarray, min_area: int, connectivity: int) -> tuple[np.ndarray, np.ndarray]:
+    """The connected pieces of ``binary`` of at least ``min_area`` pixels: labels ``(H, W)`` (1, 2, ...; 0
+    elsewhere) and their centroids ``(1 + pieces, 2)`` (row 0 unused)."""
+    count, labels, stats, centres = cv2.connectedComponentsWithStats(binary, connectivity=connectivity)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
+    keep[0] = False
+    renumbered = np.where(keep, np.cumsum(keep), 0).astype(np.int32)
+    return renumbered[labels], np.concatenate([centres[:1], centres[keep]])
+
+
+def _median(counts: np.ndarray) -> float | None:
+    """The median of the values ``0 .. len(counts) - 1`` counted ``counts`` times; None where there are none."""
+    total = counts.sum()
+    return None if total == 0 else float(np.searchsorted(np.cumsum(counts), total / 2))
 
 
 def _walk(nodes: np.ndarray, count: int, base_px: np.ndarray | None) -> list[int]:
     """The chain of bands and tube segments (node labels) from the end nearest the base; empty if it branches."""
-    pairs = set()
     height, width = nodes.shape
+    scale = int(nodes.max()) + 1
+    codes = []
     for rows, cols in ((0, 1), (1, 0), (1, 1), (1, -1)):  # each pair of 8-neighbours once
         a = nodes[rows:, max(cols, 0): width + min(cols, 0)]
         b = nodes[: height - rows, max(-cols, 0): width - max(cols, 0)]
         touching = (a != b) & (a > 0) & (b > 0)
-        pairs.update(zip(a[touching].tolist(), b[touching].tolist(), strict=True))
-    labels = np.unique(nodes[nodes > 0]).tolist()
-    neighbours: dict[int, set[int]] = {node: set() for node in labels}
-    for a, b in pairs:
+        codes.append(a[touching].astype(np.int64) * scale + b[touching])
+    labels = np.nonzero(np.bincount(nodes.ravel(), minlength=scale)[1:])[0] + 1
+    neighbours: dict[int, set[int]] = {int(node): set() for node in labels}
+    for code in np.unique(np.concatenate(codes)).tolist():
+        a, b = divmod(code, scale)
         if (a < count) != (b < count):  # a band meets tube segments only
             neighbours[a].add(b)
             neighbours[b].add(a)
-    if not labels or any(len(n) > 2 for n in neighbours.values()):
+    if not neighbours or any(len(n) > 2 for n in neighbours.values()):
         return []
-    ends = [node for node in labels if len(neighbours[node]) <= 1]
+    ends = [node for node in neighbours if len(neighbours[node]) <= 1]
     if not ends:
         return []
-    rows, cols = np.nonzero(nodes)
     if base_px is None:
         area = {node: np.count_nonzero(nodes == node) for node in ends}
         start = max(ends, key=area.__getitem__)
     else:
-        near = np.hypot(cols - base_px[0], rows - base_px[1])
-        hit = nodes[rows, cols]
-        start = min(ends, key=lambda node: near[hit == node].min())
+        def distance(node: int) -> float:
+            rows, cols = np.nonzero(nodes == node)
+            return float(np.min(np.hypot(cols - base_px[0], rows - base_px[1])))
+
+        start = min(ends, key=distance)
     chain, previous = [start], None
     while True:
         onward = neighbours[chain[-1]] - {previous}

@@ -25,13 +25,16 @@ def segment_arm(grey: np.ndarray, base_px: np.ndarray | None, min_area_px: int) 
     The arm is brighter than the background: Otsu's threshold splits the intensities, an opening removes the
     speckle that passes it and a closing fills pinholes; of the connected regions, the arm is the one nearest the
     base's pixel ``base_px`` (``(2,)``; where the known base pose projects), else the largest. The region is
-    found at half resolution first and then cut out at full resolution within its bounding box (padded), so the
-    whole image is labelled only once, at a quarter of the pixels.
+    found at half resolution first; at full resolution only its bounding box (padded) is thresholded again, and
+    the arm is chosen among the pieces there by the same rule.
     """
     small = cv2.resize(grey, (grey.shape[1] // 2, grey.shape[0] // 2), interpolation=cv2.INTER_AREA)
     level, binary = cv2.threshold(small, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    above, below = small[binary > 0], small[binary == 0]
-    if above.size == 0 or below.size == 0 or float(above.mean()) - float(below.mean()) < MIN_CONTRAST:
+    counts = np.bincount(small.ravel(), minlength=256).astype(np.float64)
+    below, above = counts[: int(level) + 1], counts[int(level) + 1:]
+    if below.sum() == 0 or above.sum() == 0 or (
+            np.dot(above, np.arange(int(level) + 1, 256)) / above.sum()
+            - np.dot(below, np.arange(int(level) + 1)) / below.sum() < MIN_CONTRAST):
         return None  # one shade throughout: nothing stands out from the background
     coarse = largest_or_nearest_region(_cleaned(binary), None if base_px is None else base_px / 2,
                                        max(1, min_area_px // 4))
@@ -41,9 +44,9 @@ def segment_arm(grey: np.ndarray, base_px: np.ndarray | None, min_area_px: int) 
     pad = 8
     rows = slice(max(2 * top - pad, 0), min(2 * (top + height) + pad, grey.shape[0]))
     cols = slice(max(2 * left - pad, 0), min(2 * (left + width) + pad, grey.shape[1]))
-    window = _cleaned(((grey[rows, cols] > level) * 255).astype(np.uint8))
+    _, window = cv2.threshold(grey[rows, cols], level, 255, cv2.THRESH_BINARY)
     offset = None if base_px is None else base_px - np.array([cols.start, rows.start])
-    found = largest_or_nearest_region(window, offset, min_area_px)
+    found = largest_or_nearest_region(_cleaned(window), offset, min_area_px)
     if found is None:
         return None
     region = np.zeros_like(grey)
@@ -57,28 +60,26 @@ def _cleaned(binary: np.ndarray) -> np.ndarray:
 
 
 def largest_or_nearest_region(binary: np.ndarray, base_px: np.ndarray | None, min_area_px: int) -> np.ndarray | None:
-    """The connected region of ``binary`` (non-zero) nearest ``base_px`` (else the largest) among those of at
-    least ``min_area_px`` pixels, as a uint8 mask; None when there is none. Holes in it are filled."""
-    count, labels, stats, _ = cv2.connectedComponentsWithStats((binary > 0).astype(np.uint8), connectivity=8)
-    candidates = [k for k in range(1, count) if stats[k, cv2.CC_STAT_AREA] >= min_area_px]
+    """The connected region of ``binary`` (non-zero) nearest ``base_px`` (else the largest) among those of about
+    ``min_area_px`` pixels or more, as a uint8 mask; None when there is none. Holes in it are filled.
+
+    Regions are told apart by their outer borders (OpenCV's border following, many times faster than labelling
+    every pixel): a region's size is its border's area plus half its perimeter, its distance from ``base_px``
+    the point's distance outside its border.
+    """
+    binary = binary if binary.dtype == np.uint8 else (binary > 0).astype(np.uint8)
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    candidates = [c for c in contours if cv2.contourArea(c) + len(c) / 2 >= min_area_px]
     if not candidates:
         return None
     if base_px is None:
-        chosen = max(candidates, key=lambda k: stats[k, cv2.CC_STAT_AREA])
+        chosen = max(candidates, key=cv2.contourArea)
     else:
-        chosen = min(candidates, key=lambda k: _distance_to(labels, k, stats[k], base_px))
-    region = (labels == chosen).astype(np.uint8) * 255
-    contours, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    filled = np.zeros_like(region)
-    cv2.drawContours(filled, contours, -1, 255, thickness=cv2.FILLED)
+        point = (float(base_px[0]), float(base_px[1]))
+        chosen = max(candidates, key=lambda c: cv2.pointPolygonTest(c, point, True))
+    filled = np.zeros_like(binary)
+    cv2.drawContours(filled, [chosen], -1, 255, thickness=cv2.FILLED)
     return filled
-
-
-def _distance_to(labels: np.ndarray, label: int, stats: np.ndarray, point: np.ndarray) -> float:
-    """Distance from ``point`` to the nearest pixel of region ``label`` (searched within its bounding box)."""
-    left, top, width, height = stats[:4]
-    rows, cols = np.nonzero(labels[top:top + height, left:left + width] == label)
-    return float(np.min(np.hypot(cols + left - point[0], rows + top - point[1])))
 
 
 def outline(region: np.ndarray) -> np.ndarray:
@@ -129,5 +130,5 @@ def bilinear(grey: np.ndarray, points: np.ndarray) -> np.ndarray:
     v = np.clip(points[..., 1], 0, height - 1.000001)
     j, i = np.floor(u).astype(int), np.floor(v).astype(int)
     fu, fv = u - j, v - i
-    g = grey.astype(np.float64)
-    return ((1 - fv) * ((1 - fu) * g[i, j] + fu * g[i, j + 1]) + fv * ((1 - fu) * g[i + 1, j] + fu * g[i + 1, j + 1]))
+    top = (1 - fu) * grey[i, j] + fu * grey[i, j + 1]  # gathered as uint8, weighed in float64
+    return (1 - fv) * top + fv * ((1 - fu) * grey[i + 1, j] + fu * grey[i + 1, j + 1])
