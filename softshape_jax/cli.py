@@ -22,7 +22,7 @@ from ._errors import InputError
 def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> None:
     from .io import write_results
     from .model import basis as make_basis
-    from .reconstruction import reconstruct
+    from .reconstruction import check_contour_cost, reconstruct
 
     _check_output_file(out, dataset.input_files)
     if dataset.base_pose is None:
@@ -31,12 +31,11 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
                          file=str(dataset.file), key="base_pose")
     chosen = make_basis(args.basis, dataset.arm)
     overlay = Path(args.overlay) if getattr(args, "overlay", None) else None
-    if overlay is not None:
-        _check_output_folder(overlay, [dataset.path])
-    if args.cost != "markers" and all(i is None and m is None for i, m in zip(dataset.images, dataset.masks,
-                                                                             strict=True)):
-        raise InputError(f"--cost {args.cost} fits the arm's outline, and no frame has an image or a mask",
-                         file=str(dataset.file))
+    figures = Path(args.figures) if getattr(args, "figures", None) else None
+    for folder in (f for f in (overlay, figures) if f is not None):
+        _check_output_folder(folder, [dataset.path])
+    config = _reconstruct_config(args)
+    check_contour_cost(dataset, config.cost)
     start = time.perf_counter()
     extraction, outlines = None, None
     if not np.all(dataset.has_edges) or args.cost != "markers" or overlay is not None:
@@ -47,11 +46,7 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         dataset = extraction.dataset
         _report_extraction(extraction)
         outlines = extraction.outlines
-    # Options left out keep ReconstructConfig's defaults: one default, in one place.
-    given = {name: value for name, value in (("loss_scale", args.loss_scale),) if value is not None}
-    result = reconstruct(dataset, chosen, integrator=args.integrator, steps=args.steps, loss=args.loss,
-                         max_iterations=args.max_iterations, cost=args.cost, progress=_interactive(),
-                         outlines=outlines if args.cost != "markers" else None, **given)
+    result = reconstruct(dataset, chosen, config, outlines=outlines if args.cost != "markers" else None)
     result.coefficients.block_until_ready()
     elapsed = time.perf_counter() - start
     write_results(result, out, dataset.frame_ids, chosen.name)
@@ -68,6 +63,23 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         print(f"  ... and {len(flagged) - 10} more frames not converged")
     if overlay is not None:
         _write_overlays(dataset, overlay, extraction.frames if extraction else None, result)
+    if figures is not None:
+        from .evaluation import backbones_figure
+
+        shapes = backbones_figure(result, dataset.arm.length_mm, figures / "shapes_3d.png", title=chosen.name)
+        print(f"wrote {shapes}")
+        if any(i is not None or m is not None for i, m in zip(dataset.images, dataset.masks, strict=True)):
+            _write_overlays(dataset, figures / "overlays", extraction.frames if extraction else None, result)
+
+
+def _reconstruct_config(args: argparse.Namespace):
+    """The ReconstructConfig of ``solver_options``; options left out keep its defaults: one default, in one
+    place."""
+    from .reconstruction import ReconstructConfig
+
+    given = {name: value for name, value in (("loss_scale", args.loss_scale),) if value is not None}
+    return ReconstructConfig(integrator=args.integrator, steps=args.steps, loss=args.loss, cost=args.cost,
+                             max_iterations=args.max_iterations, progress=_interactive(), **given)
 
 
 def _interactive() -> bool:
@@ -94,8 +106,8 @@ def _report_extraction(extraction) -> None:
 
 
 def _write_overlays(dataset, folder: Path, frames, result=None) -> None:
-    """One PNG per frame: its image, the detected outline, the markers and (with ``result``) the fitted
-    envelope."""
+    """One PNG per frame that has an image or a mask: the picture, the detected outline, the markers and (with
+    ``result``) the fitted envelope."""
     from tqdm.auto import tqdm
 
     from .extraction import draw_overlay, read_image, write_png
@@ -107,7 +119,8 @@ def _write_overlays(dataset, folder: Path, frames, result=None) -> None:
     if result is not None:
         s_mm = np.linspace(0.0, dataset.arm.length_mm, 60)
         envelopes = np.asarray(dataset.camera.project(silhouette(result.poses(s_mm), dataset.arm.radius_mm)))
-    for index in tqdm(range(dataset.num_frames), desc="overlay", unit="frame", disable=not _interactive()):
+    pictured = [k for k in range(dataset.num_frames) if dataset.images[k] is not None or dataset.masks[k] is not None]
+    for index in tqdm(pictured, desc="overlay", unit="frame", disable=not _interactive()):
         frame = frames[index] if frames else None
         image = read_image(dataset.images[index] or dataset.masks[index])
         caption = dataset.frame_ids[index]
@@ -117,7 +130,7 @@ def _write_overlays(dataset, folder: Path, frames, result=None) -> None:
                                edges=dataset.observations[index], found=dataset.observed[index],
                                envelope=None if envelopes is None else envelopes[index], caption=caption)
         write_png(picture, folder / f"{dataset.frame_ids[index]}.png")
-    print(f"wrote {dataset.num_frames} overlays to {folder}")
+    print(f"wrote {len(pictured)} overlays to {folder}")
 
 
 def _cmd_extract(args: argparse.Namespace) -> None:
@@ -212,7 +225,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     dataset = load_dataset(args.dataset)
     _check_output_folder(Path(args.out), [dataset.path])
     start = time.perf_counter()
-    found = calibrate(dataset, args.basis)
+    found = calibrate(dataset, args.basis, _reconstruct_config(args))
     out = save_dataset(dataset, args.out, base_pose=found.base_pose)
     write_json_atomically(found.to_json(), out / "calibration.json")
     tracker = (f", tracker tip-edge RMS {found.tracker_rms_px:.3f} px" if found.X_mag_cam is not None
@@ -228,7 +241,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     _check_output_folder(Path(args.out), [Path(args.dataset) if Path(args.dataset).is_dir() else
                                           Path(args.dataset).parent])
     evaluation, out = evaluate_to_folder(args.dataset, bases, args.out, truth_path=args.truth,
-                                         calibration_basis=args.calibration_basis)
+                                         calibration_basis=args.calibration_basis, config=_reconstruct_config(args))
     print((out / "table.md").read_text(), end="")
     print(f"wrote {out / 'table.md'}, {out / 'table.json'} and {len(list(out.glob('*.png')))} figures "
           f"(region A: {int(evaluation.region_a.sum())} of {evaluation.region_a.size} frames)")
@@ -336,8 +349,11 @@ def _parser() -> argparse.ArgumentParser:
     def command(name: str, help: str) -> argparse.ArgumentParser:
         return commands.add_parser(name, help=help, description=help, formatter_class=_Help)
 
-    def solver_options(p: argparse.ArgumentParser) -> None:
+    def basis_option(p: argparse.ArgumentParser) -> None:
         p.add_argument("--basis", default="pwc2", help="pwcN, polyN, chebN, fourierN, linN or a basis JSON file")
+
+    def solver_options(p: argparse.ArgumentParser) -> None:
+        """The ReconstructConfig settings, the same for every command that reconstructs."""
         p.add_argument("--integrator", default="magnus4", choices=["poe", "magnus2", "magnus4"],
                        help="backbone integrator: product of exponentials, 2nd- or 4th-order Magnus")
         p.add_argument("--steps", type=_positive_int,
@@ -355,11 +371,15 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("dataset", help="dataset folder (or its dataset.json)")
     rec.add_argument("--out", help="results file (default: DATASET/results.json)")
     rec.add_argument("--overlay", help="folder for one PNG per frame: image, markers and the fitted envelope")
+    rec.add_argument("--figures", help="folder for the backbones of every frame in the base frame (shapes_3d.png) "
+                                       "and, for frames with an image or mask, overlays/FRAME.png")
+    basis_option(rec)
     solver_options(rec)
     rec.set_defaults(run=_cmd_reconstruct)
 
     demo = command("demo", "reconstruct the bundled simulated example")
     demo.add_argument("--out", default="softshape-demo", help="folder for results.json")
+    basis_option(demo)
     solver_options(demo)
     demo.set_defaults(run=_cmd_demo)
 
@@ -376,6 +396,7 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("dataset", help="dataset folder (or its dataset.json)")
     cal.add_argument("--out", required=True, help="folder for the calibrated copy and calibration.json")
     cal.add_argument("--basis", default="poly3", help="shape model used while calibrating")
+    solver_options(cal)
     cal.set_defaults(run=_cmd_calibrate)
 
     ev = command("evaluate", "score bases against the tracker: Table II and figures")
@@ -384,6 +405,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", required=True, help="folder for table.md, table.json and the figures")
     ev.add_argument("--truth", help="a simulator truth.json, to also score against the true tips")
     ev.add_argument("--calibration-basis", default="poly3", help="shape model used while calibrating")
+    solver_options(ev)
     ev.set_defaults(run=_cmd_evaluate)
 
     learn = command("learn-basis", "learn a strain basis by gradient descent through the reconstruction")

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from softshape_jax import InputError, load_dataset
-from softshape_jax.calibration import calibrate, calibrate_base_pose, calibrate_tracker
+from softshape_jax.calibration import _calibrate, calibrate, calibrate_base_pose, calibrate_tracker
 from softshape_jax.cli import main
+from softshape_jax.reconstruction import ReconstructConfig
 
 
 def _errors(estimate, truth):
@@ -38,6 +39,7 @@ def test_base_pose_is_recovered_from_the_frames(rig):
     angle, distance = _errors(found.base_pose, truth["base_pose"])
     assert angle < 1.5 and distance < 2.0, (angle, distance)
     assert found.base_rms_px < 2.0  # 1 px noise per coordinate
+    assert found.base_pose_estimated is True and found.to_json()["base_pose_estimated"] is True
 
 
 @pytest.mark.slow
@@ -96,5 +98,38 @@ def test_cli_writes_the_calibrated_copy_and_calibration_json(data, tmp_path, cap
     assert main(["calibrate", str(source), "--out", str(out), "--basis", "pwc3"]) == 0
     written = json.loads((out / "calibration.json").read_text())
     assert set(written) >= {"base_pose", "X_mag_cam", "X_tip_sen", "base_rms_px", "tracker_rms_px"}
+    assert written["base_pose_estimated"] is True
     assert load_dataset(out).base_pose is not None
     assert "calibrated 36 frames" in capsys.readouterr().out
+
+
+def test_a_known_base_pose_is_kept_and_calibration_json_says_so(data):
+    folder, _, _ = data
+    dataset = load_dataset(folder)
+    silent = type(dataset)(**{**dataset.__dict__, "has_tracker": np.zeros_like(dataset.has_tracker)})
+    found = calibrate(silent, "pwc1")
+    np.testing.assert_array_equal(found.base_pose, dataset.base_pose)
+    assert found.base_pose_estimated is False and found.to_json()["base_pose_estimated"] is False
+    assert found.X_mag_cam is None and 0.0 < found.base_rms_px < float("inf")
+
+
+@pytest.mark.parametrize("known_base_pose", [True, False])
+def test_calibration_reconstructs_with_the_given_config(data, monkeypatch, known_base_pose):
+    folder, uncalibrated, _ = data
+    seen = []
+
+    def recording(dataset, basis, config, **settings):
+        seen.append(config)
+        raise InputError("stopped by the test")
+
+    monkeypatch.setattr(_calibrate, "reconstruct", recording)
+    config = ReconstructConfig(integrator="poe", steps=7, loss="huber", loss_scale=2.0, max_iterations=9)
+    with pytest.raises(InputError, match="stopped"):
+        calibrate(load_dataset(folder) if known_base_pose else uncalibrated, "pwc1", config)
+    assert seen == [config]
+
+
+def test_a_contour_cost_without_images_is_refused(data):
+    _, dataset, _ = data
+    with pytest.raises(InputError, match="cost markers[+]contour fits the arm's outline, and no frame has an image"):
+        calibrate(dataset, "pwc1", ReconstructConfig(cost="markers+contour"))

@@ -333,15 +333,53 @@ def test_the_command_line_keeps_the_librarys_loss_scale(simulated, monkeypatch, 
 
     seen = {}
 
-    def recording(dataset, basis, **settings):
-        seen.update(settings)
+    def recording(dataset, basis, config, **settings):
+        seen["config"] = config
         raise InputError("stopped by the test")
 
     monkeypatch.setattr(reconstruction, "reconstruct", recording)
     _one_line_refusal(["reconstruct", simulated, "--out", tmp_path / "R.json", "--loss", "huber"], "stopped")
-    assert "loss_scale" not in seen and seen["loss"] == "huber"  # ReconstructConfig's default applies
+    default = reconstruction.ReconstructConfig()
+    assert seen["config"].loss == "huber" and seen["config"].loss_scale == default.loss_scale
     _one_line_refusal(["reconstruct", simulated, "--out", tmp_path / "R.json", "--loss-scale", "3"], "stopped")
-    assert seen["loss_scale"] == 3.0
+    assert seen["config"].loss_scale == 3.0
+
+
+SOLVER_ARGS = ["--integrator", "poe", "--steps", "7", "--loss", "cauchy", "--loss-scale", "2.5",
+               "--max-iterations", "12", "--cost", "markers+contour"]
+SOLVER_SETTINGS = dict(integrator="poe", steps=7, loss="cauchy", loss_scale=2.5, max_iterations=12,
+                       cost="markers+contour")
+
+
+@pytest.mark.parametrize("command, module, function", [
+    ("calibrate", "softshape_jax.calibration", "calibrate"),
+    ("evaluate", "softshape_jax.evaluation", "evaluate_to_folder"),
+])
+def test_calibrate_and_evaluate_take_the_solver_options_of_reconstruct(simulated, monkeypatch, tmp_path, command,
+                                                                        module, function):
+    import importlib
+
+    from softshape_jax._errors import InputError
+
+    seen = {}
+
+    def recording(*args, **kwargs):
+        seen["config"] = kwargs.get("config", args[2] if len(args) > 2 else None)
+        raise InputError("stopped by the test")
+
+    monkeypatch.setattr(importlib.import_module(module), function, recording)
+    _one_line_refusal([command, simulated, "--out", tmp_path / "out", *SOLVER_ARGS], "stopped")
+    config = seen["config"]
+    assert {name: getattr(config, name) for name in SOLVER_SETTINGS} == SOLVER_SETTINGS
+
+
+@pytest.mark.parametrize("command", ["reconstruct", "calibrate", "evaluate"])
+@pytest.mark.parametrize("cost", ["contour", "markers+contour"])
+def test_a_contour_cost_without_images_is_refused_by_every_command(simulated, tmp_path, command, cost):
+    out = tmp_path / ("R.json" if command == "reconstruct" else "out")
+    _one_line_refusal([command, simulated, "--out", out, "--cost", cost], f"cost {cost}",
+                      "no frame has an image or a mask", str(simulated / "dataset.json"))
+    assert not out.exists()
 
 
 def test_help_shows_one_default_per_option_and_none_for_required_ones():
@@ -393,3 +431,45 @@ def test_python_users_opt_into_the_same_compilation_cache(tmp_path, monkeypatch)
         assert ss.use_compilation_cache() is None
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def _png(path: Path) -> np.ndarray:
+    import cv2
+
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert image is not None and image.std() > 10  # something is drawn, not a blank canvas
+    return image
+
+
+def test_reconstruct_figures_draw_every_frames_backbone(simulated, tmp_path):
+    figures = tmp_path / "figures"
+    code, out, err = _main(["reconstruct", simulated, "--basis", "pwc2", "--out", tmp_path / "R.json",
+                            "--figures", figures])
+    assert code == 0, err
+    _png(figures / "shapes_3d.png")
+    assert sorted(p.name for p in figures.iterdir()) == ["shapes_3d.png"]  # no image, no overlay
+    assert f"wrote {figures / 'shapes_3d.png'}" in out
+
+
+def test_reconstruct_figures_overlay_the_frames_that_have_images(simulated_rig, tmp_path):
+    folder = simulated_rig(3, 14, images=True)
+    figures = tmp_path / "figures"
+    code, out, err = _main(["reconstruct", folder, "--basis", "pwc2", "--out", tmp_path / "R.json",
+                            "--figures", figures])
+    assert code == 0, err
+    ids = [frame["id"] for frame in json.loads((folder / "dataset.json").read_text())["frames"]]
+    assert sorted(p.name for p in (figures / "overlays").iterdir()) == sorted(f"{i}.png" for i in ids)
+    for path in [figures / "shapes_3d.png", *(figures / "overlays").iterdir()]:
+        _png(path)
+    assert f"wrote {len(ids)} overlays to {figures / 'overlays'}" in out
+
+
+def test_reconstruct_figures_are_refused_before_the_work_and_nothing_is_written(simulated, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("in the way")
+    _refused(["reconstruct", simulated, "--figures", blocker / "figures"], tmp_path / "R.json", "a file is in the way")
+    _refused(["reconstruct", simulated, "--figures", simulated], tmp_path / "R.json", "replace the input folder")
+    folder = _copy_with(simulated, tmp_path / "no_base", lambda d: d.update(base_pose=None))
+    _refused(["reconstruct", folder, "--figures", tmp_path / "figures"], tmp_path / "R.json", "base_pose")
+    assert not (tmp_path / "figures").exists()

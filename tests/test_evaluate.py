@@ -2,11 +2,14 @@
 
 import json
 
+import numpy as np
 import pytest
 
-from softshape_jax import InputError
+from softshape_jax import InputError, load_dataset
+from softshape_jax.calibration import Calibration
 from softshape_jax.cli import main
-from softshape_jax.evaluation import evaluate_to_folder, table_markdown
+from softshape_jax.evaluation import _evaluate, evaluate, evaluate_to_folder, table_markdown
+from softshape_jax.reconstruction import ReconstructConfig
 
 KEYS = {"E1_mean", "E1_std", "E1_max", "E2_mean", "E2_std", "E2_max"}
 
@@ -101,3 +104,44 @@ def test_refuses_an_unknown_basis_and_a_two_frame_dataset(folder, tmp_path):
     with pytest.raises(InputError, match="at least 3 frames"):
         evaluate_to_folder(_copy_with(folder, tmp_path, keep_two), ["pwc2"], tmp_path / "o2")
     assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
+
+
+def _stop(seen: dict, name: str):
+    def recording(dataset, basis, config, **settings):
+        seen[name] = config
+        raise InputError("stopped by the test")
+    return recording
+
+
+def test_calibration_and_every_basis_reconstruct_with_the_given_config(folder, monkeypatch, tmp_path):
+    config = ReconstructConfig(integrator="poe", steps=7, loss="huber", loss_scale=2.0, max_iterations=9)
+    seen = {}
+    monkeypatch.setattr(_evaluate, "calibrate", _stop(seen, "calibrate"))
+    with pytest.raises(InputError, match="stopped"):
+        evaluate_to_folder(folder, ["pwc1"], tmp_path / "o", config=config)
+    truth = json.loads((folder / "truth.json").read_text())
+    calibration = Calibration(*(np.asarray(truth[k]) for k in ("base_pose",)), 0.0,
+                              np.asarray(truth["X_mag_cam"]), np.asarray(truth["X_tip_sen"]), 0.0)
+    monkeypatch.setattr(_evaluate, "reconstruct", _stop(seen, "reconstruct"))
+    with pytest.raises(InputError, match="stopped"):
+        evaluate(load_dataset(folder), calibration, ["pwc1"], config=config)
+    assert seen == {"calibrate": config, "reconstruct": config}
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_contour_cost_without_images_is_refused_before_any_work(folder, tmp_path, monkeypatch):
+    monkeypatch.setattr(_evaluate, "calibrate", _stop({}, "calibrate"))  # reaching it would be work
+    with pytest.raises(InputError, match="cost contour fits the arm's outline, and no frame has an image"):
+        evaluate_to_folder(folder, ["pwc1"], tmp_path / "o", config=ReconstructConfig(cost="contour"))
+    assert not (tmp_path / "o").exists()
+
+
+def test_markdown_says_how_many_frames_converged_per_basis():
+    summary = dict.fromkeys(KEYS, 1.0)
+    rows = [{"basis": name, "order": "0", "segments": "2", "parameters": 4, "frames": 9, "converged": converged,
+             "all": summary, "region_a": summary} for name, converged in (("pwc2", 9), ("poly3", 6))]
+    lines = table_markdown(rows).splitlines()
+    columns = [cell.strip() for cell in lines[0].strip("|").split("|")]
+    where = columns.index("converged / scored")
+    assert [line.strip("|").split("|")[where].strip().strip("*") for line in lines[2:]] == ["9 / 9", "6 / 9"]
+    assert all(line.count("|") == len(columns) + 1 for line in lines)

@@ -18,9 +18,11 @@ from softshape_jax.evaluation._figures import (
     ESTIMATED_COLOUR,
     OBSERVED_COLOUR,
     TRACKER_COLOUR,
+    backbones_figure,
     error_map,
     overlay,
     shapes_figure,
+    shared_error_limits,
 )
 from softshape_jax.simulation import default_camera
 
@@ -174,3 +176,35 @@ def test_error_map_refuses_limits_that_are_no_scale(tmp_path, limits):
     positions, e1, e2 = _workspace()
     with pytest.raises(ValueError, match="limits"):
         error_map(positions, e1, e2, "t", tmp_path / "bad.png", limits=limits)
+
+
+def test_shared_error_limits_are_the_largest_errors_over_every_basis():
+    errors = {"pwc1": (np.array([1.0, 7.5, np.nan]), np.array([0.5, np.nan, 2.0])),
+              "poly3": (np.array([np.nan, 3.0, 2.0]), np.array([4.0, 1.0, 0.5]))}
+    assert shared_error_limits(errors) == (7.5, 4.0)
+    # No finite error (every frame unsolved) or none above zero still gives a usable scale.
+    assert shared_error_limits({"pwc1": (np.full(3, np.nan), np.zeros(3))}) == (1.0, 1.0)
+
+
+class _StraightArms:
+    """A stand-in for a reconstruction Result: ``F`` straight arms along their base tangent, one unsolved."""
+
+    def __init__(self, count: int, rng):
+        self.base_poses = np.tile(np.eye(4), (count, 1, 1))
+        self.base_poses[:, :3, 3] = rng.normal(0.0, 50.0, (count, 3)) + [0.0, 0.0, 300.0]
+        self.unsolved = 1
+
+    def poses(self, s_mm):
+        along = np.tile(np.eye(4), (len(self.base_poses), len(s_mm), 1, 1))
+        along[..., 0, 3] = np.asarray(s_mm)
+        poses = self.base_poses[:, None] @ along
+        poses[self.unsolved] = np.nan
+        return poses
+
+
+def test_backbones_figure_draws_the_solved_frames_in_their_base_frame(tmp_path):
+    arms = _StraightArms(6, np.random.default_rng(1))
+    out = backbones_figure(arms, 287.0, tmp_path / "figures" / "shapes_3d.png", title="pwc2")
+    image = _read(out)
+    assert 600 <= image.shape[1] <= 950 and 500 <= image.shape[0] <= 800
+    assert image.std() > 20

@@ -39,12 +39,14 @@ from ..geometry import se3_exp
 from ..model import Basis, poses_single, silhouette
 from ..model import basis as make_basis
 from ..reconstruction import (
-    DEFAULT_STRAIN_PRIOR,
     ReconstructConfig,
+    Result,
+    check_contour_cost,
     lift_matrix,
     make_problem,
     objective_residual,
     reconstruct,
+    with_extraction,
 )
 from ..solve import levenberg_marquardt
 
@@ -65,10 +67,13 @@ class Calibration:
 
     Attributes:
         base_pose: ``(4, 4)`` camera-from-base ``X0``.
-        base_rms_px: reprojection RMS of the joint ``X0`` + coefficients fit over all observed edges.
+        base_rms_px: reprojection RMS (px) of every frame reconstructed with the calibration's shape model at
+            ``base_pose`` (the RMS over frames of each frame's ``rms_px``).
         X_mag_cam: ``(4, 4)`` camera-from-tracker-source, or None without tracker data.
         X_tip_sen: ``(4, 4)`` sensor-from-tip, or None.
         tracker_rms_px: reprojection RMS of the transformed readings' tip edges, or None.
+        base_pose_estimated: True when ``base_pose`` was estimated from the frames, False when the dataset's own
+            was kept (it had one, and :func:`calibrate` does not re-estimate a known pose).
     """
 
     base_pose: np.ndarray
@@ -76,9 +81,11 @@ class Calibration:
     X_mag_cam: np.ndarray | None = None
     X_tip_sen: np.ndarray | None = None
     tracker_rms_px: float | None = None
+    base_pose_estimated: bool = False
 
     def to_json(self) -> dict:
-        doc = {"base_pose": self.base_pose.tolist(), "base_rms_px": self.base_rms_px}
+        doc = {"base_pose": self.base_pose.tolist(), "base_pose_estimated": self.base_pose_estimated,
+               "base_rms_px": self.base_rms_px}
         if self.X_mag_cam is not None:
             doc.update(X_mag_cam=self.X_mag_cam.tolist(), X_tip_sen=self.X_tip_sen.tolist(),
                        tracker_rms_px=self.tracker_rms_px)
@@ -163,31 +170,33 @@ def _moved_frame_residual(a: jax.Array, data) -> jax.Array:
     return objective_residual(a, (model, prior, frame._replace(base_pose=_perturbed(frame.base_pose, xi))))
 
 
-def _reduced_residual(xi: jax.Array, data) -> jax.Array:
+def _reduced_residual(xi: jax.Array, data, loss: str) -> jax.Array:
     """Variable projection: every frame's residuals ``(F * m,)`` at its coefficients re-solved for the base pose
-    ``X0 exp(xi)``; ``data = (model, prior, frames, starts)``.
+    ``X0 exp(xi)``; ``data = (model, prior, options, frames, starts)``, each frame solved with ``loss``.
 
     Its Jacobian in ``xi`` comes from the inner solves' implicit adjoint with the Gauss-Newton Hessian:
     ``dr/dxi = J_xi + J_a da*/dxi`` with ``da*/dxi = -(J_a^T J_a)^+ d(J_a^T r)/dxi``, Kaufman's projected Jacobian
     ``(I - J_a J_a^+) J_xi`` plus the second-order term of the residuals left at the optimum.
     """
-    model, prior, frames, starts = data
+    model, prior, options, frames, starts = data
 
     def solved(a, frame):
-        return levenberg_marquardt(_moved_frame_residual, a, (xi, model, prior, frame), max_iterations=30,
-                                   adjoint="gauss_newton").residuals
+        return levenberg_marquardt(_moved_frame_residual, a, (xi, model, prior, frame), options, max_iterations=30,
+                                   loss=loss, adjoint="gauss_newton").residuals
 
     return jax.vmap(solved)(starts, frames).reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations",))
-def _joint_solution(data, *, max_iterations: int):
-    return levenberg_marquardt(_reduced_residual, jnp.zeros(6), data, max_iterations=max_iterations)
+@functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))
+def _joint_solution(data, *, max_iterations: int, loss: str):
+    return levenberg_marquardt(functools.partial(_reduced_residual, loss=loss), jnp.zeros(6), data, data[2],
+                               max_iterations=max_iterations, loss=loss)
 
 
-def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.ndarray,
-               strain_prior: float, max_iterations: int = 40) -> tuple[np.ndarray, float]:
-    """``X0`` and every frame's coefficients together, by variable projection; returns ``X0`` and the RMS (px).
+def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.ndarray, config: ReconstructConfig,
+               outlines: list | None, max_iterations: int = 40) -> np.ndarray:
+    """``X0`` and every frame's coefficients together, by variable projection, with ``config``'s objective
+    (cost, loss, integrator); returns ``X0``.
 
     The joint problem is block-structured (six shared unknowns, ``n`` per frame), so it is solved on the base
     pose alone: the package's Levenberg-Marquardt minimises the reduced residual (:func:`_reduced_residual`),
@@ -200,23 +209,20 @@ def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.
     """
     # Equal marker weights, not the tip-heavy default: the base's roll shows in the bending plane near the base
     # (measured on three simulated 10x10 sets: 1.46 / 2.45 / 2.02 deg -> 0.06 / 1.90 / 0.85 deg).
-    problem, frames = make_problem(dataset, basis_, ReconstructConfig(strain_prior=strain_prior), base_pose=start,
-                                   weights=np.ones(dataset.num_markers))
+    problem, frames = make_problem(dataset, basis_, config, base_pose=start, weights=np.ones(dataset.num_markers),
+                                   outlines=outlines)
     frames = jax.tree_util.tree_map(jnp.asarray, frames)
-    data = (problem.model, problem.prior, frames, jnp.asarray(coefficients))
-    solution = _joint_solution(data, max_iterations=max_iterations)
-    pose = np.asarray(_perturbed(jnp.asarray(start), solution.x))
-    # The reduced residual at the solution holds every frame's re-solved edge residuals (unit weights: pixels),
-    # then its prior's; no second solve is needed for the RMS.
-    edges = 4 * dataset.num_markers
-    pixel_error = np.asarray(solution.residuals).reshape(dataset.num_frames, -1)[:, :edges]
-    distance_sq = np.sum(pixel_error.reshape(dataset.num_frames, -1, 2, 2) ** 2, axis=-1)[np.asarray(dataset.observed)]
-    return pose, float(np.sqrt(np.mean(distance_sq)))
+    data = (problem.model, problem.prior, problem.options, frames, jnp.asarray(coefficients))
+    solution = _joint_solution(data, max_iterations=max_iterations, loss=config.loss)
+    return np.asarray(_perturbed(jnp.asarray(start), solution.x))
 
 
-def calibrate_base_pose(dataset: Any, basis: str | Basis = "poly3", *,
-                        strain_prior: float = DEFAULT_STRAIN_PRIOR) -> tuple[np.ndarray, float]:
-    """Estimate ``X0`` from the frames (see the module docstring); returns ``(X0 (4, 4), rms_px)``."""
+def calibrate_base_pose(dataset: Any, basis: str | Basis = "poly3", config: ReconstructConfig | None = None, *,
+                        outlines: list | None = None) -> np.ndarray:
+    """Estimate ``X0`` ``(4, 4)`` from the frames (see the module docstring), every reconstruction with
+    ``config`` (default ``ReconstructConfig()``); ``outlines`` as :func:`~softshape_jax.reconstruction.reconstruct`
+    takes them, for a contour cost."""
+    config = ReconstructConfig() if config is None else config
     basis_ = basis if isinstance(basis, Basis) else make_basis(basis, dataset.arm)
     if dataset.num_frames < 3:
         raise InputError(f"calibration needs at least 3 frames, the dataset has {dataset.num_frames}",
@@ -224,13 +230,15 @@ def calibrate_base_pose(dataset: Any, basis: str | Basis = "poly3", *,
     pose = _base_only_fit(dataset, initial_base_pose(dataset))
     constant = make_basis("pwc1", dataset.arm)
     candidates = [_roll(pose, angle) for angle in np.linspace(0.0, 2 * np.pi, ROLL_CANDIDATES, endpoint=False)]
-    costs = [float(np.nansum(np.asarray(reconstruct(dataset, constant, base_pose=c).cost))) for c in candidates]
+    costs = [float(np.nansum(np.asarray(reconstruct(dataset, constant, config, base_pose=c, outlines=outlines).cost)))
+             for c in candidates]
     pose = candidates[int(np.argmin(costs))]
-    pose, coefficients = _bend_positive(dataset, basis_, pose)
-    return _joint_fit(dataset, basis_, pose, coefficients, strain_prior)
+    pose, coefficients = _bend_positive(dataset, basis_, pose, config, outlines)
+    return _joint_fit(dataset, basis_, pose, coefficients, config, outlines)
 
 
-def _bend_positive(dataset: Any, basis_: Basis, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _bend_positive(dataset: Any, basis_: Basis, pose: np.ndarray, config: ReconstructConfig,
+                   outlines: list | None) -> tuple[np.ndarray, np.ndarray]:
     """Resolve the half-turn ambiguity of the roll: a roll by pi maps ``(twist, bend_y, bend_z)`` to
     ``(twist, -bend_y, -bend_z)`` and leaves every shape unchanged, so the base frame is chosen where the arm's
     mean bending strain is positive (for a one-way bending arm like the BR2: it bends towards body -z)."""
@@ -239,10 +247,10 @@ def _bend_positive(dataset: Any, basis_: Basis, pose: np.ndarray) -> tuple[np.nd
         kappa = jax.vmap(lambda a: basis_.strain(s, a))(jnp.nan_to_num(result.coefficients))
         return float(np.nanmedian(np.asarray(jnp.mean(kappa[..., 1] + kappa[..., 2], axis=1))))
 
-    result = reconstruct(dataset, basis_, base_pose=pose)
+    result = reconstruct(dataset, basis_, config, base_pose=pose, outlines=outlines)
     if mean_bend(result) < 0:
         pose = _roll(pose, np.pi)
-        result = reconstruct(dataset, basis_, base_pose=pose)
+        result = reconstruct(dataset, basis_, config, base_pose=pose, outlines=outlines)
     return pose, np.nan_to_num(np.asarray(result.coefficients))
 
 
@@ -294,16 +302,29 @@ def _initial_tracker_transforms(readings: np.ndarray, tips: np.ndarray) -> tuple
     return a, np.array([solution[3], solution[5], 0.0])
 
 
-def calibrate_tracker(dataset: Any, base_pose: np.ndarray, basis: str | Basis = "poly3"
+def calibrate_tracker(dataset: Any, base_pose: np.ndarray, basis: str | Basis = "poly3",
+                      config: ReconstructConfig | None = None, *, outlines: list | None = None
                       ) -> tuple[np.ndarray, np.ndarray, float]:
-    """``X_mag^cam``, ``X_tip^sen`` and the tip-edge reprojection RMS (px) from frames with tracker data."""
-    has = np.asarray(dataset.has_tracker)
-    if not has.any():
+    """``X_mag^cam``, ``X_tip^sen`` and the tip-edge reprojection RMS (px) from frames with tracker data, their
+    shapes reconstructed with ``config`` (default ``ReconstructConfig()``)."""
+    _check_tracker_data(dataset)
+    config = ReconstructConfig() if config is None else config
+    result = reconstruct(dataset, basis, config, base_pose=base_pose, outlines=outlines)
+    return _tracker_transforms(dataset, base_pose, result, config)
+
+
+def _check_tracker_data(dataset: Any) -> None:
+    if not np.asarray(dataset.has_tracker).any():
         raise InputError("no frame has tracker data", file=str(dataset.file), key="tracker")
     if dataset.markers_s_mm[-1] != dataset.arm.length_mm:
         raise InputError("calibrating the tracker needs a marker at the tip (s = length_mm)", file=str(dataset.file),
                          key="markers_s_mm")
-    result = reconstruct(dataset, basis, base_pose=base_pose)
+
+
+def _tracker_transforms(dataset: Any, base_pose: np.ndarray, result: Result, config: ReconstructConfig
+                        ) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`calibrate_tracker` given the frames' reconstruction ``result`` at ``base_pose``."""
+    has = np.asarray(dataset.has_tracker)
     usable = has & result.converged
     if usable.sum() < 3:
         raise InputError(f"calibrating the tracker needs 3 or more frames with tracker data that reconstruct; "
@@ -330,14 +351,14 @@ def calibrate_tracker(dataset: Any, base_pose: np.ndarray, basis: str | Basis = 
     sensed = mag @ readings @ np.asarray(_tip_from_sensor(solution.x[6:]))  # (U, 4, 4) right but for the roll
     lift = lift_matrix(result.model.basis, make_basis(ROLL_BASIS, dataset.arm))
     start = np.asarray(result.coefficients)[usable] @ lift.T
-    roll = sensor_roll(dataset, base_pose, sensed, start, usable)
+    roll = sensor_roll(dataset, base_pose, sensed, start, usable, config)
     sen = np.asarray(_tip_from_sensor(solution.x[6:].at[2].add(roll)))
     distance_sq = np.sum(np.asarray(solution.residuals).reshape(-1, 2, 2) ** 2, axis=-1)[np.asarray(observed)]
     return mag, sen, float(np.sqrt(np.mean(distance_sq)))
 
 
 def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: np.ndarray,
-                frames_used: np.ndarray) -> float:
+                frames_used: np.ndarray, config: ReconstructConfig | None = None) -> float:
     """The tip-from-sensor roll (rad) still missing from ``sensed``, the tips the tracker reports ``(U, 4, 4)``.
 
     A tube's silhouette does not change when it rolls about its own axis, so the roll comes from the shapes: the
@@ -352,9 +373,13 @@ def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: 
     Args:
         dataset: the frames; ``frames_used`` ``(F,)`` bool selects the ``U`` frames ``sensed`` belongs to.
         base_pose: ``(4, 4)`` camera-from-base.
+        config: the integrator, loss and tolerances (default ``ReconstructConfig()``); the roll fit keeps its own
+            prior, ``ROLL_STRAIN_PRIOR``, and fits the marker edges (the tracker pins the distal shape, which is
+            what an outline would add).
     """
-    problem, frames = make_problem(dataset, ROLL_BASIS, ReconstructConfig(strain_prior=ROLL_STRAIN_PRIOR),
-                                   base_pose=base_pose)
+    config = dataclasses.replace(ReconstructConfig() if config is None else config, strain_prior=ROLL_STRAIN_PRIOR,
+                                 cost="markers")
+    problem, frames = make_problem(dataset, ROLL_BASIS, config, base_pose=base_pose)
     frames = jax.tree_util.tree_map(lambda x: jnp.asarray(x[frames_used]), frames)
     model = problem.model
 
@@ -371,7 +396,8 @@ def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: 
     @jax.jit
     @jax.vmap
     def per_frame(a, frame, tracked):
-        solution = levenberg_marquardt(residual, a, (frame, tracked), max_iterations=50)
+        solution = levenberg_marquardt(residual, a, (frame, tracked), problem.options, max_iterations=50,
+                                       loss=config.loss)
         jac = solution.jacobian
         rotation_jacobian, rotation = jax.jacfwd(lambda x: (tip_rotation(x, frame),) * 2, has_aux=True)(solution.x)
         # Body-frame roll per coefficient: the (z, y) entry of R^T dR/da.
@@ -387,20 +413,29 @@ def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: 
     return float(-np.arctan2(np.sum(weights * np.sin(rolls)), np.sum(weights * np.cos(rolls))))
 
 
-def calibrate(dataset: Any, basis: str | Basis = "poly3") -> Calibration:
+def calibrate(dataset: Any, basis: str | Basis = "poly3", config: ReconstructConfig | None = None, *,
+              outlines: list | None = None) -> Calibration:
     """Base pose (when the dataset has none) and, with tracker data, the tracker transforms.
 
     ``basis`` is the shape model used while calibrating, independent of the one later used to reconstruct:
     a rich one keeps its shape errors out of the transforms (simulated BR2, 1 px noise: base pose error
-    4.1 deg with ``pwc2``, 0.6 deg with ``poly3``).
+    4.1 deg with ``pwc2``, 0.6 deg with ``poly3``). Every reconstruction uses ``config`` (default
+    ``ReconstructConfig()``: integrator, steps, loss, cost, ...). A contour cost fits the outlines of the frames'
+    images or masks: found here once, unless ``outlines`` (as
+    :func:`~softshape_jax.reconstruction.with_extraction` gives them) are passed; a dataset without any image or
+    mask is refused.
     """
-    if dataset.base_pose is None:
-        base_pose, base_rms = calibrate_base_pose(dataset, basis)
-    else:
-        base_pose = np.asarray(dataset.base_pose)
-        result = reconstruct(dataset, basis)
-        base_rms = float(np.sqrt(np.nanmean(np.asarray(result.rms_px) ** 2)))
+    config = ReconstructConfig() if config is None else config
+    if outlines is None:
+        check_contour_cost(dataset, config.cost)
+        dataset, outlines = with_extraction(dataset, contour=config.cost != "markers", progress=config.progress)
+    estimated = dataset.base_pose is None
+    base_pose = (calibrate_base_pose(dataset, basis, config, outlines=outlines) if estimated
+                 else np.asarray(dataset.base_pose))
+    result = reconstruct(dataset, basis, config, base_pose=base_pose, outlines=outlines)
+    base_rms = float(np.sqrt(np.nanmean(np.asarray(result.rms_px) ** 2)))
     if not np.asarray(dataset.has_tracker).any():
-        return Calibration(base_pose, base_rms)
-    mag, sen, tracker_rms = calibrate_tracker(dataset, base_pose, basis)
-    return Calibration(base_pose, base_rms, mag, sen, tracker_rms)
+        return Calibration(base_pose, base_rms, base_pose_estimated=estimated)
+    _check_tracker_data(dataset)
+    mag, sen, tracker_rms = _tracker_transforms(dataset, base_pose, result, config)
+    return Calibration(base_pose, base_rms, mag, sen, tracker_rms, base_pose_estimated=estimated)

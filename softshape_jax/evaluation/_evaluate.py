@@ -29,9 +29,9 @@ from .._errors import InputError
 from ..calibration import Calibration, calibrate, tracker_poses
 from ..io import load_dataset
 from ..model import basis as make_basis
-from ..reconstruction import Result, reconstruct
+from ..reconstruction import ReconstructConfig, Result, check_contour_cost, reconstruct, with_extraction
 from ..simulation import truth_tip_poses
-from ._figures import error_map, overlay, shapes_figure
+from ._figures import error_map, overlay, shapes_figure, shared_error_limits
 
 SUMMARY_KEYS = ("E1_mean", "E1_std", "E1_max", "E2_mean", "E2_std", "E2_max")
 
@@ -69,8 +69,8 @@ class Evaluation:
 
     Attributes:
         rows: one dict per basis, as in ``table.json`` (``basis``, ``order``, ``segments``, ``parameters``,
-            ``frames`` scored (solved), ``converged``, ``all`` and ``region_a`` summaries, and ``truth_all``
-            when a truth file was given).
+            ``frames`` scored (solved, with a tracker reading), how many of them ``converged``, ``all`` and
+            ``region_a`` summaries, and ``truth_all`` when a truth file was given).
         results: basis name -> :class:`Result`.
         errors: basis name -> ``(E1 (F,), E2 (F,))`` against the tracker.
         tracked: ``(F, 4, 4)`` tracker tips in the camera frame.
@@ -94,8 +94,13 @@ def _order_and_segments(basis_) -> tuple[str, str]:
 
 
 def evaluate(dataset: Any, calibration: Calibration, bases: Sequence[str],
-             truth_tips: np.ndarray | None = None, progress: bool = False) -> Evaluation:
-    """Reconstruct with each basis and score the tips against the tracker (and the truth, when given)."""
+             truth_tips: np.ndarray | None = None, config: ReconstructConfig | None = None, *,
+             outlines: list | None = None) -> Evaluation:
+    """Reconstruct with each basis and score the tips against the tracker (and the truth, when given).
+
+    Every reconstruction uses ``config`` (default ``ReconstructConfig()``) and, for a contour cost, ``outlines``
+    (default: found from the frames' images or masks, as :func:`~softshape_jax.reconstruction.reconstruct` does).
+    """
     if calibration.X_mag_cam is None:
         raise ValueError("evaluation needs the tracker transforms; the calibration found no tracker data")
     tracked = tracked_tips(dataset, calibration)
@@ -103,13 +108,13 @@ def evaluate(dataset: Any, calibration: Calibration, bases: Sequence[str],
     rows, results, errors = [], {}, {}
     for name in bases:
         chosen = make_basis(name, dataset.arm)
-        result = reconstruct(dataset, chosen, base_pose=calibration.base_pose, progress=progress)
+        result = reconstruct(dataset, chosen, config, base_pose=calibration.base_pose, outlines=outlines)
         # Every solved frame counts, a poor fit included: the table scores what the basis can do.
         tips = np.asarray(result.tip_poses)
         e1, e2 = tip_errors(tips, tracked)
         order, segments = _order_and_segments(chosen)
         row = {"basis": chosen.name, "order": order, "segments": segments, "parameters": chosen.num_coefficients,
-               "frames": int(np.isfinite(e1).sum()), "converged": int(result.converged.sum()),
+               "frames": int(np.isfinite(e1).sum()), "converged": int((result.converged & np.isfinite(e1)).sum()),
                "all": _summary(e1, e2),
                "region_a": _summary(e1[in_region], e2[in_region])}
         if truth_tips is not None:
@@ -120,11 +125,14 @@ def evaluate(dataset: Any, calibration: Calibration, bases: Sequence[str],
 
 
 def table_markdown(rows: list[dict]) -> str:
-    """Table II as Markdown: the best row (lowest mean E1 over the workspace) in bold."""
+    """Table II as Markdown: the best row (lowest mean E1 over the workspace) in bold. Beside the seed's columns,
+    how many of the scored frames converged: every solved frame is scored, so a basis that often fails to
+    converge shows it here and not only in ``table.json``."""
     best = min(range(len(rows)), key=lambda i: rows[i]["all"]["E1_mean"])
-    header = ("| basis | order | segments (parameters) | E1 mean ± std (mm) | max E1 (mm) | E2 mean ± std (deg) "
-              "| max E2 (deg) | A: E1 mean ± std (mm) | A: max E1 (mm) | A: E2 mean ± std (deg) | A: max E2 (deg) |")
-    lines = [header, "|" + "---|" * 11]
+    header = ("| basis | order | segments (parameters) | converged / scored | E1 mean ± std (mm) | max E1 (mm) "
+              "| E2 mean ± std (deg) | max E2 (deg) | A: E1 mean ± std (mm) | A: max E1 (mm) | A: E2 mean ± std (deg) "
+              "| A: max E2 (deg) |")
+    lines = [header, "|" + "---|" * 12]
     for i, row in enumerate(rows):
         cells = []
         for part in ("all", "region_a"):
@@ -134,14 +142,17 @@ def table_markdown(rows: list[dict]) -> str:
         if i == best:
             cells = [f"**{c}**" for c in cells]
         lines.append(f"| {row['basis']} | {row['order']} | {row['segments']} ({row['parameters']}) | "
-                     + " | ".join(cells) + " |")
+                     f"{row['converged']} / {row['frames']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str | Path, *,
-                       truth_path: str | Path | None = None, calibration_basis: str = "poly3"
-                       ) -> tuple[Evaluation, Path]:
+                       truth_path: str | Path | None = None, calibration_basis: str = "poly3",
+                       config: ReconstructConfig | None = None) -> tuple[Evaluation, Path]:
     """``softshape evaluate``: calibrate, reconstruct with every basis, write the tables and figures.
+
+    Calibration and every basis's reconstruction use ``config`` (default ``ReconstructConfig()``); a contour
+    cost's outlines are found once, from the frames' images or masks (a dataset with neither is refused).
 
     Everything is built in a temporary sibling folder and moved into ``out`` at the end: a failure leaves
     nothing half-written.
@@ -161,9 +172,12 @@ def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str 
     if out.exists() and any(out.iterdir()) and not (out / "table.json").exists():
         raise InputError("refusing to write into a non-empty folder that is not an earlier evaluation",
                          file=str(out))
+    config = ReconstructConfig() if config is None else config
+    check_contour_cost(dataset, config.cost)
     truth = None if truth_path is None else truth_tip_poses(truth_path, dataset.frame_ids)
-    calibration = calibrate(dataset, calibration_basis)
-    evaluation = evaluate(dataset, calibration, bases, truth)
+    dataset, outlines = with_extraction(dataset, contour=config.cost != "markers", progress=config.progress)
+    calibration = calibrate(dataset, calibration_basis, config, outlines=outlines)
+    evaluation = evaluate(dataset, calibration, bases, truth, config, outlines=outlines)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     building = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -195,9 +209,7 @@ def _write_outputs(dataset: Any, calibration: Calibration, evaluation: Evaluatio
     backbones = {name: np.asarray(result.poses(s)[..., :3, 3])[shown]
                  for name, result in evaluation.results.items()}
     shapes_figure(backbones, tracked[shown, :3, 3], folder / "shapes_3d.png")
-    # One colour scale for every basis, so that their maps compare at a glance.
-    shared = tuple(max(float(np.nanmax(errors[i], initial=0.0)) for errors in evaluation.errors.values()) or 1.0
-                   for i in range(2))
+    shared = shared_error_limits(evaluation.errors)
     for name, (e1, e2) in evaluation.errors.items():
         error_map(tracked[:, :3, 3], e1, e2, f"{name}: tip errors over the workspace",
                   folder / f"error_map_{name}.png", limits=shared)

@@ -4,7 +4,10 @@
   coordinates, with the tracker's tip when known (Fig. 3);
 - :func:`shapes_figure`: backbones of several bases for a few frames on 3-D axes in the camera frame, with the
   tracker's tips (Fig. 4);
-- :func:`error_map`: tracked tip positions over the workspace coloured by E1 and by E2 (Fig. 5);
+- :func:`error_map`: tracked tip positions over the workspace coloured by E1 and by E2 (Fig. 5), on the scales
+  :func:`shared_error_limits` picks for all bases of a run;
+- :func:`backbones_figure`: every frame's reconstructed backbone in the base frame (a reconstruction alone, no
+  tracker);
 - :func:`learning_curve` and :func:`basis_functions`: a learned basis's training and validation losses, and its
   functions beside hand-made bases'.
 
@@ -90,9 +93,10 @@ def overlay(image_path: Path, camera, poses: np.ndarray, radius_mm: float, obser
     return _save(figure, out)
 
 
-def _equal_box(axes, points: np.ndarray) -> None:
+def _equal_box(axes, points: np.ndarray, *, downward: bool = True) -> None:
     """Limits just around ``points`` ``(N, 3)`` (plot axes order) with one scale and one tick step on all three
-    axes, few enough ticks that their labels do not run into each other."""
+    axes, few enough ticks that their labels do not run into each other; ``downward``: the vertical axis grows
+    down the page."""
     from matplotlib.ticker import MultipleLocator
 
     finite = points[np.all(np.isfinite(points), axis=1)]
@@ -101,7 +105,7 @@ def _equal_box(axes, points: np.ndarray) -> None:
     low, high = low - pad, high + pad
     axes.set_xlim(low[0], high[0])
     axes.set_ylim(low[1], high[1])
-    axes.set_zlim(high[2], low[2])  # camera y points down: larger y lower on the page
+    axes.set_zlim(*((high[2], low[2]) if downward else (low[2], high[2])))
     axes.set_box_aspect(tuple(high - low), zoom=0.95)
     step = _round_step(float(np.max(high - low)) / 8)
     for axis in (axes.xaxis, axes.yaxis, axes.zaxis):
@@ -140,7 +144,7 @@ def shapes_figure(backbones: dict[str, np.ndarray], tracker_tips: np.ndarray, ou
     handles.append(Line2D([], [], marker="x", color="black", linestyle="none", markersize=8, markeredgewidth=2,
                           label=f"tracker tip ({len(tips)} frames)"))
     everything = np.concatenate([plotted(np.asarray(b).reshape(-1, 3)) for b in backbones.values()] + [tips])
-    _equal_box(axes, everything)
+    _equal_box(axes, everything)  # camera y points down: larger y lower on the page
     axes.set_xlabel("x, right (mm)", labelpad=8)
     axes.set_ylabel("z, forward (mm)", labelpad=8)
     axes.set_zlabel("y, down (mm)", labelpad=22)
@@ -156,6 +160,50 @@ def shapes_figure(backbones: dict[str, np.ndarray], tracker_tips: np.ndarray, ou
     box = axes.get_tightbbox(figure.canvas.get_renderer()).transformed(figure.transFigure.inverted())
     figure.legend(handles=handles, loc="upper left", bbox_to_anchor=(box.x1 + 0.01, box.y1 - 0.05), frameon=False)
     return _save(figure, out)
+
+
+def backbones_figure(result, length_mm: float, out: Path, title: str = "", samples: int = 41,
+                     size: tuple[int, int] = (900, 760)) -> Path:
+    """Every solved frame's backbone of a :class:`~softshape_jax.reconstruction.Result` in its base frame (mm; x
+    along the base tangent, drawn upwards), on 3-D axes with one scale on all three; a frame's colour is its
+    place in the dataset (colour bar). Frames that could not be solved are left out and counted in the title."""
+    from matplotlib import colormaps
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    s_mm = np.linspace(0.0, length_mm, samples)
+    in_base = np.linalg.inv(np.asarray(result.base_poses))[:, None] @ np.asarray(result.poses(s_mm))
+    curves = in_base[..., :3, 3]  # (F, S, 3)
+    solved = np.all(np.isfinite(curves), axis=(1, 2))
+    figure = _new_figure(*size)
+    axes = figure.add_subplot(projection="3d")
+    # Base y across, base z into the page, base x (the tangent at the base) up: the arm rises from its base.
+    plotted = curves[..., [1, 2, 0]]
+    scale = Normalize(0, max(len(curves) - 1, 1))
+    for index in np.flatnonzero(solved):
+        axes.plot(*plotted[index].T, color=colormaps["viridis"](scale(index)), linewidth=1.4)
+    axes.scatter([0.0], [0.0], [0.0], marker="s", s=40, color="black", depthshade=False)
+    _equal_box(axes, plotted[solved].reshape(-1, 3) if solved.any() else np.zeros((1, 3)), downward=False)
+    axes.set_xlabel("y (mm)", labelpad=8)
+    axes.set_ylabel("z (mm)", labelpad=8)
+    axes.set_zlabel("x, base tangent (mm)", labelpad=8)
+    axes.view_init(elev=20, azim=-60)
+    left_out = f", {int((~solved).sum())} unsolved left out" if not solved.all() else ""
+    axes.set_title(f"{title or 'backbones'}: {int(solved.sum())} frames in the base frame{left_out}")
+    bar = figure.colorbar(ScalarMappable(scale, "viridis"), ax=axes, shrink=0.6, pad=0.1)
+    bar.set_label("frame (dataset order)")
+    return _save(figure, out)
+
+
+def shared_error_limits(errors: dict[str, tuple[np.ndarray, np.ndarray]]) -> tuple[float, float]:
+    """One colour scale for every basis's error map, so that they compare at a glance: the largest E1 (mm) and E2
+    (deg) over all bases ``{name: (e1 (F,), e2 (F,))}``, NaNs ignored; 1 where a measure has no finite error."""
+    def top(values):
+        finite = np.concatenate([np.ravel(v) for v in values])
+        finite = finite[np.isfinite(finite)]
+        return float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+
+    return top([e1 for e1, _ in errors.values()]), top([e2 for _, e2 in errors.values()])
 
 
 def error_map(positions: np.ndarray, e1: np.ndarray, e2: np.ndarray, title: str, out: Path,

@@ -4,8 +4,8 @@
 frame to frame) take a :class:`ReconstructConfig`; how batches are split is a :class:`BatchPolicy`. The building
 blocks: :func:`make_problem` (the objective's inputs), :func:`objective_and_tip` (the residual the solver sees,
 ``data = (model, prior, frame)``), :func:`lift_matrix` and :func:`strain_prior_factor` (differentiable in the
-basis), :func:`solve_frames` (seeding, slotted solve and summary of one batch) and :func:`with_extraction`
-(edges and outlines from a dataset's images).
+basis), :func:`solve_frames` (seeding, slotted solve and summary of one batch), :func:`with_extraction`
+(edges and outlines from a dataset's images) and :func:`check_contour_cost` (a contour needs images or masks).
 """
 
 from ._batching import final_solve, solve_batch, solve_in_slots
@@ -29,7 +29,7 @@ from ._problem import (
     objective_residual,
     strain_prior_factor,
 )
-from ._reconstruct import reconstruct, solve_frames, with_extraction
+from ._reconstruct import check_contour_cost, reconstruct, solve_frames, with_extraction
 from ._result import Result
 from ._seeding import grid_search, screen, seeds
 from ._summary import FrameSummary, summarise, summarise_batch
@@ -37,7 +37,7 @@ from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
 __all__ = ["COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX", "DEFAULT_STRAIN_PRIOR",
            "BatchPolicy", "Estimate", "FrameSummary", "Problem", "ReconstructConfig", "Result", "Tracker", "configured",
-           "final_solve", "solve_in_slots",
+           "check_contour_cost", "final_solve", "solve_in_slots",
            "constant_strain_grid", "grid_search", "lift_matrix", "make_problem", "masked", "objective_and_tip",
            "objective_residual", "reconstruct", "reconstruct_sequence", "screen", "seeds", "solve_batch",
            "solve_frames", "strain_prior_factor", "summarise", "summarise_batch", "track_step", "with_extraction"]

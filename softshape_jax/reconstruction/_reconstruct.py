@@ -9,6 +9,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from .._errors import InputError
 from ..model import Basis, FrameData
 from ._batching import final_solve, padded, rows
 from ._config import BatchPolicy, ReconstructConfig, configured
@@ -46,6 +47,16 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
             start[~marked] = start_of(rows(frames, np.flatnonzero(~marked)))
     best = final_solve(problem, frames, start, policy=policy, **settings)
     return summarise_batch(problem, best, frames, loss=loss)
+
+
+def check_contour_cost(dataset: Any, cost: str) -> None:
+    """Refuse (``InputError``) a cost that fits the arm's outline on a dataset none of whose frames has an image
+    or a mask: there is no outline to fit. Plain arrays and the markers cost pass."""
+    if cost == "markers" or not hasattr(dataset, "images"):
+        return
+    if all(image is None and mask is None for image, mask in zip(dataset.images, dataset.masks, strict=True)):
+        raise InputError(f"cost {cost} fits the arm's outline, and no frame has an image or a mask",
+                         file=str(dataset.file))
 
 
 def with_extraction(dataset: Any, *, contour: bool, progress: bool = False) -> tuple[Any, list | None]:
@@ -91,6 +102,8 @@ def reconstruct(
         **settings: fields of :class:`ReconstructConfig` to override (``loss="huber"``, ``steps=50``, ...).
     """
     config = configured(config, settings)
+    if outlines is None:
+        check_contour_cost(dataset, config.cost)
     dataset, found = with_extraction(dataset, contour=config.cost != "markers" and outlines is None,
                                      progress=config.progress)
     problem, frames = make_problem(dataset, basis, config, arm=arm, camera=camera, markers_s_mm=markers_s_mm,
