@@ -49,7 +49,8 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     result = reconstruct(dataset, chosen, config, outlines=outlines if args.cost != "markers" else None)
     result.coefficients.block_until_ready()
     elapsed = time.perf_counter() - start
-    write_results(result, out, dataset.frame_ids, chosen.name)
+    write_results(result, out, dataset.frame_ids, chosen.name,
+                  extraction=[frame.get("extraction") for frame in dataset.raw["frames"]])
     converged = result.converged
     rms = np.asarray(result.rms_px)
     median = float(np.nanmedian(rms[converged])) if converged.any() else float("nan")

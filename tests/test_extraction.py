@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from softshape_jax import cli
+from softshape_jax.cli import main
 from softshape_jax.extraction import FRAME_STATUSES, extract, extract_frame, read_image
 from softshape_jax.io import InputError, load_dataset, save_dataset
 from softshape_jax.model import silhouette
@@ -73,6 +74,23 @@ def test_bad_images_get_a_status_and_the_other_frames_go_on(simulated_rig, tmp_p
     assert statuses[:2] == ["arm not found", "unreadable image"]
     assert set(statuses) <= set(FRAME_STATUSES) and statuses[2:] == ["ok"] * (dataset.num_frames - 2)
     assert not extraction.dataset.observed[:2].any() and extraction.dataset.observed[2:].any()
+
+
+def test_results_say_each_frames_extraction_status(simulated_rig, tmp_path):
+    folder = tmp_path / "rig"
+    shutil.copytree(simulated_rig(3, 14, images=True), folder)
+    document = json.loads((folder / "dataset.json").read_text())
+    for frame in document["frames"]:  # images only: reconstruct extracts every frame on the fly
+        del frame["left_px"], frame["right_px"]
+    (folder / "dataset.json").write_text(json.dumps(document))
+    (folder / document["frames"][1]["image"]).write_bytes(b"not an image")
+    out = tmp_path / "results.json"
+    assert main(["reconstruct", str(folder), "--out", str(out)]) == 0
+    frames = json.loads(out.read_text())["frames"]
+    assert frames[1]["extraction"]["status"] == "unreadable image" and frames[1]["tip_pose"] is None
+    assert frames[1]["status"] == "underdetermined"
+    assert all(f["extraction"]["status"] == "ok" and f["extraction"]["markers_found"] >= 5 and f["converged"]
+               for k, f in enumerate(frames) if k != 1)
 
 
 def test_mask_frames_give_an_outline_and_no_invented_markers():

@@ -30,8 +30,10 @@ def _number(value: float) -> float | None:
 
 
 def results_document(result: Result, frame_ids: Sequence[str], basis_name: str,
-                     backbone_samples: int = BACKBONE_SAMPLES) -> dict:
-    """The results file's content for ``result`` (frames in the order of ``frame_ids``)."""
+                     backbone_samples: int = BACKBONE_SAMPLES,
+                     extraction: Sequence[dict | None] | None = None) -> dict:
+    """The results file's content for ``result`` (frames in the order of ``frame_ids``); a frame whose edges were
+    extracted from its image gets that report (``extraction``: ``status``, ``markers_found``, ``note``)."""
     length = result.model.arm.length_mm
     backbone_s = np.linspace(0.0, length, backbone_samples)
     backbone = np.asarray(result.poses(backbone_s)[..., :3, 3])
@@ -51,6 +53,7 @@ def results_document(result: Result, frame_ids: Sequence[str], basis_name: str,
             "tip_cov_mm2": _matrix(result.tip_covariance[k]),
             "backbone_s_mm": backbone_s.tolist() if solved else None,
             "backbone_mm": _matrix(backbone[k]) if solved else None,
+            **({"extraction": extraction[k]} if extraction is not None and extraction[k] is not None else {}),
         })
     same_base = bool(np.allclose(base_poses, base_poses[:1]))
     return {"format": RESULTS_FORMAT, "basis": basis_name,
@@ -73,6 +76,8 @@ def write_json_atomically(document: dict, path: str | os.PathLike) -> Path:
     return path
 
 
-def write_results(result: Result, path: str | os.PathLike, frame_ids: Sequence[str], basis_name: str) -> Path:
-    """Write ``result`` as ``softshape-results/1`` to ``path``, atomically."""
-    return write_json_atomically(results_document(result, frame_ids, basis_name), path)
+def write_results(result: Result, path: str | os.PathLike, frame_ids: Sequence[str], basis_name: str, *,
+                  extraction: Sequence[dict | None] | None = None) -> Path:
+    """Write ``result`` as ``softshape-results/1`` to ``path``, atomically (``extraction``: per frame, its
+    extraction report or None, as :func:`results_document` takes it)."""
+    return write_json_atomically(results_document(result, frame_ids, basis_name, extraction=extraction), path)

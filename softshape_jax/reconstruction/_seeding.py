@@ -65,7 +65,9 @@ def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, *, co
         # Only frames without marker edges search by their outline: the coarse contour term ranks the grid worse
         # than the markers do (measured: seeds from it end in costlier minima on strongly bent arms).
         marked = jnp.any(frames.observed, axis=(1, 2))[:, None]
-        edges = edges + jnp.where(marked, 0.0, _coarse_contour_cost(model, grid, base_pose, frames))
+        contour = jax.lax.cond(jnp.all(marked), lambda: jnp.zeros_like(edges),  # (skipped where every frame has)
+                               lambda: _coarse_contour_cost(model, grid, base_pose, frames))
+        edges = edges + jnp.where(marked, 0.0, contour)
     costs = 0.5 * (edges + jnp.sum(prior, axis=1)[None])  # (B, G)
 
     points, dims = CONSTANT_GRID_POINTS[grid.shape[1]], grid.shape[1]
