@@ -55,7 +55,7 @@ def _latency(dataset, truth: np.ndarray, basis: str) -> dict:
             start = time.perf_counter()
             grey = read_image(dataset.images[index], grey=True)
             decoded = time.perf_counter()
-            frame = extract_frame(grey, None, dataset.markers_s_mm, dataset.arm.length_mm, base_px)
+            frame = extract_frame(grey, None, dataset.markers_s_mm, dataset.arm, base_px)
             extracted = time.perf_counter()
             estimate = tracker.step(np.where(frame.found[..., None], frame.edges, np.nan))
             estimate.coefficients.block_until_ready()

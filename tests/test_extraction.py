@@ -53,7 +53,7 @@ def test_markers_out_of_view_give_null_edges_not_guesses(simulated_rig):
     # The image's top rows gone: the distal markers leave the (smaller) image at its top border.
     view = read_image(dataset.images[frame])[cut:]
     shifted = truth[frame] - np.array([0.0, cut])
-    found = extract_frame(view, None, dataset.markers_s_mm, dataset.arm.length_mm)
+    found = extract_frame(view, None, dataset.markers_s_mm, dataset.arm)
     hidden = shifted[..., 1] < 0
     assert hidden.any() and (~hidden).any()
     assert not (found.found & hidden).any()
@@ -98,7 +98,7 @@ def test_mask_frames_give_an_outline_and_no_invented_markers():
         pytest.skip("shared/realdata is not beside the project")
     dataset = load_dataset(REALDATA)
     mask = read_image(dataset.masks[0], grey=True)
-    alone = extract_frame(None, mask, dataset.markers_s_mm, dataset.arm.length_mm)
+    alone = extract_frame(None, mask, dataset.markers_s_mm, dataset.arm)
     assert alone.status == "ok" and not alone.found.any()
     # The outline is the mask's boundary, to sub-pixel accuracy: where the mask, interpolated, is half-way.
     u, v = alone.outline[:, 0], alone.outline[:, 1]

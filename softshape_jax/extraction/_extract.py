@@ -71,7 +71,7 @@ def read_image(path: str | Path | None, *, grey: bool = False) -> np.ndarray | N
     return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR)
 
 
-def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_mm: np.ndarray, length_mm: float,
+def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_mm: np.ndarray, arm: Any,
                   base_px: np.ndarray | None = None, config: ExtractConfig = ExtractConfig()) -> FrameExtraction:
     """Find the arm and its marker edges in one frame.
 
@@ -79,7 +79,7 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
         image: ``(H, W, 3)`` BGR or ``(H, W)`` grey uint8, or None (then only the mask's outline is found).
         mask: ``(H, W)`` segmentation (non-zero = arm), or None (then the arm is segmented from the image).
         markers_s_mm: ``(M,)`` the markers' arc lengths.
-        length_mm: the arm's length.
+        arm: the :class:`~softshape_jax.model.Arm` (its length and radius).
         base_px: ``(2,)`` where the base projects (picks the arm among bright regions), or None.
         config: :class:`ExtractConfig`.
     """
@@ -101,8 +101,8 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
     loop = subpixel_outline(region if mask is not None or grey is None else grey, pixels)
     if grey is None:
         return FrameExtraction(*none, loop, border, "ok", "a mask alone shows no markers")
-    markers = find_markers(grey, region, pixels, loop, np.asarray(markers_s_mm, np.float64), length_mm,
-                           config.band_mm, base_px, config.min_band_px)
+    markers = find_markers(grey, region, pixels, loop, np.asarray(markers_s_mm, np.float64), arm.length_mm,
+                           arm.radius_mm, config.band_mm, base_px, config.min_band_px)
     return FrameExtraction(markers.edges, markers.found, loop, border, "ok", markers.note)
 
 
@@ -186,4 +186,4 @@ def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtra
             return FrameExtraction(*none, None, None, f"unreadable {name}",
                                    f"{array.shape[1]} x {array.shape[0]} {name}, the camera's is {size[1]} x "
                                    f"{size[0]}")
-    return extract_frame(image, mask, dataset.markers_s_mm, dataset.arm.length_mm, base_px, config)
+    return extract_frame(image, mask, dataset.markers_s_mm, dataset.arm, base_px, config)

@@ -25,7 +25,7 @@ _ZONE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 _RUN_GAP = 3  # outline pixels a run may skip (a speckle on the edge) and stay one run
 _BAND_LEVEL = 0.3  # where between the tube's and the bands' levels a pixel counts as a band
 _MIN_CONTRAST = 40.0  # grey levels between bands and tube for bands to exist at all
-_OFF_OUTLINE = 1.5  # pixels from the outline beyond which an end corner is a misfit
+_CORNER_SLACK = 2.0  # pixels an end corner may lie beyond the band's reach (blur, the rim's fit)
 _EDGE_ON = 0.3  # a rim ellipse thinner than this (minor / major axis) is a face seen edge-on: a line
 
 
@@ -51,8 +51,8 @@ def no_markers(num: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop: np.ndarray,
-                 markers_s_mm: np.ndarray, length_mm: float, band_mm: float, base_px: np.ndarray | None,
-                 min_band_px: int) -> Markers:
+                 markers_s_mm: np.ndarray, length_mm: float, radius_mm: float, band_mm: float,
+                 base_px: np.ndarray | None, min_band_px: int) -> Markers:
     """The left/right edge points of the markers in ``grey`` ``(H, W)`` within the arm's ``region``, whose outline
     is ``pixels`` ``(K, 2)`` (its boundary pixels, in order) and ``loop`` (the same, sub-pixel)."""
     num = len(markers_s_mm)
@@ -103,7 +103,8 @@ def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop:
         ends = _band_knots(loop, loop_zone, arc, node, centroid[node], after - before, max(s_m - band_mm / 2, 0.0),
                            min(s_m + band_mm / 2, length_mm), at_base=at_base, at_tip=at_tip)
         if at_base or at_tip:
-            sides = _end_corners(closed, arc, ends, face=at_tip)
+            beyond = (length_mm - s_m if at_tip else s_m) + band_mm / 2  # mm of band beyond its inner boundary
+            sides = _end_corners(closed, arc, ends, face=at_tip, reach=beyond / (2 * radius_mm))
         else:
             sides = [_on_outline(closed, arc, _between(s_m, ends[side], arc[-1])) for side in range(2)]
         for side, located in enumerate(sides):
@@ -245,7 +246,7 @@ def _on_outline(closed, arc, position) -> tuple[np.ndarray, np.ndarray] | None:
     return None if norm == 0 else (_along(closed, arc, position % total), tangent / norm)
 
 
-def _end_corners(closed, arc, ends, *, face: bool) -> list[tuple[np.ndarray, np.ndarray] | None]:
+def _end_corners(closed, arc, ends, *, face: bool, reach: float) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """Per side, the point where a band cut by an end of the arm meets that end, and the side's direction.
 
     Beyond the band's inner boundary the outline follows each side's straight line, then the end (the outline
@@ -299,10 +300,14 @@ def _end_corners(closed, arc, ends, *, face: bool) -> list[tuple[np.ndarray, np.
                       for t in (t0, t0 + np.pi)]
         distance = [abs(_cross(direction, c - centre)) for c in candidates]
         corners.append((candidates[int(np.argmin(distance))], direction))
-    # A corner off the outline, or nearer the other side's boundary than its own, is a misfit, not a measurement.
+    # The band's part beyond its inner boundary is ``reach`` arm diameters long, so in the image at most ``reach``
+    # widths of the arm (seen along the arm it only shortens). The fitted rim's tangent point strays by up to about
+    # as much again on oblique faces (measured on rendered arms: the corner's error is then 3-5 px); a corner
+    # beyond twice that, or nearer the other side's boundary than its own, is a misfit, not a measurement.
     inner = [_along(closed, arc, knot % total) for knot in knots]
+    width = np.linalg.norm(inner[0] - inner[1])
     return [corner if corner is not None
-            and np.min(np.linalg.norm(closed - corner[0], axis=1)) <= _OFF_OUTLINE
+            and np.linalg.norm(corner[0] - inner[side]) <= 2 * reach * width + _CORNER_SLACK
             and np.linalg.norm(corner[0] - inner[side]) < np.linalg.norm(corner[0] - inner[1 - side]) else None
             for side, corner in enumerate(corners)]
 
