@@ -14,47 +14,48 @@ The pipeline, one subpackage per stage (each uses the earlier ones only through 
     learning     a strain basis learned by gradient descent through the solve (optax)
     simulation   a BR2 rig with truth and rendered images
 
-Everything is float64: importing the package switches on ``jax_enable_x64`` for the whole process (JAX has no
-scoped switch that jitted code honours), so other JAX code in the same process computes in float64 too.
+Everything is float64: the first use of a stage that computes with JAX switches on ``jax_enable_x64`` for the
+whole process (``softshape_jax._float64``; JAX has no scoped switch that jitted code honours), so other JAX code in
+the same process computes in float64 too. The stages and public names load on first use (PEP 562), so
+``import softshape_jax`` and ``softshape --help`` load neither JAX nor OpenCV.
 """
 
-import jax
+import importlib
 
-jax.config.update("jax_enable_x64", True)
+from ._cache import use_compilation_cache
+from ._errors import InputError
 
-from . import calibration, camera, evaluation, geometry, io, learning, model, reconstruction, simulation, solve  # noqa: E402
-from ._cache import use_compilation_cache  # noqa: E402
-from ._errors import InputError  # noqa: E402
-from .calibration import Calibration, calibrate  # noqa: E402
-from .camera import KannalaBrandt, OCamCalib, Pinhole, load_camera  # noqa: E402
-from .evaluation import Evaluation, evaluate, evaluate_to_folder  # noqa: E402
-from .io import Dataset, load_dataset, save_dataset, write_results  # noqa: E402
-from .learning import LearnConfig, learn_basis, save_learned  # noqa: E402
-from .model import (  # noqa: E402
-    BR2,
-    STRAIN_NAMES,
-    Arm,
-    Basis,
-    Projection,
-    ShapeModel,
-    basis,
-    forward,
-    load_basis,
-    make_model,
-    save_basis,  # noqa: E402
-)
-from .reconstruction import Result, Tracker, reconstruct, reconstruct_sequence  # noqa: E402
-from .simulation import RigConfig, simulate  # noqa: E402
-from .solve import ImplicitAdjoint, Solution, SolverOptions, Status, levenberg_marquardt  # noqa: E402
+_STAGES = ("calibration", "camera", "evaluation", "extraction", "geometry", "io", "learning", "model",
+           "reconstruction", "simulation", "solve")
+_STAGE_OF = {
+    **dict.fromkeys(("Calibration", "calibrate"), "calibration"),
+    **dict.fromkeys(("KannalaBrandt", "OCamCalib", "Pinhole", "load_camera"), "camera"),
+    **dict.fromkeys(("Evaluation", "evaluate", "evaluate_to_folder"), "evaluation"),
+    **dict.fromkeys(("Dataset", "load_dataset", "save_dataset", "write_results"), "io"),
+    **dict.fromkeys(("LearnConfig", "learn_basis", "save_learned"), "learning"),
+    **dict.fromkeys(("BR2", "STRAIN_NAMES", "Arm", "Basis", "Projection", "ShapeModel", "basis", "forward",
+                     "load_basis", "make_model", "save_basis"), "model"),
+    **dict.fromkeys(("Result", "Tracker", "reconstruct", "reconstruct_sequence"), "reconstruction"),
+    **dict.fromkeys(("RigConfig", "simulate"), "simulation"),
+    **dict.fromkeys(("ImplicitAdjoint", "Solution", "SolverOptions", "Status", "levenberg_marquardt"), "solve"),
+}
+"""Each public name's stage: ``softshape_jax.NAME`` imports it from there on first use."""
 
 
 def __getattr__(name: str):
-    """``softshape_jax.extraction`` on first use: it loads OpenCV, which ``import softshape_jax`` does not."""
-    if name == "extraction":
-        import importlib
+    """A stage or a public name, imported on first use and kept (later look-ups do not come here)."""
+    if name in _STAGES:
+        value = importlib.import_module(f".{name}", __name__)
+    elif name in _STAGE_OF:
+        value = getattr(importlib.import_module(f".{_STAGE_OF[name]}", __name__), name)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
 
-        return importlib.import_module(".extraction", __name__)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
 
 
 __all__ = [

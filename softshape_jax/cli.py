@@ -1,5 +1,7 @@
 """``softshape``: the command line. It parses arguments, calls the library and prints; nothing else.
 
+The library (and with it JAX and numpy) is imported inside the commands, so ``--help`` answers at once.
+
 Every refusal of bad input is one line on stderr and exit status 2; nothing is half-written.
 
 Compiled programs are kept between runs in a persistent XLA cache (``$SOFTSHAPE_CACHE_DIR``, default
@@ -14,12 +16,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from ._errors import InputError
 
 
 def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> None:
+    import numpy as np
+
     from .io import write_results
     from .model import basis as make_basis
     from .reconstruction import reconstruct
@@ -96,6 +98,7 @@ def _report_extraction(extraction) -> None:
 def _write_overlays(dataset, folder: Path, frames, result=None) -> None:
     """One PNG per frame: its image, the detected outline, the markers and (with ``result``) the fitted
     envelope."""
+    import numpy as np
     from tqdm.auto import tqdm
 
     from .extraction import draw_overlay, read_image, write_png
@@ -197,6 +200,8 @@ def _check_writable(folder: Path) -> None:
 def _report_truth(truth_path: Path, results_path: Path) -> None:
     """Tip error of the written results against the simulator's truth."""
     import json
+
+    import numpy as np
 
     truth = {f["id"]: np.asarray(f["tip_pose"]) for f in json.loads(truth_path.read_text())["frames"]}
     frames = json.loads(results_path.read_text())["frames"]

@@ -215,6 +215,53 @@ def test_help_runs_as_a_real_subprocess():
         assert command in done.stdout
 
 
+def _python(code: str) -> subprocess.CompletedProcess:
+    """``code`` run by a fresh Python (nothing imported yet), its output captured."""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+
+
+def test_help_of_every_command_loads_no_jax():
+    done = _python(
+        "import contextlib, io, sys\n"
+        "from softshape_jax import cli\n"
+        "commands = next(a for a in cli._parser()._actions if a.dest == 'command').choices\n"
+        "for argv in [['--help']] + [[name, '--help'] for name in commands]:\n"
+        "    with contextlib.redirect_stdout(io.StringIO()):\n"
+        "        try:\n"
+        "            cli.main(argv)\n"
+        "        except SystemExit as exit_:\n"
+        "            assert exit_.code == 0, (argv, exit_.code)\n"
+        "print(len(commands), sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'numpy', 'cv2')))\n")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["7", "[]"], done.stdout
+
+
+def test_the_packages_names_load_on_first_use_in_float64():
+    done = _python(
+        "import sys\n"
+        "import softshape_jax as ss\n"
+        "assert 'jax' not in sys.modules\n"
+        "assert set(ss.__all__) <= set(dir(ss)) and 'reconstruct' in dir(ss)\n"
+        "assert callable(ss.reconstruct) and ss.reconstruct is ss.reconstruction.reconstruct\n"
+        "import jax.numpy as jnp\n"
+        "assert jnp.zeros(1).dtype == jnp.float64\n"
+        "assert all(getattr(ss, name) is not None for name in ss.__all__)\n"
+        "try:\n"
+        "    ss.no_such_name\n"
+        "except AttributeError as error:\n"
+        "    print(error)\n")
+    assert done.returncode == 0, done.stderr
+    assert "no attribute 'no_such_name'" in done.stdout
+
+
+def test_a_stage_imported_on_its_own_computes_in_float64():
+    done = _python("from softshape_jax.geometry import se3_exp\n"
+                   "import jax.numpy as jnp\n"
+                   "print(se3_exp(jnp.zeros(6)).dtype)\n")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "float64"
+
+
 def test_refusal_exit_status_in_a_real_subprocess(tmp_path):
     done = subprocess.run([sys.executable, "-m", "softshape_jax.cli", "reconstruct", str(tmp_path / "missing")],
                           capture_output=True, text=True, timeout=120)

@@ -1,5 +1,6 @@
 """Stage: calibrate. The base pose from the frames, and an external tracker's ``X_mag_cam`` and ``X_tip_sen``."""
 
+from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
 from ._calibrate import (
     Calibration,
     calibrate,

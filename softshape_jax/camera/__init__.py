@@ -4,6 +4,7 @@ One module per model (``_ocamcalib``, ``_pinhole``, ``_kannala_brandt``) on a sh
 interface, the image rectangle, the implicit-derivative Newton polish); ``_files`` reads a dataset's camera object.
 """
 
+from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
 from ._common import CameraBase
 from ._files import Camera, camera_to_dict, load_camera
 from ._kannala_brandt import KannalaBrandt, kannala_brandt_from_opencv

@@ -7,6 +7,7 @@ the solved reprojection cost (``bilevel``, through the implicit adjoint), the sa
 its closed-form baseline). :func:`save_learned` writes a ``softshape-basis/1`` file that ``reconstruct`` reads.
 """
 
+from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
 from ._layout import COUPLINGS, BasisLayout, dictionary_gram, initial_raw, learned_basis, orthonormal_weights, roughness
 from ._learn import LearnConfig, Learned, learn_basis, pca_raw, save_learned
 from ._objectives import METHODS, Chunk, Truth, projection_residuals, solved_loss, solved_loss_and_gradient

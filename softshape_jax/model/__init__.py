@@ -1,6 +1,7 @@
 """Stage: model. The arm, its strain basis ``kappa(s) = Phi(s) a``, the silhouette, and the forward model from
 coefficients to pixels, with the observation models the solver fits (marker edges, the whole outline)."""
 
+from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
 from ._arm import BR2, STRAIN_NAMES, Arm
 from ._bases import (
     BASIS_FORMAT,

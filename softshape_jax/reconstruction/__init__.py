@@ -8,6 +8,7 @@ basis), :func:`solve_frames` (seeding, slotted solve and summary of one batch) a
 (edges and outlines from a dataset's images).
 """
 
+from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
 from ._batching import final_solve, solve_batch, solve_in_slots
 from ._config import (
     COSTS,

@@ -6,6 +6,7 @@
 solution flow to ``data`` through the implicit function theorem (:class:`ImplicitAdjoint`).
 """
 
+from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
 from ._adjoint import HESSIANS, ImplicitAdjoint
 from ._lm import LMState, Problem, Solution, SolverOptions, init, levenberg_marquardt, step, terminate
 from ._losses import LOSSES, check_loss, robust_loss
