@@ -164,11 +164,11 @@ def _check_output_file(out: Path, inputs=()) -> None:
     """Refuse, before any work, an output file that is a folder, would replace an input of the run, or lies in a
     folder that is missing or cannot be written."""
     if out.is_dir():
-        raise InputError("is a folder: --out takes the path of the file to write", file=str(out.absolute()))
+        raise InputError("is a folder: --out takes the path of the file to write", file=out)
     if any(out.resolve() == Path(p).resolve() for p in inputs):
-        raise InputError("--out would overwrite an input of this run", file=str(out.absolute()))
+        raise InputError("--out would overwrite an input of this run", file=out)
     if not out.parent.is_dir():
-        raise InputError("the folder for --out does not exist", file=str(out.parent.absolute()))
+        raise InputError("the folder for --out does not exist", file=out.parent)
     _check_writable(out.parent)
 
 
@@ -179,10 +179,10 @@ def _check_output_folder(out: Path, inputs=()) -> None:
     for folder in inputs:
         folder = Path(folder).resolve()
         if resolved == folder or resolved in folder.parents:
-            raise InputError("--out would replace the input folder of this run", file=str(out.absolute()))
+            raise InputError("--out would replace the input folder of this run", file=out)
     existing = next(p for p in (resolved, *resolved.parents) if p.exists())
     if not existing.is_dir():
-        raise InputError("a file is in the way: --out takes a folder", file=str(existing))
+        raise InputError("a file is in the way: --out takes a folder", file=existing)
     _check_writable(existing)
 
 
@@ -194,7 +194,7 @@ def _check_writable(folder: Path) -> None:
         with tempfile.TemporaryFile(dir=folder):
             pass
     except OSError as error:
-        raise InputError(f"cannot write here ({error.strerror})", file=str(folder.absolute())) from None
+        raise InputError(f"cannot write here ({error.strerror})", file=folder) from None
 
 
 def _report_truth(truth_path: Path, results_path: Path) -> None:

@@ -440,3 +440,21 @@ def test_python_users_opt_into_the_same_compilation_cache(tmp_path, monkeypatch)
         assert ss.use_compilation_cache() is None
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+@pytest.mark.parametrize(("argv", "named"), [
+    (["reconstruct", "missing"], "missing"),
+    (["reconstruct", "{sim}", "--basis", "missing.json", "--out", "R.json"], "missing.json"),
+    (["reconstruct", "{sim}", "--out", "."], ""),
+    (["reconstruct", "{sim}", "--out", "no/R.json"], "no"),
+    (["simulate", "a_file/sim"], "a_file"),
+    (["calibrate", "copy", "--out", "copy"], "copy"),
+])
+def test_refusals_name_relative_paths_absolutely(simulated, tmp_path, monkeypatch, fingerprint, argv, named):
+    shutil.copytree(simulated, tmp_path / "copy")
+    (tmp_path / "a_file").write_text("in the way")
+    before = fingerprint(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    line = _one_line_refusal([a.format(sim=simulated) for a in argv])
+    assert f" {tmp_path / named}".rstrip("/") + ":" in line, line
+    assert fingerprint(tmp_path) == before

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._errors import InputError
+from .._errors import InputError, absolute_path
 from ._kannala_brandt import KannalaBrandt, kannala_brandt_from_opencv
 from ._ocamcalib import OCamCalib, read_ocamcalib
 from ._pinhole import Pinhole, pinhole_from_opencv
@@ -78,7 +78,7 @@ def _camera_from_object(spec, base: Path, file: str | None) -> Camera:
         if not isinstance(name, str) or not name:
             raise InputError(f"expected the camera file's name, got {name!r}", key="camera.file")
         if not (base / name).is_file():
-            raise InputError(f"camera file {str(base / name)!r} does not exist", key="camera.file")
+            raise InputError(f"camera file {absolute_path(base / name)!r} does not exist", key="camera.file")
         return read_ocamcalib(base / name)
     except InputError as error:
         raise InputError(error.reason, file=error.file or file, key=error.key) from None

@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .._errors import InputError
+from .._errors import InputError, absolute_path
 from ..camera import load_camera
 from ..model import Arm
 
@@ -136,7 +136,7 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
     json_path = Path(path)
     if json_path.is_dir():
         json_path = json_path / "dataset.json"
-    where = _Where(str(json_path))
+    where = _Where(absolute_path(json_path))
     return _parse_dataset(_read_json(json_path, where), json_path.parent.resolve(), where)
 
 

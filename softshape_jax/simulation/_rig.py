@@ -166,7 +166,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
     out = Path(out_dir)
     if out.is_dir() and any(out.iterdir()) and not (out / "truth.json").exists() and not force:
         raise InputError("refusing to write into a non-empty folder that is not an earlier simulation "
-                         "(--force, or force=True, writes there anyway)", file=str(out.absolute()))
+                         "(--force, or force=True, writes there anyway)", file=out)
     rng = np.random.default_rng(config.seed)
     # The images' noise has a stream of its own, so a seed gives the same edges and readings with or without them.
     image_rng = np.random.default_rng([config.seed, 1])
