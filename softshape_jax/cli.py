@@ -24,7 +24,7 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
 
     from .io import write_results
     from .model import basis as make_basis
-    from .reconstruction import reconstruct
+    from .reconstruction import ReconstructConfig, reconstruct
 
     _check_output_file(out, dataset.input_files)
     if dataset.base_pose is None:
@@ -32,6 +32,11 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
                          "first (softshape calibrate DATASET --out CALIBRATED) and reconstruct CALIBRATED",
                          file=str(dataset.file), key="base_pose")
     chosen = make_basis(args.basis, dataset.arm)
+    # Options left out keep ReconstructConfig's defaults: one default, in one place. Built (and so checked) first.
+    given = {name: value for name, value in (("loss_scale", args.loss_scale), ("memory_limit_gb", args.memory_limit))
+             if value is not None}
+    config = ReconstructConfig(integrator=args.integrator, steps=args.steps, loss=args.loss,
+                               max_iterations=args.max_iterations, cost=args.cost, progress=_interactive(), **given)
     overlay = Path(args.overlay) if getattr(args, "overlay", None) else None
     if overlay is not None:
         _check_output_folder(overlay, [dataset.path])
@@ -49,11 +54,7 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         dataset = extraction.dataset
         _report_extraction(extraction)
         outlines = extraction.outlines
-    # Options left out keep ReconstructConfig's defaults: one default, in one place.
-    given = {name: value for name, value in (("loss_scale", args.loss_scale),) if value is not None}
-    result = reconstruct(dataset, chosen, integrator=args.integrator, steps=args.steps, loss=args.loss,
-                         max_iterations=args.max_iterations, cost=args.cost, progress=_interactive(),
-                         outlines=outlines if args.cost != "markers" else None, **given)
+    result = reconstruct(dataset, chosen, config, outlines=outlines if args.cost != "markers" else None)
     result.coefficients.block_until_ready()
     elapsed = time.perf_counter() - start
     write_results(result, out, dataset.frame_ids, chosen.name)
@@ -346,13 +347,17 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--integrator", default="magnus4", choices=["poe", "magnus2", "magnus4"],
                        help="backbone integrator: product of exponentials, 2nd- or 4th-order Magnus")
         p.add_argument("--steps", type=_positive_int,
-                       help="integration steps (default: exact for pwcN, 48 otherwise)")
+                       help="integration steps, at most 10000 (magnus4's tip error reaches float64's floor, 5e-12 "
+                            "mm, by 3072) (default: exact for pwcN, 48 otherwise)")
         p.add_argument("--loss", default="linear", choices=["linear", "huber", "cauchy"],
                        help="loss on the pixel residuals (huber and cauchy resist outlier edges)")
         p.add_argument("--loss-scale", type=_positive_float,
                        help="pixels where a robust loss bends (default: ReconstructConfig's, 1 px)")
         p.add_argument("--max-iterations", type=_positive_int, default=100,
                        help="Levenberg-Marquardt steps per frame at most")
+        p.add_argument("--memory-limit", type=_positive_float, metavar="GB",
+                       help="refuse a run whose working memory is estimated above this, before compiling (default: "
+                            "75%% of the memory available)")
         p.add_argument("--cost", default="markers", choices=["markers", "contour", "markers+contour"],
                        help="fit the marker edges, the arm's whole outline in the images or masks, or both")
 

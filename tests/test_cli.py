@@ -380,15 +380,27 @@ def test_the_command_line_keeps_the_librarys_loss_scale(simulated, monkeypatch, 
 
     seen = {}
 
-    def recording(dataset, basis, **settings):
-        seen.update(settings)
+    def recording(dataset, basis, config, **settings):
+        seen.update(config=config, **settings)
         raise InputError("stopped by the test")
 
     monkeypatch.setattr(reconstruction, "reconstruct", recording)
     _one_line_refusal(["reconstruct", simulated, "--out", tmp_path / "R.json", "--loss", "huber"], "stopped")
-    assert "loss_scale" not in seen and seen["loss"] == "huber"  # ReconstructConfig's default applies
-    _one_line_refusal(["reconstruct", simulated, "--out", tmp_path / "R.json", "--loss-scale", "3"], "stopped")
-    assert seen["loss_scale"] == 3.0
+    default = reconstruction.ReconstructConfig()
+    assert seen["config"].loss == "huber" and seen["config"].loss_scale == default.loss_scale
+    assert seen["config"].memory_limit_gb is None
+    _one_line_refusal(["reconstruct", simulated, "--out", tmp_path / "R.json", "--loss-scale", "3",
+                       "--memory-limit", "2.5"], "stopped")
+    assert seen["config"].loss_scale == 3.0 and seen["config"].memory_limit_gb == 2.5
+
+
+def test_reconstruct_refuses_more_steps_than_buy_anything(simulated, tmp_path):
+    _refused(["reconstruct", simulated, "--steps", "1000000"], tmp_path / "R.json", "steps", "10000")
+
+
+def test_reconstruct_refuses_a_run_above_the_memory_limit(simulated, tmp_path):
+    _refused(["reconstruct", simulated, "--basis", "poly2", "--steps", "10000", "--memory-limit", "0.001"],
+             tmp_path / "R.json", "GB of working memory", "limit of 0.001 GB", "--memory-limit")
 
 
 def test_help_shows_one_default_per_option_and_none_for_required_ones():

@@ -546,3 +546,65 @@ def test_max_rms_px_threshold_flags_converged_frames(rig, batch):
     assert all(strict.status_names[k] == "high_residual" for k in np.flatnonzero(was_converged))
     assert not strict.converged.any()
     np.testing.assert_allclose(np.asarray(strict.cost), np.asarray(batch.cost), rtol=1e-12)
+
+
+# --- memory and step bounds -------------------------------------------------------------------------------------
+
+
+def test_more_steps_than_buy_anything_are_refused():
+    from softshape_jax import InputError
+    from softshape_jax.reconstruction import MAX_STEPS
+
+    ReconstructConfig(steps=MAX_STEPS)
+    with pytest.raises(InputError, match=f"from 1 to {MAX_STEPS}"):
+        ReconstructConfig(steps=MAX_STEPS + 1)
+
+
+def test_magnus4_reaches_float64s_floor_within_the_step_bound():
+    """What ``MAX_STEPS`` stands on: a quarter of it already puts the tip at float64's floor."""
+    from softshape_jax.geometry import integrate, make_grid
+    from softshape_jax.reconstruction import MAX_STEPS
+
+    length, turn = 287.0, 2 * np.pi * 0.75 / 287.0
+
+    def strain(s):
+        x = 2 * s / length - 1
+        return turn * jnp.stack([0.5 + 0.25 * x, 1 + 0.8 * x + 0.9 * x**2 - 0.3, 0.3 * x], axis=-1)
+
+    def tip(steps):
+        return np.asarray(integrate(strain, jnp.eye(4), make_grid(length, [length], steps=steps)))[-1, :3, 3]
+
+    reference, quarter = tip(4 * MAX_STEPS), tip(MAX_STEPS // 4)
+    assert np.linalg.norm(quarter - reference) < 1e-10
+    assert np.linalg.norm(tip(48) - reference) > 1e3 * np.linalg.norm(quarter - reference)
+
+
+def test_memory_estimate_bounds_what_xla_allocates(rig):
+    """The estimate against XLA's own account of the compiled solve's and summary's working memory."""
+    from softshape_jax.reconstruction import make_problem, memory_estimate, solve_batch, summarise_batch
+
+    problem, frames = make_problem(rig["dataset"], "poly2", ReconstructConfig(steps=2000))
+    slot, chunk = 4, 8
+    part = jax.tree_util.tree_map(lambda x: x[:slot], frames)
+    starts = np.zeros((slot, problem.lift.shape[0]))
+    solve = solve_batch.lower(problem.model, problem.prior, problem.options, starts, part, 5, loss="linear")
+    solutions = jax.eval_shape(lambda: solve_batch(problem.model, problem.prior, problem.options, starts, part, 5,
+                                                   loss="linear"))
+    chunked = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((chunk, *s.shape[1:]), s.dtype), solutions)
+    summary = summarise_batch.lower(problem, chunked, jax.tree_util.tree_map(lambda x: x[:chunk], frames),
+                                    loss="linear")
+    used = max(program.compile().memory_analysis().temp_size_in_bytes for program in (solve, summary))
+    estimate = memory_estimate(problem, chunk, slot)
+    assert used <= estimate <= 1.3 * used, (used, estimate)
+
+
+def test_a_run_above_the_memory_limit_is_refused_before_compiling(rig, monkeypatch):
+    from softshape_jax import InputError
+    from softshape_jax.reconstruction import _reconstruct
+
+    def compiled(*args, **kwargs):
+        raise AssertionError("solve_frames was reached")
+
+    monkeypatch.setattr(_reconstruct, "solve_frames", compiled)
+    with pytest.raises(InputError, match=r"needs about 0\.\d+ GB .* limit of 0\.001 GB .*memory_limit_gb"):
+        reconstruct(rig["dataset"], "poly2", steps=10_000, memory_limit_gb=0.001)

@@ -16,10 +16,13 @@ from ._config import (
     DEFAULT_LOSS_SCALE_PX,
     DEFAULT_MAX_RMS_PX,
     DEFAULT_STRAIN_PRIOR,
+    MAX_STEPS,
+    MEMORY_FRACTION,
     BatchPolicy,
     ReconstructConfig,
     configured,
 )
+from ._memory import available_memory, check_memory, memory_estimate
 from ._problem import (
     Problem,
     constant_strain_grid,
@@ -36,9 +39,10 @@ from ._seeding import grid_search, screen, seeds
 from ._summary import FrameSummary, summarise, summarise_batch
 from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
-__all__ = ["COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX", "DEFAULT_STRAIN_PRIOR",
-           "BatchPolicy", "Estimate", "FrameSummary", "Problem", "ReconstructConfig", "Result", "Tracker", "configured",
-           "final_solve", "solve_in_slots",
-           "constant_strain_grid", "grid_search", "lift_matrix", "make_problem", "masked", "objective_and_tip",
-           "objective_residual", "reconstruct", "reconstruct_sequence", "screen", "seeds", "solve_batch",
-           "solve_frames", "strain_prior_factor", "summarise", "summarise_batch", "track_step", "with_extraction"]
+__all__ = ["BatchPolicy", "COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX",
+           "DEFAULT_STRAIN_PRIOR", "Estimate", "FrameSummary", "MAX_STEPS", "MEMORY_FRACTION", "Problem",
+           "ReconstructConfig", "Result", "Tracker", "available_memory", "check_memory", "configured",
+           "constant_strain_grid", "final_solve", "grid_search", "lift_matrix", "make_problem", "masked",
+           "memory_estimate", "objective_and_tip", "objective_residual", "reconstruct", "reconstruct_sequence",
+           "screen", "seeds", "solve_batch", "solve_frames", "solve_in_slots", "strain_prior_factor", "summarise",
+           "summarise_batch", "track_step", "with_extraction"]

@@ -7,6 +7,7 @@ import dataclasses
 
 import jax
 
+from .._errors import InputError
 from ..solve import SolverOptions, check_loss
 
 DEFAULT_MAX_RMS_PX = 5.0
@@ -21,6 +22,17 @@ DEFAULT_CONTOUR_WEIGHT = 1.0
 """A contour point's weight against a marker edge of weight 1 (``w_m`` runs from 0.1 at the base to 1.1)."""
 DEFAULT_LOSS_SCALE_PX = 1.0
 """Pixels where a robust loss starts to bend: about the edge noise of a hand-picked or extracted edge."""
+MAX_STEPS = 10_000
+"""Most integration steps a reconstruction takes: more buy nothing in float64. Measured on a doubly bent and
+twisted quadratic strain of 0.75 turns over the 287 mm arm (the seeding grid's widest bend), the tip's distance from
+a 131072-step reference: ``magnus4`` 3.3e-5 mm at 48 steps, 8.1e-9 at 384, 3.5e-11 at 1536, and from 3072 steps on
+it stays at float64's floor, 4-6e-12 mm; ``magnus2`` (second order) is within 9.4e-6 mm at 3072 and
+1.5e-7 mm at 24576 steps, thousands of times below a pixel's width on the arm either way. The working memory grows
+with the steps (see ``MEMORY_FRACTION``); 10000 steps of ``poly5`` in slots of 20 need about 0.7 GB."""
+MEMORY_FRACTION = 0.75
+"""Share of the memory available when a reconstruction starts (the accelerator's, else the host's) that its
+estimated working memory may take unless ``memory_limit_gb`` says otherwise: the rest is for the Python process,
+the compiler and other programs."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +83,8 @@ class ReconstructConfig:
 
     Attributes:
         integrator: ``"magnus4"``, ``"magnus2"`` or ``"poe"`` (see ``softshape_jax.geometry``).
-        steps: integration steps; ``None`` integrates piecewise-constant bases exactly and others with 48 steps.
+        steps: integration steps, at most ``MAX_STEPS``; ``None`` integrates piecewise-constant bases exactly and
+            others with 48 steps.
         loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` on pixel residuals.
         loss_scale: pixels where a robust loss bends.
         cost: ``"markers"``, ``"contour"`` or ``"markers+contour"`` (``COSTS``): what the objective measures.
@@ -83,6 +96,9 @@ class ReconstructConfig:
         options: solver tolerances (:class:`SolverOptions`; its ``loss_scale`` is replaced by ``loss_scale``).
         batching: how batches are split (:class:`BatchPolicy`; default: :meth:`BatchPolicy.for_backend`).
         progress: draw a progress bar on stderr.
+        memory_limit_gb: a reconstruction whose working memory is estimated above this (GB, 1e9 bytes) is refused
+            before anything is compiled (``memory_estimate``); ``None``: ``MEMORY_FRACTION`` of the memory
+            available when it starts.
     """
 
     integrator: str = "magnus4"
@@ -98,9 +114,16 @@ class ReconstructConfig:
     options: SolverOptions = SolverOptions()
     batching: BatchPolicy | None = None
     progress: bool = False
+    memory_limit_gb: float | None = None
 
     def __post_init__(self):
         check_loss(self.loss)
+        if self.steps is not None and not 1 <= self.steps <= MAX_STEPS:
+            raise InputError(f"must be a whole number from 1 to {MAX_STEPS} (more steps buy nothing in float64: "
+                             f"magnus4 reaches its floor, 5e-12 mm at the tip, by 3072), got {self.steps}",
+                             key="steps")
+        if self.memory_limit_gb is not None and not self.memory_limit_gb > 0:
+            raise InputError(f"must be a positive number of GB, got {self.memory_limit_gb}", key="memory_limit_gb")
         if self.cost not in COSTS:
             raise ValueError(f"unknown cost {self.cost!r}; choose one of {COSTS}")
         if self.batching is None:

@@ -12,6 +12,7 @@ from tqdm.auto import tqdm
 from ..model import Basis, FrameData
 from ._batching import final_solve, padded, rows
 from ._config import BatchPolicy, ReconstructConfig, configured
+from ._memory import check_memory
 from ._problem import Problem, make_problem
 from ._result import Result
 from ._seeding import screen, seeds
@@ -89,6 +90,10 @@ def reconstruct(
         outlines: per frame, a detected outline ``(K, 2)`` and which of its points lie on the image border
             ``(K,)``, or None; for ``cost="contour"`` or ``"markers+contour"`` (default: from the images).
         **settings: fields of :class:`ReconstructConfig` to override (``loss="huber"``, ``steps=50``, ...).
+
+    Raises:
+        InputError: more than ``MAX_STEPS`` steps, or a working memory estimated above the configuration's
+            ``memory_limit_gb`` (:func:`check_memory`), before anything is compiled.
     """
     config = configured(config, settings)
     dataset, found = with_extraction(dataset, contour=config.cost != "markers" and outlines is None,
@@ -96,6 +101,7 @@ def reconstruct(
     problem, frames = make_problem(dataset, basis, config, arm=arm, camera=camera, markers_s_mm=markers_s_mm,
                                    base_pose=base_pose, weights=weights,
                                    outlines=found if outlines is None else outlines)
+    check_memory(problem, frames, config)
     count = frames.pixels.shape[0]
     chunk = min(count, config.batching.chunk_frames)
     pieces = []
