@@ -74,7 +74,8 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
 
 
 def _interactive() -> bool:
-    """Progress bars on a terminal only: a redirected log gets no bar redraws."""
+    """Progress bars on a terminal only: a redirected log gets no bar redraws. Every command's library call takes
+    this as its ``progress`` flag (``ReconstructConfig.progress`` for the reconstruction)."""
     return sys.stderr.isatty()
 
 
@@ -218,7 +219,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     dataset = load_dataset(args.dataset)
     _check_output_folder(Path(args.out), [dataset.path])
     start = time.perf_counter()
-    found = calibrate(dataset, args.basis)
+    found = calibrate(dataset, args.basis, progress=_interactive())
     out = save_dataset(dataset, args.out, base_pose=found.base_pose)
     write_json_atomically(found.to_json(), out / "calibration.json")
     tracker = (f", tracker tip-edge RMS {found.tracker_rms_px:.3f} px" if found.X_mag_cam is not None
@@ -234,7 +235,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     _check_output_folder(Path(args.out), [Path(args.dataset) if Path(args.dataset).is_dir() else
                                           Path(args.dataset).parent])
     evaluation, out = evaluate_to_folder(args.dataset, bases, args.out, truth_path=args.truth,
-                                         calibration_basis=args.calibration_basis)
+                                         calibration_basis=args.calibration_basis, progress=_interactive())
     print((out / "table.md").read_text(), end="")
     print(f"wrote {out / 'table.md'}, {out / 'table.json'} and {len(list(out.glob('*.png')))} figures "
           f"(region A: {int(evaluation.region_a.sum())} of {evaluation.region_a.size} frames)")
@@ -251,7 +252,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     _check_output_folder(Path(args.out))
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
                        seed=args.seed, profile=args.profile, images=args.images, image_noise=args.image_noise)
-    out = simulate(args.out, config, force=args.force)
+    out = simulate(args.out, config, force=args.force, progress=_interactive())
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
 
@@ -273,7 +274,7 @@ def _cmd_learn_basis(args: argparse.Namespace) -> None:
     given = {name: getattr(args, option) for name, option in (
         ("dim", "dim"), ("coupling", "coupling"), ("size", "dictionary_size"), ("learning_rate", "learning_rate"),
         ("max_steps", "max_steps"), ("roughness", "roughness")) if getattr(args, option) is not None}
-    config = LearnConfig(method=args.method, **given,
+    config = LearnConfig(method=args.method, **given, progress=_interactive(),
                          reconstruct=ReconstructConfig(integrator=args.integrator, steps=args.steps, progress=False))
     learned = learn_basis(datasets, config, validation=validation, truths=truths, calibrations=calibrations)
     save_learned(out, learned)

@@ -470,3 +470,86 @@ def test_refusals_name_relative_paths_absolutely(simulated, tmp_path, monkeypatc
     line = _one_line_refusal([a.format(sim=simulated) for a in argv])
     assert f" {tmp_path / named}".rstrip("/") + ":" in line, line
     assert fingerprint(tmp_path) == before
+
+
+# --- progress bars: on a terminal only ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("module", "function", "argv"), [
+    ("calibration", "calibrate", ["calibrate", "{sim}", "--out", "{tmp}/cal"]),
+    ("evaluation", "evaluate_to_folder", ["evaluate", "{sim}", "--out", "{tmp}/ev"]),
+    ("simulation", "simulate", ["simulate", "{tmp}/sim"]),
+    ("reconstruction", "reconstruct", ["reconstruct", "{sim}", "--out", "{tmp}/R.json"]),
+])
+def test_commands_pass_the_terminal_policy_to_the_library(simulated, tmp_path, monkeypatch, module, function, argv):
+    import importlib
+
+    from softshape_jax._errors import InputError
+
+    seen = []
+
+    def recording(*args, progress=None, **settings):
+        config = next((a for a in args if hasattr(a, "progress")), None)
+        seen.append(config.progress if progress is None else progress)
+        raise InputError("stopped by the test")
+
+    monkeypatch.setattr(importlib.import_module(f"softshape_jax.{module}"), function, recording)
+    for interactive in (True, False):
+        monkeypatch.setattr(cli, "_interactive", lambda interactive=interactive: interactive)
+        _one_line_refusal([a.format(sim=simulated, tmp=tmp_path) for a in argv], "stopped")
+    assert seen == [True, False]
+
+
+def test_calibrate_and_evaluate_draw_their_bars_when_asked(simulated, monkeypatch, capsys):
+    """The library's ``progress`` flags, with the solves replaced by stand-ins (the bars, not the numbers)."""
+    import types
+
+    import softshape_jax.calibration._calibrate as calibrating
+    import softshape_jax.evaluation._evaluate as evaluating
+    from softshape_jax import Calibration, calibrate, evaluate
+
+    dataset = load_dataset(simulated)
+    stand_in = types.SimpleNamespace(rms_px=np.ones(dataset.num_frames), converged=np.ones(dataset.num_frames, bool),
+                                     tip_poses=np.repeat(np.eye(4)[None], dataset.num_frames, axis=0))
+    monkeypatch.setattr(calibrating, "reconstruct", lambda *args, **kwargs: stand_in)
+    monkeypatch.setattr(calibrating, "calibrate_tracker", lambda *args: (np.eye(4), np.eye(4), 1.0))
+    monkeypatch.setattr(evaluating, "reconstruct", lambda *args, **kwargs: stand_in)
+    for progress in (False, True):
+        found = calibrate(dataset, progress=progress)
+        evaluate(dataset, Calibration(found.base_pose, 1.0, np.eye(4), np.eye(4), 1.0), ["pwc1", "pwc2"],
+                 progress=progress)
+        bars = capsys.readouterr().err
+        if progress:
+            assert "calibrate: 100%" in bars and "2/2" in bars and "evaluate: 100%" in bars, bars
+        else:
+            assert bars == ""
+
+
+def _simulate_with_stderr_on(stderr, folder: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "softshape_jax.cli", "simulate", str(folder), "--grid", "2",
+                           "--images"], stdout=subprocess.PIPE, stderr=stderr, timeout=300)
+
+
+def test_simulate_draws_a_bar_on_a_terminal_and_none_into_a_redirected_log(tmp_path):
+    import fcntl
+    import os
+    import pty
+    import struct
+    import termios
+
+    with open(tmp_path / "log", "wb") as log:
+        assert _simulate_with_stderr_on(log, tmp_path / "to_log").returncode == 0
+    assert (tmp_path / "log").read_bytes() == b""
+    leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))  # a new terminal is 0 columns wide
+    try:
+        done = _simulate_with_stderr_on(follower, tmp_path / "to_terminal")
+        os.close(follower)
+        drawn = b""
+        with contextlib.suppress(OSError):  # Linux answers EIO once the terminal's other end is closed and read
+            while chunk := os.read(leader, 65536):
+                drawn += chunk
+    finally:
+        os.close(leader)
+    assert done.returncode == 0
+    assert b"\r" in drawn and b"simulate: 100%" in drawn and b"4/4" in drawn, drawn

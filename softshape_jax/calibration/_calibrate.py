@@ -33,6 +33,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from .._errors import InputError
 from ..geometry import se3_exp
@@ -387,20 +388,26 @@ def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: 
     return float(-np.arctan2(np.sum(weights * np.sin(rolls)), np.sum(weights * np.cos(rolls))))
 
 
-def calibrate(dataset: Any, basis: str | Basis = "poly3") -> Calibration:
+def calibrate(dataset: Any, basis: str | Basis = "poly3", *, progress: bool = False) -> Calibration:
     """Base pose (when the dataset has none) and, with tracker data, the tracker transforms.
 
     ``basis`` is the shape model used while calibrating, independent of the one later used to reconstruct:
     a rich one keeps its shape errors out of the transforms (simulated BR2, 1 px noise: base pose error
-    4.1 deg with ``pwc2``, 0.6 deg with ``poly3``).
+    4.1 deg with ``pwc2``, 0.6 deg with ``poly3``). ``progress`` draws a bar over the two stages on stderr.
     """
-    if dataset.base_pose is None:
-        base_pose, base_rms = calibrate_base_pose(dataset, basis)
-    else:
-        base_pose = np.asarray(dataset.base_pose)
-        result = reconstruct(dataset, basis)
-        base_rms = float(np.sqrt(np.nanmean(np.asarray(result.rms_px) ** 2)))
-    if not np.asarray(dataset.has_tracker).any():
-        return Calibration(base_pose, base_rms)
-    mag, sen, tracker_rms = calibrate_tracker(dataset, base_pose, basis)
+    tracked = bool(np.asarray(dataset.has_tracker).any())
+    with tqdm(total=1 + tracked, desc="calibrate", unit="stage", disable=not progress) as bar:
+        bar.set_postfix_str("base pose")
+        if dataset.base_pose is None:
+            base_pose, base_rms = calibrate_base_pose(dataset, basis)
+        else:
+            base_pose = np.asarray(dataset.base_pose)
+            result = reconstruct(dataset, basis)
+            base_rms = float(np.sqrt(np.nanmean(np.asarray(result.rms_px) ** 2)))
+        bar.update()
+        if not tracked:
+            return Calibration(base_pose, base_rms)
+        bar.set_postfix_str("tracker")
+        mag, sen, tracker_rms = calibrate_tracker(dataset, base_pose, basis)
+        bar.update()
     return Calibration(base_pose, base_rms, mag, sen, tracker_rms)

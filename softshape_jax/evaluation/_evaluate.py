@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from .._errors import InputError
 from ..calibration import Calibration, calibrate, tracker_poses
@@ -95,15 +96,16 @@ def _order_and_segments(basis_) -> tuple[str, str]:
 
 def evaluate(dataset: Any, calibration: Calibration, bases: Sequence[str],
              truth_tips: np.ndarray | None = None, progress: bool = False) -> Evaluation:
-    """Reconstruct with each basis and score the tips against the tracker (and the truth, when given)."""
+    """Reconstruct with each basis and score the tips against the tracker (and the truth, when given);
+    ``progress`` draws a bar over the bases on stderr."""
     if calibration.X_mag_cam is None:
         raise ValueError("evaluation needs the tracker transforms; the calibration found no tracker data")
     tracked = tracked_tips(dataset, calibration)
     in_region = region_a(calibration.base_pose, tracked)
     rows, results, errors = [], {}, {}
-    for name in bases:
+    for name in tqdm(bases, desc="evaluate", unit="basis", disable=not progress):
         chosen = make_basis(name, dataset.arm)
-        result = reconstruct(dataset, chosen, base_pose=calibration.base_pose, progress=progress)
+        result = reconstruct(dataset, chosen, base_pose=calibration.base_pose)
         # Every solved frame counts, a poor fit included: the table scores what the basis can do.
         tips = np.asarray(result.tip_poses)
         e1, e2 = tip_errors(tips, tracked)
@@ -139,12 +141,12 @@ def table_markdown(rows: list[dict]) -> str:
 
 
 def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str | Path, *,
-                       truth_path: str | Path | None = None, calibration_basis: str = "poly3"
-                       ) -> tuple[Evaluation, Path]:
+                       truth_path: str | Path | None = None, calibration_basis: str = "poly3",
+                       progress: bool = False) -> tuple[Evaluation, Path]:
     """``softshape evaluate``: calibrate, reconstruct with every basis, write the tables and figures.
 
     Everything is built in a temporary sibling folder and moved into ``out`` at the end: a failure leaves
-    nothing half-written.
+    nothing half-written. ``progress`` draws the calibration's and the evaluation's bars on stderr.
     """
     dataset = load_dataset(dataset_path)
     if not bases:
@@ -162,8 +164,8 @@ def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str 
         raise InputError("refusing to write into a non-empty folder that is not an earlier evaluation",
                          file=str(out))
     truth = None if truth_path is None else truth_tip_poses(truth_path, dataset.frame_ids)
-    calibration = calibrate(dataset, calibration_basis)
-    evaluation = evaluate(dataset, calibration, bases, truth)
+    calibration = calibrate(dataset, calibration_basis, progress=progress)
+    evaluation = evaluate(dataset, calibration, bases, truth, progress=progress)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     building = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))

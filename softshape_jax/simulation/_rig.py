@@ -29,6 +29,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from .._errors import InputError, check_fields
 from ..camera import ocamcalib_from_polynomial, write_ocamcalib
@@ -153,8 +154,10 @@ def _random_small_rotation(rng: np.random.Generator, degrees: float) -> np.ndarr
                                                           np.zeros(3)]))))[:3, :3]
 
 
-def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: bool = False) -> Path:
-    """Write a softshape-dataset/1 folder (``dataset.json``, ``calib_results.txt``) and ``truth.json`` beside it.
+def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: bool = False,
+             progress: bool = False) -> Path:
+    """Write a softshape-dataset/1 folder (``dataset.json``, ``calib_results.txt``) and ``truth.json`` beside it;
+    ``progress`` draws a bar over the frames on stderr (rendering images takes most of the time).
 
     Returns the dataset folder. ``truth.json`` holds ``base_pose``, ``X_mag_cam``, ``X_tip_sen`` and per frame
     ``marker_poses``, ``tip_pose``, ``backbone_mm`` (41 points), ``strain_s_mm`` and ``strain`` samples.
@@ -196,37 +199,38 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
         return poses, camera.project(edges), camera.visible(edges)
 
     frames, truth_frames = [], []
-    for i, bend in enumerate(np.linspace(*config.bend_psi, config.grid)):
-        for j, twist in enumerate(np.linspace(*config.twist_psi, config.grid)):
-            poses, pixels, visible = (np.asarray(x) for x in shape(bend, twist))
-            noisy = pixels + rng.normal(scale=config.pixel_noise, size=pixels.shape)
-            in_image = np.asarray(camera.in_image(jnp.asarray(noisy)))
-            seen = visible & (rng.random(visible.shape) >= config.dropout) & in_image
-            tip = poses[markers.size + backbone_s.size - 1]
-            frame_id = f"b{i:02d}_t{j:02d}"
-            if config.images:
-                image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
-                                     arm.radius_mm, config.band_mm, image_rng, config.image_noise)
-                (out / "images").mkdir(exist_ok=True)
-                _write_jpeg(str(out / _image_name(frame_id)), image, config.jpeg_quality)
-            reading = x_cam_mag @ tip @ x_sen_tip
-            reading[:3, :3] = reading[:3, :3] @ _random_small_rotation(rng, config.tracker_noise_deg)
-            reading[:3, 3] += rng.normal(scale=config.tracker_noise_mm / np.sqrt(3.0), size=3)
-            sides = [[noisy[m, k].round(4).tolist() if seen[m, k] else None for m in range(markers.size)]
-                     for k in range(2)]
-            frames.append({
-                "id": frame_id, "left_px": sides[0], "right_px": sides[1],
-                **({"image": _image_name(frame_id)} if config.images else {}),
-                "tracker": {"position_mm": reading[:3, 3].tolist(),
-                            "quaternion_wxyz": _rotation_to_quaternion(reading[:3, :3]).tolist()},
-                "inputs": {"bend_psi": float(bend), "twist_psi": float(twist)},
-            })
-            truth_frames.append({
-                "id": frame_id, "marker_poses": poses[: markers.size].tolist(), "tip_pose": tip.tolist(),
-                "backbone_mm": poses[markers.size:, :3, 3].tolist(), "strain_s_mm": strain_s.tolist(),
-                "strain": np.asarray(true_strain(jnp.asarray(strain_s), bend, twist, arm.length_mm,
-                                                 config.out_of_plane, config.profile)).tolist(),
-            })
+    pressures = [(i, j, bend, twist) for i, bend in enumerate(np.linspace(*config.bend_psi, config.grid))
+                 for j, twist in enumerate(np.linspace(*config.twist_psi, config.grid))]
+    for i, j, bend, twist in tqdm(pressures, desc="simulate", unit="frame", disable=not progress):
+        poses, pixels, visible = (np.asarray(x) for x in shape(bend, twist))
+        noisy = pixels + rng.normal(scale=config.pixel_noise, size=pixels.shape)
+        in_image = np.asarray(camera.in_image(jnp.asarray(noisy)))
+        seen = visible & (rng.random(visible.shape) >= config.dropout) & in_image
+        tip = poses[markers.size + backbone_s.size - 1]
+        frame_id = f"b{i:02d}_t{j:02d}"
+        if config.images:
+            image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
+                                 arm.radius_mm, config.band_mm, image_rng, config.image_noise)
+            (out / "images").mkdir(exist_ok=True)
+            _write_jpeg(str(out / _image_name(frame_id)), image, config.jpeg_quality)
+        reading = x_cam_mag @ tip @ x_sen_tip
+        reading[:3, :3] = reading[:3, :3] @ _random_small_rotation(rng, config.tracker_noise_deg)
+        reading[:3, 3] += rng.normal(scale=config.tracker_noise_mm / np.sqrt(3.0), size=3)
+        sides = [[noisy[m, k].round(4).tolist() if seen[m, k] else None for m in range(markers.size)]
+                 for k in range(2)]
+        frames.append({
+            "id": frame_id, "left_px": sides[0], "right_px": sides[1],
+            **({"image": _image_name(frame_id)} if config.images else {}),
+            "tracker": {"position_mm": reading[:3, 3].tolist(),
+                        "quaternion_wxyz": _rotation_to_quaternion(reading[:3, :3]).tolist()},
+            "inputs": {"bend_psi": float(bend), "twist_psi": float(twist)},
+        })
+        truth_frames.append({
+            "id": frame_id, "marker_poses": poses[: markers.size].tolist(), "tip_pose": tip.tolist(),
+            "backbone_mm": poses[markers.size:, :3, 3].tolist(), "strain_s_mm": strain_s.tolist(),
+            "strain": np.asarray(true_strain(jnp.asarray(strain_s), bend, twist, arm.length_mm,
+                                             config.out_of_plane, config.profile)).tolist(),
+        })
 
     write_ocamcalib(camera, out / "calib_results.txt")
     dataset = {
