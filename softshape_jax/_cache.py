@@ -12,7 +12,8 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
 
     ``path`` defaults to ``$SOFTSHAPE_CACHE_DIR``, else ``$XDG_CACHE_HOME/softshape-jax`` (``~/.cache/...``);
     ``$SOFTSHAPE_CACHE_DIR`` set empty turns the cache off. The setting is JAX's and process-wide. Returns the
-    cache folder, or None when it is off. The ``softshape`` command calls this for every run.
+    cache folder, or None when it is off. Every compiled program is kept, however quick its compile. The
+    ``softshape`` command calls this for every run.
     """
     if path is None:
         default = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "softshape-jax"
@@ -22,4 +23,7 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", str(path))
+    # Every program, not only those that took JAX's default second to compile: otherwise a warm 100-frame
+    # reconstruct recompiled some 190 small ones (11 s of compiling on a loaded 2-core machine, 2 s to load them).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return Path(path)

@@ -62,8 +62,8 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     rms = np.asarray(result.rms_px)
     median = float(np.nanmedian(rms[converged])) if converged.any() else float("nan")
     print(f"{dataset.num_frames} frames, {int(converged.sum())} converged, median RMS {median:.3f} px, "
-          f"{elapsed:.2f} s (basis {chosen.name}, {chosen.num_coefficients} coefficients, cost {args.cost}) "
-          f"-> {out}")
+          f"{elapsed:.2f} s solving, {time.perf_counter() - args.started:.2f} s in all (basis {chosen.name}, "
+          f"{chosen.num_coefficients} coefficients, cost {args.cost}) -> {out}")
     flagged = [(i, s) for i, s in zip(dataset.frame_ids, result.status_names, strict=True) if s != "converged"]
     for frame_id, status in flagged[:10]:
         print(f"  frame {frame_id}: {status}")
@@ -443,11 +443,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    from ._cache import use_compilation_cache
-
-    use_compilation_cache()
+    # ``started``: the reconstruction's summary counts its time in all from here (imports, loading, compiling, writing)
+    args = _parser().parse_args(argv, namespace=argparse.Namespace(started=time.perf_counter()))
     try:
+        from ._cache import use_compilation_cache  # JAX's import is inside: Ctrl-C there is caught too
+
+        use_compilation_cache()
         args.run(args)
     except InputError as error:
         print(f"softshape: error: {error}", file=sys.stderr)

@@ -24,7 +24,8 @@ from softshape_jax.io import load_dataset
 FRAME_KEYS = {"id", "coefficients", "tip_pose", "cost", "rms_px", "iterations", "converged", "status",
               "tip_cov_mm2", "backbone_s_mm", "backbone_mm"}
 TOP_KEYS = {"format", "basis", "base_pose", "frames"}
-SUMMARY = re.compile(r"^(\d+) frames, (\d+) converged, median RMS ([0-9.]+|nan) px, ([0-9.]+) s\b")
+SUMMARY = re.compile(r"^(\d+) frames, (\d+) converged, median RMS ([0-9.]+|nan) px, ([0-9.]+) s solving, "
+                     r"([0-9.]+) s in all\b")
 
 
 def _main(argv: list[str]) -> tuple[int, str, str]:
@@ -97,11 +98,11 @@ def test_reconstruct_prints_a_one_line_summary(pwc2_run):
     first = pwc2_run["out"].splitlines()[0]
     match = SUMMARY.match(first)
     assert match, first
-    frames, converged, median, seconds = match.groups()
+    frames, converged, median, solving, in_all = match.groups()
     rms = [f["rms_px"] for f in document["frames"] if f["converged"]]
     assert int(frames) == 9 and int(converged) == len(rms)
     assert math.isclose(float(median), float(np.median(rms)), abs_tol=5e-4)
-    assert float(seconds) > 0
+    assert 0 < float(solving) <= float(in_all)  # the time in all adds loading, imports and writing
     assert str(pwc2_run["path"]) in first
 
 
@@ -446,6 +447,7 @@ def test_python_users_opt_into_the_same_compilation_cache(tmp_path, monkeypatch)
     try:
         assert ss.use_compilation_cache(tmp_path / "cache") == tmp_path / "cache"
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "cache")
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0  # small programs are kept too
         monkeypatch.setenv("SOFTSHAPE_CACHE_DIR", str(tmp_path / "env"))
         assert ss.use_compilation_cache() == tmp_path / "env"
         monkeypatch.setenv("SOFTSHAPE_CACHE_DIR", "")

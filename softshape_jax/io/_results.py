@@ -35,20 +35,24 @@ def results_document(result: Result, frame_ids: Sequence[str], basis_name: str,
     length = result.model.arm.length_mm
     backbone_s = np.linspace(0.0, length, backbone_samples)
     backbone = np.asarray(result.poses(backbone_s)[..., :3, 3])
-    base_poses = np.asarray(result.base_poses)
+    # Host copies once: indexing the device arrays frame by frame dispatches an operation per entry.
+    base_poses, coefficients, tip_poses, cost, rms_px, iterations, tip_covariance = (np.asarray(x) for x in (
+        result.base_poses, result.coefficients, result.tip_poses, result.cost, result.rms_px, result.iterations,
+        result.tip_covariance))
+    converged, status_names = result.converged, result.status_names
     frames = []
     for k, frame_id in enumerate(frame_ids):
-        solved = bool(np.all(np.isfinite(np.asarray(result.coefficients[k]))))
+        solved = bool(np.all(np.isfinite(coefficients[k])))
         frames.append({
             "id": frame_id,
-            "coefficients": _matrix(result.coefficients[k]),
-            "tip_pose": _matrix(result.tip_poses[k]),
-            "cost": _number(result.cost[k]),
-            "rms_px": _number(result.rms_px[k]),
-            "iterations": int(result.iterations[k]),
-            "converged": bool(result.converged[k]),
-            "status": result.status_names[k],
-            "tip_cov_mm2": _matrix(result.tip_covariance[k]),
+            "coefficients": _matrix(coefficients[k]),
+            "tip_pose": _matrix(tip_poses[k]),
+            "cost": _number(cost[k]),
+            "rms_px": _number(rms_px[k]),
+            "iterations": int(iterations[k]),
+            "converged": bool(converged[k]),
+            "status": status_names[k],
+            "tip_cov_mm2": _matrix(tip_covariance[k]),
             "backbone_s_mm": backbone_s.tolist() if solved else None,
             "backbone_mm": _matrix(backbone[k]) if solved else None,
         })

@@ -59,10 +59,17 @@ class Result:
         return status_words(self.status)
 
     def poses(self, s_mm: Sequence[float], *, steps: int | None = None) -> jax.Array:
-        """Poses ``(F, Q, 4, 4)`` at any arc lengths ``s_mm``, integrated as in the solve."""
+        """Poses ``(F, Q, 4, 4)`` at any arc lengths ``s_mm``, integrated as in the solve (NaN for frames not
+        solved)."""
         m = self.model
         model = make_model(m.arm, m.basis, m.camera, s_mm, integrator=m.integrator, steps=steps)
-        coefficients = jnp.nan_to_num(self.coefficients)
-        poses = jax.vmap(poses_single, in_axes=(None, 0, 0))(model, coefficients, self.base_poses)
-        solved = jnp.all(jnp.isfinite(self.coefficients), axis=1)
-        return jnp.where(solved[:, None, None, None], poses, jnp.nan)
+        return _solved_poses(model, self.coefficients, self.base_poses)
+
+
+@jax.jit
+def _solved_poses(model: ShapeModel, coefficients: jax.Array, base_poses: jax.Array) -> jax.Array:
+    """:meth:`Result.poses` as one compiled program (op by op, it compiled some twenty small ones in every
+    process, about 3 s of a warm ``softshape reconstruct``)."""
+    poses = jax.vmap(poses_single, in_axes=(None, 0, 0))(model, jnp.nan_to_num(coefficients), base_poses)
+    solved = jnp.all(jnp.isfinite(coefficients), axis=1)
+    return jnp.where(solved[:, None, None, None], poses, jnp.nan)
