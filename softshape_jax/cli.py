@@ -12,7 +12,11 @@ compiling, a warm one loads the programs instead.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -442,20 +446,47 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def _interrupts_reach_main():
+    """Ctrl-C always ends the command. One that lands inside a garbage-collector callback (JAX registers one) is
+    only printed by Python as "Exception ignored", with a traceback, and the run went on to exit 0: here it is
+    kept quiet and the signal sent again a moment later, when the callback has returned."""
+    reported, active = sys.unraisablehook, threading.Event()
+
+    def resend() -> None:
+        if active.is_set():
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def hook(unraisable) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            threading.Timer(0.05, resend).start()
+        else:
+            reported(unraisable)
+
+    active.set()
+    sys.unraisablehook = hook
+    try:
+        yield
+    finally:
+        active.clear()
+        sys.unraisablehook = reported
+
+
 def main(argv: list[str] | None = None) -> int:
     # ``started``: the reconstruction's summary counts its time in all from here (imports, loading, compiling, writing)
     args = _parser().parse_args(argv, namespace=argparse.Namespace(started=time.perf_counter()))
-    try:
-        from ._cache import use_compilation_cache  # JAX's import is inside: Ctrl-C there is caught too
+    with _interrupts_reach_main():
+        try:
+            from ._cache import use_compilation_cache  # JAX's import is inside: Ctrl-C there is caught too
 
-        use_compilation_cache()
-        args.run(args)
-    except InputError as error:
-        print(f"softshape: error: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:  # outputs are written atomically: nothing is left half-written
-        print("softshape: interrupted", file=sys.stderr)
-        return 130
+            use_compilation_cache()
+            args.run(args)
+        except InputError as error:
+            print(f"softshape: error: {error}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:  # outputs are written atomically: nothing is left half-written
+            print("softshape: interrupted", file=sys.stderr)
+            return 130
     return 0
 
 

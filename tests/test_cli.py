@@ -555,3 +555,42 @@ def test_simulate_draws_a_bar_on_a_terminal_and_none_into_a_redirected_log(tmp_p
         os.close(leader)
     assert done.returncode == 0
     assert b"\r" in drawn and b"simulate: 100%" in drawn and b"4/4" in drawn, drawn
+
+
+def test_a_real_ctrl_c_while_rendering_exits_130_with_one_line_and_writes_nothing(tmp_path):
+    """SIGINT once the first image of ``simulate --images`` is on disk (its temporary folder), not after a delay."""
+    import signal
+    import time
+
+    out = tmp_path / "sim"
+    running = subprocess.Popen([sys.executable, "-m", "softshape_jax.cli", "simulate", str(out), "--grid", "6",
+                                "--images"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        while running.poll() is None and not list(tmp_path.glob(".sim.*/images/*.jpg")):
+            time.sleep(0.01)
+        running.send_signal(signal.SIGINT)
+        _, err = running.communicate(timeout=120)
+    finally:
+        running.kill()
+    assert running.returncode == 130, err
+    assert err.strip() == "softshape: interrupted", err
+    assert list(tmp_path.iterdir()) == []  # neither the folder nor its temporary sibling
+
+
+def test_a_ctrl_c_that_python_would_only_report_still_ends_the_command():
+    """A KeyboardInterrupt raised where Python cannot propagate it (a garbage-collector callback, here a
+    ``__del__``) was printed as "Exception ignored" with a traceback, and the command went on to exit 0."""
+    done = _python(
+        "import sys, time\n"
+        "from softshape_jax import cli\n"
+        "class Interrupted:\n"
+        "    def __del__(self):\n"
+        "        raise KeyboardInterrupt\n"
+        "def work(args):\n"
+        "    Interrupted()\n"
+        "    for _ in range(6000):  # the signal sent again ends this loop long before it runs out\n"
+        "        time.sleep(0.01)\n"
+        "cli._cmd_simulate = work\n"
+        "sys.exit(cli.main(['simulate', 'unused']))\n")
+    assert done.returncode == 130, done.stderr
+    assert done.stderr.strip() == "softshape: interrupted", done.stderr

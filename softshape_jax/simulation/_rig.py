@@ -23,6 +23,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import shutil
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -42,6 +45,8 @@ PROFILES = ("rising", "falling")
 RENDER_SECTIONS = 400
 RENDER_SUPERSAMPLING = 4
 
+SIMULATION_FILES = ("images", "calib_results.txt", "truth.json", "dataset.json")
+"""What :func:`simulate` writes into its folder, in the order it moves them there."""
 
 @dataclasses.dataclass(frozen=True)
 class RigConfig:
@@ -170,11 +175,29 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
     if out.is_dir() and any(out.iterdir()) and not (out / "truth.json").exists() and not force:
         raise InputError("refusing to write into a non-empty folder that is not an earlier simulation "
                          "(--force, or force=True, writes there anyway)", file=out)
+    # Everything is written into a temporary sibling first and moved into ``out`` at the end: an interrupted
+    # simulation (Ctrl-C while rendering) leaves ``out`` as it was, not images without a dataset.
+    out.parent.mkdir(parents=True, exist_ok=True)
+    building = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        _write_simulation(building, config, progress)
+        out.mkdir(exist_ok=True)
+        for name in SIMULATION_FILES:  # dataset.json last: the dataset is whole once it is there
+            if (building / name).exists():
+                if (out / name).is_dir():
+                    shutil.rmtree(out / name)
+                os.replace(building / name, out / name)
+    finally:
+        shutil.rmtree(building, ignore_errors=True)
+    return out
+
+
+def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
+    """:func:`simulate`'s files, written into ``folder``."""
     rng = np.random.default_rng(config.seed)
     # The images' noise has a stream of its own, so a seed gives the same edges and readings with or without them.
     image_rng = np.random.default_rng([config.seed, 1])
     arm = config.arm
-    out.mkdir(parents=True, exist_ok=True)
     camera = default_camera()
     base_pose = default_base_pose(rng)
     markers = np.linspace(0.0, arm.length_mm, config.markers)
@@ -211,8 +234,8 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
         if config.images:
             image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
                                  arm.radius_mm, config.band_mm, image_rng, config.image_noise)
-            (out / "images").mkdir(exist_ok=True)
-            _write_jpeg(str(out / _image_name(frame_id)), image, config.jpeg_quality)
+            (folder / "images").mkdir(exist_ok=True)
+            _write_jpeg(str(folder / _image_name(frame_id)), image, config.jpeg_quality)
         reading = x_cam_mag @ tip @ x_sen_tip
         reading[:3, :3] = reading[:3, :3] @ _random_small_rotation(rng, config.tracker_noise_deg)
         reading[:3, 3] += rng.normal(scale=config.tracker_noise_mm / np.sqrt(3.0), size=3)
@@ -232,7 +255,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
                                              config.out_of_plane, config.profile)).tolist(),
         })
 
-    write_ocamcalib(camera, out / "calib_results.txt")
+    write_ocamcalib(camera, folder / "calib_results.txt")
     dataset = {
         "format": "softshape-dataset/1",
         "arm": {"length_mm": arm.length_mm, "radius_mm": arm.radius_mm, "strains": list(arm.strains)},
@@ -243,9 +266,8 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
     }
     truth = {"base_pose": base_pose.tolist(), "X_mag_cam": x_mag_cam.tolist(), "X_tip_sen": x_tip_sen.tolist(),
              "frames": truth_frames}
-    write_json_atomically(truth, out / "truth.json")
-    write_json_atomically(dataset, out / "dataset.json")
-    return out
+    write_json_atomically(truth, folder / "truth.json")
+    write_json_atomically(dataset, folder / "dataset.json")
 
 
 def _write_jpeg(path: str, image: np.ndarray, quality: int) -> None:
