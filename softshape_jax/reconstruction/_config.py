@@ -28,7 +28,8 @@ twisted quadratic strain of 0.75 turns over the 287 mm arm (the seeding grid's w
 a 131072-step reference: ``magnus4`` 3.3e-5 mm at 48 steps, 8.1e-9 at 384, 3.5e-11 at 1536, and from 3072 steps on
 it stays at float64's floor, 4-6e-12 mm; ``magnus2`` (second order) is within 9.4e-6 mm at 3072 and
 1.5e-7 mm at 24576 steps, thousands of times below a pixel's width on the arm either way. The working memory grows
-with the steps (see ``MEMORY_FRACTION``); 10000 steps of ``poly5`` in slots of 20 need about 0.7 GB."""
+with the steps (see ``MEMORY_FRACTION``): 10000 steps of ``poly5`` need about 0.8 GB on a CPU (slots of 20, chunks
+of 256 frames)."""
 MEMORY_FRACTION = 0.75
 """Share of the memory available when a reconstruction starts (the accelerator's, else the host's) that its
 estimated working memory may take unless ``memory_limit_gb`` says otherwise: the rest is for the Python process,
