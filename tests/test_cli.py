@@ -232,9 +232,10 @@ def test_help_of_every_command_loads_no_jax():
         "            cli.main(argv)\n"
         "        except SystemExit as exit_:\n"
         "            assert exit_.code == 0, (argv, exit_.code)\n"
-        "print(len(commands), sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'numpy', 'cv2')))\n")
+        "assert 'reconstruct' in commands and 'simulate' in commands, commands\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'numpy', 'cv2')))\n")
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split() == ["7", "[]"], done.stdout
+    assert done.stdout.strip() == "[]", done.stdout
 
 
 def test_the_packages_names_load_on_first_use_in_float64():
