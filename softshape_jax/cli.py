@@ -1,5 +1,7 @@
 """``softshape``: the command line. It parses arguments, calls the library and prints; nothing else.
 
+The library (and with it JAX and numpy) is imported inside the commands, so ``--help`` answers at once.
+
 Every refusal of bad input is one line on stderr and exit status 2; nothing is half-written.
 
 Compiled programs are kept between runs in a persistent XLA cache (``$SOFTSHAPE_CACHE_DIR``, default
@@ -10,16 +12,20 @@ compiling, a warm one loads the programs instead.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
-
-import numpy as np
 
 from ._errors import InputError
 
 
 def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> None:
+    import numpy as np
+
     from .io import write_results
     from .model import basis as make_basis
     from .reconstruction import check_contour_cost, reconstruct
@@ -55,8 +61,8 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     rms = np.asarray(result.rms_px)
     median = float(np.nanmedian(rms[converged])) if converged.any() else float("nan")
     print(f"{dataset.num_frames} frames, {int(converged.sum())} converged, median RMS {median:.3f} px, "
-          f"{elapsed:.2f} s (basis {chosen.name}, {chosen.num_coefficients} coefficients, cost {args.cost}) "
-          f"-> {out}")
+          f"{elapsed:.2f} s solving, {time.perf_counter() - args.started:.2f} s in all (basis {chosen.name}, "
+          f"{chosen.num_coefficients} coefficients, cost {args.cost}) -> {out}")
     flagged = [(i, s) for i, s in zip(dataset.frame_ids, result.status_names, strict=True) if s != "converged"]
     for frame_id, status in flagged[:10]:
         print(f"  frame {frame_id}: {status}")
@@ -78,13 +84,16 @@ def _reconstruct_config(args: argparse.Namespace):
     place."""
     from .reconstruction import ReconstructConfig
 
-    given = {name: value for name, value in (("loss_scale", args.loss_scale),) if value is not None}
+    given = {name: value for name, value in (("loss_scale", args.loss_scale),
+                                             ("memory_limit_gb", getattr(args, "memory_limit", None)))
+             if value is not None}
     return ReconstructConfig(integrator=args.integrator, steps=args.steps, loss=args.loss, cost=args.cost,
                              max_iterations=args.max_iterations, progress=_interactive(), **given)
 
 
 def _interactive() -> bool:
-    """Progress bars on a terminal only: a redirected log gets no bar redraws."""
+    """Progress bars on a terminal only: a redirected log gets no bar redraws. Every command's library call takes
+    this as its ``progress`` flag (``ReconstructConfig.progress`` for the reconstruction)."""
     return sys.stderr.isatty()
 
 
@@ -109,6 +118,7 @@ def _report_extraction(extraction) -> None:
 def _write_overlays(dataset, folder: Path, frames, result=None) -> None:
     """One PNG per frame that has an image or a mask: the picture, the detected outline, the markers and (with
     ``result``) the fitted envelope."""
+    import numpy as np
     from tqdm.auto import tqdm
 
     from .extraction import draw_overlay, read_image, write_png
@@ -175,11 +185,11 @@ def _check_output_file(out: Path, inputs=()) -> None:
     """Refuse, before any work, an output file that is a folder, would replace an input of the run, or lies in a
     folder that is missing or cannot be written."""
     if out.is_dir():
-        raise InputError("is a folder: --out takes the path of the file to write", file=str(out.absolute()))
+        raise InputError("is a folder: --out takes the path of the file to write", file=out)
     if any(out.resolve() == Path(p).resolve() for p in inputs):
-        raise InputError("--out would overwrite an input of this run", file=str(out.absolute()))
+        raise InputError("--out would overwrite an input of this run", file=out)
     if not out.parent.is_dir():
-        raise InputError("the folder for --out does not exist", file=str(out.parent.absolute()))
+        raise InputError("the folder for --out does not exist", file=out.parent)
     _check_writable(out.parent)
 
 
@@ -190,10 +200,10 @@ def _check_output_folder(out: Path, inputs=()) -> None:
     for folder in inputs:
         folder = Path(folder).resolve()
         if resolved == folder or resolved in folder.parents:
-            raise InputError("--out would replace the input folder of this run", file=str(out.absolute()))
+            raise InputError("--out would replace the input folder of this run", file=out)
     existing = next(p for p in (resolved, *resolved.parents) if p.exists())
     if not existing.is_dir():
-        raise InputError("a file is in the way: --out takes a folder", file=str(existing))
+        raise InputError("a file is in the way: --out takes a folder", file=existing)
     _check_writable(existing)
 
 
@@ -205,12 +215,14 @@ def _check_writable(folder: Path) -> None:
         with tempfile.TemporaryFile(dir=folder):
             pass
     except OSError as error:
-        raise InputError(f"cannot write here ({error.strerror})", file=str(folder.absolute())) from None
+        raise InputError(f"cannot write here ({error.strerror})", file=folder) from None
 
 
 def _report_truth(truth_path: Path, results_path: Path) -> None:
     """Tip error of the written results against the simulator's truth."""
     import json
+
+    import numpy as np
 
     truth = {f["id"]: np.asarray(f["tip_pose"]) for f in json.loads(truth_path.read_text())["frames"]}
     frames = json.loads(results_path.read_text())["frames"]
@@ -226,7 +238,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     dataset = load_dataset(args.dataset)
     _check_output_folder(Path(args.out), [dataset.path])
     start = time.perf_counter()
-    found = calibrate(dataset, args.basis, _reconstruct_config(args))
+    found = calibrate(dataset, args.basis, _reconstruct_config(args), progress=_interactive())
     out = save_dataset(dataset, args.out, base_pose=found.base_pose)
     write_json_atomically(found.to_json(), out / "calibration.json")
     tracker = (f", tracker tip-edge RMS {found.tracker_rms_px:.3f} px" if found.X_mag_cam is not None
@@ -242,7 +254,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     _check_output_folder(Path(args.out), [Path(args.dataset) if Path(args.dataset).is_dir() else
                                           Path(args.dataset).parent])
     evaluation, out = evaluate_to_folder(args.dataset, bases, args.out, truth_path=args.truth,
-                                         calibration_basis=args.calibration_basis, config=_reconstruct_config(args))
+                                         calibration_basis=args.calibration_basis, config=_reconstruct_config(args),
+                                         progress=_interactive())
     print((out / "table.md").read_text(), end="")
     print(f"wrote {out / 'table.md'}, {out / 'table.json'} and {len(list(out.glob('*.png')))} figures "
           f"(region A: {int(evaluation.region_a.sum())} of {evaluation.region_a.size} frames)")
@@ -259,7 +272,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     _check_output_folder(Path(args.out))
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
                        seed=args.seed, profile=args.profile, images=args.images, image_noise=args.image_noise)
-    out = simulate(args.out, config, force=args.force)
+    out = simulate(args.out, config, force=args.force, progress=_interactive())
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
 
@@ -281,7 +294,7 @@ def _cmd_learn_basis(args: argparse.Namespace) -> None:
     given = {name: getattr(args, option) for name, option in (
         ("dim", "dim"), ("coupling", "coupling"), ("size", "dictionary_size"), ("learning_rate", "learning_rate"),
         ("max_steps", "max_steps"), ("roughness", "roughness")) if getattr(args, option) is not None}
-    config = LearnConfig(method=args.method, **given,
+    config = LearnConfig(method=args.method, **given, progress=_interactive(),
                          reconstruct=ReconstructConfig(integrator=args.integrator, steps=args.steps, progress=False))
     learned = learn_basis(datasets, config, validation=validation, truths=truths, calibrations=calibrations)
     save_learned(out, learned)
@@ -358,13 +371,17 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--integrator", default="magnus4", choices=["poe", "magnus2", "magnus4"],
                        help="backbone integrator: product of exponentials, 2nd- or 4th-order Magnus")
         p.add_argument("--steps", type=_positive_int,
-                       help="integration steps (default: exact for pwcN, 48 otherwise)")
+                       help="integration steps, at most 10000 (magnus4's tip error reaches float64's floor, 5e-12 "
+                            "mm, by 3072) (default: exact for pwcN, 48 otherwise)")
         p.add_argument("--loss", default="linear", choices=["linear", "huber", "cauchy"],
                        help="loss on the pixel residuals (huber and cauchy resist outlier edges)")
         p.add_argument("--loss-scale", type=_positive_float,
                        help="pixels where a robust loss bends (default: ReconstructConfig's, 1 px)")
         p.add_argument("--max-iterations", type=_positive_int, default=100,
                        help="Levenberg-Marquardt steps per frame at most")
+        p.add_argument("--memory-limit", type=_positive_float, metavar="GB",
+                       help="refuse a run whose working memory is estimated above this, before compiling (default: "
+                            "75%% of the memory available)")
         p.add_argument("--cost", default="markers", choices=["markers", "contour", "markers+contour"],
                        help="fit the marker edges, the arm's whole outline in the images or masks, or both")
 
@@ -454,19 +471,47 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    from ._cache import use_compilation_cache
+@contextlib.contextmanager
+def _interrupts_reach_main():
+    """Ctrl-C always ends the command. One that lands inside a garbage-collector callback (JAX registers one) is
+    only printed by Python as "Exception ignored", with a traceback, and the run went on to exit 0: here it is
+    kept quiet and the signal sent again a moment later, when the callback has returned."""
+    reported, active = sys.unraisablehook, threading.Event()
 
-    use_compilation_cache()
+    def resend() -> None:
+        if active.is_set():
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def hook(unraisable) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            threading.Timer(0.05, resend).start()
+        else:
+            reported(unraisable)
+
+    active.set()
+    sys.unraisablehook = hook
     try:
-        args.run(args)
-    except InputError as error:
-        print(f"softshape: error: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:  # outputs are written atomically: nothing is left half-written
-        print("softshape: interrupted", file=sys.stderr)
-        return 130
+        yield
+    finally:
+        active.clear()
+        sys.unraisablehook = reported
+
+
+def main(argv: list[str] | None = None) -> int:
+    # ``started``: the reconstruction's summary counts its time in all from here (imports, loading, compiling, writing)
+    args = _parser().parse_args(argv, namespace=argparse.Namespace(started=time.perf_counter()))
+    with _interrupts_reach_main():
+        try:
+            from ._cache import use_compilation_cache  # JAX's import is inside: Ctrl-C there is caught too
+
+            use_compilation_cache()
+            args.run(args)
+        except InputError as error:
+            print(f"softshape: error: {error}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:  # outputs are written atomically: nothing is left half-written
+            print("softshape: interrupted", file=sys.stderr)
+            return 130
     return 0
 
 

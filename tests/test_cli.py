@@ -24,7 +24,8 @@ from softshape_jax.io import load_dataset
 FRAME_KEYS = {"id", "coefficients", "tip_pose", "cost", "rms_px", "iterations", "converged", "status",
               "tip_cov_mm2", "backbone_s_mm", "backbone_mm"}
 TOP_KEYS = {"format", "basis", "base_pose", "frames"}
-SUMMARY = re.compile(r"^(\d+) frames, (\d+) converged, median RMS ([0-9.]+|nan) px, ([0-9.]+) s\b")
+SUMMARY = re.compile(r"^(\d+) frames, (\d+) converged, median RMS ([0-9.]+|nan) px, ([0-9.]+) s solving, "
+                     r"([0-9.]+) s in all\b")
 
 
 def _main(argv: list[str]) -> tuple[int, str, str]:
@@ -97,11 +98,11 @@ def test_reconstruct_prints_a_one_line_summary(pwc2_run):
     first = pwc2_run["out"].splitlines()[0]
     match = SUMMARY.match(first)
     assert match, first
-    frames, converged, median, seconds = match.groups()
+    frames, converged, median, solving, in_all = match.groups()
     rms = [f["rms_px"] for f in document["frames"] if f["converged"]]
     assert int(frames) == 9 and int(converged) == len(rms)
     assert math.isclose(float(median), float(np.median(rms)), abs_tol=5e-4)
-    assert float(seconds) > 0
+    assert 0 < float(solving) <= float(in_all)  # the time in all adds loading, imports and writing
     assert str(pwc2_run["path"]) in first
 
 
@@ -213,6 +214,54 @@ def test_help_runs_as_a_real_subprocess():
     assert done.returncode == 0, done.stderr
     for command in ("reconstruct", "simulate", "demo"):
         assert command in done.stdout
+
+
+def _python(code: str) -> subprocess.CompletedProcess:
+    """``code`` run by a fresh Python (nothing imported yet), its output captured."""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+
+
+def test_help_of_every_command_loads_no_jax():
+    done = _python(
+        "import contextlib, io, sys\n"
+        "from softshape_jax import cli\n"
+        "commands = next(a for a in cli._parser()._actions if a.dest == 'command').choices\n"
+        "for argv in [['--help']] + [[name, '--help'] for name in commands]:\n"
+        "    with contextlib.redirect_stdout(io.StringIO()):\n"
+        "        try:\n"
+        "            cli.main(argv)\n"
+        "        except SystemExit as exit_:\n"
+        "            assert exit_.code == 0, (argv, exit_.code)\n"
+        "assert 'reconstruct' in commands and 'simulate' in commands, commands\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'numpy', 'cv2')))\n")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]", done.stdout
+
+
+def test_the_packages_names_load_on_first_use_in_float64():
+    done = _python(
+        "import sys\n"
+        "import softshape_jax as ss\n"
+        "assert 'jax' not in sys.modules\n"
+        "assert set(ss.__all__) <= set(dir(ss)) and 'reconstruct' in dir(ss)\n"
+        "assert callable(ss.reconstruct) and ss.reconstruct is ss.reconstruction.reconstruct\n"
+        "import jax.numpy as jnp\n"
+        "assert jnp.zeros(1).dtype == jnp.float64\n"
+        "assert all(getattr(ss, name) is not None for name in ss.__all__)\n"
+        "try:\n"
+        "    ss.no_such_name\n"
+        "except AttributeError as error:\n"
+        "    print(error)\n")
+    assert done.returncode == 0, done.stderr
+    assert "no attribute 'no_such_name'" in done.stdout
+
+
+def test_a_stage_imported_on_its_own_computes_in_float64():
+    done = _python("from softshape_jax.geometry import se3_exp\n"
+                   "import jax.numpy as jnp\n"
+                   "print(se3_exp(jnp.zeros(6)).dtype)\n")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "float64"
 
 
 def test_refusal_exit_status_in_a_real_subprocess(tmp_path):
@@ -334,15 +383,26 @@ def test_the_command_line_keeps_the_librarys_loss_scale(simulated, monkeypatch, 
     seen = {}
 
     def recording(dataset, basis, config, **settings):
-        seen["config"] = config
+        seen.update(config=config, **settings)
         raise InputError("stopped by the test")
 
     monkeypatch.setattr(reconstruction, "reconstruct", recording)
     _one_line_refusal(["reconstruct", simulated, "--out", tmp_path / "R.json", "--loss", "huber"], "stopped")
     default = reconstruction.ReconstructConfig()
     assert seen["config"].loss == "huber" and seen["config"].loss_scale == default.loss_scale
-    _one_line_refusal(["reconstruct", simulated, "--out", tmp_path / "R.json", "--loss-scale", "3"], "stopped")
-    assert seen["config"].loss_scale == 3.0
+    assert seen["config"].memory_limit_gb is None
+    _one_line_refusal(["reconstruct", simulated, "--out", tmp_path / "R.json", "--loss-scale", "3",
+                       "--memory-limit", "2.5"], "stopped")
+    assert seen["config"].loss_scale == 3.0 and seen["config"].memory_limit_gb == 2.5
+
+
+def test_reconstruct_refuses_more_steps_than_buy_anything(simulated, tmp_path):
+    _refused(["reconstruct", simulated, "--steps", "1000000"], tmp_path / "R.json", "steps", "10000")
+
+
+def test_reconstruct_refuses_a_run_above_the_memory_limit(simulated, tmp_path):
+    _refused(["reconstruct", simulated, "--basis", "poly2", "--steps", "10000", "--memory-limit", "0.001"],
+             tmp_path / "R.json", "GB of working memory", "limit of 0.001 GB", "--memory-limit")
 
 
 SOLVER_ARGS = ["--integrator", "poe", "--steps", "7", "--loss", "cauchy", "--loss-scale", "2.5",
@@ -425,6 +485,7 @@ def test_python_users_opt_into_the_same_compilation_cache(tmp_path, monkeypatch)
     try:
         assert ss.use_compilation_cache(tmp_path / "cache") == tmp_path / "cache"
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "cache")
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0  # small programs are kept too
         monkeypatch.setenv("SOFTSHAPE_CACHE_DIR", str(tmp_path / "env"))
         assert ss.use_compilation_cache() == tmp_path / "env"
         monkeypatch.setenv("SOFTSHAPE_CACHE_DIR", "")
@@ -473,3 +534,143 @@ def test_reconstruct_figures_are_refused_before_the_work_and_nothing_is_written(
     folder = _copy_with(simulated, tmp_path / "no_base", lambda d: d.update(base_pose=None))
     _refused(["reconstruct", folder, "--figures", tmp_path / "figures"], tmp_path / "R.json", "base_pose")
     assert not (tmp_path / "figures").exists()
+
+
+@pytest.mark.parametrize(("argv", "named"), [
+    (["reconstruct", "missing"], "missing"),
+    (["reconstruct", "{sim}", "--basis", "missing.json", "--out", "R.json"], "missing.json"),
+    (["reconstruct", "{sim}", "--out", "."], ""),
+    (["reconstruct", "{sim}", "--out", "no/R.json"], "no"),
+    (["simulate", "a_file/sim"], "a_file"),
+    (["calibrate", "copy", "--out", "copy"], "copy"),
+])
+def test_refusals_name_relative_paths_absolutely(simulated, tmp_path, monkeypatch, fingerprint, argv, named):
+    shutil.copytree(simulated, tmp_path / "copy")
+    (tmp_path / "a_file").write_text("in the way")
+    before = fingerprint(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    line = _one_line_refusal([a.format(sim=simulated) for a in argv])
+    assert f" {tmp_path / named}".rstrip("/") + ":" in line, line
+    assert fingerprint(tmp_path) == before
+
+
+# --- progress bars: on a terminal only ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("module", "function", "argv"), [
+    ("calibration", "calibrate", ["calibrate", "{sim}", "--out", "{tmp}/cal"]),
+    ("evaluation", "evaluate_to_folder", ["evaluate", "{sim}", "--out", "{tmp}/ev"]),
+    ("simulation", "simulate", ["simulate", "{tmp}/sim"]),
+    ("reconstruction", "reconstruct", ["reconstruct", "{sim}", "--out", "{tmp}/R.json"]),
+])
+def test_commands_pass_the_terminal_policy_to_the_library(simulated, tmp_path, monkeypatch, module, function, argv):
+    import importlib
+
+    from softshape_jax._errors import InputError
+
+    seen = []
+
+    def recording(*args, progress=None, **settings):
+        config = next((a for a in args if hasattr(a, "progress")), None)
+        seen.append(config.progress if progress is None else progress)
+        raise InputError("stopped by the test")
+
+    monkeypatch.setattr(importlib.import_module(f"softshape_jax.{module}"), function, recording)
+    for interactive in (True, False):
+        monkeypatch.setattr(cli, "_interactive", lambda interactive=interactive: interactive)
+        _one_line_refusal([a.format(sim=simulated, tmp=tmp_path) for a in argv], "stopped")
+    assert seen == [True, False]
+
+
+def test_calibrate_and_evaluate_draw_their_bars_when_asked(simulated, monkeypatch, capsys):
+    """The library's ``progress`` flags, with the solves replaced by stand-ins (the bars, not the numbers)."""
+    import types
+
+    import softshape_jax.calibration._calibrate as calibrating
+    import softshape_jax.evaluation._evaluate as evaluating
+    from softshape_jax import Calibration, calibrate, evaluate
+
+    dataset = load_dataset(simulated)
+    stand_in = types.SimpleNamespace(rms_px=np.ones(dataset.num_frames), converged=np.ones(dataset.num_frames, bool),
+                                     tip_poses=np.repeat(np.eye(4)[None], dataset.num_frames, axis=0))
+    monkeypatch.setattr(calibrating, "reconstruct", lambda *args, **kwargs: stand_in)
+    monkeypatch.setattr(calibrating, "_tracker_transforms", lambda *args: (np.eye(4), np.eye(4), 1.0))
+    monkeypatch.setattr(evaluating, "reconstruct", lambda *args, **kwargs: stand_in)
+    for progress in (False, True):
+        found = calibrate(dataset, progress=progress)
+        evaluate(dataset, Calibration(found.base_pose, 1.0, np.eye(4), np.eye(4), 1.0), ["pwc1", "pwc2"],
+                 progress=progress)
+        bars = capsys.readouterr().err
+        if progress:
+            assert "calibrate: 100%" in bars and "2/2" in bars and "evaluate: 100%" in bars, bars
+        else:
+            assert bars == ""
+
+
+def _simulate_with_stderr_on(stderr, folder: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "softshape_jax.cli", "simulate", str(folder), "--grid", "2",
+                           "--images"], stdout=subprocess.PIPE, stderr=stderr, timeout=300)
+
+
+def test_simulate_draws_a_bar_on_a_terminal_and_none_into_a_redirected_log(tmp_path):
+    import fcntl
+    import os
+    import pty
+    import struct
+    import termios
+
+    with open(tmp_path / "log", "wb") as log:
+        assert _simulate_with_stderr_on(log, tmp_path / "to_log").returncode == 0
+    assert (tmp_path / "log").read_bytes() == b""
+    leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))  # a new terminal is 0 columns wide
+    try:
+        done = _simulate_with_stderr_on(follower, tmp_path / "to_terminal")
+        os.close(follower)
+        drawn = b""
+        with contextlib.suppress(OSError):  # Linux answers EIO once the terminal's other end is closed and read
+            while chunk := os.read(leader, 65536):
+                drawn += chunk
+    finally:
+        os.close(leader)
+    assert done.returncode == 0
+    assert b"\r" in drawn and b"simulate: 100%" in drawn and b"4/4" in drawn, drawn
+
+
+def test_a_real_ctrl_c_while_rendering_exits_130_with_one_line_and_writes_nothing(tmp_path):
+    """SIGINT once the first image of ``simulate --images`` is on disk (its temporary folder), not after a delay."""
+    import signal
+    import time
+
+    out = tmp_path / "sim"
+    running = subprocess.Popen([sys.executable, "-m", "softshape_jax.cli", "simulate", str(out), "--grid", "6",
+                                "--images"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        while running.poll() is None and not list(tmp_path.glob(".sim.*/images/*.jpg")):
+            time.sleep(0.01)
+        running.send_signal(signal.SIGINT)
+        _, err = running.communicate(timeout=120)
+    finally:
+        running.kill()
+    assert running.returncode == 130, err
+    assert err.strip() == "softshape: interrupted", err
+    assert list(tmp_path.iterdir()) == []  # neither the folder nor its temporary sibling
+
+
+def test_a_ctrl_c_that_python_would_only_report_still_ends_the_command():
+    """A KeyboardInterrupt raised where Python cannot propagate it (a garbage-collector callback, here a
+    ``__del__``) was printed as "Exception ignored" with a traceback, and the command went on to exit 0."""
+    done = _python(
+        "import sys, time\n"
+        "from softshape_jax import cli\n"
+        "class Interrupted:\n"
+        "    def __del__(self):\n"
+        "        raise KeyboardInterrupt\n"
+        "def work(args):\n"
+        "    Interrupted()\n"
+        "    for _ in range(6000):  # the signal sent again ends this loop long before it runs out\n"
+        "        time.sleep(0.01)\n"
+        "cli._cmd_simulate = work\n"
+        "sys.exit(cli.main(['simulate', 'unused']))\n")
+    assert done.returncode == 130, done.stderr
+    assert done.stderr.strip() == "softshape: interrupted", done.stderr

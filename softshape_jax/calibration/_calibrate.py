@@ -33,6 +33,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from .._errors import InputError
 from ..geometry import se3_exp
@@ -414,7 +415,7 @@ def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: 
 
 
 def calibrate(dataset: Any, basis: str | Basis = "poly3", config: ReconstructConfig | None = None, *,
-              outlines: list | None = None) -> Calibration:
+              outlines: list | None = None, progress: bool = False) -> Calibration:
     """Base pose (when the dataset has none) and, with tracker data, the tracker transforms.
 
     ``basis`` is the shape model used while calibrating, independent of the one later used to reconstruct:
@@ -423,19 +424,25 @@ def calibrate(dataset: Any, basis: str | Basis = "poly3", config: ReconstructCon
     ``ReconstructConfig()``: integrator, steps, loss, cost, ...). A contour cost fits the outlines of the frames'
     images or masks: found here once, unless ``outlines`` (as
     :func:`~softshape_jax.reconstruction.with_extraction` gives them) are passed; a dataset without any image or
-    mask is refused.
+    mask is refused. ``progress`` draws a bar over the two stages on stderr.
     """
     config = ReconstructConfig() if config is None else config
     if outlines is None:
         check_contour_cost(dataset, config.cost)
-        dataset, outlines = with_extraction(dataset, contour=config.cost != "markers", progress=config.progress)
+        dataset, outlines = with_extraction(dataset, contour=config.cost != "markers", progress=progress)
     estimated = dataset.base_pose is None
-    base_pose = (calibrate_base_pose(dataset, basis, config, outlines=outlines) if estimated
-                 else np.asarray(dataset.base_pose))
-    result = reconstruct(dataset, basis, config, base_pose=base_pose, outlines=outlines)
-    base_rms = float(np.sqrt(np.nanmean(np.asarray(result.rms_px) ** 2)))
-    if not np.asarray(dataset.has_tracker).any():
-        return Calibration(base_pose, base_rms, base_pose_estimated=estimated)
-    _check_tracker_data(dataset)
-    mag, sen, tracker_rms = _tracker_transforms(dataset, base_pose, result, config)
+    tracked = bool(np.asarray(dataset.has_tracker).any())
+    with tqdm(total=1 + tracked, desc="calibrate", unit="stage", disable=not progress) as bar:
+        bar.set_postfix_str("base pose")
+        base_pose = (calibrate_base_pose(dataset, basis, config, outlines=outlines) if estimated
+                     else np.asarray(dataset.base_pose))
+        result = reconstruct(dataset, basis, config, base_pose=base_pose, outlines=outlines)
+        base_rms = float(np.sqrt(np.nanmean(np.asarray(result.rms_px) ** 2)))
+        bar.update()
+        if not tracked:
+            return Calibration(base_pose, base_rms, base_pose_estimated=estimated)
+        bar.set_postfix_str("tracker")
+        _check_tracker_data(dataset)
+        mag, sen, tracker_rms = _tracker_transforms(dataset, base_pose, result, config)
+        bar.update()
     return Calibration(base_pose, base_rms, mag, sen, tracker_rms, base_pose_estimated=estimated)

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from .._errors import InputError
 from ..calibration import Calibration, calibrate, tracker_poses
@@ -95,8 +96,9 @@ def _order_and_segments(basis_) -> tuple[str, str]:
 
 def evaluate(dataset: Any, calibration: Calibration, bases: Sequence[str],
              truth_tips: np.ndarray | None = None, config: ReconstructConfig | None = None, *,
-             outlines: list | None = None) -> Evaluation:
-    """Reconstruct with each basis and score the tips against the tracker (and the truth, when given).
+             outlines: list | None = None, progress: bool = False) -> Evaluation:
+    """Reconstruct with each basis and score the tips against the tracker (and the truth, when given);
+    ``progress`` draws a bar over the bases on stderr.
 
     Every reconstruction uses ``config`` (default ``ReconstructConfig()``) and, for a contour cost, ``outlines``
     (default: found from the frames' images or masks, as :func:`~softshape_jax.reconstruction.reconstruct` does).
@@ -106,7 +108,7 @@ def evaluate(dataset: Any, calibration: Calibration, bases: Sequence[str],
     tracked = tracked_tips(dataset, calibration)
     in_region = region_a(calibration.base_pose, tracked)
     rows, results, errors = [], {}, {}
-    for name in bases:
+    for name in tqdm(bases, desc="evaluate", unit="basis", disable=not progress):
         chosen = make_basis(name, dataset.arm)
         result = reconstruct(dataset, chosen, config, base_pose=calibration.base_pose, outlines=outlines)
         # Every solved frame counts, a poor fit included: the table scores what the basis can do.
@@ -148,14 +150,14 @@ def table_markdown(rows: list[dict]) -> str:
 
 def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str | Path, *,
                        truth_path: str | Path | None = None, calibration_basis: str = "poly3",
-                       config: ReconstructConfig | None = None) -> tuple[Evaluation, Path]:
+                       config: ReconstructConfig | None = None, progress: bool = False) -> tuple[Evaluation, Path]:
     """``softshape evaluate``: calibrate, reconstruct with every basis, write the tables and figures.
 
     Calibration and every basis's reconstruction use ``config`` (default ``ReconstructConfig()``); a contour
     cost's outlines are found once, from the frames' images or masks (a dataset with neither is refused).
 
     Everything is built in a temporary sibling folder and moved into ``out`` at the end: a failure leaves
-    nothing half-written.
+    nothing half-written. ``progress`` draws the calibration's and the evaluation's bars on stderr.
     """
     dataset = load_dataset(dataset_path)
     if not bases:
@@ -175,9 +177,9 @@ def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str 
     config = ReconstructConfig() if config is None else config
     check_contour_cost(dataset, config.cost)
     truth = None if truth_path is None else truth_tip_poses(truth_path, dataset.frame_ids)
-    dataset, outlines = with_extraction(dataset, contour=config.cost != "markers", progress=config.progress)
-    calibration = calibrate(dataset, calibration_basis, config, outlines=outlines)
-    evaluation = evaluate(dataset, calibration, bases, truth, config, outlines=outlines)
+    dataset, outlines = with_extraction(dataset, contour=config.cost != "markers", progress=progress)
+    calibration = calibrate(dataset, calibration_basis, config, outlines=outlines, progress=progress)
+    evaluation = evaluate(dataset, calibration, bases, truth, config, outlines=outlines, progress=progress)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     building = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))

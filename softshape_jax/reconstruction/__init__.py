@@ -8,6 +8,7 @@ basis), :func:`solve_frames` (seeding, slotted solve and summary of one batch), 
 (edges and outlines from a dataset's images) and :func:`check_contour_cost` (a contour needs images or masks).
 """
 
+from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
 from ._batching import final_solve, solve_batch, solve_in_slots
 from ._config import (
     COSTS,
@@ -15,10 +16,13 @@ from ._config import (
     DEFAULT_LOSS_SCALE_PX,
     DEFAULT_MAX_RMS_PX,
     DEFAULT_STRAIN_PRIOR,
+    MAX_STEPS,
+    MEMORY_FRACTION,
     BatchPolicy,
     ReconstructConfig,
     configured,
 )
+from ._memory import available_memory, check_memory, memory_estimate
 from ._problem import (
     Problem,
     constant_strain_grid,
@@ -35,9 +39,10 @@ from ._seeding import grid_search, screen, seeds
 from ._summary import FrameSummary, summarise, summarise_batch
 from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
-__all__ = ["COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX", "DEFAULT_STRAIN_PRIOR",
-           "BatchPolicy", "Estimate", "FrameSummary", "Problem", "ReconstructConfig", "Result", "Tracker", "configured",
-           "check_contour_cost", "final_solve", "solve_in_slots",
-           "constant_strain_grid", "grid_search", "lift_matrix", "make_problem", "masked", "objective_and_tip",
-           "objective_residual", "reconstruct", "reconstruct_sequence", "screen", "seeds", "solve_batch",
-           "solve_frames", "strain_prior_factor", "summarise", "summarise_batch", "track_step", "with_extraction"]
+__all__ = ["BatchPolicy", "COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX",
+           "DEFAULT_STRAIN_PRIOR", "Estimate", "FrameSummary", "MAX_STEPS", "MEMORY_FRACTION", "Problem",
+           "ReconstructConfig", "Result", "Tracker", "available_memory", "check_contour_cost", "check_memory",
+           "configured", "constant_strain_grid", "final_solve", "grid_search", "lift_matrix", "make_problem", "masked",
+           "memory_estimate", "objective_and_tip", "objective_residual", "reconstruct", "reconstruct_sequence",
+           "screen", "seeds", "solve_batch", "solve_frames", "solve_in_slots", "strain_prior_factor", "summarise",
+           "summarise_batch", "track_step", "with_extraction"]
