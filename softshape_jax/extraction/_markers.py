@@ -72,8 +72,8 @@ def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop:
     bright += int(level) + 1
     level = dark + _BAND_LEVEL * (bright - dark)
     band_binary = _without_specks(((grey[crop] > level) & arm).astype(np.uint8), min_band_px, connectivity=8)
-    # A band's zone takes in the partly covered pixels at its rim (so the tube segments on either side of a band
-    # do not join along the outline) and the pieces a thin far band breaks into.
+    # A band's zone (the band grown by one pixel) joins the pieces a thin far band breaks into; grown further, it
+    # would swallow the short tube segment between a far band and the tip's face and merge the two.
     zone_binary = cv2.dilate(band_binary, _ZONE) & arm
     count, zone, _, zone_centres = cv2.connectedComponentsWithStats(zone_binary, connectivity=8)
     tube_labels, tube_centres = _pieces((arm & (zone == 0)).astype(np.uint8), 4 * min_band_px, connectivity=4)
