@@ -216,17 +216,19 @@ def test_help_runs_as_a_real_subprocess():
         assert command in done.stdout
 
 
-def _python(code: str, **options) -> subprocess.CompletedProcess:
+def _python(code: str, *, interruptible: bool = False) -> subprocess.CompletedProcess:
     """``code`` run by a fresh Python (nothing imported yet), its output captured."""
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, **options)
+    argv = _interruptible("-c", code) if interruptible else [sys.executable, "-c", code]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=300)
 
 
-def _interruptible() -> None:
-    """A child's Ctrl-C as on a terminal: a shell starts background jobs (a test run among them) with SIGINT
-    ignored, and children inherit that; Python then never raises KeyboardInterrupt."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+def _interruptible(*argv: str) -> list[str]:
+    """``python ARGV`` with Ctrl-C as on a terminal: a shell starts background jobs (a test run among them) with
+    SIGINT ignored, which children inherit (then Python never raises KeyboardInterrupt); a small launcher puts the
+    default back and execs (no ``preexec_fn``: forking a multithreaded process may deadlock)."""
+    launcher = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+                "os.execv(sys.executable, [sys.executable] + sys.argv[1:])")
+    return [sys.executable, "-c", launcher, *argv]
 
 
 def test_help_of_every_command_loads_no_jax():
@@ -651,9 +653,8 @@ def test_a_real_ctrl_c_while_rendering_exits_130_with_one_line_and_writes_nothin
     import time
 
     out = tmp_path / "sim"
-    running = subprocess.Popen([sys.executable, "-m", "softshape_jax.cli", "simulate", str(out), "--grid", "6",
-                                "--images"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               preexec_fn=_interruptible)
+    running = subprocess.Popen(_interruptible("-m", "softshape_jax.cli", "simulate", str(out), "--grid", "6",
+                                              "--images"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         while running.poll() is None and not list(tmp_path.glob(".sim.*/images/*.jpg")):
             time.sleep(0.01)
@@ -680,6 +681,6 @@ def test_a_ctrl_c_that_python_would_only_report_still_ends_the_command():
         "    for _ in range(6000):  # the signal sent again ends this loop long before it runs out\n"
         "        time.sleep(0.01)\n"
         "cli._cmd_simulate = work\n"
-        "sys.exit(cli.main(['simulate', 'unused']))\n", preexec_fn=_interruptible)
+        "sys.exit(cli.main(['simulate', 'unused']))\n", interruptible=True)
     assert done.returncode == 130, done.stderr
     assert done.stderr.strip() == "softshape: interrupted", done.stderr
