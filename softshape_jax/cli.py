@@ -75,7 +75,7 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
 
         shapes = backbones_figure(result, dataset.arm.length_mm, figures / "shapes_3d.png", title=chosen.name)
         print(f"wrote {shapes}")
-        if any(i is not None or m is not None for i, m in zip(dataset.images, dataset.masks, strict=True)):
+        if dataset.pictured.any():
             _write_overlays(dataset, figures / "overlays", extraction.frames if extraction else None, result)
 
 
@@ -130,7 +130,7 @@ def _write_overlays(dataset, folder: Path, frames, result=None) -> None:
     if result is not None:
         s_mm = np.linspace(0.0, dataset.arm.length_mm, 60)
         envelopes = np.asarray(dataset.camera.project(silhouette(result.poses(s_mm), dataset.arm.radius_mm)))
-    pictured = [k for k in range(dataset.num_frames) if dataset.images[k] is not None or dataset.masks[k] is not None]
+    pictured = np.flatnonzero(dataset.pictured)
     for index in tqdm(pictured, desc="overlay", unit="frame", disable=not _interactive()):
         frame = frames[index] if frames else None
         image = read_image(dataset.images[index] or dataset.masks[index])

@@ -155,10 +155,10 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
     raw = copy.deepcopy(dataset.raw)
     frames: list[FrameExtraction | None] = []
     filled = np.zeros(dataset.num_frames, dtype=bool)
+    pictured = dataset.pictured
     for index in tqdm(range(dataset.num_frames), desc="extract", unit="frame", disable=not progress):
-        pictured = dataset.images[index] is not None or dataset.masks[index] is not None
-        keep = dataset.has_edges[index] and not (replace and pictured)
-        if keep and not (outlines and pictured):
+        keep = dataset.has_edges[index] and not (replace and pictured[index])
+        if keep and not (outlines and pictured[index]):
             frames.append(None)
             continue
         frame = _extract_file(dataset.images[index], dataset.masks[index], dataset, base_px, config)

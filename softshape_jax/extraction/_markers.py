@@ -116,20 +116,25 @@ def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop:
 
 def _without_specks(binary: np.ndarray, min_area: int, connectivity: int) -> np.ndarray:
     """``binary`` without its connected pieces of fewer than ``min_area`` pixels."""
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=connectivity)
-    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
-    keep[0] = False
+    labels, keep, _ = _large_pieces(binary, min_area, connectivity)
     return keep.astype(np.uint8)[labels]
 
 
 def _pieces(binary: np.ndarray, min_area: int, connectivity: int) -> tuple[np.ndarray, np.ndarray]:
     """The connected pieces of ``binary`` of at least ``min_area`` pixels: labels ``(H, W)`` (1, 2, ...; 0
     elsewhere) and their centroids ``(1 + pieces, 2)`` (row 0 unused)."""
-    count, labels, stats, centres = cv2.connectedComponentsWithStats(binary, connectivity=connectivity)
-    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
-    keep[0] = False
+    labels, keep, centres = _large_pieces(binary, min_area, connectivity)
     renumbered = np.where(keep, np.cumsum(keep), 0).astype(np.int32)
     return renumbered[labels], np.concatenate([centres[:1], centres[keep]])
+
+
+def _large_pieces(binary: np.ndarray, min_area: int, connectivity: int):
+    """OpenCV's labels of ``binary``, which of them have ``min_area`` pixels or more (the background never), and
+    their centroids."""
+    _, labels, stats, centres = cv2.connectedComponentsWithStats(binary, connectivity=connectivity)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
+    keep[0] = False
+    return labels, keep, centres
 
 
 def _median(counts: np.ndarray) -> float | None:

@@ -92,6 +92,12 @@ class Dataset:
         return tuple(files + [file for file in self.images + self.masks if file is not None])
 
     @property
+    def pictured(self) -> np.ndarray:
+        """``(F,)`` bool: the frames that have an image or a mask (what extraction and the contour cost read)."""
+        return np.array([image is not None or mask is not None for image, mask in zip(self.images, self.masks,
+                                                                                       strict=True)], dtype=bool)
+
+    @property
     def num_frames(self) -> int:
         return len(self.frame_ids)
 

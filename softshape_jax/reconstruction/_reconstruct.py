@@ -55,7 +55,7 @@ def check_contour_cost(dataset: Any, cost: str) -> None:
     or a mask: there is no outline to fit. Plain arrays and the markers cost pass."""
     if cost == "markers" or not hasattr(dataset, "images"):
         return
-    if all(image is None and mask is None for image, mask in zip(dataset.images, dataset.masks, strict=True)):
+    if not dataset.pictured.any():
         raise InputError(f"cost {cost} fits the arm's outline, and no frame has an image or a mask",
                          file=str(dataset.file))
 
