@@ -239,7 +239,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     _check_output_folder(Path(args.out), [dataset.path])
     start = time.perf_counter()
     found = calibrate(dataset, args.basis, _reconstruct_config(args), progress=_interactive())
-    out = save_dataset(dataset, args.out, base_pose=found.base_pose)
+    for camera_id, pose in (found.camera_poses or {None: found.base_pose}).items():
+        dataset = dataset.with_base_pose(pose, camera_id)
+    out = save_dataset(dataset, args.out)
     write_json_atomically(found.to_json(), out / "calibration.json")
     tracker = (f", tracker tip-edge RMS {found.tracker_rms_px:.3f} px" if found.X_mag_cam is not None
                else ", no tracker data")
@@ -271,7 +273,8 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 
     _check_output_folder(Path(args.out))
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
-                       seed=args.seed, profile=args.profile, images=args.images, image_noise=args.image_noise)
+                       seed=args.seed, profile=args.profile, images=args.images, image_noise=args.image_noise,
+                       cameras=args.cameras)
     out = simulate(args.out, config, force=args.force, progress=_interactive())
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
@@ -463,6 +466,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--profile", default="rising", choices=["rising", "falling"],
                      help="stiffness profile: bending grows towards the tip (the BR2-like arm) or towards the base")
     sim.add_argument("--images", action="store_true", help="also render a JPEG image per frame")
+    sim.add_argument("--cameras", type=_positive_int, default=1,
+                     help="cameras around the base; more than 1 simulates an arm that bends in every direction, "
+                          "seen by all of them (the several-camera form)")
     sim.add_argument("--image-noise", type=_non_negative_float, default=3.0,
                      help="grey-level noise of the images (standard deviation)")
     sim.add_argument("--force", action="store_true",

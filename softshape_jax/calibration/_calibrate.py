@@ -36,6 +36,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .._errors import InputError
+from ..camera import Rig, rig_from_base_poses
 from ..geometry import se3_exp
 from ..model import Basis, poses_single, silhouette
 from ..model import basis as make_basis
@@ -74,7 +75,10 @@ class Calibration:
         X_tip_sen: ``(4, 4)`` sensor-from-tip, or None.
         tracker_rms_px: reprojection RMS of the transformed readings' tip edges, or None.
         base_pose_estimated: True when ``base_pose`` was estimated from the frames, False when the dataset's own
-            was kept (it had one, and :func:`calibrate` does not re-estimate a known pose).
+            was kept (it had one, and :func:`calibrate` does not re-estimate a known pose); for several cameras,
+            True when any camera's was estimated.
+        camera_poses: for a several-camera dataset, camera id -> that camera's ``(4, 4)`` base pose (the first
+            is ``base_pose``); None for one camera.
     """
 
     base_pose: np.ndarray
@@ -83,10 +87,13 @@ class Calibration:
     X_tip_sen: np.ndarray | None = None
     tracker_rms_px: float | None = None
     base_pose_estimated: bool = False
+    camera_poses: dict[str, np.ndarray] | None = None
 
     def to_json(self) -> dict:
         doc = {"base_pose": self.base_pose.tolist(), "base_pose_estimated": self.base_pose_estimated,
                "base_rms_px": self.base_rms_px}
+        if self.camera_poses is not None:
+            doc["camera_poses"] = {camera_id: pose.tolist() for camera_id, pose in self.camera_poses.items()}
         if self.X_mag_cam is not None:
             doc.update(X_mag_cam=self.X_mag_cam.tolist(), X_tip_sen=self.X_tip_sen.tolist(),
                        tracker_rms_px=self.tracker_rms_px)
@@ -164,40 +171,63 @@ def _roll(pose: np.ndarray, angle: float) -> np.ndarray:
     return pose @ np.asarray(se3_exp(jnp.asarray([angle, 0.0, 0.0, 0.0, 0.0, 0.0])))
 
 
-def _moved_frame_residual(a: jax.Array, data) -> jax.Array:
-    """One frame's objective residuals with its base pose moved to ``X0 exp(xi)``; ``data = (xi, model, prior,
-    frame)``."""
-    xi, model, prior, frame = data
-    return objective_residual(a, (model, prior, frame._replace(base_pose=_perturbed(frame.base_pose, xi))))
+def _moved_poses(base_poses: jax.Array, xi: jax.Array, free: tuple[int, ...]) -> jax.Array:
+    """Base poses ``(V, 4, 4)`` with those of the cameras ``free`` moved to ``X0_v exp(xi_k)``."""
+    for k, view in enumerate(free):
+        base_poses = base_poses.at[view].set(_perturbed(base_poses[view], xi[6 * k:6 * k + 6]))
+    return base_poses
 
 
-def _reduced_residual(xi: jax.Array, data, loss: str) -> jax.Array:
-    """Variable projection: every frame's residuals ``(F * m,)`` at its coefficients re-solved for the base pose
-    ``X0 exp(xi)``; ``data = (model, prior, options, frames, starts)``, each frame solved with ``loss``.
+def _moved_cameras(model, frame, base_poses: jax.Array, xi: jax.Array, free: tuple[int, ...]):
+    """``model`` and ``frame`` with the base poses ``(V, 4, 4)`` of the cameras ``free`` (view indices, static)
+    moved to ``X0_v exp(xi_k)``, ``xi`` ``(6 K,)``: the frame's base pose is the first camera's, a rig's
+    transforms follow from all of them."""
+    base_poses = _moved_poses(base_poses, xi, free)
+    if isinstance(model.camera, Rig):
+        model = dataclasses.replace(model, camera=Rig(model.camera.cameras,
+                                                      base_poses @ jnp.linalg.inv(base_poses[0])))
+    return model, frame._replace(base_pose=base_poses[0])
+
+
+def _moved_frame_residual(a: jax.Array, data, free: tuple[int, ...]) -> jax.Array:
+    """One frame's objective residuals with the cameras ``free`` moved (:func:`_moved_cameras`); ``data = (xi,
+    model, prior, frame, base_poses)``."""
+    xi, model, prior, frame, base_poses = data
+    model, frame = _moved_cameras(model, frame, base_poses, xi, free)
+    return objective_residual(a, (model, prior, frame))
+
+
+def _reduced_residual(xi: jax.Array, data, loss: str, free: tuple[int, ...]) -> jax.Array:
+    """Variable projection: every frame's residuals ``(F * m,)`` at its coefficients re-solved for the base
+    poses of the cameras ``free`` moved by ``xi`` ``(6 K,)``; ``data = (model, prior, options, frames, starts,
+    base_poses)``, each frame solved with ``loss``.
 
     Its Jacobian in ``xi`` comes from the inner solves' implicit adjoint with the Gauss-Newton Hessian:
     ``dr/dxi = J_xi + J_a da*/dxi`` with ``da*/dxi = -(J_a^T J_a)^+ d(J_a^T r)/dxi``, Kaufman's projected Jacobian
     ``(I - J_a J_a^+) J_xi`` plus the second-order term of the residuals left at the optimum.
     """
-    model, prior, options, frames, starts = data
+    model, prior, options, frames, starts, base_poses = data
+    residual = functools.partial(_moved_frame_residual, free=free)
 
     def solved(a, frame):
-        return levenberg_marquardt(_moved_frame_residual, a, (xi, model, prior, frame), options, max_iterations=30,
+        return levenberg_marquardt(residual, a, (xi, model, prior, frame, base_poses), options, max_iterations=30,
                                    loss=loss, adjoint="gauss_newton").residuals
 
     return jax.vmap(solved)(starts, frames).reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))
-def _joint_solution(data, *, max_iterations: int, loss: str):
-    return levenberg_marquardt(functools.partial(_reduced_residual, loss=loss), jnp.zeros(6), data, data[2],
-                               max_iterations=max_iterations, loss=loss)
+@functools.partial(jax.jit, static_argnames=("max_iterations", "loss", "free"))
+def _joint_solution(data, *, max_iterations: int, loss: str, free: tuple[int, ...]):
+    return levenberg_marquardt(functools.partial(_reduced_residual, loss=loss, free=free), jnp.zeros(6 * len(free)),
+                               data, data[2], max_iterations=max_iterations, loss=loss)
 
 
 def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.ndarray, config: ReconstructConfig,
-               outlines: list | None, max_iterations: int = 40) -> np.ndarray:
-    """``X0`` and every frame's coefficients together, by variable projection, with ``config``'s objective
-    (cost, loss, integrator); returns ``X0``.
+               outlines: list | None, max_iterations: int = 40, free: tuple[int, ...] = (0,)) -> np.ndarray:
+    """The base poses of the cameras ``free`` (view indices; the one camera of a one-camera dataset) and every
+    frame's coefficients together, by variable projection, with ``config``'s objective (cost, loss,
+    integrator); ``start`` ``(4, 4)`` for one camera, ``(V, 4, 4)`` every camera's base pose for several.
+    Returns the base poses, as ``start``.
 
     The joint problem is block-structured (six shared unknowns, ``n`` per frame), so it is solved on the base
     pose alone: the package's Levenberg-Marquardt minimises the reduced residual (:func:`_reduced_residual`),
@@ -210,12 +240,14 @@ def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.
     """
     # Equal marker weights, not the tip-heavy default: the base's roll shows in the bending plane near the base
     # (measured on three simulated 10x10 sets: 1.46 / 2.45 / 2.02 deg -> 0.06 / 1.90 / 0.85 deg).
-    problem, frames = make_problem(dataset, basis_, config, base_pose=start, weights=np.ones(dataset.num_markers),
-                                   outlines=outlines)
+    poses = jnp.asarray(start).reshape(-1, 4, 4)
+    camera = rig_from_base_poses([view.camera for view in dataset.views], list(poses)) if poses.shape[0] > 1 else None
+    problem, frames = make_problem(dataset, basis_, config, camera=camera, base_pose=poses[0],
+                                   weights=np.ones(dataset.num_markers), outlines=outlines)
     frames = jax.tree_util.tree_map(jnp.asarray, frames)
-    data = (problem.model, problem.prior, problem.options, frames, jnp.asarray(coefficients))
-    solution = _joint_solution(data, max_iterations=max_iterations, loss=config.loss)
-    return np.asarray(_perturbed(jnp.asarray(start), solution.x))
+    data = (problem.model, problem.prior, problem.options, frames, jnp.asarray(coefficients), poses)
+    solution = _joint_solution(data, max_iterations=max_iterations, loss=config.loss, free=free)
+    return np.asarray(_moved_poses(poses, solution.x, free)).reshape(np.shape(start))
 
 
 def calibrate_base_pose(dataset: Any, basis: str | Basis = "poly3", config: ReconstructConfig | None = None, *,
@@ -236,6 +268,60 @@ def calibrate_base_pose(dataset: Any, basis: str | Basis = "poly3", config: Reco
     pose = candidates[int(np.argmin(costs))]
     pose, coefficients = _bend_positive(dataset, basis_, pose, config, outlines)
     return _joint_fit(dataset, basis_, pose, coefficients, config, outlines)
+
+
+def calibrate_camera_poses(dataset: Any, basis: str | Basis = "poly3", config: ReconstructConfig | None = None
+                           ) -> np.ndarray:
+    """Every camera's base pose ``(V, 4, 4)`` of a several-camera dataset: the poses it gives are kept, the
+    others (``null``) estimated, so that the cameras' relative poses come out too.
+
+    1. The first camera's pose, when unknown, as for one camera (:func:`calibrate_base_pose` on its view).
+    2. Its reconstructions, in the base frame, place each other unknown camera: the base position and tangent
+       from that camera's own edges (as step 1 starts), the roll about the tangent as the cheapest of
+       ``ROLL_CANDIDATES`` reprojections of the fixed shapes (the shapes, unlike the edges alone, fix it), then
+       all six degrees of freedom by least squares over every frame.
+    3. Every unknown pose jointly with every frame's coefficients over all views (variable projection, as
+       :func:`calibrate_base_pose` ends).
+    """
+    config = ReconstructConfig() if config is None else config
+    basis_ = basis if isinstance(basis, Basis) else make_basis(basis, dataset.arm)
+    views = dataset.views
+    free = tuple(v for v, view in enumerate(views) if view.base_pose is None)
+    first = dataset.view(dataset.camera_ids[0])
+    pose = calibrate_base_pose(first, basis_, config) if 0 in free else views[0].base_pose
+    poses = [pose] + [view.base_pose for view in views[1:]]
+    if free and free != (0,):
+        result = reconstruct(first, basis_, config, base_pose=pose)
+        usable = np.asarray(result.converged)
+        shapes = np.linalg.inv(pose) @ np.asarray(result.poses(dataset.markers_s_mm))[usable]  # base frame
+        for v in (v for v in free if v > 0):
+            poses[v] = _place_camera(dataset.view(views[v].id), shapes, usable)
+    if not free:
+        return np.stack(poses)
+    joint = dataset
+    for view, placed in zip(views, poses, strict=True):
+        joint = joint.with_base_pose(placed, view.id)
+    coefficients = np.nan_to_num(np.asarray(reconstruct(joint, basis_, config).coefficients))
+    return _joint_fit(joint, basis_, np.stack(poses), coefficients, config, None, free=free)
+
+
+def _place_camera(view: Any, shapes: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    """Camera-from-base ``(4, 4)`` of the one-camera dataset ``view`` that best reprojects known shapes: the
+    markers' base-frame poses ``(U, M, 4, 4)`` of its frames ``usable`` ``(F,)``."""
+    start = _base_only_fit(view, initial_base_pose(view))
+    observed = jnp.asarray(view.observed[usable])  # (U, M, 2)
+    target = jnp.asarray(view.observations[usable])  # (U, M, 2, 2)
+    camera, radius, markers = view.camera, view.arm.radius_mm, jnp.asarray(shapes)
+
+    def residual(xi, pose):
+        predicted = camera.project(silhouette(_perturbed(pose, xi) @ markers, radius))  # (U, M, 2, 2)
+        return jnp.where(observed[..., None] & jnp.isfinite(predicted), predicted - target, 0.0).reshape(-1)
+
+    candidates = [_roll(start, angle) for angle in np.linspace(0.0, 2 * np.pi, ROLL_CANDIDATES, endpoint=False)]
+    costs = [float(jnp.sum(residual(jnp.zeros(6), jnp.asarray(c)) ** 2)) for c in candidates]
+    best = jnp.asarray(candidates[int(np.argmin(costs))])
+    solution = jax.jit(lambda pose: levenberg_marquardt(residual, jnp.zeros(6), pose, max_iterations=100))(best)
+    return np.asarray(_perturbed(best, solution.x))
 
 
 def _bend_positive(dataset: Any, basis_: Basis, pose: np.ndarray, config: ReconstructConfig,
@@ -430,19 +516,26 @@ def calibrate(dataset: Any, basis: str | Basis = "poly3", config: ReconstructCon
     if outlines is None:
         check_contour_cost(dataset, config.cost)
         dataset, outlines = with_extraction(dataset, contour=config.cost != "markers", progress=progress)
-    estimated = dataset.base_pose is None
+    estimated = any(view.base_pose is None for view in dataset.views)
     tracked = bool(np.asarray(dataset.has_tracker).any())
+    camera_poses = None
     with tqdm(total=1 + tracked, desc="calibrate", unit="stage", disable=not progress) as bar:
         bar.set_postfix_str("base pose")
-        base_pose = (calibrate_base_pose(dataset, basis, config, outlines=outlines) if estimated
-                     else np.asarray(dataset.base_pose))
-        result = reconstruct(dataset, basis, config, base_pose=base_pose, outlines=outlines)
+        if dataset.camera_id is not None:
+            camera_poses = dict(zip(dataset.camera_ids, calibrate_camera_poses(dataset, basis, config), strict=True))
+            for camera_id, pose in camera_poses.items():
+                dataset = dataset.with_base_pose(pose, camera_id)
+        elif estimated:
+            dataset = dataset.with_base_pose(calibrate_base_pose(dataset, basis, config, outlines=outlines))
+        base_pose = np.asarray(dataset.base_pose)
+        result = reconstruct(dataset, basis, config, outlines=outlines)
         base_rms = float(np.sqrt(np.nanmean(np.asarray(result.rms_px) ** 2)))
         bar.update()
+        found = Calibration(base_pose, base_rms, base_pose_estimated=estimated, camera_poses=camera_poses)
         if not tracked:
-            return Calibration(base_pose, base_rms, base_pose_estimated=estimated)
+            return found
         bar.set_postfix_str("tracker")
         _check_tracker_data(dataset)
         mag, sen, tracker_rms = _tracker_transforms(dataset, base_pose, result, config)
         bar.update()
-    return Calibration(base_pose, base_rms, mag, sen, tracker_rms, base_pose_estimated=estimated)
+    return dataclasses.replace(found, X_mag_cam=mag, X_tip_sen=sen, tracker_rms_px=tracker_rms)

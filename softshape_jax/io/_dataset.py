@@ -35,6 +35,32 @@ _QUATERNION_NORM_TOL = 1e-3
 _KEEP: Any = object()
 
 
+class View(NamedTuple):
+    """One camera of a several-camera dataset beyond the first, and what it saw in each of the ``F`` frames.
+
+    Attributes:
+        id: the camera's ``id``.
+        camera: its camera model.
+        camera_spec: its entry of ``cameras`` as written (``id`` and ``base_pose`` included).
+        base_pose: ``(4, 4)`` this camera's camera-from-base transform, or None when it must be calibrated.
+        observations: ``(F, M, 2, 2)`` edge pixels as :attr:`Dataset.observations` (0 where not observed; a
+            frame without this view observes nothing).
+        observed: ``(F, M, 2)`` bool.
+        has_edges: ``(F,)`` bool, False where the view gives no ``left_px``/``right_px``.
+        images, masks: ``F`` absolute paths or None.
+    """
+
+    id: str
+    camera: Any
+    camera_spec: dict
+    base_pose: np.ndarray | None
+    observations: np.ndarray
+    observed: np.ndarray
+    has_edges: np.ndarray
+    images: tuple[Path | None, ...]
+    masks: tuple[Path | None, ...]
+
+
 @dataclasses.dataclass(frozen=True, eq=False, repr=False)
 class Dataset:
     """A validated dataset, the solver's input: ``F`` frames, ``M`` markers; arrays are float64 unless noted.
@@ -59,6 +85,10 @@ class Dataset:
         inputs: actuation input name -> ``(F,)`` values, NaN for frames without that input.
         raw: the parsed dataset.json as read (unknown keys included); ``save_dataset`` writes it back with the
             typed fields above taking precedence.
+        camera_id: the first camera's ``id`` in a several-camera dataset (``cameras``), None in the one-camera
+            form. The fields above (camera, base pose, edges, images, masks) are then the first camera's, whose
+            frame results and the tracker refer to.
+        more_views: the other cameras of a several-camera dataset, in file order (empty for one camera).
     """
 
     path: Path
@@ -78,6 +108,8 @@ class Dataset:
     has_tracker: np.ndarray
     inputs: dict[str, np.ndarray]
     raw: dict
+    camera_id: str | None = None
+    more_views: tuple[View, ...] = ()
 
     @property
     def file(self) -> Path:
@@ -86,10 +118,49 @@ class Dataset:
 
     @property
     def input_files(self) -> tuple[Path, ...]:
-        """The files this dataset is read from: its dataset.json, its camera file, its frames' images and masks."""
-        camera = self.camera_spec.get("file")
-        files = [self.file] + ([self.path / camera] if isinstance(camera, str) else [])
-        return tuple(files + [file for file in self.images + self.masks if file is not None])
+        """The files this dataset is read from: its dataset.json, its cameras' files, its frames' images and
+        masks."""
+        files = [self.file]
+        for spec, images, masks in [(self.camera_spec, self.images, self.masks)] + [
+                (view.camera_spec, view.images, view.masks) for view in self.more_views]:
+            camera = spec.get("file")
+            files += ([self.path / camera] if isinstance(camera, str) else []) + [
+                file for file in images + masks if file is not None]
+        return tuple(files)
+
+    @property
+    def camera_ids(self) -> tuple[str, ...]:
+        """The cameras' ids, first camera first (empty in the one-camera form)."""
+        return () if self.camera_id is None else (self.camera_id, *(view.id for view in self.more_views))
+
+    @property
+    def views(self) -> tuple[View, ...]:
+        """Every camera's :class:`View`, the first camera's included (one, without an id, in the one-camera
+        form)."""
+        first = View(self.camera_id, self.camera, self.camera_spec, self.base_pose, self.observations,
+                     self.observed, self.has_edges, self.images, self.masks)
+        return (first, *self.more_views)
+
+    def view(self, camera_id: str) -> Dataset:
+        """The one-camera dataset of what camera ``camera_id`` saw (its base pose, edges, images and masks at
+        frame level; poses in its own frame), e.g. to reconstruct from one view alone.
+
+        Raises:
+            InputError: no camera has that id.
+        """
+        if camera_id not in self.camera_ids:
+            raise InputError(f"no camera has the id {camera_id!r} (the cameras are "
+                             f"{', '.join(map(repr, self.camera_ids)) or 'none: a one-camera dataset'})",
+                             file=str(self.file), key="cameras")
+        view = self.views[self.camera_ids.index(camera_id)]
+        spec = {name: x for name, x in view.camera_spec.items() if name not in ("id", "base_pose")}
+        raw = {name: x for name, x in self.raw.items() if name != "cameras"}
+        raw.update(camera=spec, base_pose=None if view.base_pose is None else view.base_pose.tolist(),
+                   frames=[_frame_of_view(frame, camera_id) for frame in self.raw["frames"]])
+        return dataclasses.replace(self, camera=view.camera, camera_spec=spec, base_pose=view.base_pose,
+                                   observations=view.observations, observed=view.observed,
+                                   has_edges=view.has_edges, images=view.images, masks=view.masks, raw=raw,
+                                   camera_id=None, more_views=())
 
     @property
     def pictured(self) -> np.ndarray:
@@ -105,22 +176,37 @@ class Dataset:
     def num_markers(self) -> int:
         return len(self.markers_s_mm)
 
-    def with_base_pose(self, base_pose: Any) -> Dataset:
-        """A copy with ``base_pose`` (``(4, 4)`` array-like, or None) in place of the current one.
+    def with_base_pose(self, base_pose: Any, camera_id: str | None = None) -> Dataset:
+        """A copy with ``base_pose`` (``(4, 4)`` array-like, or None) in place of the current one: the first
+        camera's, or that of the camera ``camera_id`` of a several-camera dataset.
 
         Raises:
-            InputError: ``base_pose`` is not a rigid transform.
+            InputError: ``base_pose`` is not a rigid transform, or no camera has the id ``camera_id``.
         """
-        if base_pose is None:
-            return dataclasses.replace(self, base_pose=None)
-        try:
-            pose = np.array(base_pose, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise InputError(f"expected a 4x4 matrix, got {base_pose!r:.60}", key="base_pose") from None
-        return dataclasses.replace(self, base_pose=_checked_pose(pose, _Where()))
+        pose = None if base_pose is None else _checked_pose(_matrix(base_pose), _Where())
+        if camera_id is None or camera_id == self.camera_id:
+            return dataclasses.replace(self, base_pose=pose)
+        if camera_id not in self.camera_ids:
+            self.view(camera_id)  # refuses, naming the cameras
+        return dataclasses.replace(self, more_views=tuple(view._replace(base_pose=pose) if view.id == camera_id
+                                                          else view for view in self.more_views))
 
     def __repr__(self) -> str:
         return f"Dataset({str(self.path)!r}, num_frames={self.num_frames}, num_markers={self.num_markers})"
+
+
+def _matrix(value: Any) -> np.ndarray:
+    try:
+        return np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"expected a 4x4 matrix, got {value!r:.60}", key="base_pose") from None
+
+
+def _frame_of_view(frame: dict, camera_id: str) -> dict:
+    """A several-camera frame of dataset.json as the one-camera frame of camera ``camera_id``'s view."""
+    one = {name: x for name, x in frame.items() if name != "views"}
+    one.update((frame.get("views") or {}).get(camera_id) or {})
+    return one
 
 
 def demo_folder() -> Path:
@@ -206,15 +292,21 @@ class _Where:
         return InputError(message, file=self.file, frame=self.frame, key=key)
 
 
-class _Frame(NamedTuple):
-    """One validated frame, before stacking."""
+class _Seen(NamedTuple):
+    """What one camera saw in one frame, validated."""
 
-    id: str
     uv: np.ndarray  # (M, 2, 2)
     observed: np.ndarray  # (M, 2) bool
     has_edges: bool
     image: Path | None
     mask: Path | None
+
+
+class _Frame(NamedTuple):
+    """One validated frame, before stacking."""
+
+    id: str
+    views: list[_Seen]  # one per camera, in the order of the dataset's cameras
     tracker_position_mm: np.ndarray  # (3,)
     tracker_quaternion_wxyz: np.ndarray  # (4,)
     has_tracker: bool
@@ -246,32 +338,84 @@ def _parse_dataset(doc: Any, folder: Path, where: _Where) -> Dataset:
         raise where.refuse("format", f"expected {DATASET_FORMAT!r}, got {_describe(doc['format'])}")
     _refuse_non_finite(doc, where)
     arm = _parse_arm(_required(doc, "arm", where), where)
-    camera_spec = _object(_required(doc, "camera", where), where, "camera")
-    camera = _load_camera(camera_spec, folder, where)
+    if "cameras" in doc:
+        cameras = _parse_cameras(doc, folder, where)
+    else:
+        camera_spec = _object(_required(doc, "camera", where), where, "camera")
+        cameras = [_CameraEntry(None, _load_camera(camera_spec, folder, where), camera_spec,
+                                _parse_base_pose(doc.get("base_pose"), where))]
     markers_s_mm = _parse_markers(_required(doc, "markers_s_mm", where), arm.length_mm, where)
-    base_pose = _parse_base_pose(doc.get("base_pose"), where)
-    frames = _parse_frames(_required(doc, "frames", where), len(markers_s_mm), folder, where)
-    _refuse_far_edges(frames, camera, where)
+    frames = _parse_frames(_required(doc, "frames", where), len(markers_s_mm), folder, where,
+                           [entry.id for entry in cameras] if "cameras" in doc else None)
+    for view, entry in enumerate(cameras):
+        _refuse_far_edges([frame.views[view] for frame in frames], [frame.id for frame in frames], entry,
+                          where)
+    first = _view(cameras[0], frames, 0)
     input_names = dict.fromkeys(name for frame in frames for name in frame.inputs)
     return Dataset(
         path=folder,
         arm=arm,
-        camera=camera,
-        camera_spec=camera_spec,
+        camera=first.camera,
+        camera_spec=first.camera_spec,
         markers_s_mm=markers_s_mm,
-        base_pose=base_pose,
+        base_pose=first.base_pose,
         frame_ids=tuple(frame.id for frame in frames),
-        observations=np.stack([frame.uv for frame in frames]),
-        observed=np.stack([frame.observed for frame in frames]),
-        has_edges=np.array([frame.has_edges for frame in frames]),
-        images=tuple(frame.image for frame in frames),
-        masks=tuple(frame.mask for frame in frames),
+        observations=first.observations,
+        observed=first.observed,
+        has_edges=first.has_edges,
+        images=first.images,
+        masks=first.masks,
         tracker_position_mm=np.stack([frame.tracker_position_mm for frame in frames]),
         tracker_quaternion_wxyz=np.stack([frame.tracker_quaternion_wxyz for frame in frames]),
         has_tracker=np.array([frame.has_tracker for frame in frames]),
         inputs={name: np.array([frame.inputs.get(name, np.nan) for frame in frames]) for name in input_names},
         raw=doc,
+        camera_id=cameras[0].id,
+        more_views=tuple(_view(entry, frames, view) for view, entry in enumerate(cameras) if view > 0),
     )
+
+
+class _CameraEntry(NamedTuple):
+    """One validated camera: its id (None in the one-camera form), model, object as written and base pose."""
+
+    id: str | None
+    camera: Any
+    spec: dict
+    base_pose: np.ndarray | None
+
+
+def _parse_cameras(doc: dict, folder: Path, where: _Where) -> list[_CameraEntry]:
+    """The several-camera form's ``cameras`` list (dataset-format.md, "Several cameras")."""
+    for key in ("camera", "base_pose"):
+        if key in doc:
+            raise where.refuse(key, "a dataset has either camera (with base_pose) or cameras, never both; "
+                                    "with cameras, each camera has its own base_pose")
+    value = doc["cameras"]
+    if not isinstance(value, list) or not value:
+        raise where.refuse("cameras", f"expected a non-empty list of cameras, got {_describe(value)}")
+    entries: list[_CameraEntry] = []
+    for index, item in enumerate(value):
+        key = f"cameras[{index}]"
+        spec = _object(item, where, key)
+        camera_id = _required(spec, "id", where, f"{key}.")
+        if not isinstance(camera_id, str) or not camera_id:
+            raise where.refuse(f"{key}.id", f"expected a non-empty string, got {_describe(camera_id)}")
+        if camera_id in [entry.id for entry in entries]:
+            raise where.refuse(f"{key}.id", f"{camera_id!r} is already the id of another camera")
+        model_spec = {name: x for name, x in spec.items() if name not in ("id", "base_pose")}
+        camera = _load_camera(model_spec, folder, where, prefix=key)
+        entries.append(_CameraEntry(camera_id, camera, spec,
+                                    _parse_base_pose(spec.get("base_pose"), where, f"{key}.base_pose")))
+    return entries
+
+
+def _view(entry: _CameraEntry, frames: list[_Frame], view: int) -> View:
+    """One camera's view of every frame, stacked."""
+    seen = [frame.views[view] for frame in frames]
+    return View(id=entry.id, camera=entry.camera, camera_spec=entry.spec, base_pose=entry.base_pose,
+                observations=np.stack([v.uv for v in seen]), observed=np.stack([v.observed for v in seen]),
+                has_edges=np.array([v.has_edges for v in seen]), images=tuple(v.image for v in seen),
+                masks=tuple(v.mask for v in seen))
 
 
 def _refuse_non_finite(doc: dict, where: _Where) -> None:
@@ -311,20 +455,21 @@ def _parse_arm(value: Any, where: _Where) -> Arm:
         raise where.refuse(err.key, err.reason) from None
 
 
-def _load_camera(spec: dict, folder: Path, where: _Where) -> Any:
+def _load_camera(spec: dict, folder: Path, where: _Where, prefix: str = "camera") -> Any:
     try:
         return load_camera(spec, base_dir=folder)
     except InputError as err:
-        raise _camera_refusal(err, where) from None
+        raise _camera_refusal(err, where, prefix) from None
 
 
-def _camera_refusal(err: InputError, where: _Where) -> InputError:
-    """Re-address a camera refusal to dataset.json, under a ``camera.`` key."""
+def _camera_refusal(err: InputError, where: _Where, prefix: str = "camera") -> InputError:
+    """Re-address a camera refusal to dataset.json, under the camera object's key (``camera.``, or
+    ``cameras[i].`` in the several-camera form)."""
     if err.file is not None and err.file != where.file:
         # The problem is inside the camera file: keep its own location in the message.
-        return where.refuse("camera.file", str(err))
-    key = err.key or "camera"
-    return where.refuse(key if key.startswith("camera") else f"camera.{key}", err.reason)
+        return where.refuse(f"{prefix}.file", str(err))
+    key = (err.key or "camera").removeprefix("camera").removeprefix(".")
+    return where.refuse(f"{prefix}.{key}" if key else prefix, err.reason)
 
 
 def _parse_markers(value: Any, length_mm: float, where: _Where) -> np.ndarray:
@@ -341,47 +486,51 @@ def _parse_markers(value: Any, length_mm: float, where: _Where) -> np.ndarray:
     return s_mm
 
 
-def _parse_base_pose(value: Any, where: _Where) -> np.ndarray | None:
+def _parse_base_pose(value: Any, where: _Where, key: str = "base_pose") -> np.ndarray | None:
     if value is None:
         return None
     ok = isinstance(value, list) and len(value) == 4 and all(
         isinstance(row, list) and len(row) == 4 and all(_is_number(x) for x in row) for row in value
     )
     if not ok:
-        raise where.refuse("base_pose", f"expected a 4x4 matrix of numbers or null, got {_describe(value)}")
-    return _checked_pose(np.array(value, dtype=np.float64), where)
+        raise where.refuse(key, f"expected a 4x4 matrix of numbers or null, got {_describe(value)}")
+    return _checked_pose(np.array(value, dtype=np.float64), where, key)
 
 
-def _checked_pose(pose: np.ndarray, where: _Where) -> np.ndarray:
+def _checked_pose(pose: np.ndarray, where: _Where, key: str = "base_pose") -> np.ndarray:
     """``pose`` itself if it is a finite rigid transform. Taken as given, never re-orthonormalised."""
     if pose.shape != (4, 4):
-        raise where.refuse("base_pose", f"expected a 4x4 matrix, got shape {pose.shape}")
+        raise where.refuse(key, f"expected a 4x4 matrix, got shape {pose.shape}")
     if not np.all(np.isfinite(pose)):
-        raise where.refuse("base_pose", "expected finite numbers, got NaN or infinity")
+        raise where.refuse(key, "expected finite numbers, got NaN or infinity")
     if not np.array_equal(pose[3], [0.0, 0.0, 0.0, 1.0]):
-        raise where.refuse("base_pose", f"expected the bottom row [0, 0, 0, 1], got {pose[3].tolist()}")
+        raise where.refuse(key, f"expected the bottom row [0, 0, 0, 1], got {pose[3].tolist()}")
     rotation = pose[:3, :3]
     error = np.abs(rotation.T @ rotation - np.eye(3)).max()
     det = np.linalg.det(rotation)
     if error > _ROTATION_TOL or abs(det - 1.0) > _ROTATION_TOL:
-        raise where.refuse("base_pose", f"the top-left 3x3 block is not a rotation: max |R^T R - I| = "
+        raise where.refuse(key, f"the top-left 3x3 block is not a rotation: max |R^T R - I| = "
                                         f"{error:.3g}, det R = {det:.9g}")
     return pose
 
 
-def _refuse_far_edges(frames: list[_Frame], camera: Any, where: _Where) -> None:
+def _refuse_far_edges(seen: list[_Seen], frame_ids: list[str], entry: _CameraEntry, where: _Where) -> None:
     """An edge more than one image size outside the image is a typo or a unit error, not an observation."""
+    camera = entry.camera
     size = np.array([camera.width, camera.height], np.float64)
-    for frame in frames:
-        far = frame.observed & np.any((frame.uv < -size) | (frame.uv > 2.0 * size - 1.0), axis=-1)
+    prefix = "" if entry.id is None else f"views.{entry.id}."
+    for view, frame_id in zip(seen, frame_ids, strict=True):
+        far = view.observed & np.any((view.uv < -size) | (view.uv > 2.0 * size - 1.0), axis=-1)
         if far.any():
             marker, side = (int(i) for i in np.argwhere(far)[0])
-            raise where.in_frame(frame.id).refuse(
-                f"{_SIDES[side]}[{marker}]", f"{frame.uv[marker, side].tolist()} lies more than one image size "
-                f"outside the {camera.width} x {camera.height} image")
+            raise where.in_frame(frame_id).refuse(
+                f"{prefix}{_SIDES[side]}[{marker}]", f"{view.uv[marker, side].tolist()} lies more than one "
+                f"image size outside the {camera.width} x {camera.height} image")
 
 
-def _parse_frames(value: Any, num_markers: int, folder: Path, where: _Where) -> list[_Frame]:
+def _parse_frames(value: Any, num_markers: int, folder: Path, where: _Where,
+                  camera_ids: list[str] | None) -> list[_Frame]:
+    """Every frame; ``camera_ids`` the several-camera form's cameras (None: the one-camera form)."""
     if not isinstance(value, list) or not value:
         raise where.refuse("frames", f"expected a non-empty list of frames, got {_describe(value)}")
     index_of_id: dict[str, int] = {}
@@ -396,28 +545,27 @@ def _parse_frames(value: Any, num_markers: int, folder: Path, where: _Where) -> 
         if frame_id in index_of_id:
             raise at_index.refuse("id", f"{frame_id!r} is already the id of frame #{index_of_id[frame_id]}")
         index_of_id[frame_id] = index
-        frames.append(_parse_frame(frame, num_markers, folder, where.in_frame(frame_id)))
+        frames.append(_parse_frame(frame, num_markers, folder, where.in_frame(frame_id), camera_ids))
     return frames
 
 
-def _parse_frame(frame: dict, num_markers: int, folder: Path, where: _Where) -> _Frame:
+def _parse_frame(frame: dict, num_markers: int, folder: Path, where: _Where, camera_ids: list[str] | None
+                 ) -> _Frame:
     """One frame. An optional key set to null counts as absent."""
-    edges = _parse_edges(frame, num_markers, where)
-    image = _parse_file(frame.get("image"), folder, where, "image")
-    mask = _parse_file(frame.get("mask"), folder, where, "mask")
-    if edges is None and image is None and mask is None:
-        raise where.refuse("image", "a frame without left_px/right_px needs an image or a mask to take its "
-                                    "edges from")
+    if camera_ids is None:
+        if frame.get("views") is not None:
+            raise where.refuse("views", "views need the several-camera form: a cameras list instead of camera")
+        views = [_parse_seen(frame, num_markers, folder, where, "")]
+        if not (views[0].has_edges or views[0].image or views[0].mask):
+            raise where.refuse("image", "a frame without left_px/right_px needs an image or a mask to take its "
+                                        "edges from")
+    else:
+        views = _parse_views(frame, num_markers, folder, where, camera_ids)
     tracker = _parse_tracker(frame.get("tracker"), where)
-    uv, observed = edges or (np.zeros((num_markers, 2, 2)), np.zeros((num_markers, 2), dtype=bool))
     position_mm, quaternion_wxyz = tracker or (np.zeros(3), np.zeros(4))
     return _Frame(
         id=frame["id"],
-        uv=uv,
-        observed=observed,
-        has_edges=edges is not None,
-        image=image,
-        mask=mask,
+        views=views,
         tracker_position_mm=position_mm,
         tracker_quaternion_wxyz=quaternion_wxyz,
         has_tracker=tracker is not None,
@@ -425,24 +573,56 @@ def _parse_frame(frame: dict, num_markers: int, folder: Path, where: _Where) -> 
     )
 
 
-def _parse_edges(frame: dict, num_markers: int, where: _Where) -> tuple[np.ndarray, np.ndarray] | None:
+def _parse_views(frame: dict, num_markers: int, folder: Path, where: _Where, camera_ids: list[str]
+                 ) -> list[_Seen]:
+    """A several-camera frame's ``views``, one entry per camera (an empty one where a camera saw nothing)."""
+    for key in (*_SIDES, "image", "mask"):
+        if frame.get(key) is not None:
+            raise where.refuse(key, f"with cameras, a frame's {key} goes into its views (views.<camera id>.{key})")
+    views = _object(_required(frame, "views", where), where, "views")
+    for camera_id in views:
+        if camera_id not in camera_ids:
+            raise where.refuse(f"views.{camera_id}", f"no camera has the id {camera_id!r} (the cameras are "
+                                                     f"{', '.join(map(repr, camera_ids))})")
+    seen = []
+    for camera_id in camera_ids:
+        view = views.get(camera_id)
+        view = {} if view is None else _object(view, where, f"views.{camera_id}")
+        seen.append(_parse_seen(view, num_markers, folder, where, f"views.{camera_id}."))
+    if not any(v.has_edges or v.image or v.mask for v in seen):
+        raise where.refuse("views", "no view of this frame has left_px/right_px, an image or a mask")
+    return seen
+
+
+def _parse_seen(view: dict, num_markers: int, folder: Path, where: _Where, prefix: str) -> _Seen:
+    """What one camera saw: a one-camera frame's (or a view's) edges, image and mask; keys named ``prefix`` +
+    key in refusals."""
+    edges = _parse_edges(view, num_markers, where, prefix)
+    uv, observed = edges or (np.zeros((num_markers, 2, 2)), np.zeros((num_markers, 2), dtype=bool))
+    return _Seen(uv, observed, edges is not None,
+                 _parse_file(view.get("image"), folder, where, f"{prefix}image"),
+                 _parse_file(view.get("mask"), folder, where, f"{prefix}mask"))
+
+
+def _parse_edges(frame: dict, num_markers: int, where: _Where, prefix: str = ""
+                 ) -> tuple[np.ndarray, np.ndarray] | None:
     """``(M, 2, 2)`` edge pixels and their ``(M, 2)`` mask, or None when the frame gives neither list."""
     given = [frame.get(side) is not None for side in _SIDES]
     if not any(given):
         return None
     if not all(given):
         present, missing = _SIDES if given[0] else _SIDES[::-1]
-        raise where.refuse(missing, f"{present} is given without {missing}: give both lists or neither")
+        raise where.refuse(prefix + missing, f"{present} is given without {missing}: give both lists or neither")
     uv = np.zeros((num_markers, 2, 2))
     observed = np.zeros((num_markers, 2), dtype=bool)
     for side, key in enumerate(_SIDES):
         entries = frame[key]
         if not isinstance(entries, list) or len(entries) != num_markers:
-            raise where.refuse(key, f"expected a list of {num_markers} entries (one per marker), "
-                                    f"got {_describe(entries)}")
+            raise where.refuse(prefix + key, f"expected a list of {num_markers} entries (one per marker), "
+                                             f"got {_describe(entries)}")
         for m, entry in enumerate(entries):
             if entry is not None:
-                uv[m, side] = _numbers(entry, where, f"{key}[{m}]", length=2, what="[u, v] or null")
+                uv[m, side] = _numbers(entry, where, f"{prefix}{key}[{m}]", length=2, what="[u, v] or null")
                 observed[m, side] = True
     return uv, observed
 
@@ -571,18 +751,29 @@ def _write_folder(dataset: Dataset, folder: Path, referenced_from: Path | None) 
         return Path(os.path.relpath(file.resolve(), referenced_from)).as_posix()
 
     doc = copy.deepcopy(dataset.raw)
-    doc["base_pose"] = None if dataset.base_pose is None else dataset.base_pose.tolist()
-    doc["camera"] = copy.deepcopy(dataset.camera_spec)
-    if isinstance(doc["camera"].get("file"), str):
-        doc["camera"]["file"] = place(dataset.path / doc["camera"]["file"])
-    for index, frame in enumerate(doc["frames"]):
-        for key, file in (("image", dataset.images[index]), ("mask", dataset.masks[index])):
-            if file is not None:
-                frame[key] = place(file)
-        if dataset.has_edges[index]:
-            for side, key in enumerate(_SIDES):
-                frame[key] = [uv[side].tolist() if seen[side] else None for uv, seen in
-                              zip(dataset.observations[index], dataset.observed[index], strict=True)]
+    several = dataset.camera_id is not None
+    if several:
+        doc["cameras"] = []
+    for view in dataset.views:
+        spec = copy.deepcopy(view.camera_spec)
+        if isinstance(spec.get("file"), str):
+            spec["file"] = place(dataset.path / spec["file"])
+        pose = None if view.base_pose is None else view.base_pose.tolist()
+        if several:
+            doc["cameras"].append({**spec, "base_pose": pose})
+        else:
+            doc.update(camera=spec, base_pose=pose)
+        for index, frame in enumerate(doc["frames"]):
+            target = frame.setdefault("views", {}).setdefault(view.id, {}) if several else frame
+            for key, file in (("image", view.images[index]), ("mask", view.masks[index])):
+                if file is not None:
+                    target[key] = place(file)
+            if view.has_edges[index]:
+                for side, key in enumerate(_SIDES):
+                    target[key] = [uv[side].tolist() if seen[side] else None for uv, seen in
+                                   zip(view.observations[index], view.observed[index], strict=True)]
+            if several and not target:
+                del frame["views"][view.id]
     text = json.dumps(doc, indent=1, allow_nan=False)
     (folder / "dataset.json").write_text(text + "\n", encoding="utf-8")
 

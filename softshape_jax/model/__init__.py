@@ -29,9 +29,12 @@ from ._forward import (
     DEFAULT_STEPS,
     Projection,
     ShapeModel,
+    edge_pixels,
     edge_points,
+    edge_visible,
     forward,
     make_model,
+    num_views,
     pixels_single,
     poses_single,
 )
@@ -48,7 +51,8 @@ from ._silhouette import silhouette
 __all__ = ["BASIS_FORMAT", "BR2", "CAP_SAMPLES", "CONTOUR_SAMPLES", "DEFAULT_STEPS", "DICTIONARIES", "FAMILIES",
            "MAX_OUTLINE_POINTS", "STRAIN_NAMES", "Arm", "Basis", "FrameData", "Outline", "Projection",
            "ShapeModel", "basis", "contour_pixels", "contour_residuals", "contour_s", "default_weights",
-           "dictionary_functions", "dictionary_weights", "edge_points", "edge_residuals",
-           "edge_residuals_from_poses", "forward", "load_basis", "make_model", "observation_counts",
+           "dictionary_functions", "dictionary_weights", "edge_pixels", "edge_points", "edge_residuals",
+           "edge_residuals_from_poses", "edge_visible", "forward", "load_basis", "make_model", "num_views",
+           "observation_counts",
            "observation_residuals", "outline_from_points", "pixels_single", "poses_single", "save_basis",
            "silhouette", "trainable_basis"]

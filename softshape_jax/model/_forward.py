@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from .._pytree import static_field
+from ..camera import Rig
 from ..geometry import INTEGRATORS, Grid, PieceGrid, integrate, make_grid, piece_grid
 from ._arm import Arm
 from ._bases import Basis
@@ -34,7 +35,9 @@ class ShapeModel:
     Attributes:
         arm: geometry and active strains (static).
         basis: the strain basis (pytree).
-        camera: a camera model (pytree) with ``project`` and ``visible``.
+        camera: a camera model (pytree) with ``project`` and ``visible``, or a :class:`~softshape_jax.camera.Rig`
+            of several (then poses are in the first camera's frame and every pixel array has each camera's
+            pixels in turn: ``V Q`` rows, view-major).
         grid: integration grid (a :class:`PieceGrid` for piecewise-constant bases integrated exactly); its
             query points are the ``Q`` arc lengths ``s_mm`` the model reports.
         integrator: ``"poe"``, ``"magnus2"`` or ``"magnus4"`` (static).
@@ -86,18 +89,45 @@ def edge_points(model: ShapeModel, poses: jax.Array) -> jax.Array:
     return silhouette(poses, model.arm.radius_mm)
 
 
+def num_views(model: ShapeModel) -> int:
+    """How many cameras the model projects into (1 for a plain camera)."""
+    return model.camera.num_views if isinstance(model.camera, Rig) else 1
+
+
+def _views(model: ShapeModel, poses: jax.Array) -> list[tuple[Any, jax.Array]]:
+    """Each camera with the cross-sections ``(..., 4, 4)`` (first camera's frame) moved into its own frame."""
+    if not isinstance(model.camera, Rig):
+        return [(model.camera, poses)]
+    return [(camera, transform @ poses) for camera, transform in zip(model.camera.cameras, model.camera.from_first,
+                                                                     strict=True)]
+
+
+def edge_pixels(model: ShapeModel, poses: jax.Array) -> jax.Array:
+    """Left/right edge pixels of cross-sections ``(Q, 4, 4)`` through every camera: ``(V Q, 2, 2)`` (each
+    camera's silhouette from its own centre, the spec's formula; view-major)."""
+    return jnp.concatenate([camera.project(silhouette(moved, model.arm.radius_mm))
+                            for camera, moved in _views(model, poses)])
+
+
+def edge_visible(model: ShapeModel, poses: jax.Array) -> jax.Array:
+    """Whether each of :func:`edge_pixels`'s points lies in its camera's view and image: ``(V Q, 2)``."""
+    return jnp.concatenate([camera.visible(silhouette(moved, model.arm.radius_mm))
+                            for camera, moved in _views(model, poses)])
+
+
 def pixels_single(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) -> jax.Array:
-    """Left/right edge pixels ``(Q, 2, 2)`` (``[marker, side, uv]``, side 0 left) for one frame."""
-    return model.camera.project(edge_points(model, poses_single(model, coefficients, base_pose)))
+    """Left/right edge pixels ``(V Q, 2, 2)`` (``[marker, side, uv]``, side 0 left; ``V = 1`` for one camera)
+    for one frame."""
+    return edge_pixels(model, poses_single(model, coefficients, base_pose))
 
 
 class Projection(NamedTuple):
     """What the forward model predicts for one or many frames.
 
     Attributes:
-        poses: ``(..., Q, 4, 4)`` camera-from-body poses at ``s_mm``.
-        pixels: ``(..., Q, 2, 2)`` left/right edge pixels ``[u, v]``.
-        visible: ``(..., Q, 2)`` whether each edge point lies in the camera's view and image.
+        poses: ``(..., Q, 4, 4)`` camera-from-body poses at ``s_mm`` (the first camera's, for a rig).
+        pixels: ``(..., V Q, 2, 2)`` left/right edge pixels ``[u, v]`` (``V = 1`` for one camera).
+        visible: ``(..., V Q, 2)`` whether each edge point lies in its camera's view and image.
     """
 
     poses: jax.Array
@@ -110,8 +140,7 @@ def forward(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) ->
 
     def single(a, x0):
         poses = poses_single(model, a, x0)
-        points = edge_points(model, poses)
-        return poses, model.camera.project(points), model.camera.visible(points)
+        return poses, edge_pixels(model, poses), edge_visible(model, poses)
 
     coefficients, base_pose = jnp.asarray(coefficients, jnp.float64), jnp.asarray(base_pose, jnp.float64)
     expected = model.basis.num_coefficients

@@ -10,17 +10,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._contour import Outline, contour_pixels, contour_residuals
-from ._forward import ShapeModel, edge_points, poses_single
+from ._forward import ShapeModel, edge_pixels, num_views, poses_single
 
 
 class FrameData(NamedTuple):
     """One frame's observations, as the residual sees them (all traced).
 
     Attributes:
-        pixels: ``(M, 2, 2)`` observed ``[marker, side, uv]``, 0 where unobserved.
-        observed: ``(M, 2)`` bool mask.
-        sqrt_weights: ``(M,)`` square roots of the marker weights.
-        base_pose: ``(4, 4)`` camera-from-base ``X0``.
+        pixels: ``(V M, 2, 2)`` observed ``[marker, side, uv]``, 0 where unobserved: each of the model's ``V``
+            cameras' ``M`` markers in turn (``V = 1`` for one camera).
+        observed: ``(V M, 2)`` bool mask.
+        sqrt_weights: ``(V M,)`` square roots of the marker weights.
+        base_pose: ``(4, 4)`` camera-from-base ``X0`` (the first camera's, for a rig).
         outline: the detected outline the contour is fitted to (:class:`Outline`), or None (markers only; a
             static choice: frames with and without one are different programs).
     """
@@ -38,7 +39,7 @@ def default_weights(markers_s_mm: np.ndarray, length_mm: float) -> np.ndarray:
 
 
 def edge_residuals(model: ShapeModel, coefficients: jax.Array, frame: FrameData) -> jax.Array:
-    """Weighted pixel residuals ``(M * 2 * 2,)``: ``sqrt(w_m) (P_k(X(s_m)) - y_k(s_m))``, 0 where unobserved.
+    """Weighted pixel residuals ``(V M * 2 * 2,)``: ``sqrt(w_m) (P_k(X(s_m)) - y_k(s_m))``, 0 where unobserved.
 
     ``model`` reports poses at the markers first (it may report more points after them, e.g. the tip).
     """
@@ -47,8 +48,8 @@ def edge_residuals(model: ShapeModel, coefficients: jax.Array, frame: FrameData)
 
 def observation_residuals(model: ShapeModel, poses: jax.Array, frame: FrameData) -> jax.Array:
     """Every weighted residual of the image observations from the model's poses ``(Q, 4, 4)``: the marker edges
-    ``(4 M,)``, then, where the frame has an outline, the contour points ``(2 P,)`` (``model`` then reports
-    markers, contour arc lengths and the tip, in that order)."""
+    ``(4 V M,)``, then, where the frame has an outline, the contour points ``(2 P,)`` (``model`` then reports
+    markers, contour arc lengths and the tip, in that order; one camera)."""
     markers = edge_residuals_from_poses(model, poses, frame)
     if frame.outline is None:
         return markers
@@ -71,7 +72,7 @@ def observation_counts(model: ShapeModel, poses: jax.Array, frame: FrameData) ->
 
 
 def edge_residuals_from_poses(model: ShapeModel, poses: jax.Array, frame: FrameData) -> jax.Array:
-    """:func:`edge_residuals` from the model's poses ``(Q, 4, 4)``, markers first."""
-    predicted = model.camera.project(edge_points(model, poses[:frame.pixels.shape[0]]))
+    """:func:`edge_residuals` from the model's poses ``(Q, 4, 4)``, markers first: ``(4 V M,)``."""
+    predicted = edge_pixels(model, poses[:frame.pixels.shape[0] // num_views(model)])
     difference = jnp.where(frame.observed[..., None], predicted - frame.pixels, 0.0)
     return (frame.sqrt_weights[:, None, None] * difference).reshape(-1)

@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._errors import InputError
+from ..camera import Rig, rig_from_base_poses
 from ..model import (
     MAX_OUTLINE_POINTS,
     Arm,
@@ -33,6 +35,7 @@ from ..model import (
     contour_s,
     default_weights,
     make_model,
+    num_views,
     observation_residuals,
     outline_from_points,
     poses_single,
@@ -140,21 +143,46 @@ def masked(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(observed[..., None], pixels, 0.0), observed
 
 
+def dataset_rig(dataset: Any) -> Rig:
+    """The :class:`~softshape_jax.camera.Rig` of a several-camera dataset, from its cameras' base poses.
+
+    Raises:
+        InputError: a camera's base pose is unknown (``null``: calibrate it first).
+    """
+    for view in dataset.views:
+        if view.base_pose is None:
+            raise InputError(f"camera {view.id!r} has no base_pose: calibrate it first (softshape calibrate)",
+                             file=str(dataset.file), key="cameras")
+    return rig_from_base_poses([view.camera for view in dataset.views], [view.base_pose for view in dataset.views])
+
+
 def _frames_from(dataset: Any, arm, camera, markers_s_mm, base_pose):
-    """Normalise a Dataset or plain arrays into (arm, camera, markers, pixels, observed, base pose)."""
+    """Normalise a Dataset or plain arrays into (arm, camera, markers, pixels, observed, base pose), every
+    camera's markers in turn along the pixels' marker axis ``(F, V M, 2, 2)``.
+
+    A several-camera dataset gives its :class:`Rig` (unless ``camera`` is given); ``base_pose`` then moves the
+    first camera and the others with it. Plain arrays for a rig are ``(F, V, M, 2, 2)``.
+    """
     if hasattr(dataset, "observations"):
-        arm, camera = arm or dataset.arm, camera or dataset.camera
+        several = dataset.camera_id is not None
+        arm = arm or dataset.arm
+        camera = camera or (dataset_rig(dataset) if several else dataset.camera)
         markers_s_mm = dataset.markers_s_mm if markers_s_mm is None else markers_s_mm
         base_pose = dataset.base_pose if base_pose is None else base_pose
-        pixels, observed = np.asarray(dataset.observations), np.asarray(dataset.observed)
+        pixels = np.concatenate([np.asarray(view.observations) for view in dataset.views], axis=1)
+        observed = np.concatenate([np.asarray(view.observed) for view in dataset.views], axis=1)
     else:
         pixels, observed = masked(np.asarray(dataset, np.float64))
+        if isinstance(camera, Rig) and pixels.ndim == 5:
+            pixels, observed = (x.reshape(x.shape[0], -1, *x.shape[3:]) for x in (pixels, observed))
     missing = [name for name, value in (("arm", arm), ("camera", camera), ("markers_s_mm", markers_s_mm),
                                         ("base_pose", base_pose)) if value is None]
     if missing:
         raise ValueError(f"reconstruct needs {', '.join(missing)}: pass them, or a dataset that has them")
-    if pixels.ndim != 4 or pixels.shape[1:] != (len(markers_s_mm), 2, 2):
-        raise ValueError(f"observations must be (F, {len(markers_s_mm)}, 2, 2), got {pixels.shape}")
+    views = camera.num_views if isinstance(camera, Rig) else 1
+    if pixels.ndim != 4 or pixels.shape[1:] != (views * len(markers_s_mm), 2, 2):
+        expected = f"(F, {views}, {len(markers_s_mm)}, 2, 2)" if views > 1 else f"(F, {len(markers_s_mm)}, 2, 2)"
+        raise ValueError(f"observations must be {expected}, got {pixels.shape}")
     return arm, camera, np.asarray(markers_s_mm, np.float64), pixels, observed, np.asarray(base_pose, np.float64)
 
 
@@ -188,12 +216,16 @@ def make_problem(
     target = basis_ if isinstance(basis_, Basis) else basis(basis_, arm)
     constant = basis("pwc1", arm)
     contour = config.cost != "markers"
+    if contour and isinstance(camera, Rig):
+        raise InputError(f"cost {config.cost!r} fits one camera's outline; with several cameras use the markers "
+                         f"cost", key="cameras")
     query = np.concatenate([markers, contour_s(arm.length_mm) if contour else [], [arm.length_mm]])
     model = make_model(arm, target, camera, query, integrator=config.integrator, steps=config.steps)
     constant_model = make_model(arm, constant, camera, query, integrator=config.integrator)
     weights = default_weights(markers, arm.length_mm) if weights is None else np.asarray(weights, np.float64)
     if weights.shape != markers.shape or np.any(~(weights > 0)):
         raise ValueError(f"weights must be {markers.shape[0]} positive numbers, got {weights}")
+    weights = np.tile(weights, num_views(model))
     prior_scale = np.sqrt(config.strain_prior)
     problem = Problem(model, prior_scale * strain_prior_factor(target), constant_model,
                       prior_scale * strain_prior_factor(constant), lift_matrix(constant, target),
@@ -210,6 +242,6 @@ def make_problem(
         outline = jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *per_frame)
         if config.cost == "contour":
             observed = np.zeros_like(observed)
-    frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, markers.size)),
+    frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, weights.size)),
                        np.broadcast_to(base_pose, (count, 4, 4)), outline)
     return problem, frames

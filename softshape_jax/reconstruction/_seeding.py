@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model import FrameData, contour_pixels, pixels_single, poses_single
+from ..model import FrameData, contour_pixels, edge_pixels, num_views, poses_single
 from ..solve import robust_loss
 from ._batching import rows, solve_batch, solve_in_slots
 from ._problem import CONSTANT_GRID_POINTS, Problem
@@ -48,8 +48,9 @@ def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, *, co
     The frames ``(B, ...)`` share ``base_pose (4, 4)``, so the grid costs one forward pass per point, none per frame.
     """
     model, grid = problem.constant_model, problem.constant_grid
-    frame_count, markers = frames.pixels.shape[:2]
-    predicted = jax.vmap(pixels_single, in_axes=(None, 0, None))(model, grid, base_pose)[:, :markers]
+    frame_count, view_markers = frames.pixels.shape[:2]
+    markers = view_markers // num_views(model)  # every camera's markers, in turn
+    predicted = jax.vmap(lambda a: edge_pixels(model, poses_single(model, a, base_pose)[:markers]))(grid)
     row_weights = jnp.where(frames.observed[..., None], frames.sqrt_weights[:, :, None, None], 0.0)
     row_weights = jnp.broadcast_to(row_weights, frames.pixels.shape).reshape(frame_count, 1, -1)
     prior, _ = robust_loss(loss, (grid @ problem.constant_prior.T) ** 2, problem.options.loss_scale)

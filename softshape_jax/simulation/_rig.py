@@ -15,6 +15,11 @@ Shapes are integrated with the fourth-order Magnus rule on 2000 steps, far finer
 The camera sits beside the base looking along the arm (as on the seed's rig): the base is ~40 mm below the
 optical centre and ~17 mm in front of it, the arm's tangent along the optical axis.
 
+With several cameras (``RigConfig.cameras``) the rig is one of cameras around the base: camera ``v`` is the first
+turned about the base's tangent by ``2 pi v / V`` (opposite sides for two), and the arm bends in every direction
+(``strains: ["twist", "bend_y", "bend_z"]``): its frames sweep the bending pressure and the bending direction
+(``inputs``: ``bend_psi``, ``bend_direction_deg``, ``twist_psi``), the bend profile turned about the tangent.
+
 The simulated tracker reports ``X_sen^mag = (X_mag^cam)^-1 X_tip (X_tip^sen)^-1`` with noise, so that
 ``X_tip = X_mag^cam X_sen^mag X_tip^sen`` (the seed's Sec. IV-C convention).
 """
@@ -45,8 +50,8 @@ PROFILES = ("rising", "falling")
 RENDER_SECTIONS = 400
 RENDER_SUPERSAMPLING = 4
 
-SIMULATION_FILES = ("images", "calib_results.txt", "truth.json", "dataset.json")
-"""What :func:`simulate` writes into its folder, in the order it moves them there."""
+EVERY_DIRECTION = ("twist", "bend_y", "bend_z")
+"""The strains of the several-camera rig's arm, which bends in every direction."""
 
 @dataclasses.dataclass(frozen=True)
 class RigConfig:
@@ -66,6 +71,8 @@ class RigConfig:
         band_mm: width of the white marker bands in the images.
         image_noise: grey-level standard deviation of the images' sensor noise.
         jpeg_quality: JPEG quality of the images (0-100).
+        cameras: cameras around the base (1: the seed's rig; more: the several-camera form, an arm that bends in
+            every direction, see the module docstring).
     """
 
     arm: Arm = BR2
@@ -84,6 +91,7 @@ class RigConfig:
     band_mm: float = 6.0
     image_noise: float = 3.0
     jpeg_quality: int = 90
+    cameras: int = 1
 
     def __post_init__(self):
         checks = [("grid", self.grid >= 1, "a positive whole number"),
@@ -95,13 +103,15 @@ class RigConfig:
                   ("band_mm", self.band_mm > 0, "a positive width in mm"),
                   ("image_noise", self.image_noise >= 0, "a non-negative grey-level deviation"),
                   ("profile", self.profile in PROFILES, f"one of {list(PROFILES)}"),
-                  ("jpeg_quality", 0 <= self.jpeg_quality <= 100, "a quality from 0 to 100")]
+                  ("jpeg_quality", 0 <= self.jpeg_quality <= 100, "a quality from 0 to 100"),
+                  ("cameras", self.cameras >= 1, "a positive whole number")]
         check_fields(self, checks)
 
 
 def true_strain(s: jax.Array, bend_psi: float, twist_psi: float, length_mm: float,
-                out_of_plane: float, profile: str = "rising") -> jax.Array:
-    """Ground-truth ``kappa(s)`` ``(..., 3)`` (1/mm) for pressures in psi (see the module docstring)."""
+                out_of_plane: float, profile: str = "rising", direction_rad: float = 0.0) -> jax.Array:
+    """Ground-truth ``kappa(s)`` ``(..., 3)`` (1/mm) for pressures in psi (see the module docstring); the
+    bending turned by ``direction_rad`` from body y towards body z (0 for the one-way BR2)."""
     x = s / length_mm
     # Profiles of unit-order mean over [0, 1]: about 3.2 rad of bending at 25 psi, 2 rad of twist at 20 psi.
     bend_total = 3.4 * (bend_psi / 25.0) ** 1.3
@@ -115,7 +125,8 @@ def true_strain(s: jax.Array, bend_psi: float, twist_psi: float, length_mm: floa
     kappa_b = bend_total / length_mm * profile_b
     kappa_t = twist_total / length_mm * profile_t + 0.08 * kappa_b
     kappa_z = out_of_plane * (bend_psi / 25.0) * jnp.sin(jnp.pi * x)
-    return jnp.stack([kappa_t, kappa_b, kappa_z], axis=-1)
+    cos, sin = jnp.cos(direction_rad), jnp.sin(direction_rad)
+    return jnp.stack([kappa_t, cos * kappa_b - sin * kappa_z, sin * kappa_b + cos * kappa_z], axis=-1)
 
 
 def default_camera(width: int = 1280, height: int = 960):
@@ -133,6 +144,14 @@ def default_base_pose(rng: np.random.Generator) -> np.ndarray:
     pose[:3, :3] = tilt[:3, :3] @ nominal
     pose[:3, 3] = [-3.0, 40.0, 17.0] + rng.normal(scale=1.0, size=3)
     return pose
+
+
+def rig_base_poses(base_pose: np.ndarray, cameras: int) -> list[np.ndarray]:
+    """Camera-from-base transforms ``(4, 4)`` of ``cameras`` cameras around the base: camera ``v`` is the first
+    turned about the base's tangent (body x) by ``2 pi v / cameras``."""
+    turns = [np.asarray(se3_exp(jnp.asarray([-2.0 * np.pi * v / cameras, 0.0, 0.0, 0.0, 0.0, 0.0])))
+             for v in range(cameras)]
+    return [base_pose @ turn for turn in turns]
 
 
 def _rotation_to_quaternion(rot: np.ndarray) -> np.ndarray:
@@ -182,11 +201,11 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
     try:
         _write_simulation(building, config, progress)
         out.mkdir(exist_ok=True)
-        for name in SIMULATION_FILES:  # dataset.json last: the dataset is whole once it is there
-            if (building / name).exists():
-                if (out / name).is_dir():
-                    shutil.rmtree(out / name)
-                os.replace(building / name, out / name)
+        # dataset.json last: the dataset is whole once it is there
+        for name in sorted((p.name for p in building.iterdir()), key=lambda name: name == "dataset.json"):
+            if (out / name).is_dir():
+                shutil.rmtree(out / name)
+            os.replace(building / name, out / name)
     finally:
         shutil.rmtree(building, ignore_errors=True)
     return out
@@ -197,9 +216,13 @@ def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
     rng = np.random.default_rng(config.seed)
     # The images' noise has a stream of its own, so a seed gives the same edges and readings with or without them.
     image_rng = np.random.default_rng([config.seed, 1])
-    arm = config.arm
+    several = config.cameras > 1
+    arm = dataclasses.replace(config.arm, strains=EVERY_DIRECTION) if several else config.arm
     camera = default_camera()
     base_pose = default_base_pose(rng)
+    base_poses = rig_base_poses(base_pose, config.cameras)
+    from_first = [np.eye(4)] + [pose @ np.linalg.inv(base_pose) for pose in base_poses[1:]]  # the first exact
+    camera_ids = [f"cam{v}" for v in range(config.cameras)] if several else [None]
     markers = np.linspace(0.0, arm.length_mm, config.markers)
     backbone_s = np.linspace(0.0, arm.length_mm, 41)
     strain_s = np.linspace(0.0, arm.length_mm, 57)
@@ -214,60 +237,91 @@ def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
     x_sen_tip = np.linalg.inv(x_tip_sen)
     x_cam_mag = np.linalg.inv(x_mag_cam)
 
+    def strain(s, bend, twist, direction):
+        return true_strain(s, bend, twist, arm.length_mm, config.out_of_plane, config.profile, direction)
+
     @jax.jit
-    def shape(bend, twist):
-        poses = integrate(lambda s: true_strain(s, bend, twist, arm.length_mm, config.out_of_plane, config.profile),
-                          jnp.asarray(base_pose), grid, "magnus4")
+    def shape(bend, twist, direction, transform):
+        poses = transform @ integrate(lambda s: strain(s, bend, twist, direction), jnp.asarray(base_pose), grid,
+                                      "magnus4")
         edges = silhouette(poses[: markers.size], arm.radius_mm)
         return poses, camera.project(edges), camera.visible(edges)
 
     frames, truth_frames = [], []
-    pressures = [(i, j, bend, twist) for i, bend in enumerate(np.linspace(*config.bend_psi, config.grid))
-                 for j, twist in enumerate(np.linspace(*config.twist_psi, config.grid))]
-    for i, j, bend, twist in tqdm(pressures, desc="simulate", unit="frame", disable=not progress):
-        poses, pixels, visible = (np.asarray(x) for x in shape(bend, twist))
-        noisy = pixels + rng.normal(scale=config.pixel_noise, size=pixels.shape)
-        in_image = np.asarray(camera.in_image(jnp.asarray(noisy)))
-        seen = visible & (rng.random(visible.shape) >= config.dropout) & in_image
-        tip = poses[markers.size + backbone_s.size - 1]
-        frame_id = f"b{i:02d}_t{j:02d}"
-        if config.images:
-            image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
-                                 arm.radius_mm, config.band_mm, image_rng, config.image_noise)
-            (folder / "images").mkdir(exist_ok=True)
-            _write_jpeg(str(folder / _image_name(frame_id)), image, config.jpeg_quality)
+    for i, j, inputs in tqdm(_pressures(config), desc="simulate", unit="frame", disable=not progress):
+        bend, twist, direction = inputs["bend_psi"], inputs["twist_psi"], np.radians(inputs.get("bend_direction_deg",
+                                                                                                    0.0))
+        frame_id = f"b{i:02d}_t{j:02d}" if not several else f"b{i:02d}_d{j:02d}"
+        views = {}
+        for camera_id, transform in zip(camera_ids, from_first, strict=True):
+            poses, pixels, visible = (np.asarray(x) for x in shape(bend, twist, direction, transform))
+            noisy = pixels + rng.normal(scale=config.pixel_noise, size=pixels.shape)
+            in_image = np.asarray(camera.in_image(jnp.asarray(noisy)))
+            seen = visible & (rng.random(visible.shape) >= config.dropout) & in_image
+            view = {side: [noisy[m, k].round(4).tolist() if seen[m, k] else None for m in range(markers.size)]
+                    for k, side in enumerate(("left_px", "right_px"))}
+            if config.images:
+                image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
+                                     arm.radius_mm, config.band_mm, image_rng, config.image_noise)
+                view["image"] = _image_name(frame_id, camera_id)
+                (folder / view["image"]).parent.mkdir(parents=True, exist_ok=True)
+                _write_jpeg(str(folder / view["image"]), image, config.jpeg_quality)
+            views[camera_id] = view
+            if camera_id == camera_ids[0]:
+                first_poses = poses
+        tip = first_poses[markers.size + backbone_s.size - 1]
         reading = x_cam_mag @ tip @ x_sen_tip
         reading[:3, :3] = reading[:3, :3] @ _random_small_rotation(rng, config.tracker_noise_deg)
         reading[:3, 3] += rng.normal(scale=config.tracker_noise_mm / np.sqrt(3.0), size=3)
-        sides = [[noisy[m, k].round(4).tolist() if seen[m, k] else None for m in range(markers.size)]
-                 for k in range(2)]
         frames.append({
-            "id": frame_id, "left_px": sides[0], "right_px": sides[1],
-            **({"image": _image_name(frame_id)} if config.images else {}),
+            "id": frame_id, **({"views": views} if several else views[None]),
             "tracker": {"position_mm": reading[:3, 3].tolist(),
                         "quaternion_wxyz": _rotation_to_quaternion(reading[:3, :3]).tolist()},
-            "inputs": {"bend_psi": float(bend), "twist_psi": float(twist)},
+            "inputs": inputs,
         })
         truth_frames.append({
-            "id": frame_id, "marker_poses": poses[: markers.size].tolist(), "tip_pose": tip.tolist(),
-            "backbone_mm": poses[markers.size:, :3, 3].tolist(), "strain_s_mm": strain_s.tolist(),
-            "strain": np.asarray(true_strain(jnp.asarray(strain_s), bend, twist, arm.length_mm,
-                                             config.out_of_plane, config.profile)).tolist(),
+            "id": frame_id, "marker_poses": first_poses[: markers.size].tolist(), "tip_pose": tip.tolist(),
+            "backbone_mm": first_poses[markers.size:markers.size + backbone_s.size, :3, 3].tolist(),
+            "strain_s_mm": strain_s.tolist(),
+            "strain": np.asarray(strain(jnp.asarray(strain_s), bend, twist, direction)).tolist(),
         })
 
-    write_ocamcalib(camera, folder / "calib_results.txt")
     dataset = {
         "format": "softshape-dataset/1",
         "arm": {"length_mm": arm.length_mm, "radius_mm": arm.radius_mm, "strains": list(arm.strains)},
-        "camera": {"model": "ocamcalib", "file": "calib_results.txt"},
         "markers_s_mm": markers.tolist(),
-        "base_pose": base_pose.tolist(),
         "frames": frames,
     }
+    if several:
+        dataset["cameras"] = [{"id": camera_id, "model": "ocamcalib", "file": f"calib_{camera_id}.txt",
+                               "base_pose": pose.tolist()} for camera_id, pose in zip(camera_ids, base_poses,
+                                                                                      strict=True)]
+        for camera_id in camera_ids:
+            write_ocamcalib(camera, folder / f"calib_{camera_id}.txt")
+    else:
+        dataset.update(camera={"model": "ocamcalib", "file": "calib_results.txt"}, base_pose=base_pose.tolist())
+        write_ocamcalib(camera, folder / "calib_results.txt")
     truth = {"base_pose": base_pose.tolist(), "X_mag_cam": x_mag_cam.tolist(), "X_tip_sen": x_tip_sen.tolist(),
              "frames": truth_frames}
+    if several:
+        truth["base_poses"] = {camera_id: pose.tolist() for camera_id, pose in zip(camera_ids, base_poses,
+                                                                                   strict=True)}
     write_json_atomically(truth, folder / "truth.json")
     write_json_atomically(dataset, folder / "dataset.json")
+
+
+def _pressures(config: RigConfig) -> list[tuple[int, int, dict]]:
+    """Each frame's grid indices and actuation ``inputs``: bending x twist pressures for the one-way BR2;
+    bending pressure x bending direction (the twist pressure swept with both) for an arm that bends every way."""
+    bends = np.linspace(*config.bend_psi, config.grid)
+    twists = np.linspace(*config.twist_psi, config.grid)
+    if config.cameras == 1:
+        return [(i, j, {"bend_psi": float(bend), "twist_psi": float(twist)})
+                for i, bend in enumerate(bends) for j, twist in enumerate(twists)]
+    directions = np.linspace(0.0, 360.0, config.grid, endpoint=False)
+    return [(i, j, {"bend_psi": float(bend), "bend_direction_deg": float(direction),
+                    "twist_psi": float(twists[(i + j) % config.grid])})
+            for i, bend in enumerate(bends) for j, direction in enumerate(directions)]
 
 
 def _write_jpeg(path: str, image: np.ndarray, quality: int) -> None:
@@ -277,9 +331,9 @@ def _write_jpeg(path: str, image: np.ndarray, quality: int) -> None:
         raise OSError(f"could not write {path}")
 
 
-def _image_name(frame_id: str) -> str:
-    """A frame's image, relative to the dataset folder."""
-    return f"images/{frame_id}.jpg"
+def _image_name(frame_id: str, camera_id: str | None = None) -> str:
+    """A frame's image (by one camera of several), relative to the dataset folder."""
+    return f"images/{frame_id}.jpg" if camera_id is None else f"images/{camera_id}/{frame_id}.jpg"
 
 
 def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.ndarray, radius_mm: float,

@@ -1,0 +1,41 @@
+"""Several cameras that see one arm (dataset-format.md, "Several cameras"): each camera's model and where it sits
+relative to the first camera, whose frame every 3-D quantity is in."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Rig:
+    """``V`` cameras, the first one the reference (a pytree: every camera's parameters and the transforms are
+    traced, so calibration can differentiate through where the cameras sit).
+
+    Attributes:
+        cameras: ``V`` camera models (any mix of kinds).
+        from_first: ``(V, 4, 4)`` camera ``v``-from-first-camera transforms (the first is the identity).
+    """
+
+    cameras: tuple[Any, ...]
+    from_first: jax.Array
+
+    @property
+    def num_views(self) -> int:
+        return len(self.cameras)
+
+
+def rig_from_base_poses(cameras: Sequence[Any], base_poses: Sequence[Any]) -> Rig:
+    """A :class:`Rig` from each camera's camera-from-base transform ``(4, 4)``: camera ``v`` from the first is
+    ``X0_v X0_1^-1``."""
+    if len(cameras) != len(base_poses) or not cameras:
+        raise ValueError(f"a rig needs one base pose per camera, got {len(cameras)} cameras and "
+                         f"{len(base_poses)} poses")
+    poses = jnp.asarray(np.stack([np.asarray(pose, np.float64) for pose in base_poses]))
+    return Rig(tuple(cameras), poses @ jnp.linalg.inv(poses[0]))
