@@ -17,7 +17,7 @@ from softshape_jax import InputError
 from softshape_jax.camera import Rig, rig_from_base_poses
 from softshape_jax.io import DATASET_FORMAT, load_dataset, save_dataset
 from softshape_jax.model import basis, edge_pixels, make_model, num_views, poses_single
-from softshape_jax.reconstruction import ReconstructConfig, make_problem, objective_residual, reconstruct
+from softshape_jax.reconstruction import ReconstructConfig, Tracker, make_problem, objective_residual, reconstruct
 
 PINHOLE = {"model": "pinhole", "K": [[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]], "dist": [],
            "width": 640, "height": 480}
@@ -208,3 +208,86 @@ def test_calibration_places_a_second_camera(simulated_rig):
     assert np.linalg.norm(back[:3, 3] - true_back[:3, 3]) < 1.0 and angle < 1.0
     np.testing.assert_array_equal(found.camera_poses["cam0"], dataset.base_pose)
     assert set(found.to_json()["camera_poses"]) == {"cam0", "cam1"}
+
+
+def test_views_with_images_alone_are_extracted_camera_by_camera(simulated_rig, tmp_path):
+    """Every view of a frame that gives only an image gets its edges from it, the report under its view. (Bent
+    at most halfway: an arm curled back over a camera hides its own base from it, which the simulator's edges
+    do not model.)"""
+    source = simulated_rig(2, 3, cameras=2, pixel_noise=0.0, images=True, bend_psi=(0.0, 12.0))
+    folder = tmp_path / "images_only"
+    shutil.copytree(source, folder)
+    doc = json.loads((folder / "dataset.json").read_text())
+    for frame in doc["frames"]:
+        for view in frame["views"].values():
+            view.pop("left_px"), view.pop("right_px")
+    (folder / "dataset.json").write_text(json.dumps(doc))
+    from softshape_jax.extraction import extract
+
+    images_only = load_dataset(folder)
+    extraction = extract(images_only)
+    given = load_dataset(source)
+    for found, true in zip(extraction.dataset.views, given.views, strict=True):
+        alone = extract(images_only.view(found.id)).dataset  # the view as a one-camera dataset
+        np.testing.assert_array_equal(found.observed, alone.observed)
+        np.testing.assert_array_equal(found.observations, alone.observations)
+        both = found.observed & true.observed
+        assert both.sum() >= 0.6 * true.observed.sum() and not (found.observed & ~true.observed).any()
+        error = np.linalg.norm(found.observations - true.observations, axis=-1)[both]
+        assert np.median(error) < 1.0, error  # (the rig's quality is the extraction tests' business)
+    report = extraction.dataset.raw["frames"][0]["views"]["cam1"]["extraction"]
+    assert report["status"] == "ok" and report["markers_found"] > 0
+    again = load_dataset(save_dataset(extraction.dataset, tmp_path / "extracted", files="reference"))
+    np.testing.assert_allclose(again.more_views[0].observations, extraction.dataset.more_views[0].observations,
+                               atol=1e-9)
+
+
+def test_the_tracker_follows_every_camera(two_cameras):
+    """A warm-started Tracker over both views lands where the batch reconstruction does; it takes (V, M, 2, 2)."""
+    batch = reconstruct(two_cameras, "pwc2")
+    tracker = Tracker(two_cameras, "pwc2")
+    pixels = np.stack([np.where(view.observed[..., None], view.observations, np.nan) for view in two_cameras.views],
+                      axis=1)  # (F, V, M, 2, 2)
+    tips = np.stack([np.asarray(tracker.step(frame).tip_pose) for frame in pixels])
+    np.testing.assert_allclose(tips[:, :3, 3], np.asarray(batch.tip_poses)[:, :3, 3], atol=1e-3)
+    with pytest.raises(ValueError, match=r"\(2, 7, 2, 2\) \(\[camera, marker"):
+        tracker.step(pixels[0, 0])
+
+
+@pytest.mark.slow
+def test_the_command_line_calibrates_and_reconstructs_a_two_camera_rig(tmp_path):
+    """simulate --cameras 2, calibrate the second camera from scratch, reconstruct from the calibrated copy:
+    the results are in the first camera's frame, and an unknown camera in a view is one line, status 2."""
+    import contextlib
+    import io as text_io
+
+    from softshape_jax import cli
+
+    def run(*argv):
+        out, err = text_io.StringIO(), text_io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = cli.main([str(a) for a in argv])
+        return code, out.getvalue(), err.getvalue()
+
+    assert run("simulate", tmp_path / "rig", "--grid", "3", "--cameras", "2", "--seed", "4")[0] == 0
+    doc = json.loads((tmp_path / "rig" / "dataset.json").read_text())
+    truth = json.loads((tmp_path / "rig" / "truth.json").read_text())
+    doc["cameras"][1]["base_pose"] = None
+    (tmp_path / "rig" / "dataset.json").write_text(json.dumps(doc))
+    code, out, err = run("calibrate", tmp_path / "rig", "--out", tmp_path / "calibrated", "--basis", "pwc2")
+    assert code == 0, err
+    calibration = json.loads((tmp_path / "calibrated" / "calibration.json").read_text())
+    placed = np.array(calibration["camera_poses"]["cam1"])
+    assert np.linalg.norm(placed[:3, 3] - np.array(truth["base_poses"]["cam1"])[:3, 3]) < 1.0
+    assert load_dataset(tmp_path / "calibrated").camera_ids == ("cam0", "cam1")
+    code, out, err = run("reconstruct", tmp_path / "calibrated", "--basis", "poly2", "--out", tmp_path / "r.json")
+    assert code == 0, err
+    results = json.loads((tmp_path / "r.json").read_text())
+    tips = np.array([frame["tip_pose"] for frame in results["frames"]])[:, :3, 3]
+    true_tips = np.array([frame["tip_pose"] for frame in truth["frames"]])[:, :3, 3]
+    assert np.mean(np.linalg.norm(tips - true_tips, axis=1)) < 3.0
+    doc["frames"][0]["views"]["side"] = doc["frames"][0]["views"].pop("cam1")
+    (tmp_path / "rig" / "dataset.json").write_text(json.dumps(doc))
+    code, out, err = run("reconstruct", tmp_path / "rig", "--out", tmp_path / "bad.json")
+    assert code == 2 and "no camera has the id 'side'" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "bad.json").exists()

@@ -146,7 +146,13 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
         outlines: also find the outline of frames that keep their edge lists (their ``frames`` entry is then a
             :class:`FrameExtraction`, its edges unused).
         progress: show a progress bar.
+
+    Each camera of a several-camera dataset is extracted on its own (:meth:`~softshape_jax.io.Dataset.view`),
+    its reports going into the frame's ``views.<id>.extraction``; ``frames`` and ``filled`` are then the first
+    camera's.
     """
+    if dataset.camera_id is not None:
+        return _extract_views(dataset, config, replace=replace, outlines=outlines, progress=progress)
     camera = dataset.camera if camera is None else camera
     base_px = None
     if dataset.base_pose is not None:
@@ -158,7 +164,7 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
     pictured = dataset.pictured
     for index in tqdm(range(dataset.num_frames), desc="extract", unit="frame", disable=not progress):
         keep = dataset.has_edges[index] and not (replace and pictured[index])
-        if keep and not (outlines and pictured[index]):
+        if (keep and not outlines) or not pictured[index]:  # (a view without image, mask or edges saw nothing)
             frames.append(None)
             continue
         frame = _extract_file(dataset.images[index], dataset.masks[index], dataset, base_px, config)
@@ -171,6 +177,20 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
     with_edges = dataclasses.replace(dataset, observations=observations, observed=observed,
                                      has_edges=np.ones(dataset.num_frames, dtype=bool), raw=raw)
     return Extraction(with_edges, frames, filled)
+
+
+def _extract_views(dataset: Any, config: ExtractConfig, **options: bool) -> Extraction:
+    """:func:`extract` of a several-camera dataset, camera by camera."""
+    raw = copy.deepcopy(dataset.raw)
+    first = None
+    for view in dataset.views:
+        found = extract(dataset.view(view.id), config, **options)
+        first = first or found
+        dataset = dataset.with_edges(found.dataset.observations, found.dataset.observed, view.id)
+        for frame, done in zip(raw["frames"], found.dataset.raw["frames"], strict=True):
+            if "extraction" in done:
+                frame.setdefault("views", {}).setdefault(view.id, {})["extraction"] = done["extraction"]
+    return Extraction(dataclasses.replace(dataset, raw=raw), first.frames, first.filled)
 
 
 def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtraction:

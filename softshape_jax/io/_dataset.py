@@ -176,6 +176,18 @@ class Dataset:
     def num_markers(self) -> int:
         return len(self.markers_s_mm)
 
+    def with_edges(self, observations: np.ndarray, observed: np.ndarray, camera_id: str | None = None) -> Dataset:
+        """A copy whose first camera (or camera ``camera_id``) holds the edges ``(F, M, 2, 2)`` seen where
+        ``observed`` ``(F, M, 2)``, every frame now with edge lists (e.g. extracted from its images)."""
+        edges = dict(observations=np.asarray(observations, np.float64), observed=np.asarray(observed, bool),
+                     has_edges=np.ones(self.num_frames, dtype=bool))
+        if camera_id is None or camera_id == self.camera_id:
+            return dataclasses.replace(self, **edges)
+        if camera_id not in self.camera_ids:
+            self.view(camera_id)  # refuses, naming the cameras
+        return dataclasses.replace(self, more_views=tuple(view._replace(**edges) if view.id == camera_id else view
+                                                          for view in self.more_views))
+
     def with_base_pose(self, base_pose: Any, camera_id: str | None = None) -> Dataset:
         """A copy with ``base_pose`` (``(4, 4)`` array-like, or None) in place of the current one: the first
         camera's, or that of the camera ``camera_id`` of a several-camera dataset.

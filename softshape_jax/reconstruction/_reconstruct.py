@@ -63,7 +63,7 @@ def check_contour_cost(dataset: Any, cost: str) -> None:
 def with_extraction(dataset: Any, *, contour: bool, progress: bool = False) -> tuple[Any, list | None]:
     """``dataset`` with the edges of frames that have none extracted from their images, and (with ``contour``)
     every frame's outline and border flags (None for frames without image or mask); plain arrays pass through."""
-    if not hasattr(dataset, "has_edges") or (np.all(dataset.has_edges) and not contour):
+    if not hasattr(dataset, "has_edges") or (all(np.all(view.has_edges) for view in dataset.views) and not contour):
         return dataset, None
     from ..extraction import extract  # loads OpenCV: only for datasets that need it
 

@@ -9,7 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model import Basis, FrameData
+from ..camera import Rig
+from ..model import Basis, FrameData, num_views
 from ..solve import Status, converged, levenberg_marquardt
 from ._batching import rows
 from ._config import ReconstructConfig, configured
@@ -110,12 +111,14 @@ class Tracker:
                  initial: Any = None, max_iterations: int = 30, recover: bool = True, **settings: Any):
         config, inputs = _split(config, settings)
         if not hasattr(dataset, "observations"):
-            dataset = np.full((1, len(inputs["markers_s_mm"]), 2, 2), np.nan)
+            views = (inputs["camera"].num_views,) if isinstance(inputs.get("camera"), Rig) else ()
+            dataset = np.full((1, *views, len(inputs["markers_s_mm"]), 2, 2), np.nan)
         self.problem, frames = make_problem(dataset, basis, config, **inputs)
         self.config = config
         problem = self.problem
         self._frame = rows(frames, np.zeros(1, dtype=int))  # a one-frame batch: the recovery's template
-        self._markers = frames.pixels.shape[1]
+        self._views = num_views(problem.model)
+        self._shape = ((self._views,) if self._views > 1 else ()) + (frames.pixels.shape[1] // self._views, 2, 2)
         template = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), frames)
         n = problem.model.basis.num_coefficients
         self.coefficients = jnp.zeros(n) if initial is None else jnp.asarray(initial, jnp.float64)
@@ -131,11 +134,14 @@ class Tracker:
             self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan))  # compile it now
 
     def step(self, pixels: Any) -> Estimate:
-        """Solve one frame: ``pixels (M, 2, 2)`` with NaN for unseen edges; returns its :class:`Estimate`."""
+        """Solve one frame: ``pixels (M, 2, 2)`` (``(V, M, 2, 2)`` for a dataset's ``V`` cameras) with NaN for
+        unseen edges; returns its :class:`Estimate`."""
         pixels = np.asarray(pixels, np.float64)
-        if pixels.shape != (self._markers, 2, 2):
-            raise ValueError(f"Tracker.step expects pixels of shape ({self._markers}, 2, 2) "
-                             f"([marker, left/right, u/v], NaN where unseen), got {pixels.shape}")
+        if pixels.shape != self._shape:
+            axes = "camera, marker" if self._views > 1 else "marker"
+            raise ValueError(f"Tracker.step expects pixels of shape {self._shape} ([{axes}, left/right, u/v], NaN "
+                             f"where unseen), got {pixels.shape}")
+        pixels = pixels.reshape(-1, 2, 2)
         self.coefficients, summary = self._step(self.coefficients, pixels)
         status = int(summary.status)
         recovered = self._recover and not (converged(status) or status == Status.UNDERDETERMINED)
