@@ -62,7 +62,7 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     median = float(np.nanmedian(rms[converged])) if converged.any() else float("nan")
     print(f"{dataset.num_frames} frames, {int(converged.sum())} converged, median RMS {median:.3f} px, "
           f"{elapsed:.2f} s solving, {time.perf_counter() - args.started:.2f} s in all (basis {chosen.name}, "
-          f"{chosen.num_coefficients} coefficients, cost {args.cost}) -> {out}")
+          f"{chosen.num_coefficients} coefficients, cost {args.cost}, {_devices(config)}) -> {out}")
     flagged = [(i, s) for i, s in zip(dataset.frame_ids, result.status_names, strict=True) if s != "converged"]
     for frame_id, status in flagged[:10]:
         print(f"  frame {frame_id}: {status}")
@@ -77,6 +77,14 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         print(f"wrote {shapes}")
         if dataset.pictured.any():
             _write_overlays(dataset, figures / "overlays", extraction.frames if extraction else None, result)
+
+
+def _devices(config) -> str:
+    """What a run's compiled calls were spread over, for its summary line (``on 4 cpu devices``)."""
+    import jax
+
+    count = config.batching.num_devices
+    return f"on {count} {jax.default_backend()} device{'s' if count > 1 else ''}"
 
 
 def _reconstruct_config(args: argparse.Namespace):

@@ -38,6 +38,18 @@ def padded(x: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], axis=0)])
 
 
+def placed(tree: Any, sharding: Any) -> Any:
+    """``tree`` (numpy) spread over ``sharding``'s devices along the leading axis, where its length divides among
+    them; else as it is (one device)."""
+    if sharding is None:
+        return tree
+    devices = sharding.mesh.size
+    leaves = jax.tree_util.tree_leaves(tree)
+    if any(np.ndim(leaf) == 0 or np.shape(leaf)[0] % devices for leaf in leaves):
+        return tree
+    return jax.device_put(tree, sharding)
+
+
 def rows(tree: Any, index: np.ndarray) -> Any:
     """The rows ``index`` of every leaf of ``tree`` (numpy)."""
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[index], tree)
@@ -50,8 +62,9 @@ def _with_rows(whole: np.ndarray, index: np.ndarray, values: np.ndarray) -> np.n
 
 
 def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_iterations: int, *,
-                   slot: int, loss: str) -> Solution:
-    """The target-basis solve of ``P`` problems ``starts (P, n)``, ``frames (P, ...)``, ``slot`` at a time.
+                   slot: int, loss: str, sharding: Any = None) -> Solution:
+    """The target-basis solve of ``P`` problems ``starts (P, n)``, ``frames (P, ...)``, ``slot`` at a time
+    (each slot spread over ``sharding``'s devices, when given).
 
     Every call has the same shape, so one compiled program serves the screening, the final solve and its
     stragglers. All slots are dispatched before any result is read, so Python overlaps the computation.
@@ -60,21 +73,22 @@ def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_
     count = starts.shape[0]
     pending = []
     for begin in range(0, count, slot):
-        part = jax.tree_util.tree_map(lambda x, b=begin: padded(x[b:b + slot], slot), (starts, frames))
+        part = placed(jax.tree_util.tree_map(lambda x, b=begin: padded(x[b:b + slot], slot), (starts, frames)),
+                      sharding)
         pending.append(solve_batch(problem.model, problem.prior, problem.options, *part, max_iterations,
                                    loss=loss))
     return jax.tree_util.tree_map(lambda *parts: np.concatenate([np.asarray(x) for x in parts])[:count], *pending)
 
 
 def final_solve(problem: Problem, frames: FrameData, start: np.ndarray, *, max_iterations: int, slot: int,
-                policy: BatchPolicy, loss: str) -> Solution:
+                policy: BatchPolicy, loss: str, sharding: Any = None) -> Solution:
     """Solve every frame from ``start (B, n)`` to convergence: a first round for all, then the stragglers."""
     first = min(max_iterations, policy.first_round_iterations)
-    solution = solve_in_slots(problem, start, frames, first, slot=slot, loss=loss)
+    solution = solve_in_slots(problem, start, frames, first, slot=slot, loss=loss, sharding=sharding)
     late = np.flatnonzero(solution.status == Status.MAX_ITERATIONS) if max_iterations > first else np.zeros(0, int)
     if late.size == 0:
         return solution
     rest = solve_in_slots(problem, solution.x[late], rows(frames, late), max_iterations - first, slot=slot,
-                          loss=loss)
+                          loss=loss, sharding=sharding)
     rest = rest._replace(iterations=rest.iterations + first)
     return jax.tree_util.tree_map(lambda whole, part: _with_rows(whole, late, part), solution, rest)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .._errors import InputError
 from ..solve import SolverOptions, check_loss
@@ -53,17 +55,44 @@ class BatchPolicy:
         first_round_iterations: steps of the final solve before the problems still running are gathered into
             slots of their own (most frames converge in 4-7 steps; a straight arm, whose twist only the prior
             sees, takes up to 30; 6 and 8 steps measured 40 and 42 ms on the set above).
+        shard: spread every call's problems over all visible devices (``jax.devices()``), frames along the one
+            axis of a ``Mesh``; chunks and slots then hold ``chunk_frames`` and ``slot_problems`` per device.
+            With one device (or False) everything runs on the default device.
     """
 
     chunk_frames: int = 256
     slot_problems: int = 20
     first_round_iterations: int = 6
+    shard: bool = True
 
     def __post_init__(self):
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            if field.name == "shard":
+                if not isinstance(value, bool):
+                    raise ValueError(f"BatchPolicy.shard must be True or False, got {value!r}")
+            elif isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"BatchPolicy.{field.name} must be a positive whole number, got {value!r}")
+
+    def sharding(self) -> NamedSharding | None:
+        """Frames along a ``Mesh`` of every visible device (axis ``"frames"``), or None for one device."""
+        devices = jax.devices()
+        if not self.shard or len(devices) == 1:
+            return None
+        return NamedSharding(Mesh(np.array(devices), ("frames",)), PartitionSpec("frames"))
+
+    @property
+    def num_devices(self) -> int:
+        """How many devices a reconstruction under this policy runs on."""
+        return 1 if self.sharding() is None else len(jax.devices())
+
+    def sizes(self, count: int) -> tuple[int, int]:
+        """Frames per chunk and problems per slot for a batch of ``count`` frames: at most ``count`` (rounded up
+        to a whole number per device) and at most ``chunk_frames`` and ``slot_problems`` per device."""
+        devices = self.num_devices
+        per_device = -(-count // devices)
+        chunk = devices * min(per_device, self.chunk_frames)
+        return chunk, devices * min(per_device, self.slot_problems)
 
     @classmethod
     def for_backend(cls, backend: str | None = None) -> BatchPolicy:

@@ -66,11 +66,9 @@ def available_memory() -> int:
 def check_memory(problem: Problem, frames: FrameData, config: ReconstructConfig) -> None:
     """Refuse, before anything is compiled, a reconstruction whose working memory (:func:`memory_estimate` of
     its chunks) exceeds ``config.memory_limit_gb`` (default ``MEMORY_FRACTION`` of :func:`available_memory`)."""
-    count = frames.pixels.shape[0]
-    chunk = min(count, config.batching.chunk_frames)
+    chunk, slot = config.batching.sizes(frames.pixels.shape[0])
     outline_points = 0 if frames.outline is None else frames.outline.points.shape[1]
-    needed = memory_estimate(problem, chunk, min(chunk, config.batching.slot_problems),
-                             outline_points=outline_points)
+    needed = memory_estimate(problem, chunk, slot, outline_points=outline_points)
     if config.memory_limit_gb is None:
         limit, which = MEMORY_FRACTION * available_memory(), f"{MEMORY_FRACTION:.0%} of the memory available"
     else:

@@ -11,7 +11,7 @@ from tqdm.auto import tqdm
 
 from .._errors import InputError
 from ..model import Basis, FrameData
-from ._batching import final_solve, padded, rows
+from ._batching import final_solve, padded, placed, rows
 from ._config import BatchPolicy, ReconstructConfig, configured
 from ._memory import check_memory
 from ._problem import Problem, make_problem
@@ -22,7 +22,8 @@ from ._summary import FrameSummary, summarise_batch
 
 def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int,
                  policy: BatchPolicy) -> FrameSummary:
-    """Reconstruct a batch of frames ``(B, ...)`` (numpy); returns their summaries ``(B, ...)``.
+    """Reconstruct a batch of frames ``(B, ...)`` (numpy); returns their summaries ``(B, ...)``, every compiled
+    call spread over the policy's devices (:meth:`BatchPolicy.sharding`).
 
     Four compiled programs, each compiled once per problem shape: the constant-strain grid search, the
     constant-strain solve, the target-basis solve (screening, final solve and stragglers alike) and the
@@ -31,11 +32,13 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     measured, seeding the combined cost directly ended two strongly bent frames of 16 in minima 3x costlier);
     frames without markers are seeded by their outline.
     """
-    slot = min(frames.pixels.shape[0], policy.slot_problems)
-    settings = dict(max_iterations=max_iterations, slot=slot, loss=loss)
+    sharding = policy.sharding()
+    settings = dict(max_iterations=max_iterations, slot=policy.sizes(frames.pixels.shape[0])[1], loss=loss,
+                    sharding=sharding)
 
     def start_of(batch: FrameData) -> np.ndarray:
-        candidates, distinct = seeds(problem, batch, max_iterations=max_iterations, loss=loss, lifts=lifts)
+        candidates, distinct = seeds(problem, batch, max_iterations=max_iterations, loss=loss, lifts=lifts,
+                                     sharding=sharding)
         return screen(problem, batch, candidates, distinct, **settings)
 
     marked = np.any(frames.observed, axis=(1, 2))
@@ -47,7 +50,7 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
         if not marked.all():
             start[~marked] = start_of(rows(frames, np.flatnonzero(~marked)))
     best = final_solve(problem, frames, start, policy=policy, **settings)
-    return summarise_batch(problem, best, frames, loss=loss)
+    return summarise_batch(problem, *placed((best, frames), sharding), loss=loss)
 
 
 def check_contour_cost(dataset: Any, cost: str) -> None:
@@ -116,7 +119,7 @@ def reconstruct(
                                    outlines=found if outlines is None else outlines)
     check_memory(problem, frames, config)
     count = frames.pixels.shape[0]
-    chunk = min(count, config.batching.chunk_frames)
+    chunk = config.batching.sizes(count)[0]
     pieces = []
     with tqdm(total=count, unit="frame", disable=not config.progress, desc="reconstruct") as bar:
         for start in range(0, count, chunk):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +20,7 @@ import numpy as np
 
 from ..model import FrameData, contour_pixels, edge_pixels, num_views, poses_single
 from ..solve import robust_loss
-from ._batching import rows, solve_batch, solve_in_slots
+from ._batching import placed, rows, solve_batch, solve_in_slots
 from ._problem import CONSTANT_GRID_POINTS, Problem
 
 STAGE1_ITERATIONS = 3
@@ -107,8 +108,8 @@ def _coarse_contour_cost(model, grid: jax.Array, base_pose: jax.Array, frames: F
     return jax.lax.map(one, (outline.points, outline.valid, outline.sqrt_weight))
 
 
-def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str,
-           lifts: int) -> tuple[np.ndarray, np.ndarray]:
+def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int,
+          sharding: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """Stage 1: target-basis seeds ``(B, lifts + 1, n)`` of a batch of frames ``(B, ...)`` and which of them
     are distinct ``(B, lifts + 1)`` bool.
 
@@ -116,19 +117,21 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
     point, shared by the frames with the same base pose); each frame's ``lifts`` cheapest local minima of the grid
     are solved in constant strain (``B * lifts`` problems; they only seed stage 2, so they stop early) and lifted
     into the target basis, and zero strain (the prior's minimum, which wins on some near-straight frames) is
-    added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is not distinct.
+    added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is not distinct. The compiled calls
+    spread their frames over ``sharding``'s devices where the frames divide among them.
     """
     count, grid = frames.pixels.shape[0], np.asarray(problem.constant_grid)
     starts, zero_cost = np.empty((count, lifts, grid.shape[1])), np.empty(count)
     poses, group = np.unique(np.asarray(frames.base_pose).reshape(count, 16), axis=0, return_inverse=True)
     for index, pose in enumerate(poses):
         members = np.flatnonzero(group.reshape(-1) == index)
-        starts[members], zero_cost[members] = grid_search(problem, pose.reshape(4, 4), rows(frames, members),
-                                                           count=lifts, loss=loss)
+        starts[members], zero_cost[members] = grid_search(problem, pose.reshape(4, 4),
+                                                           placed(rows(frames, members), sharding), count=lifts,
+                                                           loss=loss)
     repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, lifts, axis=0), frames)
     stage1 = solve_batch(problem.constant_model, problem.constant_prior, problem.options,
-                          starts.reshape(count * lifts, -1), repeated, min(max_iterations, STAGE1_ITERATIONS),
-                          loss=loss)
+                          *placed((starts.reshape(count * lifts, -1), repeated), sharding),
+                          min(max_iterations, STAGE1_ITERATIONS), loss=loss)
     cost = np.asarray(stage1.cost).reshape(count, lifts)
     order = np.argsort(np.where(np.isfinite(cost), cost, np.inf), axis=1)
     best = np.take_along_axis(np.asarray(stage1.x).reshape(count, lifts, -1), order[..., None], axis=1)
@@ -143,7 +146,7 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
 
 
 def screen(problem: Problem, frames: FrameData, seeds: np.ndarray, distinct: np.ndarray, *,
-            max_iterations: int, slot: int, loss: str) -> np.ndarray:
+           max_iterations: int, slot: int, loss: str, sharding: Any = None) -> np.ndarray:
     """Stage 2's start ``(B, n)``: the distinct seeds ``(B, K, n)`` of each frame take a few steps and the
     cheapest goes on (a frame with one distinct seed starts from it).
 
@@ -157,7 +160,7 @@ def screen(problem: Problem, frames: FrameData, seeds: np.ndarray, distinct: np.
         return start
     frame_of = contested[frame_of]
     screened = solve_in_slots(problem, seeds[frame_of, seed_of], rows(frames, frame_of),
-                               min(max_iterations, SCREEN_ITERATIONS), slot=slot, loss=loss)
+                               min(max_iterations, SCREEN_ITERATIONS), slot=slot, loss=loss, sharding=sharding)
     cost = np.full(distinct.shape, np.inf)
     cost[frame_of, seed_of] = np.where(np.isfinite(screened.cost), screened.cost, np.inf)
     reached = np.zeros(seeds.shape)
