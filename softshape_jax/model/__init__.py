@@ -36,19 +36,21 @@ from ._forward import (
     poses_single,
 )
 from ._markers import (
+    CoefficientPrior,
     FrameData,
     default_weights,
     edge_residuals,
     edge_residuals_from_poses,
     observation_counts,
     observation_residuals,
+    prior_residuals,
 )
 from ._silhouette import silhouette
 
 __all__ = ["BASIS_FORMAT", "BR2", "CAP_SAMPLES", "CONTOUR_SAMPLES", "DEFAULT_STEPS", "DICTIONARIES", "FAMILIES",
-           "MAX_OUTLINE_POINTS", "STRAIN_NAMES", "Arm", "Basis", "FrameData", "Outline", "Projection",
-           "ShapeModel", "basis", "contour_pixels", "contour_residuals", "contour_s", "default_weights",
+           "MAX_OUTLINE_POINTS", "STRAIN_NAMES", "Arm", "Basis", "CoefficientPrior", "FrameData", "Outline",
+           "Projection", "ShapeModel", "basis", "contour_pixels", "contour_residuals", "contour_s", "default_weights",
            "dictionary_functions", "dictionary_weights", "edge_points", "edge_residuals",
            "edge_residuals_from_poses", "forward", "load_basis", "make_model", "observation_counts",
-           "observation_residuals", "outline_from_points", "pixels_single", "poses_single", "save_basis",
-           "silhouette", "trainable_basis"]
+           "observation_residuals", "outline_from_points", "pixels_single", "poses_single", "prior_residuals",
+           "save_basis", "silhouette", "trainable_basis"]

@@ -23,6 +23,8 @@ class FrameData(NamedTuple):
         base_pose: ``(4, 4)`` camera-from-base ``X0``.
         outline: the detected outline the contour is fitted to (:class:`Outline`), or None (markers only; a
             static choice: frames with and without one are different programs).
+        coefficient_prior: a Gaussian on the coefficients from other sensors (:class:`CoefficientPrior`, e.g. the
+            actuation inputs' prediction), or None (a static choice, like ``outline``).
     """
 
     pixels: jax.Array
@@ -30,6 +32,26 @@ class FrameData(NamedTuple):
     sqrt_weights: jax.Array
     base_pose: jax.Array
     outline: Outline | None = None
+    coefficient_prior: CoefficientPrior | None = None
+
+
+class CoefficientPrior(NamedTuple):
+    """A Gaussian ``N(mean, Sigma)`` on one frame's coefficients, as the residual ``factor (a - mean)`` with
+    ``factor^T factor = Sigma^-1`` (so its squared norm is the Mahalanobis distance). A zero ``factor`` is no
+    prior: a batch whose frames mix both keeps one program.
+
+    Attributes:
+        mean: ``(n,)`` coefficients.
+        factor: ``(n, n)``.
+    """
+
+    mean: jax.Array
+    factor: jax.Array
+
+
+def prior_residuals(coefficients: jax.Array, prior: CoefficientPrior) -> jax.Array:
+    """The prior's residuals ``(n,)``: ``factor (a - mean)``."""
+    return prior.factor @ (coefficients - prior.mean)
 
 
 def default_weights(markers_s_mm: np.ndarray, length_mm: float) -> np.ndarray:

@@ -36,9 +36,11 @@ from ..model import (
     observation_residuals,
     outline_from_points,
     poses_single,
+    prior_residuals,
 )
 from ..solve import SolverOptions
 from ._config import ReconstructConfig
+from ._prior import frame_priors
 
 CONSTANT_GRID_POINTS = {1: 61, 2: 31, 3: 11}
 """Points per active strain of the constant-strain search grid, by the number of active strains (the grid has
@@ -118,19 +120,23 @@ def constant_strain_grid(arm: Arm) -> np.ndarray:
 
 def objective_and_tip(a: jax.Array, data: tuple[ShapeModel, jax.Array, FrameData]) -> tuple[jax.Array, jax.Array]:
     """The solver's residual function: weighted edge residuals (and contour residuals where the frame has an
-    outline) then the strain prior's ``sqrt(lambda) R a`` ``(4 M [+ 2 P] + n,)``, and the tip position ``(3,)``
-    (the model's last query point), from one integration.
+    outline), the strain prior's ``sqrt(lambda) R a`` and, where the frame has a coefficient prior, its
+    ``factor (a - mean)``: ``(4 M [+ 2 P] + n [+ n],)``; and the tip position ``(3,)`` (the model's last query
+    point), from one integration.
 
     ``data = (model, prior, frame)``: everything traced reaches the residual here, so the solution can be
     differentiated with respect to the model (camera, basis), the prior and the frame (pixels, base pose).
     """
     model, prior, frame = data
     poses = poses_single(model, a, frame.base_pose)
-    return jnp.concatenate([observation_residuals(model, poses, frame), prior @ a]), poses[-1, :3, 3]
+    rows = [observation_residuals(model, poses, frame), prior @ a]
+    if frame.coefficient_prior is not None:
+        rows.append(prior_residuals(a, frame.coefficient_prior))
+    return jnp.concatenate(rows), poses[-1, :3, 3]
 
 
 def objective_residual(a: jax.Array, data: tuple[ShapeModel, jax.Array, FrameData]) -> jax.Array:
-    """:func:`objective_and_tip`'s residuals alone: ``(4 M [+ 2 P] + n,)``."""
+    """:func:`objective_and_tip`'s residuals alone: ``(4 M [+ 2 P] + n [+ n],)``."""
     return objective_and_tip(a, data)[0]
 
 
@@ -169,6 +175,8 @@ def make_problem(
     base_pose: Any = None,
     weights: Sequence[float] | None = None,
     outlines: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
+    prior: Any = None,
+    inputs: dict[str, Any] | None = None,
 ) -> tuple[Problem, FrameData]:
     """The compiled calls' inputs: the :class:`Problem` and the frames ``(F, ...)`` (numpy).
 
@@ -182,6 +190,9 @@ def make_problem(
         weights: ``(M,)`` marker weights, default ``0.1 + s_m / L``.
         outlines: per frame, the detected outline ``(K, 2)`` and which of its points lie on the image border
             ``(K,)``, or None (that frame has none); required when ``config.cost`` uses the contour.
+        prior: an :class:`InputPrior` (or its file) that gives every frame a Gaussian on its coefficients from
+            its actuation inputs, or None.
+        inputs: with ``prior``, input name -> ``(F,)`` values (default: the dataset's ``inputs``).
     """
     arm, camera, markers, pixels, observed, base_pose = _frames_from(dataset, arm, camera, markers_s_mm,
                                                                      base_pose)
@@ -210,6 +221,11 @@ def make_problem(
         outline = jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *per_frame)
         if config.cost == "contour":
             observed = np.zeros_like(observed)
+    coefficient_prior = None
+    if prior is not None:
+        frame_ids = getattr(dataset, "frame_ids", None) or [f"#{k}" for k in range(count)]
+        coefficient_prior = frame_priors(prior, target, arm, getattr(dataset, "inputs", {}) if inputs is None
+                                         else inputs, frame_ids, file=getattr(dataset, "file", None))
     frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, markers.size)),
-                       np.broadcast_to(base_pose, (count, 4, 4)), outline)
+                       np.broadcast_to(base_pose, (count, 4, 4)), outline, coefficient_prior)
     return problem, frames

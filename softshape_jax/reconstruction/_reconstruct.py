@@ -82,6 +82,8 @@ def reconstruct(
     base_pose: Any = None,
     weights: Any = None,
     outlines: Any = None,
+    prior: Any = None,
+    inputs: Any = None,
     **settings: Any,
 ) -> Result:
     """Reconstruct every frame of ``dataset`` independently (batched).
@@ -100,11 +102,15 @@ def reconstruct(
         weights: ``(M,)`` marker weights, default ``0.1 + s_m / L``.
         outlines: per frame, a detected outline ``(K, 2)`` and which of its points lie on the image border
             ``(K,)``, or None; for ``cost="contour"`` or ``"markers+contour"`` (default: from the images).
+        prior: an :class:`InputPrior` or a ``softshape-prior/1`` file (:func:`fit_prior`): each frame's
+            coefficients get the Gaussian its actuation inputs predict (a frame lacking one is refused).
+        inputs: with ``prior``, input name -> ``(F,)`` values (default: the dataset's).
         **settings: fields of :class:`ReconstructConfig` to override (``loss="huber"``, ``steps=50``, ...).
 
     Raises:
         InputError: more than ``MAX_STEPS`` steps, or a working memory estimated above the configuration's
-            ``memory_limit_gb`` (:func:`check_memory`), before anything is compiled.
+            ``memory_limit_gb`` (:func:`check_memory`), before anything is compiled; a prior for another basis
+            or arm, a malformed prior file, or a frame without an input the prior needs.
     """
     config = configured(config, settings)
     if outlines is None:
@@ -113,7 +119,7 @@ def reconstruct(
                                      progress=config.progress)
     problem, frames = make_problem(dataset, basis, config, arm=arm, camera=camera, markers_s_mm=markers_s_mm,
                                    base_pose=base_pose, weights=weights,
-                                   outlines=found if outlines is None else outlines)
+                                   outlines=found if outlines is None else outlines, prior=prior, inputs=inputs)
     check_memory(problem, frames, config)
     count = frames.pixels.shape[0]
     chunk = min(count, config.batching.chunk_frames)

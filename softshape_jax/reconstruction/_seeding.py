@@ -108,14 +108,15 @@ def _coarse_contour_cost(model, grid: jax.Array, base_pose: jax.Array, frames: F
 
 def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str,
            lifts: int) -> tuple[np.ndarray, np.ndarray]:
-    """Stage 1: target-basis seeds ``(B, lifts + 1, n)`` of a batch of frames ``(B, ...)`` and which of them
-    are distinct ``(B, lifts + 1)`` bool.
+    """Stage 1: target-basis seeds ``(B, K, n)`` of a batch of frames ``(B, ...)`` and which of them are distinct
+    ``(B, K)`` bool; ``K = lifts + 1``, or ``lifts + 2`` when the frames have a coefficient prior.
 
     The constant-strain objective is evaluated on a grid (``constant_strain_grid``: a forward pass per grid
     point, shared by the frames with the same base pose); each frame's ``lifts`` cheapest local minima of the grid
     are solved in constant strain (``B * lifts`` problems; they only seed stage 2, so they stop early) and lifted
     into the target basis, and zero strain (the prior's minimum, which wins on some near-straight frames) is
-    added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is not distinct.
+    added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is not distinct. A frame with a
+    coefficient prior adds its mean last (distinct where the prior is not zero).
     """
     count, grid = frames.pixels.shape[0], np.asarray(problem.constant_grid)
     starts, zero_cost = np.empty((count, lifts, grid.shape[1])), np.empty(count)
@@ -124,7 +125,8 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
         members = np.flatnonzero(group.reshape(-1) == index)
         starts[members], zero_cost[members] = grid_search(problem, pose.reshape(4, 4), rows(frames, members),
                                                            count=lifts, loss=loss)
-    repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, lifts, axis=0), frames)
+    # The coefficient prior is on the target basis's coefficients: the constant-strain stage goes without it.
+    repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, lifts, axis=0), frames._replace(coefficient_prior=None))
     stage1 = solve_batch(problem.constant_model, problem.constant_prior, problem.options,
                           starts.reshape(count * lifts, -1), repeated, min(max_iterations, STAGE1_ITERATIONS),
                           loss=loss)
@@ -138,7 +140,14 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
     # Seeds whose constant-strain cost (zero strain's is on the grid) is far above the best are dropped.
     seed_cost = np.concatenate([np.take_along_axis(cost, order, axis=1), zero_cost[:, None]], axis=1)
     distinct[:, 1:] &= seed_cost[:, 1:] <= SEED_COST_RATIO * seed_cost[:, :1]
-    return constant @ np.asarray(problem.lift).T, distinct
+    lifted = constant @ np.asarray(problem.lift).T
+    if frames.coefficient_prior is None:
+        return lifted, distinct
+    # The actuation inputs' prediction is one more seed (screened like the others), where a frame has a prior.
+    prior = frames.coefficient_prior
+    with_prior = np.any(np.asarray(prior.factor) != 0, axis=(1, 2))
+    return (np.concatenate([lifted, np.asarray(prior.mean)[:, None]], axis=1),
+            np.concatenate([distinct, with_prior[:, None]], axis=1))
 
 
 def screen(problem: Problem, frames: FrameData, seeds: np.ndarray, distinct: np.ndarray, *,

@@ -6,6 +6,8 @@ position; frames whose reprojection RMS stays above ``max_rms_px`` (over the inl
 are flagged ``HIGH_RESIDUAL`` and not reported as converged; frames with too few observed edges (or a
 Jacobian whose null directions move the tip) are ``UNDERDETERMINED`` and are not reported. A null
 direction that leaves the tip in place, like the twist of a straight arm, is harmless: the shape is determined.
+A frame with a coefficient prior (the actuation inputs') is judged with the prior's rows: the sandwich has them,
+and a frame the image alone leaves underdetermined but the prior determines is reported, ``prior_determined``.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ class FrameSummary(NamedTuple):
         iterations: Jacobian evaluations in the final solve.
         status: a :class:`~softshape_jax.solve.Status` code.
         tip_covariance: ``(3, 3)`` Gauss-Newton covariance of the tip position (mm^2).
+        prior_determined: ``()`` bool: the image alone would leave the frame underdetermined, and its
+            coefficient prior (from the actuation inputs) determines it.
     """
 
     coefficients: jax.Array
@@ -43,6 +47,7 @@ class FrameSummary(NamedTuple):
     iterations: jax.Array
     status: jax.Array
     tip_covariance: jax.Array
+    prior_determined: jax.Array
 
 
 @functools.partial(jax.jit, static_argnames=("loss",))
@@ -83,17 +88,29 @@ def summarise(problem: Problem, solution: Solution, frame: FrameData, *, loss: s
     jac = solution.jacobian[:data_rows]
     dof = 2 * points - n
     sigma_sq = jnp.sum(solution.residuals[:data_rows] ** 2 / safe_weights) / jnp.where(dof > 0, dof, 1)
-    eigenvalues, eigenvectors = jnp.linalg.eigh(jac.T @ jac)
-    determined = eigenvalues > 1e-14 * jnp.maximum(eigenvalues[-1], jnp.finfo(jnp.float64).tiny)
-    inverse = jnp.where(determined, 1.0 / jnp.where(determined, eigenvalues, 1.0), 0.0)
-    pseudo_inverse = (eigenvectors * inverse) @ eigenvectors.T
-    coefficient_cov = sigma_sq * pseudo_inverse @ (jac.T @ (row_weights[:, None] * jac)) @ pseudo_inverse
-    tip_cov = jnp.where(dof > 0, tip_jacobian @ coefficient_cov @ tip_jacobian.T, jnp.nan)
-    # An undetermined direction matters only if it moves the tip (twist of a straight arm does not).
-    tip_motion = jnp.linalg.norm(tip_jacobian @ eigenvectors, axis=0)
-    rank_deficient = jnp.any(~determined & (tip_motion > 1e-6 * jnp.max(tip_motion)))
+    gauss_newton = jac.T @ jac
+    pseudo_inverse, camera_deficient = _pseudo_inverse(gauss_newton, tip_jacobian)
+    camera_underdetermined = camera_deficient | (2 * points < n)
+    weighted_gram = jac.T @ (row_weights[:, None] * jac)
+    if frame.coefficient_prior is None:
+        meat = sigma_sq * weighted_gram
+        underdetermined, prior_determined = camera_underdetermined, jnp.asarray(False)
+        covariance_known = dof > 0
+    else:
+        # The prior's rows a ~ N(mean, Sigma) join the sandwich: H = A + Sigma^-1 and the meat gains
+        # Sigma^-1 Sigma Sigma^-1. Without pixel degrees of freedom sigma^2 is 1 px^2, the unit the prior is
+        # weighted in.
+        precision = frame.coefficient_prior.factor.T @ frame.coefficient_prior.factor
+        has_prior = jnp.any(frame.coefficient_prior.factor != 0)
+        pseudo_inverse, deficient = _pseudo_inverse(gauss_newton + precision, tip_jacobian)
+        meat = jnp.where(dof > 0, sigma_sq, 1.0) * weighted_gram + precision
+        underdetermined = jnp.where(has_prior, deficient, camera_underdetermined)
+        prior_determined = camera_underdetermined & ~underdetermined
+        covariance_known = (dof > 0) | has_prior
+    coefficient_cov = pseudo_inverse @ meat @ pseudo_inverse
+    tip_cov = jnp.where(covariance_known, tip_jacobian @ coefficient_cov @ tip_jacobian.T, jnp.nan)
 
-    status = jnp.where(rank_deficient | (2 * points < n), Status.UNDERDETERMINED, solution.status)
+    status = jnp.where(underdetermined, Status.UNDERDETERMINED, solution.status)
     status = jnp.where(converged(status) & (quality > problem.max_rms_px), Status.HIGH_RESIDUAL, status)
     unsolved = status == Status.UNDERDETERMINED
     status = jnp.where(~unsolved & ~jnp.all(jnp.isfinite(a)), Status.NON_FINITE, status)
@@ -101,5 +118,16 @@ def summarise(problem: Problem, solution: Solution, frame: FrameData, *, loss: s
     return FrameSummary(
         coefficients=nan_if_unsolved(a), tip_pose=nan_if_unsolved(tip_pose), cost=2.0 * solution.cost,
         rms_px=nan_if_unsolved(rms), iterations=solution.iterations, status=status,
-        tip_covariance=nan_if_unsolved(tip_cov),
+        tip_covariance=nan_if_unsolved(tip_cov), prior_determined=prior_determined & ~unsolved,
     )
+
+
+def _pseudo_inverse(matrix: jax.Array, tip_jacobian: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The pseudo-inverse of a Gauss-Newton matrix ``(n, n)`` over the directions it determines, and whether an
+    undetermined direction moves the tip ``()`` (the twist of a straight arm does not: harmless)."""
+    eigenvalues, eigenvectors = jnp.linalg.eigh(matrix)
+    determined = eigenvalues > 1e-14 * jnp.maximum(eigenvalues[-1], jnp.finfo(jnp.float64).tiny)
+    inverse = jnp.where(determined, 1.0 / jnp.where(determined, eigenvalues, 1.0), 0.0)
+    tip_motion = jnp.linalg.norm(tip_jacobian @ eigenvectors, axis=0)
+    deficient = jnp.any(~determined & (tip_motion > 1e-6 * jnp.max(tip_motion)))
+    return (eigenvectors * inverse) @ eigenvectors.T, deficient
