@@ -42,6 +42,7 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         _check_output_folder(folder, [dataset.path])
     config = _reconstruct_config(args)
     check_contour_cost(dataset, config.cost)
+    prior = _checked_prior(args, dataset, chosen)
     start = time.perf_counter()
     extraction, outlines = None, None
     if not np.all(dataset.has_edges) or args.cost != "markers" or overlay is not None:
@@ -52,17 +53,23 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         dataset = extraction.dataset
         _report_extraction(extraction)
         outlines = extraction.outlines
-    result = reconstruct(dataset, chosen, config, outlines=outlines if args.cost != "markers" else None)
+    result = reconstruct(dataset, chosen, config, outlines=outlines if args.cost != "markers" else None,
+                         prior=prior)
     result.coefficients.block_until_ready()
     elapsed = time.perf_counter() - start
+    about_prior = None if prior is None else {"file": str(Path(args.prior).resolve()), "kernel": prior.kernel,
+                                              "inputs": list(prior.input_names)}
     write_results(result, out, dataset.frame_ids, chosen.name,
-                  extraction=[frame.get("extraction") for frame in dataset.raw["frames"]])
+                  extraction=[frame.get("extraction") for frame in dataset.raw["frames"]], prior=about_prior)
     converged = result.converged
     rms = np.asarray(result.rms_px)
     median = float(np.nanmedian(rms[converged])) if converged.any() else float("nan")
     print(f"{dataset.num_frames} frames, {int(converged.sum())} converged, median RMS {median:.3f} px, "
           f"{elapsed:.2f} s solving, {time.perf_counter() - args.started:.2f} s in all (basis {chosen.name}, "
           f"{chosen.num_coefficients} coefficients, cost {args.cost}) -> {out}")
+    if prior is not None:
+        print(f"  {int(np.sum(result.prior_determined))} frames determined by the prior on "
+              f"{', '.join(prior.input_names)} where the image alone is not")
     flagged = [(i, s) for i, s in zip(dataset.frame_ids, result.status_names, strict=True) if s != "converged"]
     for frame_id, status in flagged[:10]:
         print(f"  frame {frame_id}: {status}")
@@ -77,6 +84,48 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         print(f"wrote {shapes}")
         if dataset.pictured.any():
             _write_overlays(dataset, figures / "overlays", extraction.frames if extraction else None, result)
+
+
+def _checked_prior(args: argparse.Namespace, dataset, chosen):
+    """The ``--prior`` file, read and checked against the basis, the arm and every frame's inputs before any work;
+    None without one."""
+    if not getattr(args, "prior", None):
+        return None
+    from .reconstruction import check_prior, frame_inputs, load_prior
+
+    prior = load_prior(args.prior)
+    check_prior(prior, chosen, dataset.arm, file=args.prior)
+    frame_inputs(prior, dataset.inputs, dataset.frame_ids, file=dataset.file)
+    return prior
+
+
+def _cmd_fit_prior(args: argparse.Namespace) -> None:
+    import numpy as np
+
+    from .io import load_dataset
+    from .model import basis as make_basis
+    from .reconstruction import fit_prior, save_prior
+
+    dataset = load_dataset(args.dataset)
+    out = Path(args.out)
+    _check_output_file(out, [*dataset.input_files, *([args.results] if args.results else [])])
+    if args.results is None and dataset.base_pose is None:
+        raise InputError("base_pose is null: calibrate the dataset first (softshape calibrate), or pass --results",
+                         file=str(dataset.file), key="base_pose")
+    chosen = make_basis(args.basis, dataset.arm)
+    start = time.perf_counter()
+    prior, frame_ids = fit_prior(dataset, chosen, _reconstruct_config(args), results=args.results,
+                                 kernel=args.kernel, degree=args.degree)
+    about = {"dataset": str(dataset.path), "results": str(Path(args.results).resolve()) if args.results else None,
+             "frames": len(frame_ids)}
+    save_prior(out, prior, frame_ids=frame_ids, about=about)
+    lengths = ", ".join(f"{name} {value:.3g}" for name, value in zip(
+        prior.input_names, np.exp(np.asarray(prior.log_lengthscales)), strict=True))
+    hyper = (f"lengthscales (standardised) {lengths}, noise ratio {float(np.exp(prior.log_noise)):.3g}"
+             if prior.kernel == "rbf" else f"degree {prior.degree}, signal {float(np.exp(prior.log_signal)):.3g}")
+    print(f"fitted a {prior.kernel} prior from {', '.join(prior.input_names)} to {chosen.name}'s "
+          f"{chosen.num_coefficients} coefficients on {len(frame_ids)} of {dataset.num_frames} frames in "
+          f"{time.perf_counter() - start:.1f} s ({hyper}) -> {out}")
 
 
 def _reconstruct_config(args: argparse.Namespace):
@@ -391,9 +440,23 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--overlay", help="folder for one PNG per frame: image, markers and the fitted envelope")
     rec.add_argument("--figures", help="folder for the backbones of every frame in the base frame (shapes_3d.png) "
                                        "and, for frames with an image or mask, overlays/FRAME.png")
+    rec.add_argument("--prior", help="a softshape-prior/1 file (softshape fit-prior): each frame's actuation inputs "
+                                     "predict its coefficients, which fills in what the camera cannot see")
     basis_option(rec)
     solver_options(rec)
     rec.set_defaults(run=_cmd_reconstruct)
+
+    fit = command("fit-prior", "fit the map from the frames' actuation inputs to their shape coefficients")
+    fit.add_argument("dataset", help="dataset folder (or its dataset.json) whose frames have inputs")
+    fit.add_argument("--out", required=True, help="prior file to write (softshape-prior/1 JSON)")
+    fit.add_argument("--results", help="a results.json of these frames in the same basis (default: reconstruct "
+                                       "them here)")
+    fit.add_argument("--kernel", default="rbf", choices=["rbf", "poly"],
+                     help="Gaussian process with one length per input, or polynomial ridge regression")
+    fit.add_argument("--degree", type=_positive_int, default=3, help="poly: the polynomial's degree")
+    basis_option(fit)
+    solver_options(fit)
+    fit.set_defaults(run=_cmd_fit_prior)
 
     demo = command("demo", "reconstruct the bundled simulated example")
     demo.add_argument("--out", default="softshape-demo", help="folder for results.json")

@@ -31,9 +31,11 @@ def _number(value: float) -> float | None:
 
 def results_document(result: Result, frame_ids: Sequence[str], basis_name: str,
                      backbone_samples: int = BACKBONE_SAMPLES,
-                     extraction: Sequence[dict | None] | None = None) -> dict:
+                     extraction: Sequence[dict | None] | None = None, prior: dict | None = None) -> dict:
     """The results file's content for ``result`` (frames in the order of ``frame_ids``); a frame whose edges were
-    extracted from its image gets that report (``extraction``: ``status``, ``markers_found``, ``note``)."""
+    extracted from its image gets that report (``extraction``: ``status``, ``markers_found``, ``note``). With the
+    actuation inputs' prior, ``prior`` (what it was: file, inputs) is written at the top and a frame the image alone
+    leaves underdetermined and the prior determines gets ``"prior_determined": true``."""
     length = result.model.arm.length_mm
     backbone_s = np.linspace(0.0, length, backbone_samples)
     backbone = np.asarray(result.poses(backbone_s)[..., :3, 3])
@@ -42,6 +44,7 @@ def results_document(result: Result, frame_ids: Sequence[str], basis_name: str,
         result.base_poses, result.coefficients, result.tip_poses, result.cost, result.rms_px, result.iterations,
         result.tip_covariance))
     converged, status_names = result.converged, result.status_names
+    prior_determined = np.asarray(result.prior_determined)
     frames = []
     for k, frame_id in enumerate(frame_ids):
         solved = bool(np.all(np.isfinite(coefficients[k])))
@@ -58,10 +61,12 @@ def results_document(result: Result, frame_ids: Sequence[str], basis_name: str,
             "backbone_s_mm": backbone_s.tolist() if solved else None,
             "backbone_mm": _matrix(backbone[k]) if solved else None,
             **({"extraction": extraction[k]} if extraction is not None and extraction[k] is not None else {}),
+            **({"prior_determined": True} if prior_determined[k] else {}),
         })
     same_base = bool(np.allclose(base_poses, base_poses[:1]))
     return {"format": RESULTS_FORMAT, "basis": basis_name,
-            "base_pose": base_poses[0].tolist() if same_base else None, "frames": frames}
+            "base_pose": base_poses[0].tolist() if same_base else None, **({"prior": prior} if prior else {}),
+            "frames": frames}
 
 
 def write_json_atomically(document: dict, path: str | os.PathLike) -> Path:
@@ -81,7 +86,9 @@ def write_json_atomically(document: dict, path: str | os.PathLike) -> Path:
 
 
 def write_results(result: Result, path: str | os.PathLike, frame_ids: Sequence[str], basis_name: str, *,
-                  extraction: Sequence[dict | None] | None = None) -> Path:
+                  extraction: Sequence[dict | None] | None = None, prior: dict | None = None) -> Path:
     """Write ``result`` as ``softshape-results/1`` to ``path``, atomically (``extraction``: per frame, its
-    extraction report or None, as :func:`results_document` takes it)."""
-    return write_json_atomically(results_document(result, frame_ids, basis_name, extraction=extraction), path)
+    extraction report or None; ``prior``: what the actuation inputs' prior was; as :func:`results_document` takes
+    them)."""
+    return write_json_atomically(results_document(result, frame_ids, basis_name, extraction=extraction,
+                                                  prior=prior), path)

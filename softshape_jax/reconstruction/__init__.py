@@ -6,6 +6,10 @@ blocks: :func:`make_problem` (the objective's inputs), :func:`objective_and_tip`
 ``data = (model, prior, frame)``), :func:`lift_matrix` and :func:`strain_prior_factor` (differentiable in the
 basis), :func:`solve_frames` (seeding, slotted solve and summary of one batch), :func:`with_extraction`
 (edges and outlines from a dataset's images) and :func:`check_contour_cost` (a contour needs images or masks).
+The actuation inputs' prior: :func:`fit_prior` (from a dataset) or :func:`fit_input_prior` (from arrays), an
+:class:`InputPrior` that :func:`predict` turns into a Gaussian on a frame's coefficients, saved and read by
+:func:`save_prior` / :func:`load_prior` (``softshape-prior/1``); ``reconstruct(..., prior=)`` and
+``Tracker(..., prior=)`` use it.
 """
 
 from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
@@ -22,7 +26,21 @@ from ._config import (
     ReconstructConfig,
     configured,
 )
+from ._fit_prior import fit_prior
 from ._memory import available_memory, check_memory, memory_estimate
+from ._prior import (
+    KERNELS,
+    PRIOR_FORMAT,
+    InputPrior,
+    check_prior,
+    fit_input_prior,
+    frame_inputs,
+    frame_priors,
+    load_prior,
+    predict,
+    predict_frames,
+    save_prior,
+)
 from ._problem import (
     Problem,
     constant_strain_grid,
@@ -40,9 +58,11 @@ from ._summary import FrameSummary, summarise, summarise_batch
 from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
 __all__ = ["BatchPolicy", "COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX",
-           "DEFAULT_STRAIN_PRIOR", "Estimate", "FrameSummary", "MAX_STEPS", "MEMORY_FRACTION", "Problem",
-           "ReconstructConfig", "Result", "Tracker", "available_memory", "check_contour_cost", "check_memory",
-           "configured", "constant_strain_grid", "final_solve", "grid_search", "lift_matrix", "make_problem", "masked",
-           "memory_estimate", "objective_and_tip", "objective_residual", "reconstruct", "reconstruct_sequence",
-           "screen", "seeds", "solve_batch", "solve_frames", "solve_in_slots", "strain_prior_factor", "summarise",
-           "summarise_batch", "track_step", "with_extraction"]
+           "DEFAULT_STRAIN_PRIOR", "Estimate", "FrameSummary", "InputPrior", "KERNELS", "MAX_STEPS", "MEMORY_FRACTION",
+           "PRIOR_FORMAT", "Problem", "ReconstructConfig", "Result", "Tracker", "available_memory",
+           "check_contour_cost", "check_memory", "check_prior", "configured", "constant_strain_grid", "final_solve",
+           "fit_input_prior", "fit_prior", "frame_inputs", "frame_priors", "grid_search", "lift_matrix", "load_prior",
+           "make_problem", "masked", "memory_estimate", "objective_and_tip", "objective_residual", "predict",
+           "predict_frames", "reconstruct", "reconstruct_sequence", "save_prior", "screen", "seeds", "solve_batch",
+           "solve_frames", "solve_in_slots", "strain_prior_factor", "summarise", "summarise_batch", "track_step",
+           "with_extraction"]

@@ -9,10 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model import Basis, FrameData
+from .._errors import InputError
+from ..model import Basis, CoefficientPrior, FrameData
 from ..solve import Status, converged, levenberg_marquardt
 from ._batching import rows
 from ._config import ReconstructConfig, configured
+from ._prior import InputPrior, as_prior, check_prior, predict
 from ._problem import Problem, make_problem, masked, objective_and_tip
 from ._reconstruct import solve_frames
 from ._result import Result
@@ -66,8 +68,8 @@ def reconstruct_sequence(dataset: Any, basis: str | Basis = "pwc2", config: Reco
     The first frame (unless ``initial`` coefficients ``(n,)`` are given) is solved as :func:`reconstruct`
     does, with restarts; a frame that fails to converge hands on the last good solution. ``max_iterations``
     caps each warm-started step (static); ``config`` and ``settings`` as for :func:`reconstruct` (the inputs
-    ``arm``, ``camera``, ``markers_s_mm``, ``base_pose``, ``weights`` among them). The whole sequence is one
-    compiled ``lax.scan``.
+    ``arm``, ``camera``, ``markers_s_mm``, ``base_pose``, ``weights``, ``prior``, ``inputs`` among them). The whole
+    sequence is one compiled ``lax.scan``.
     """
     config, inputs = _split(config, settings)
     problem, frames = make_problem(dataset, basis, config, **inputs)
@@ -80,7 +82,7 @@ def reconstruct_sequence(dataset: Any, basis: str | Basis = "pwc2", config: Reco
     return Result.from_summary(summary, frames.base_pose, problem.model)
 
 
-_INPUTS = ("arm", "camera", "markers_s_mm", "base_pose", "weights")
+_INPUTS = ("arm", "camera", "markers_s_mm", "base_pose", "weights", "prior", "inputs")
 
 
 def _split(config: ReconstructConfig | None, settings: dict) -> tuple[ReconstructConfig, dict]:
@@ -106,50 +108,84 @@ class Tracker:
     the step stops at its iteration cap, goes non-finite or ends at a poor fit) is solved again from scratch as
     :func:`reconstruct` does (grid search and seeds), and its estimate has ``recovered=True``. The programs for
     that are compiled when the tracker is built, so a jump costs one batch solve of one frame, not a compile.
+
+    With ``prior`` (an :class:`InputPrior` or its file), every ``step`` takes the frame's actuation ``inputs`` too,
+    and the prior's Gaussian on the coefficients, predicted inside the compiled step, joins the frame's objective:
+    frames whose markers are occluded still track.
     """
 
     def __init__(self, dataset: Any, basis: str | Basis = "pwc2", config: ReconstructConfig | None = None, *,
-                 initial: Any = None, max_iterations: int = 30, recover: bool = True, **settings: Any):
+                 initial: Any = None, max_iterations: int = 30, recover: bool = True, prior: Any = None,
+                 **settings: Any):
         config, inputs = _split(config, settings)
         if not hasattr(dataset, "observations"):
             dataset = np.full((1, len(inputs["markers_s_mm"]), 2, 2), np.nan)
         self.problem, frames = make_problem(dataset, basis, config, **inputs)
         self.config = config
         problem = self.problem
+        n = problem.model.basis.num_coefficients
+        self.prior = None
+        if prior is not None:
+            self.prior = as_prior(prior)
+            check_prior(self.prior, problem.model.basis, problem.model.arm,
+                        file=None if isinstance(prior, InputPrior) else prior)
+            count = frames.pixels.shape[0]
+            frames = frames._replace(coefficient_prior=CoefficientPrior(np.zeros((count, n)),
+                                                                        np.zeros((count, n, n))))
         self._frame = rows(frames, np.zeros(1, dtype=int))  # a one-frame batch: the recovery's template
         self._markers = frames.pixels.shape[1]
         template = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), frames)
-        n = problem.model.basis.num_coefficients
         self.coefficients = jnp.zeros(n) if initial is None else jnp.asarray(initial, jnp.float64)
         self._recover = recover
 
-        def advance(previous, pixels):
+        def advance(previous, pixels, input_prior, input_values):
             observed = jnp.all(jnp.isfinite(pixels), axis=-1)
             frame = template._replace(pixels=jnp.where(observed[..., None], pixels, 0.0), observed=observed)
+            if input_prior is not None:
+                frame = frame._replace(coefficient_prior=predict(input_prior, input_values))
             return track_step(problem, previous, frame, max_iterations=max_iterations, loss=config.loss)
 
         self._step = jax.jit(advance)
+        self._predict = jax.jit(predict)
         if recover:
-            self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan))  # compile it now
+            self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan), self._no_inputs())  # compile now
 
-    def step(self, pixels: Any) -> Estimate:
-        """Solve one frame: ``pixels (M, 2, 2)`` with NaN for unseen edges; returns its :class:`Estimate`."""
+    def _no_inputs(self) -> np.ndarray | None:
+        return None if self.prior is None else np.asarray(self.prior.input_mean)
+
+    def _input_values(self, inputs: Any) -> np.ndarray | None:
+        """The prior's inputs ``(d,)`` from ``inputs`` (name -> number); refused where one is missing."""
+        if self.prior is None:
+            return None
+        inputs = {} if inputs is None else inputs
+        for name in self.prior.input_names:
+            if name not in inputs or not np.isfinite(inputs[name]):
+                raise InputError("the tracker's prior needs this input at every step", key=f"inputs.{name}")
+        return np.array([inputs[name] for name in self.prior.input_names], np.float64)
+
+    def step(self, pixels: Any, inputs: Any = None) -> Estimate:
+        """Solve one frame: ``pixels (M, 2, 2)`` with NaN for unseen edges, and with a prior the frame's actuation
+        ``inputs`` (name -> number, every input of the prior); returns its :class:`Estimate`."""
         pixels = np.asarray(pixels, np.float64)
         if pixels.shape != (self._markers, 2, 2):
             raise ValueError(f"Tracker.step expects pixels of shape ({self._markers}, 2, 2) "
                              f"([marker, left/right, u/v], NaN where unseen), got {pixels.shape}")
-        self.coefficients, summary = self._step(self.coefficients, pixels)
+        values = self._input_values(inputs)
+        self.coefficients, summary = self._step(self.coefficients, pixels, self.prior, values)
         status = int(summary.status)
         recovered = self._recover and not (converged(status) or status == Status.UNDERDETERMINED)
         if recovered:
-            summary = self._solve_from_scratch(pixels)
+            summary = self._solve_from_scratch(pixels, values)
             status = int(summary.status)
             if converged(status):
                 self.coefficients = summary.coefficients
         return Estimate(*summary, converged=bool(converged(status)), recovered=recovered)
 
-    def _solve_from_scratch(self, pixels: np.ndarray) -> FrameSummary:
+    def _solve_from_scratch(self, pixels: np.ndarray, values: np.ndarray | None) -> FrameSummary:
         pixels, observed = masked(pixels[None])
         frame = self._frame._replace(pixels=pixels, observed=observed)
+        if values is not None:
+            gaussian = self._predict(self.prior, values)
+            frame = frame._replace(coefficient_prior=CoefficientPrior(*(np.asarray(x)[None] for x in gaussian)))
         summary = _from_scratch(self.problem, frame, self.config)
         return jax.tree_util.tree_map(lambda value: jnp.asarray(value[0]), summary)
