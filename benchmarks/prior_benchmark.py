@@ -9,7 +9,8 @@ error against the simulator's truth, and the calibration of its covariance (mean
 those coefficients per coefficient: 1 is calibrated). Then the test frames' distal markers are nulled in their
 dataset.json (none, the distal quarter, the distal half, all but the base marker) and reconstructed without and
 with the ``rbf`` prior: mean tip error against the truth over the frames each run reports (converged), frames
-reported, and how many of them only the prior determines. Writes ``OUT/prior.md`` and ``OUT/prior.json``.
+reported, and how many of them only the prior determines. Every basis of ``--bases`` in turn. Writes
+``OUT/prior.md``, ``OUT/prior_benchmark.json`` and the priors, ``OUT/prior_BASIS.json``.
 
     python benchmarks/prior_benchmark.py --out bench-prior
 """
@@ -64,7 +65,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="bench-prior")
     parser.add_argument("--grid", type=int, default=9, help="pressures per actuator (odd: corners in the fit half)")
-    parser.add_argument("--basis", default="pwc2")
+    parser.add_argument("--bases", default="poly3,pwc2", help="comma-separated basis names")
     parser.add_argument("--seed", type=int, default=13)
     args = parser.parse_args()
     out = Path(args.out)
@@ -73,14 +74,26 @@ def main() -> None:
     i, j = np.divmod(np.arange(whole.num_frames), args.grid)
     fit_frames = (i + j) % 2 == 0
     fit_set = load_dataset(_subset(folder, out / "fit", fit_frames, None))
-    clean_test = load_dataset(_subset(folder, out / "test_none", ~fit_frames, None))
-    truth = truth_tip_poses(folder / "truth.json", clean_test.frame_ids)[:, :3, 3]
-    report: dict = {"grid": args.grid, "basis": args.basis, "seed": args.seed, "fit_frames": int(fit_frames.sum()),
-                    "test_frames": int((~fit_frames).sum()), "kernels": [], "occlusions": []}
+    tests = {level: load_dataset(_subset(folder, out / f"test_{level.replace(' ', '_')}", ~fit_frames,
+                                         None if fraction is None else fraction * whole.arm.length_mm))
+             for level, fraction in OCCLUSIONS.items()}
+    truth = truth_tip_poses(folder / "truth.json", tests["none"].frame_ids)[:, :3, 3]
+    reports = [_benchmark(basis, fit_set, tests, truth, whole, out, args)
+               for basis in (name.strip() for name in args.bases.split(",")) if basis]
+    (out / "prior_benchmark.json").write_text(json.dumps(reports, indent=1))
+    text = "\n".join(_markdown(report) for report in reports)
+    (out / "prior.md").write_text(text)
+    print(text, end="")
 
+
+def _benchmark(basis: str, fit_set, tests: dict, truth: np.ndarray, whole, out: Path, args) -> dict:
+    """Every kernel's held-out scores and every occlusion level without and with the rbf prior, in ``basis``."""
+    clean_test = tests["none"]
+    report: dict = {"grid": args.grid, "basis": basis, "seed": args.seed, "fit_frames": fit_set.num_frames,
+                    "test_frames": clean_test.num_frames, "kernels": [], "occlusions": []}
     started = time.perf_counter()
-    fit_result = reconstruct(fit_set, args.basis)
-    reference = reconstruct(clean_test, args.basis)
+    fit_result = reconstruct(fit_set, basis)
+    reference = reconstruct(clean_test, basis)
     model = fit_result.model
     tip_model = make_model(model.arm, model.basis, model.camera, [model.arm.length_mm])
     tips = jax.jit(jax.vmap(lambda a, pose: poses_single(tip_model, a, pose)[-1, :3, 3], in_axes=(0, None)))
@@ -88,7 +101,7 @@ def main() -> None:
     priors = {}
     for kernel, degree in KERNELS:
         begin = time.perf_counter()
-        prior, frame_ids = fit_prior(fit_set, args.basis, results=fit_result, kernel=kernel, degree=max(degree, 1))
+        prior, frame_ids = fit_prior(fit_set, basis, results=fit_result, kernel=kernel, degree=max(degree, 1))
         seconds = time.perf_counter() - begin
         gaussian = predict_frames(prior, jnp.asarray(frame_inputs(prior, clean_test.inputs, clean_test.frame_ids)))
         mean, factor = np.asarray(gaussian.mean), np.asarray(gaussian.factor)
@@ -103,31 +116,27 @@ def main() -> None:
             "prior_mean_tip_mm": float(np.mean(np.linalg.norm(tip - truth, axis=1))),
             "mahalanobis_per_coefficient": float(np.mean(np.sum(whitened**2, axis=1)) / mean.shape[1])})
         if name == "rbf":
-            save_prior(out / "prior.json", prior, frame_ids=frame_ids)
+            save_prior(out / f"prior_{basis}.json", prior, frame_ids=frame_ids)
 
     for level, fraction in OCCLUSIONS.items():
-        above = None if fraction is None else fraction * whole.arm.length_mm
-        test = clean_test if fraction is None else load_dataset(
-            _subset(folder, out / f"test_{level.replace(' ', '_')}", ~fit_frames, above))
-        without = reference if fraction is None else reconstruct(test, args.basis)
-        with_prior = reconstruct(test, args.basis, prior=priors["rbf"])
+        test = tests[level]
+        without = reference if fraction is None else reconstruct(test, basis)
+        with_prior = reconstruct(test, basis, prior=priors["rbf"])
         error_without, reported_without = _tip_errors(without, truth)
         error_with, reported_with = _tip_errors(with_prior, truth)
         report["occlusions"].append({
-            "occlusion": level, "markers_seen": int(np.sum(whole.markers_s_mm <= above)) if above is not None
-            else whole.num_markers, "without_tip_mm": error_without, "without_reported": reported_without,
-            "with_tip_mm": error_with, "with_reported": reported_with,
+            "occlusion": level, "markers_seen": int(np.sum(whole.markers_s_mm <= fraction * whole.arm.length_mm))
+            if fraction is not None else whole.num_markers, "without_tip_mm": error_without,
+            "without_reported": reported_without, "with_tip_mm": error_with, "with_reported": reported_with,
             "prior_determined": int(np.sum(np.asarray(with_prior.prior_determined) & with_prior.converged))})
     report["seconds"] = time.perf_counter() - started
-    (out / "prior_benchmark.json").write_text(json.dumps(report, indent=1))
-    (out / "prior.md").write_text(_markdown(report))
-    print(_markdown(report), end="")
+    return report
 
 
 def _markdown(report: dict) -> str:
     tests = report["test_frames"]
     lines = [f"Basis {report['basis']}, {report['grid']} x {report['grid']} grid (seed {report['seed']}): "
-             f"{report['fit_frames']} frames fit the prior, {tests} test frames.", "",
+             f"{report['fit_frames']} frames fit the prior, {tests} test frames ({report['seconds']:.0f} s).", "",
              "| kernel | held-out coefficient RMS (1/mm) | prior mean's tip error (mm) | Mahalanobis^2 per coefficient "
              "| fit (s) |", "|---|---|---|---|---|"]
     for row in report["kernels"]:

@@ -241,7 +241,10 @@ def predict_frames(prior: InputPrior, inputs: jax.Array) -> CoefficientPrior:
 
 
 def check_prior(prior: InputPrior, basis_: Basis, arm: Arm, *, file: str | os.PathLike | None = None) -> None:
-    """Refuse (``InputError``) a prior fitted for another basis or another arm than the reconstruction's."""
+    """Refuse (``InputError``) a prior fitted for another arm or another basis than the reconstruction's."""
+    if prior.arm != arm:
+        raise InputError(f"the prior is for another arm ({_arm_words(prior.arm)}) than the dataset's "
+                         f"({_arm_words(arm)})", file=file, key="arm")
     theirs = (prior.basis_name, prior.num_coefficients)
     if theirs != (basis_.name, basis_.num_coefficients):
         raise InputError(f"the prior is for basis {prior.basis_name} ({prior.num_coefficients} coefficients), the "
@@ -251,9 +254,6 @@ def check_prior(prior: InputPrior, basis_: Basis, arm: Arm, *, file: str | os.Pa
     if not np.allclose(mine, np.asarray(prior.basis_signature), rtol=1e-9, atol=1e-12):
         raise InputError(f"the prior's basis {prior.basis_name} has other functions than this reconstruction's "
                          "basis of the same name (another basis file?)", file=file, key="basis")
-    if prior.arm != arm:
-        raise InputError(f"the prior is for another arm ({_arm_words(prior.arm)}) than the dataset's "
-                         f"({_arm_words(arm)})", file=file, key="arm")
 
 
 def _arm_words(arm: Arm) -> str:

@@ -5,7 +5,8 @@ The constant-strain (``pwc1``) objective is searched on a dense grid of constant
 grid point, shared by all frames), the best local minima of the grid are solved in ``pwc1`` and lifted into the
 requested basis (the least-squares map between the two spans, exact when ``pwc1``'s span is inside the
 target's); where a second minimum or zero strain comes close in cost, the richer basis takes a few steps from
-each (screening), and the cheapest is solved to convergence.
+each (screening), and the cheapest is solved to convergence. A frame with a coefficient prior (the actuation
+inputs') adds the prior's mean to its seeds.
 """
 
 from __future__ import annotations
