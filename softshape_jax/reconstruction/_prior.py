@@ -20,7 +20,8 @@ hyperparameters, and ``poly``, ``s^2 phi(x)^T phi(x')`` over the monomials of th
 Inputs are standardised by the training frames' mean and deviation.
 
 Measured on a simulated 9 x 9 pressure grid split like a chessboard (README, ``benchmarks/prior_benchmark.py``),
-``rbf`` predicts held-out coefficients and tips better than ``poly`` of degree 2 and 3, and is the default.
+``rbf``'s mean alone puts held-out tips 3.1 mm (``pwc2``) and 4.0 mm (``poly3``) from the truth, ``poly`` of degree
+2 and 3 5.1-23.8 mm, with held-out coefficient errors within 10 % of each other: ``rbf`` is the default.
 """
 
 from __future__ import annotations
