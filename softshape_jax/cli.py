@@ -310,6 +310,38 @@ def _cmd_learn_basis(args: argparse.Namespace) -> None:
           f"{learned.about['steps']} steps -> {out}, {figures / 'learning_curve.png'}, {figures / 'functions.png'}")
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from .bench import BenchConfig, baseline_of, gate, read_baseline, run_suite, write_report
+
+    baseline = read_baseline(Path(args.gate)) if args.gate else None
+    out = Path(args.out)
+    _check_output_folder(out)
+    changes = {"grid": args.grid, "sizes": args.sizes and tuple(sorted(args.sizes)),
+               "peers": args.peers and tuple(args.peers.split(","))}
+    changes = {key: value for key, value in changes.items() if value}
+    config = BenchConfig.quick(**changes) if args.quick else dataclasses.replace(BenchConfig(), **changes)
+    run = run_suite(config, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    flags = (["--quick"] if args.quick else []) + ([f"--grid {args.grid}"] if args.grid else [])
+    flags += [f"--sizes {' '.join(map(str, args.sizes))}"] if args.sizes else []
+    flags += [f"--peers {args.peers}"] if args.peers else []
+    command = " ".join(["softshape bench --out OUT", *flags])
+    for path in write_report(run, out, command):
+        print(f"wrote {path}")
+    if args.save_baseline:
+        from .io import write_json_atomically
+
+        print(f"wrote {write_json_atomically(baseline_of(run), Path(args.save_baseline))}")
+    if baseline is None:
+        return 0
+    failures = gate(run.metrics, run.skipped, baseline)
+    for failure in failures:
+        print(f"softshape: gate: {failure}", file=sys.stderr)
+    print(f"gate: {len(failures)} regression(s) against {args.gate}" if failures else f"gate: passed ({args.gate})")
+    return 1 if failures else 0
+
+
 def _number(kind: type, accept, expected: str):
     """An argparse type: ``kind(text)``, refused with ``expected`` unless ``accept(value)``."""
     def parse(text: str):
@@ -468,6 +500,20 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--force", action="store_true",
                      help="write into a non-empty folder that is not an earlier simulation")
     sim.set_defaults(run=_cmd_simulate)
+
+    bench = command("bench", "run the benchmark suite: bench.json, bench.md and bench.png")
+    bench.add_argument("--out", required=True, help="folder for bench.json, bench.md and bench.png")
+    bench.add_argument("--quick", action="store_true", help="the subset for CI and the gate (no sweeps of "
+                                                            "integrators, bases and images)")
+    bench.add_argument("--gate", metavar="BASELINE", help="exit 1 on a regression against this baseline file "
+                                                         "(e.g. benchmarks/baseline.json)")
+    bench.add_argument("--save-baseline", metavar="PATH", help="also write this run's gated metrics as a baseline")
+    bench.add_argument("--sizes", type=_positive_int, nargs="+", help="batch sizes of the scaling sweep (default: "
+                                                                      "1 ... 100000, quick: 100 1000)")
+    bench.add_argument("--grid", type=_positive_int, help="pressures per actuator of the simulated set (default 10)")
+    bench.add_argument("--peers", help="comma-separated peers to run (default: scipy_fd,scipy_exact,optimistix,"
+                                       "plain_lm)")
+    bench.set_defaults(run=_cmd_bench)
     return parser
 
 
@@ -505,14 +551,14 @@ def main(argv: list[str] | None = None) -> int:
             from ._cache import use_compilation_cache  # JAX's import is inside: Ctrl-C there is caught too
 
             use_compilation_cache()
-            args.run(args)
+            status = args.run(args)
         except InputError as error:
             print(f"softshape: error: {error}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:  # outputs are written atomically: nothing is left half-written
             print("softshape: interrupted", file=sys.stderr)
             return 130
-    return 0
+    return status or 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,178 @@
+"""What the suite writes (``bench.json``, ``bench.md``, ``bench.png``) and the regression gate.
+
+The gate compares ratios measured in one run (the package against its peers on the same frames), which a
+noisy, shared machine moves far less than absolute times: a ratio may fall to ``1 - tolerance`` of its baseline
+(``GATE_TOLERANCE``) and a count of frames where the package ends costlier than a peer may not grow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+from pathlib import Path
+
+from .._errors import InputError
+from ..io import write_json_atomically
+from . import _peers
+from ._suite import BenchRun
+
+BENCH_FORMAT = "softshape-bench/1"
+BASELINE_FORMAT = "softshape-bench-baseline/1"
+GATE_TOLERANCE = 0.6
+"""A speed-up ratio fails the gate below 40 % of its baseline: on this project's shared 2-core machine the same
+code's absolute times drift threefold between sessions, and its ratios against peers timed in the same run moved
+by up to a factor of two (measured across quick runs)."""
+TARGETS = {"batch_ms": ("<=", 15.0), "peer_plain_lm_speedup": (">=", 10.0), "peer_scipy_exact_speedup": (">=", 100.0),
+           "peer_scipy_fd_speedup": (">=", 1000.0), "compile_cold_s": ("<=", 5.0), "compile_cached_s": ("<=", 1.0),
+           "size_flatness": ("<=", 0.2)}
+"""The issue's targets (2-core CPU, ``pwc2``, 100 frames)."""
+
+
+def _gated(name: str) -> str | None:
+    """How a metric is gated: ``"ratio"`` (higher is better), ``"count"`` (may not grow), or None."""
+    if name.startswith("peer_") and name.endswith("_speedup"):
+        return "ratio"
+    if name.startswith("peer_") and name.endswith("_costlier_frames"):
+        return "count"
+    return None
+
+
+def baseline_of(run: BenchRun) -> dict:
+    """The gate's baseline: the gated metrics of ``run``, with the tolerance."""
+    return {"format": BASELINE_FORMAT, "tolerance": GATE_TOLERANCE, "machine": run.machine,
+            "date": datetime.date.today().isoformat(),
+            "metrics": {name: value for name, value in run.metrics.items() if _gated(name)}}
+
+
+def gate(metrics: dict, skipped: dict, baseline: dict) -> list[str]:
+    """Every regression of ``metrics`` against ``baseline`` (a :func:`baseline_of` dict), one line each; metrics of
+    a peer that this run skipped are not compared."""
+    tolerance, failures = float(baseline["tolerance"]), []
+    for name, reference in baseline["metrics"].items():
+        if any(name.startswith(f"peer_{peer}_") for peer in skipped):
+            continue
+        value = metrics.get(name)
+        if value is None:
+            failures.append(f"{name}: not measured (baseline {reference:.4g})")
+        elif _gated(name) == "ratio" and value < (1.0 - tolerance) * reference:
+            failures.append(f"{name}: {value:.4g}, below the baseline {reference:.4g} by more than the tolerance "
+                            f"{tolerance:.0%} (at least {(1.0 - tolerance) * reference:.4g})")
+        elif _gated(name) == "count" and value > reference:
+            failures.append(f"{name}: {value}, more than the baseline {reference} (tolerance: none)")
+    return failures
+
+
+def _number(value) -> str:
+    if isinstance(value, int):
+        return str(value)
+    return f"{value:.3g}" if abs(value) < 1e4 else f"{value:.0f}"
+
+
+def markdown(run: BenchRun, command: str) -> str:
+    """``bench.md``: the headline against the targets, the peers, the sweeps, the notes."""
+    m = run.metrics
+    lines = [f"Made by `{command}` on {run.machine['cpus']} CPUs ({run.machine['platform']}, jax "
+             f"{run.machine['jax']} on {run.machine['backend']}), {datetime.date.today().isoformat()}; "
+             f"basis {run.config.basis}, {m['frames']} simulated frames.", "",
+             "| metric | measured | target |", "|---|---|---|"]
+    headline = ["compile_cold_s", "compile_cached_s", "batch_ms", "frames_per_s", "per_frame_ms", "tip_mm",
+                "stage_constant_ms", "stage_screen_ms", "stage_final_ms", "stage_summary_ms", "track_median_ms",
+                "track_p99_ms", "image_to_shape_median_ms", "image_to_shape_p99_ms", "size_flatness"]
+    for name in (n for n in headline if n in m):
+        target = TARGETS.get(name)
+        lines.append(f"| `{name}` | {_number(m[name])} | {' '.join(map(str, target)) if target else ''} |")
+    lines += ["", f"Peers on the same frames, starts and tolerances (package: {_number(m['per_frame_ms'])} ms per "
+              f"frame in its {m['frames']}-frame batch, mean final cost {_number(m['package_mean_cost'])}):", "",
+              "| peer | frames | ms per frame | package speed-up | target | mean final cost | frames where the "
+              "package ends costlier / the peer does | worst (package - peer) / peer |",
+              "|---|---|---|---|---|---|---|---|"]
+    for name in _peers.PEERS:
+        if name in run.skipped:
+            lines.append(f"| {_peers.DESCRIPTIONS[name]} | skipped: {run.skipped[name]} | | | | | | |")
+            continue
+        key = f"peer_{name}"
+        target = TARGETS.get(f"{key}_speedup")
+        lines.append(f"| {_peers.DESCRIPTIONS[name]} | {m[f'{key}_frames']} | {_number(m[f'{key}_ms_per_frame'])} | "
+                     f"{_number(m[f'{key}_speedup'])}x | {f'>= {target[1]:g}x' if target else ''} | "
+                     f"{_number(m[f'{key}_mean_cost'])} | {m[f'{key}_costlier_frames']} / {m[f'{key}_worse_frames']} | "
+                     f"{m[f'{key}_worst_relative_cost']:+.1e} |")
+    sizes = sorted(int(k.split("_")[1]) for k in m if k.startswith("size_") and k.endswith("_ms_per_frame"))
+    if sizes:
+        lines += ["", "| batch (frames) | ms per frame | frames/s | peak memory per frame (MB) |", "|---|---|---|---|"]
+        lines += [f"| {s} | {_number(m[f'size_{s}_ms_per_frame'])} | {_number(m[f'size_{s}_frames_per_s'])} | "
+                  f"{_number(m[f'size_{s}_peak_mb_per_frame'])} |" for s in sizes]
+    steps = [k[: -len("_ms")] for k in m if k.startswith("steps_") and k.endswith("_ms")]
+    if steps:
+        lines += ["", "poly2 by integrator and steps: warm batch, mean tip error against the truth, and the "
+                  "integration's own tip error (against magnus4 on 2000 steps):", "",
+                  "| integrator | steps | batch (ms) | tip error (mm) | integration error (mm) |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {k.split('_')[1]} | {k.split('_')[2]} | {_number(m[k + '_ms'])} | {_number(m[k + '_tip_mm'])} | "
+                  f"{m[k + '_integration_mm']:.1e} |" for k in steps]
+    bases = [k[len("basis_"): -len("_ms")] for k in m if k.startswith("basis_") and k.endswith("_ms")]
+    if bases:
+        lines += ["", "| basis | batch (ms) | mean tip error (mm) |", "|---|---|---|"]
+        lines += [f"| {b} | {_number(m[f'basis_{b}_ms'])} | {_number(m[f'basis_{b}_tip_mm'])} |" for b in bases]
+    if run.notes:
+        lines += [""] + [f"- {note}" for note in run.notes]
+    return "\n".join(lines) + "\n"
+
+
+def figure(run: BenchRun, path: Path) -> Path:
+    """``bench.png``: time per frame and frames/s against batch size, peak memory per frame, and (with the
+    integration sweep) each setting's time against its tip error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = run.metrics
+    sizes = sorted(int(k.split("_")[1]) for k in m if k.startswith("size_") and k.endswith("_ms_per_frame"))
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+    (times, memory), (peers, steps) = axes
+    times.loglog(sizes, [m[f"size_{s}_ms_per_frame"] for s in sizes], "o-", label="ms per frame")
+    times.loglog(sizes, [m[f"size_{s}_frames_per_s"] / 1e3 for s in sizes], "s--", label="thousand frames/s")
+    times.set(xlabel="batch size (frames)", title=f"warm batch, {run.config.basis}")
+    times.legend()
+    memory.semilogx(sizes, [m[f"size_{s}_peak_mb_per_frame"] for s in sizes], "o-")
+    memory.set(xlabel="batch size (frames)", ylabel="MB", title="peak resident memory growth per frame")
+    names = [n for n in _peers.PEERS if f"peer_{n}_ms_per_frame" in m]
+    peers.barh(["package", *names], [m["per_frame_ms"], *(m[f"peer_{n}_ms_per_frame"] for n in names)])
+    peers.set(xscale="log", xlabel="ms per frame", title="the package and its peers, same frames")
+    for integrator in run.config.integrators:
+        keys = [f"steps_{integrator}_{s}" for s in run.config.steps if f"steps_{integrator}_{s}_ms" in m]
+        steps.loglog([max(m[k + "_integration_mm"], 1e-14) for k in keys], [m[k + "_ms"] for k in keys], "o-",
+                     label=integrator)
+    if run.config.integrators and run.config.steps:
+        steps.legend()
+    else:
+        steps.text(0.5, 0.5, "not measured (--quick)", ha="center", transform=steps.transAxes)
+    steps.set(xlabel="integration tip error (mm)", ylabel="100-frame batch (ms)", title="poly2: integrator x steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_report(run: BenchRun, out: Path, command: str) -> list[Path]:
+    """Write ``bench.json`` (metrics, skipped peers, notes, configuration, machine), ``bench.md`` and
+    ``bench.png`` into ``out``; returns their paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    document = {"format": BENCH_FORMAT, "date": datetime.date.today().isoformat(), "command": command,
+                "machine": run.machine, "config": dataclasses.asdict(run.config), "metrics": run.metrics,
+                "skipped": run.skipped, "notes": run.notes}
+    write_json_atomically(document, out / "bench.json")
+    (out / "bench.md").write_text(markdown(run, command))
+    return [out / "bench.json", out / "bench.md", figure(run, out / "bench.png")]
+
+
+def read_baseline(path: Path) -> dict:
+    """A baseline file written by :func:`baseline_of` (``softshape bench --save-baseline``)."""
+    try:
+        baseline = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as error:
+        raise InputError(f"cannot read the baseline: {error}", file=str(Path(path).absolute())) from None
+    if not isinstance(baseline, dict) or baseline.get("format") != BASELINE_FORMAT:
+        raise InputError(f"not a {BASELINE_FORMAT} file", file=str(Path(path).absolute()), key="format")
+    return baseline

@@ -1,0 +1,343 @@
+"""The benchmark suite: every measurement, on simulated BR2 data, as named metrics.
+
+All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless said otherwise:
+
+- ``compile_cold_s``, ``compile_cached_s``: first call minus warm call of ``reconstruct`` in a fresh process, on an
+  empty persistent cache and on the cache that run filled (``_compile``).
+- ``batch_ms``, ``frames_per_s``, ``per_frame_ms``: the warm 100-frame batch (best of the repeats), and where its
+  time goes, ``stage_constant_ms`` (grid search and ``pwc1`` solve), ``stage_screen_ms``, ``stage_final_ms``,
+  ``stage_summary_ms``.
+- ``track_median_ms``, ``track_p99_ms``: :class:`~softshape_jax.Tracker` steps over the grid walked back and forth
+  (a video of slowly changing pressures), after a lap that warms up.
+- ``image_to_shape_median_ms``, ``image_to_shape_p99_ms`` (with images): decode a JPEG, extract its edges, one
+  tracker step, per frame of a rendered 4 x 4 sequence.
+- ``peer_<name>_ms_per_frame``, ``peer_<name>_speedup`` (the peer's time per frame over the package's in its
+  100-frame batch), ``peer_<name>_costlier_frames`` (frames where the package's final cost exceeds the peer's by
+  more than ``COST_TOLERANCE`` relative), ``peer_<name>_worse_frames`` (the peer's exceeds the package's),
+  ``peer_<name>_worst_relative_cost`` (the largest ``(ours - peer) /
+  peer``), ``peer_<name>_mean_cost`` (see ``_peers``).
+- ``size_<B>_ms_per_frame``, ``size_<B>_frames_per_s``, ``size_<B>_peak_mb_per_frame``: batches of ``B`` frames
+  (the 100 tiled), up to what the memory allows; the last is the growth of the process's peak resident memory
+  over the sweep's start, per frame. ``size_flatness`` is the spread (max / min - 1) of the time per frame from
+  10^3 frames on.
+- ``steps_<integrator>_<steps>_ms``, ``..._tip_mm``, ``..._integration_mm``: ``poly2`` (a smooth basis: a
+  piecewise-constant one is integrated exactly by every rule) by each integrator and step count, warm batch time,
+  mean tip error against the simulator's truth, and mean tip distance from the same coefficients integrated by
+  ``magnus4`` on ``REFERENCE_STEPS`` steps (the integration error alone).
+- ``basis_<name>_ms``, ``basis_<name>_tip_mm``: every basis's warm batch and mean tip error against the truth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import resource
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from .._errors import InputError
+from ..io import load_dataset
+from ..reconstruction import (
+    MEMORY_FRACTION,
+    ReconstructConfig,
+    Tracker,
+    available_memory,
+    final_solve,
+    make_problem,
+    memory_estimate,
+    reconstruct,
+    screen,
+    seeds,
+    summarise_batch,
+)
+from ..simulation import RigConfig, simulate, truth_tip_poses
+from . import _peers
+from ._compile import compile_seconds
+
+COST_TOLERANCE = 1e-9
+"""Relative cost difference below which the package and a peer reached the same minimum (both stop on tolerances
+of 1e-10)."""
+REFERENCE_STEPS = 2000
+FULL_SIZES = (1, 10, 100, 1000, 10_000, 100_000)
+QUICK_SIZES = (100, 1000)
+ALL_BASES = ("pwc1", "pwc2", "pwc3", "poly1", "poly2", "poly3", "cheb2", "fourier1", "lin3")
+INTEGRATORS = ("poe", "magnus2", "magnus4")
+STEPS = (10, 20, 50, 100, 200)
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    """What the suite measures. :meth:`quick` is the subset for CI and the gate (no sweeps of integrators and
+    bases, no images, scipy on a subset of frames).
+
+    Attributes:
+        basis: the basis of the headline numbers and the peers.
+        grid: pressures per actuator of the simulated set (``grid^2`` frames).
+        repeats: warm calls timed (the best counts).
+        sizes: batch sizes of the scaling sweep, ascending.
+        scipy_frames: frames the scipy peers solve (frame by frame they are slow); the JAX peers solve all.
+        bases: bases of the basis sweep.
+        integrators, steps: the integration sweep (``poly2``).
+        images: measure image to shape on rendered images.
+        sequence_laps: timed laps of the tracking sequence.
+        peers: the peers to run (``_peers.PEERS``).
+    """
+
+    basis: str = "pwc2"
+    grid: int = 10
+    repeats: int = 5
+    sizes: tuple[int, ...] = FULL_SIZES
+    scipy_frames: int = 100
+    bases: tuple[str, ...] = ALL_BASES
+    integrators: tuple[str, ...] = INTEGRATORS
+    steps: tuple[int, ...] = STEPS
+    images: bool = True
+    sequence_laps: int = 3
+    peers: tuple[str, ...] = _peers.PEERS
+
+    def __post_init__(self):
+        unknown = sorted(set(self.peers) - set(_peers.PEERS))
+        if unknown:
+            raise InputError(f"unknown peers {unknown}; choose from {list(_peers.PEERS)}", key="peers")
+
+    @classmethod
+    def quick(cls, **changes) -> BenchConfig:
+        """The quick subset (about a minute on two cores once the programs are in the persistent cache)."""
+        return dataclasses.replace(cls(repeats=3, sizes=QUICK_SIZES, scipy_frames=20, bases=(), integrators=(),
+                                       steps=(), images=False, sequence_laps=1), **changes)
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchRun:
+    """What the suite found: named metrics, peers skipped (with why), notes, and the configuration."""
+
+    metrics: dict
+    skipped: dict
+    notes: list
+    config: BenchConfig
+    machine: dict
+
+
+def _best(call, repeats: int):
+    times, out = [], None
+    for _ in range(repeats):
+        began = time.perf_counter()
+        out = call()
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - began)
+    return min(times), out
+
+
+def _batch_ms(dataset, basis: str, repeats: int, **settings) -> tuple[float, object]:
+    """Warm time (ms) of reconstructing ``dataset``, after a first call that compiles, and the result."""
+    result = reconstruct(dataset, basis, **settings)
+    seconds, result = _best(lambda: reconstruct(dataset, basis, **settings), repeats)
+    return 1e3 * seconds, result
+
+
+def _tip_error_mm(result, truth: np.ndarray) -> float:
+    return float(np.nanmean(np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - truth, axis=1)))
+
+
+def _serpentine(grid: int) -> list[int]:
+    """Frame indices of a ``grid x grid`` pressure set walked row by row, back and forth."""
+    return [row * grid + (col if row % 2 == 0 else grid - 1 - col) for row in range(grid) for col in range(grid)]
+
+
+def _percentiles(prefix: str, seconds: list[float]) -> dict:
+    return {f"{prefix}_median_ms": 1e3 * statistics.median(seconds),
+            f"{prefix}_p99_ms": 1e3 * float(np.percentile(seconds, 99))}
+
+
+def _stages(dataset, basis: str, repeats: int) -> tuple[dict, np.ndarray]:
+    """Where the warm batch's time goes (ms by stage), and the final solve's starts (the peers' starts)."""
+    config = ReconstructConfig()
+    problem, frames = make_problem(dataset, basis, config)
+    settings = dict(max_iterations=config.max_iterations, loss=config.loss)
+    slotted = dict(settings, slot=min(frames.pixels.shape[0], config.batching.slot_problems))
+    constant, (candidates, distinct) = _best(lambda: seeds(problem, frames, lifts=config.lifts, **settings), repeats)
+    screening, start = _best(lambda: screen(problem, frames, candidates, distinct, **slotted), repeats)
+    final, solution = _best(lambda: final_solve(problem, frames, start, policy=config.batching, **slotted), repeats)
+    summary, _ = _best(lambda: summarise_batch(problem, solution, frames, loss=config.loss), repeats)
+    return {"stage_constant_ms": 1e3 * constant, "stage_screen_ms": 1e3 * screening, "stage_final_ms": 1e3 * final,
+            "stage_summary_ms": 1e3 * summary}, start
+
+
+def _tracking(dataset, basis: str, grid: int, laps: int) -> dict:
+    tracker = Tracker(dataset, basis)
+    pixels = np.where(np.asarray(dataset.observed)[..., None], np.asarray(dataset.observations), np.nan)
+    order, seconds = _serpentine(grid), []
+    for lap in range(laps + 1):  # the first lap warms up
+        for index in order if lap % 2 == 0 else order[::-1]:
+            began = time.perf_counter()
+            jax.block_until_ready(tracker.step(pixels[index]).cost)
+            if lap:
+                seconds.append(time.perf_counter() - began)
+    return _percentiles("track", seconds)
+
+
+def _image_to_shape(folder: Path, basis: str, laps: int) -> dict:
+    from ..extraction import extract_frame, read_image
+
+    dataset = load_dataset(simulate(folder, RigConfig(grid=4, images=True, seed=21), force=True))
+    tracker = Tracker(dataset, basis)
+    base_px = np.asarray(dataset.camera.project(np.asarray(dataset.base_pose)[:3, 3]))
+    order, seconds = _serpentine(4), []
+    for lap in range(laps + 1):
+        for index in order:
+            began = time.perf_counter()
+            frame = extract_frame(read_image(dataset.images[index], grey=True), None, dataset.markers_s_mm,
+                                  dataset.arm, base_px)
+            jax.block_until_ready(tracker.step(np.where(frame.found[..., None], frame.edges, np.nan)).cost)
+            if lap:
+                seconds.append(time.perf_counter() - began)
+    return _percentiles("image_to_shape", seconds)
+
+
+def _peer_metrics(name: str, run: _peers.PeerRun, ours: np.ndarray, per_frame_ms: float) -> dict:
+    ours = ours[: run.costs.size]
+    relative = (ours - run.costs) / run.costs
+    peer_ms = 1e3 * run.seconds / run.costs.size
+    return {f"peer_{name}_ms_per_frame": peer_ms, f"peer_{name}_speedup": peer_ms / per_frame_ms,
+            f"peer_{name}_costlier_frames": int(np.sum(relative > COST_TOLERANCE)),
+            f"peer_{name}_worse_frames": int(np.sum(relative < -COST_TOLERANCE)),
+            f"peer_{name}_worst_relative_cost": float(np.max(relative)),
+            f"peer_{name}_mean_cost": float(np.mean(run.costs)), f"peer_{name}_frames": int(run.costs.size)}
+
+
+def _peers_of(dataset, basis: str, start: np.ndarray, ours: np.ndarray, per_frame_ms: float,
+              config: BenchConfig) -> tuple[dict, dict]:
+    problem, frames = make_problem(dataset, basis, ReconstructConfig())
+    subset = _peers.frame_list(frames, min(config.scipy_frames, frames.pixels.shape[0]))
+    runs = {"scipy_fd": lambda: _peers.scipy_fd(problem, subset, start),
+            "scipy_exact": lambda: _peers.scipy_exact(problem, subset, start),
+            "optimistix": lambda: _peers.optimistix_lm(problem, frames, start, config.repeats),
+            "plain_lm": lambda: _peers.plain_lm(problem, frames, config.repeats)}
+    metrics, skipped = {"package_mean_cost": float(np.mean(ours))}, {}
+    for name, run in runs.items():
+        if name not in config.peers:
+            skipped[name] = "not asked for"
+        elif (outcome := run()) is None:
+            skipped[name] = "optimistix is not installed (pip install 'softshape-jax[peers]')"
+        else:
+            metrics.update(_peer_metrics(name, outcome, ours, per_frame_ms))
+    return metrics, skipped
+
+
+def _peak_rss_bytes() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux reports kilobytes
+
+
+def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[dict, list]:
+    """The scaling sweep; stops (with a note) before a size whose estimated memory exceeds what is available."""
+    metrics, notes = {}, []
+    config = ReconstructConfig()
+    problem, frames = make_problem(dataset, basis, config)
+    count = frames.pixels.shape[0]
+    per_frame_bytes = sum(np.asarray(leaf).nbytes for leaf in frames[:4]) / count
+    floor = _peak_rss_bytes()
+    for size in sizes:
+        chunk = min(size, config.batching.chunk_frames)
+        needed = memory_estimate(problem, chunk, min(chunk, config.batching.slot_problems)) + 4 * size * per_frame_bytes
+        if needed > MEMORY_FRACTION * available_memory():
+            notes.append(f"batch sizes from {size} frames skipped: about {needed / 1e9:.2g} GB needed, more than "
+                         f"{MEMORY_FRACTION:.0%} of the memory available")
+            break
+        tiled = np.arange(size) % count
+        observations = np.where(np.asarray(dataset.observed)[tiled][..., None], dataset.observations[tiled], np.nan)
+        settings = dict(arm=dataset.arm, camera=dataset.camera, markers_s_mm=dataset.markers_s_mm,
+                        base_pose=dataset.base_pose)
+        milliseconds, _ = _batch_ms(observations, basis, repeats if size <= 1000 else 1, **settings)
+        metrics.update({f"size_{size}_ms_per_frame": milliseconds / size, f"size_{size}_frames_per_s":
+                        1e3 * size / milliseconds,
+                        f"size_{size}_peak_mb_per_frame": max(_peak_rss_bytes() - floor, 0) / 1e6 / size})
+    large = [metrics[f"size_{s}_ms_per_frame"] for s in sizes if s >= 1000 and f"size_{s}_ms_per_frame" in metrics]
+    if len(large) > 1:
+        metrics["size_flatness"] = max(large) / min(large) - 1.0
+    return metrics, notes
+
+
+def _integration(dataset, truth: np.ndarray, config: BenchConfig) -> dict:
+    from ..model import forward, make_model
+
+    metrics = {}
+    for integrator in config.integrators:
+        for steps in config.steps:
+            milliseconds, result = _batch_ms(dataset, "poly2", config.repeats, integrator=integrator, steps=steps)
+            reference = make_model(dataset.arm, result.model.basis, dataset.camera, [dataset.arm.length_mm],
+                                   steps=REFERENCE_STEPS)
+            tips = np.asarray(forward(reference, np.nan_to_num(result.coefficients), result.base_poses).poses)
+            drift = np.linalg.norm(tips[:, -1, :3, 3] - np.asarray(result.tip_poses)[:, :3, 3], axis=1)
+            key = f"steps_{integrator}_{steps}"
+            metrics.update({f"{key}_ms": milliseconds, f"{key}_tip_mm": _tip_error_mm(result, truth),
+                            f"{key}_integration_mm": float(np.mean(drift))})
+    return metrics
+
+
+def _bases(dataset, truth: np.ndarray, config: BenchConfig) -> dict:
+    metrics = {}
+    for name in config.bases:
+        milliseconds, result = _batch_ms(dataset, name, config.repeats)
+        metrics.update({f"basis_{name}_ms": milliseconds, f"basis_{name}_tip_mm": _tip_error_mm(result, truth)})
+    return metrics
+
+
+def machine() -> dict:
+    """Where the suite ran: platform, CPUs, JAX and its backend."""
+    return {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
+            "jax": jax.__version__, "backend": jax.default_backend(), "device": str(jax.devices()[0])}
+
+
+def run_suite(config: BenchConfig = BenchConfig(), *, progress=print) -> BenchRun:
+    """Run every measurement of ``config`` (see the module docstring); ``progress`` gets a line per stage.
+
+    The cold compile runs in a subprocess on an empty persistent cache; the in-process measurements use whatever
+    cache this process has (the command line's, ``$SOFTSHAPE_CACHE_DIR``), so a second run compiles little.
+    """
+    metrics, notes = {}, []
+    with tempfile.TemporaryDirectory(prefix="softshape-bench-") as scratch:
+        scratch = Path(scratch)
+        folder = simulate(scratch / "rig", RigConfig(grid=config.grid))
+        dataset = load_dataset(folder)
+        truth = truth_tip_poses(folder / "truth.json", dataset.frame_ids)[:, :3, 3]
+        count = dataset.num_frames
+        progress(f"compile: cold, then from the persistent cache ({count} frames, {config.basis})")
+        metrics["compile_cold_s"] = compile_seconds(folder, config.basis, scratch / "cache")
+        metrics["compile_cached_s"] = compile_seconds(folder, config.basis, scratch / "cache")
+
+        progress(f"warm {count}-frame batch and its stages")
+        milliseconds, result = _batch_ms(dataset, config.basis, config.repeats)
+        metrics.update({"frames": count, "batch_ms": milliseconds, "per_frame_ms": milliseconds / count,
+                        "frames_per_s": 1e3 * count / milliseconds, "tip_mm": _tip_error_mm(result, truth)})
+        stages, start = _stages(dataset, config.basis, config.repeats)
+        metrics.update(stages)
+
+        progress("tracking latency over a sequence")
+        metrics.update(_tracking(dataset, config.basis, config.grid, config.sequence_laps))
+        if config.images:
+            progress("image to shape on rendered images")
+            metrics.update(_image_to_shape(scratch / "images", config.basis, config.sequence_laps))
+
+        progress(f"peers (scipy on {min(config.scipy_frames, count)} frames, the JAX peers on {count})")
+        peer_metrics, skipped = _peers_of(dataset, config.basis, start, np.asarray(result.cost),
+                                          metrics["per_frame_ms"], config)
+        metrics.update(peer_metrics)
+        notes += [f"{_peers.DESCRIPTIONS[name]}: skipped, {why}" for name, why in skipped.items()]
+
+        progress(f"batch sizes {', '.join(map(str, config.sizes))}")
+        size_metrics, size_notes = _sizes(dataset, config.basis, config.sizes, config.repeats)
+        metrics.update(size_metrics)
+        notes += size_notes
+        if config.integrators and config.steps:
+            progress("integrators x steps (poly2)")
+            metrics.update(_integration(dataset, truth, config))
+        if config.bases:
+            progress(f"bases {', '.join(config.bases)}")
+            metrics.update(_bases(dataset, truth, config))
+    return BenchRun(metrics, skipped, notes, config, machine())
