@@ -20,9 +20,11 @@ from ._suite import BenchRun
 BENCH_FORMAT = "softshape-bench/1"
 BASELINE_FORMAT = "softshape-bench-baseline/1"
 GATE_TOLERANCE = 0.6
-"""A speed-up ratio fails the gate below 40 % of its baseline: on this project's shared 2-core machine the same
-code's absolute times drift threefold between sessions, and its ratios against peers timed in the same run moved
-by up to a factor of two (measured across quick runs)."""
+"""A speed-up ratio fails the gate below 40 % of its baseline. On this project's shared 2-core machine the same
+code's absolute times drift threefold between sessions (README); a ratio timed within one run cancels the drift
+both sides share, and what is left is another process taking a core during one side's timing: three quick runs
+in a row there gave the package 69-97x over scipy's finite differences, 11.7-18.9x over scipy with exact
+Jacobians, 20.6-30.6x over optimistix and 0.99-1.52x over the plain LM, the lowest at 62 % of the highest."""
 TARGETS = {"batch_ms": ("<=", 15.0), "peer_plain_lm_speedup": (">=", 10.0), "peer_scipy_exact_speedup": (">=", 100.0),
            "peer_scipy_fd_speedup": (">=", 1000.0), "compile_cold_s": ("<=", 5.0), "compile_cached_s": ("<=", 1.0),
            "size_flatness": ("<=", 0.2)}
@@ -83,9 +85,10 @@ def markdown(run: BenchRun, command: str) -> str:
         target = TARGETS.get(name)
         lines.append(f"| `{name}` | {_number(m[name])} | {' '.join(map(str, target)) if target else ''} |")
     lines += ["", f"Peers on the same frames, starts and tolerances (package: {_number(m['per_frame_ms'])} ms per "
-              f"frame in its {m['frames']}-frame batch, mean final cost {_number(m['package_mean_cost'])}):", "",
-              "| peer | frames | ms per frame | package speed-up | target | mean final cost | frames where the "
-              "package ends costlier / the peer does | worst (package - peer) / peer |",
+              f"frame in its {m['frames']}-frame batch; a cost is the weighted sum of squared pixel residuals plus "
+              "the strain prior):", "",
+              "| peer | frames | ms per frame | package speed-up | target | mean final cost, peer / package | "
+              "frames where the package ends costlier / the peer does | worst (package - peer) / peer |",
               "|---|---|---|---|---|---|---|---|"]
     for name in _peers.PEERS:
         if name in run.skipped:
@@ -93,10 +96,12 @@ def markdown(run: BenchRun, command: str) -> str:
             continue
         key = f"peer_{name}"
         target = TARGETS.get(f"{key}_speedup")
-        lines.append(f"| {_peers.DESCRIPTIONS[name]} | {m[f'{key}_frames']} | {_number(m[f'{key}_ms_per_frame'])} | "
-                     f"{_number(m[f'{key}_speedup'])}x | {f'>= {target[1]:g}x' if target else ''} | "
-                     f"{_number(m[f'{key}_mean_cost'])} | {m[f'{key}_costlier_frames']} / {m[f'{key}_worse_frames']} | "
-                     f"{m[f'{key}_worst_relative_cost']:+.1e} |")
+        cells = [_peers.DESCRIPTIONS[name], m[f"{key}_frames"], _number(m[f"{key}_ms_per_frame"]),
+                 f"{_number(m[f'{key}_speedup'])}x", f">= {target[1]:g}x" if target else "",
+                 f"{_number(m[f'{key}_mean_cost'])} / {_number(m[f'{key}_package_mean_cost'])}",
+                 f"{m[f'{key}_costlier_frames']} / {m[f'{key}_worse_frames']}",
+                 f"{m[f'{key}_worst_relative_cost']:+.1e}"]
+        lines.append("| " + " | ".join(map(str, cells)) + " |")
     sizes = sorted(int(k.split("_")[1]) for k in m if k.startswith("size_") and k.endswith("_ms_per_frame"))
     if sizes:
         lines += ["", "| batch (frames) | ms per frame | frames/s | peak memory per frame (MB) |", "|---|---|---|---|"]

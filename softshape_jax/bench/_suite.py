@@ -15,7 +15,7 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
   100-frame batch), ``peer_<name>_costlier_frames`` (frames where the package's final cost exceeds the peer's by
   more than ``COST_TOLERANCE`` relative), ``peer_<name>_worse_frames`` (the peer's exceeds the package's),
   ``peer_<name>_worst_relative_cost`` (the largest ``(ours - peer) /
-  peer``), ``peer_<name>_mean_cost`` (see ``_peers``).
+  peer``), ``peer_<name>_mean_cost`` and ``peer_<name>_package_mean_cost`` (on the peer's frames; see ``_peers``).
 - ``size_<B>_ms_per_frame``, ``size_<B>_frames_per_s``, ``size_<B>_peak_mb_per_frame``: batches of ``B`` frames
   (the 100 tiled), up to what the memory allows; the last is the growth of the process's peak resident memory
   over the sweep's start, per frame. ``size_flatness`` is the spread (max / min - 1) of the time per frame from
@@ -109,7 +109,7 @@ class BenchConfig:
     @classmethod
     def quick(cls, **changes) -> BenchConfig:
         """The quick subset (about a minute on two cores once the programs are in the persistent cache)."""
-        return dataclasses.replace(cls(repeats=3, sizes=QUICK_SIZES, scipy_frames=20, bases=(), integrators=(),
+        return dataclasses.replace(cls(sizes=QUICK_SIZES, scipy_frames=20, bases=(), integrators=(),
                                        steps=(), images=False, sequence_laps=1), **changes)
 
 
@@ -208,7 +208,8 @@ def _peer_metrics(name: str, run: _peers.PeerRun, ours: np.ndarray, per_frame_ms
             f"peer_{name}_costlier_frames": int(np.sum(relative > COST_TOLERANCE)),
             f"peer_{name}_worse_frames": int(np.sum(relative < -COST_TOLERANCE)),
             f"peer_{name}_worst_relative_cost": float(np.max(relative)),
-            f"peer_{name}_mean_cost": float(np.mean(run.costs)), f"peer_{name}_frames": int(run.costs.size)}
+            f"peer_{name}_mean_cost": float(np.mean(run.costs)), f"peer_{name}_package_mean_cost": float(np.mean(ours)),
+            f"peer_{name}_frames": int(run.costs.size)}
 
 
 def _peers_of(dataset, basis: str, start: np.ndarray, ours: np.ndarray, per_frame_ms: float,
