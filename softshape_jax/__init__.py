@@ -13,6 +13,7 @@ The pipeline, one subpackage per stage (each uses the earlier ones only through 
     evaluation   Table II, figures
     learning     a strain basis learned by gradient descent through the solve (optax)
     simulation   a BR2 rig with truth and rendered images
+    bench        the benchmark suite: peers, sweeps, bench.json / bench.md, the gate (softshape bench)
 
 Everything is float64: the first use of a stage that computes with JAX switches on ``jax_enable_x64`` for the
 whole process (``softshape_jax._float64``; JAX has no scoped switch that jitted code honours), so other JAX code in
@@ -25,7 +26,7 @@ import importlib
 from ._cache import use_compilation_cache
 from ._errors import InputError
 
-_STAGES = ("calibration", "camera", "evaluation", "extraction", "geometry", "io", "learning", "model",
+_STAGES = ("bench", "calibration", "camera", "evaluation", "extraction", "geometry", "io", "learning", "model",
            "reconstruction", "simulation", "solve")
 _STAGE_OF = {
     **dict.fromkeys(("Calibration", "calibrate"), "calibration"),

@@ -134,9 +134,11 @@ def _best(call, repeats: int):
     return min(times), out
 
 
-def _batch_ms(dataset, basis: str, repeats: int, **settings) -> tuple[float, object]:
-    """Warm time (ms) of reconstructing ``dataset``, after a first call that compiles, and the result."""
-    result = reconstruct(dataset, basis, **settings)
+def _batch_ms(dataset, basis: str, repeats: int, *, compiled: bool = False, **settings) -> tuple[float, object]:
+    """Warm time (ms) of reconstructing ``dataset``, after a first call that compiles (unless ``compiled``: the
+    programs of its shapes ran before), and the result."""
+    if not compiled:
+        reconstruct(dataset, basis, **settings)
     seconds, result = _best(lambda: reconstruct(dataset, basis, **settings), repeats)
     return 1e3 * seconds, result
 
@@ -254,7 +256,10 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
         observations = np.where(np.asarray(dataset.observed)[tiled][..., None], dataset.observations[tiled], np.nan)
         settings = dict(arm=dataset.arm, camera=dataset.camera, markers_s_mm=dataset.markers_s_mm,
                         base_pose=dataset.base_pose)
-        milliseconds, _ = _batch_ms(observations, basis, repeats if size <= 1000 else 1, **settings)
+        # From a chunk's size on, every call has the same shapes (chunks padded, slots fixed): compiled once.
+        compiled = size >= config.batching.chunk_frames and any(s >= chunk for s in sizes[:sizes.index(size)])
+        milliseconds, _ = _batch_ms(observations, basis, repeats if size <= 1000 else 1, compiled=compiled,
+                                    **settings)
         metrics.update({f"size_{size}_ms_per_frame": milliseconds / size, f"size_{size}_frames_per_s":
                         1e3 * size / milliseconds,
                         f"size_{size}_peak_mb_per_frame": max(_peak_rss_bytes() - floor, 0) / 1e6 / size})
