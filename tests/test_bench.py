@@ -127,7 +127,7 @@ def test_gate_fails_on_a_doctored_baseline_and_passes_on_its_own(bench_run, caps
     doctored = dict(own, metrics=raised)
     failures = gate(metrics, {}, doctored)
     assert len(failures) == 1 and failures[0].startswith("peer_scipy_exact_speedup: ")
-    assert "tolerance 60%" in failures[0]
+    assert "tolerance 70%" in failures[0]
 
 
 def test_bench_refuses_an_unreadable_baseline_before_any_work(tmp_path, capsys):
