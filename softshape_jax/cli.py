@@ -62,7 +62,7 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     median = float(np.nanmedian(rms[converged])) if converged.any() else float("nan")
     print(f"{dataset.num_frames} frames, {int(converged.sum())} converged, median RMS {median:.3f} px, "
           f"{elapsed:.2f} s solving, {time.perf_counter() - args.started:.2f} s in all (basis {chosen.name}, "
-          f"{chosen.num_coefficients} coefficients, cost {args.cost}) -> {out}")
+          f"{chosen.num_coefficients} coefficients, cost {args.cost}, {_devices(config)}) -> {out}")
     flagged = [(i, s) for i, s in zip(dataset.frame_ids, result.status_names, strict=True) if s != "converged"]
     for frame_id, status in flagged[:10]:
         print(f"  frame {frame_id}: {status}")
@@ -77,6 +77,14 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         print(f"wrote {shapes}")
         if dataset.pictured.any():
             _write_overlays(dataset, figures / "overlays", extraction.frames if extraction else None, result)
+
+
+def _devices(config) -> str:
+    """What a run's compiled calls were spread over, for its summary line (``on 4 cpu devices``)."""
+    import jax
+
+    count = config.batching.num_devices
+    return f"on {count} {jax.default_backend()} device{'s' if count > 1 else ''}"
 
 
 def _reconstruct_config(args: argparse.Namespace):
@@ -239,7 +247,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     _check_output_folder(Path(args.out), [dataset.path])
     start = time.perf_counter()
     found = calibrate(dataset, args.basis, _reconstruct_config(args), progress=_interactive())
-    out = save_dataset(dataset, args.out, base_pose=found.base_pose)
+    for camera_id, pose in (found.camera_poses or {None: found.base_pose}).items():
+        dataset = dataset.with_base_pose(pose, camera_id)
+    out = save_dataset(dataset, args.out)
     write_json_atomically(found.to_json(), out / "calibration.json")
     tracker = (f", tracker tip-edge RMS {found.tracker_rms_px:.3f} px" if found.X_mag_cam is not None
                else ", no tracker data")
@@ -271,7 +281,8 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 
     _check_output_folder(Path(args.out))
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
-                       seed=args.seed, profile=args.profile, images=args.images, image_noise=args.image_noise)
+                       seed=args.seed, profile=args.profile, images=args.images, image_noise=args.image_noise,
+                       cameras=args.cameras)
     out = simulate(args.out, config, force=args.force, progress=_interactive())
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
@@ -495,6 +506,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--profile", default="rising", choices=["rising", "falling"],
                      help="stiffness profile: bending grows towards the tip (the BR2-like arm) or towards the base")
     sim.add_argument("--images", action="store_true", help="also render a JPEG image per frame")
+    sim.add_argument("--cameras", type=_positive_int, default=1,
+                     help="cameras around the base; more than 1 simulates an arm that bends in every direction, "
+                          "seen by all of them (the several-camera form)")
     sim.add_argument("--image-noise", type=_non_negative_float, default=3.0,
                      help="grey-level noise of the images (standard deviation)")
     sim.add_argument("--force", action="store_true",

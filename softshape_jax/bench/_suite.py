@@ -161,8 +161,9 @@ def _stages(dataset, basis: str, repeats: int) -> tuple[dict, np.ndarray]:
     """Where the warm batch's time goes (ms by stage), and the final solve's starts (the peers' starts)."""
     config = ReconstructConfig()
     problem, frames = make_problem(dataset, basis, config)
-    settings = dict(max_iterations=config.max_iterations, loss=config.loss)
-    slotted = dict(settings, slot=min(frames.pixels.shape[0], config.batching.slot_problems))
+    sharding = config.batching.sharding()
+    settings = dict(max_iterations=config.max_iterations, loss=config.loss, sharding=sharding)
+    slotted = dict(settings, slot=config.batching.sizes(frames.pixels.shape[0])[1])
     constant, (candidates, distinct) = _best(lambda: seeds(problem, frames, lifts=config.lifts, **settings), repeats)
     screening, start = _best(lambda: screen(problem, frames, candidates, distinct, **slotted), repeats)
     final, solution = _best(lambda: final_solve(problem, frames, start, policy=config.batching, **slotted), repeats)
@@ -246,8 +247,8 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
     per_frame_bytes = sum(np.asarray(leaf).nbytes for leaf in frames[:4]) / count
     floor = _peak_rss_bytes()
     for size in sizes:
-        chunk = min(size, config.batching.chunk_frames)
-        needed = memory_estimate(problem, chunk, min(chunk, config.batching.slot_problems)) + 4 * size * per_frame_bytes
+        chunk, slot = config.batching.sizes(size)
+        needed = memory_estimate(problem, chunk, slot) + 4 * size * per_frame_bytes
         if needed > MEMORY_FRACTION * available_memory():
             notes.append(f"batch sizes from {size} frames skipped: about {needed / 1e9:.2g} GB needed, more than "
                          f"{MEMORY_FRACTION:.0%} of the memory available")
@@ -256,8 +257,8 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
         observations = np.where(np.asarray(dataset.observed)[tiled][..., None], dataset.observations[tiled], np.nan)
         settings = dict(arm=dataset.arm, camera=dataset.camera, markers_s_mm=dataset.markers_s_mm,
                         base_pose=dataset.base_pose)
-        # From a chunk's size on, every call has the same shapes (chunks padded, slots fixed): compiled once.
-        compiled = size >= config.batching.chunk_frames and any(s >= chunk for s in sizes[:sizes.index(size)])
+        # Sizes with the same chunk and slot make calls of the same shapes (chunks padded): compiled once.
+        compiled = any(config.batching.sizes(s) == (chunk, slot) for s in sizes[:sizes.index(size)])
         milliseconds, _ = _batch_ms(observations, basis, repeats if size <= 1000 else 1, compiled=compiled,
                                     **settings)
         metrics.update({f"size_{size}_ms_per_frame": milliseconds / size, f"size_{size}_frames_per_s":
