@@ -296,9 +296,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     _check_output_folder(Path(args.out), [dataset.path])
     start = time.perf_counter()
     found = calibrate(dataset, args.basis, _reconstruct_config(args), progress=_interactive())
-    for camera_id, pose in (found.camera_poses or {None: found.base_pose}).items():
-        dataset = dataset.with_base_pose(pose, camera_id)
-    out = save_dataset(dataset, args.out)
+    poses = list(found.camera_poses.values()) if found.camera_poses else [found.base_pose]
+    out = save_dataset(dataset.with_base_poses(poses), args.out)
     write_json_atomically(found.to_json(), out / "calibration.json")
     tracker = (f", tracker tip-edge RMS {found.tracker_rms_px:.3f} px" if found.X_mag_cam is not None
                else ", no tracker data")

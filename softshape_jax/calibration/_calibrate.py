@@ -184,8 +184,7 @@ def _moved_cameras(model, frame, base_poses: jax.Array, xi: jax.Array, free: tup
     transforms follow from all of them."""
     base_poses = _moved_poses(base_poses, xi, free)
     if isinstance(model.camera, Rig):
-        model = dataclasses.replace(model, camera=Rig(model.camera.cameras,
-                                                      base_poses @ jnp.linalg.inv(base_poses[0])))
+        model = dataclasses.replace(model, camera=rig_from_base_poses(model.camera.cameras, base_poses))
     return model, frame._replace(base_pose=base_poses[0])
 
 
@@ -241,7 +240,7 @@ def _joint_fit(dataset: Any, basis_: Basis, start: np.ndarray, coefficients: np.
     # Equal marker weights, not the tip-heavy default: the base's roll shows in the bending plane near the base
     # (measured on three simulated 10x10 sets: 1.46 / 2.45 / 2.02 deg -> 0.06 / 1.90 / 0.85 deg).
     poses = jnp.asarray(start).reshape(-1, 4, 4)
-    camera = rig_from_base_poses([view.camera for view in dataset.views], list(poses)) if poses.shape[0] > 1 else None
+    camera = rig_from_base_poses([view.camera for view in dataset.views], poses) if poses.shape[0] > 1 else None
     problem, frames = make_problem(dataset, basis_, config, camera=camera, base_pose=poses[0],
                                    weights=np.ones(dataset.num_markers), outlines=outlines)
     frames = jax.tree_util.tree_map(jnp.asarray, frames)
@@ -298,9 +297,7 @@ def calibrate_camera_poses(dataset: Any, basis: str | Basis = "poly3", config: R
             poses[v] = _place_camera(dataset.view(views[v].id), shapes, usable)
     if not free:
         return np.stack(poses)
-    joint = dataset
-    for view, placed in zip(views, poses, strict=True):
-        joint = joint.with_base_pose(placed, view.id)
+    joint = dataset.with_base_poses(poses)
     coefficients = np.nan_to_num(np.asarray(reconstruct(joint, basis_, config).coefficients))
     return _joint_fit(joint, basis_, np.stack(poses), coefficients, config, None, free=free)
 
@@ -522,9 +519,9 @@ def calibrate(dataset: Any, basis: str | Basis = "poly3", config: ReconstructCon
     with tqdm(total=1 + tracked, desc="calibrate", unit="stage", disable=not progress) as bar:
         bar.set_postfix_str("base pose")
         if dataset.camera_id is not None:
-            camera_poses = dict(zip(dataset.camera_ids, calibrate_camera_poses(dataset, basis, config), strict=True))
-            for camera_id, pose in camera_poses.items():
-                dataset = dataset.with_base_pose(pose, camera_id)
+            poses = calibrate_camera_poses(dataset, basis, config)
+            camera_poses = dict(zip(dataset.camera_ids, poses, strict=True))
+            dataset = dataset.with_base_poses(poses)
         elif estimated:
             dataset = dataset.with_base_pose(calibrate_base_pose(dataset, basis, config, outlines=outlines))
         base_pose = np.asarray(dataset.base_pose)

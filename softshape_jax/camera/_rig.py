@@ -9,7 +9,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 
 @jax.tree_util.register_dataclass
@@ -31,11 +30,11 @@ class Rig:
         return len(self.cameras)
 
 
-def rig_from_base_poses(cameras: Sequence[Any], base_poses: Sequence[Any]) -> Rig:
-    """A :class:`Rig` from each camera's camera-from-base transform ``(4, 4)``: camera ``v`` from the first is
-    ``X0_v X0_1^-1``."""
-    if len(cameras) != len(base_poses) or not cameras:
+def rig_from_base_poses(cameras: Sequence[Any], base_poses: Any) -> Rig:
+    """A :class:`Rig` from each camera's camera-from-base transform, ``(V, 4, 4)`` (or a sequence of ``(4, 4)``;
+    traced values too, so calibration can move the cameras): camera ``v`` from the first is ``X0_v X0_1^-1``."""
+    poses = jnp.stack([jnp.asarray(pose, jnp.float64) for pose in base_poses])
+    if len(cameras) != poses.shape[0] or not cameras:
         raise ValueError(f"a rig needs one base pose per camera, got {len(cameras)} cameras and "
-                         f"{len(base_poses)} poses")
-    poses = jnp.asarray(np.stack([np.asarray(pose, np.float64) for pose in base_poses]))
+                         f"{poses.shape[0]} poses")
     return Rig(tuple(cameras), poses @ jnp.linalg.inv(poses[0]))

@@ -179,14 +179,8 @@ class Dataset:
     def with_edges(self, observations: np.ndarray, observed: np.ndarray, camera_id: str | None = None) -> Dataset:
         """A copy whose first camera (or camera ``camera_id``) holds the edges ``(F, M, 2, 2)`` seen where
         ``observed`` ``(F, M, 2)``, every frame now with edge lists (e.g. extracted from its images)."""
-        edges = dict(observations=np.asarray(observations, np.float64), observed=np.asarray(observed, bool),
-                     has_edges=np.ones(self.num_frames, dtype=bool))
-        if camera_id is None or camera_id == self.camera_id:
-            return dataclasses.replace(self, **edges)
-        if camera_id not in self.camera_ids:
-            self.view(camera_id)  # refuses, naming the cameras
-        return dataclasses.replace(self, more_views=tuple(view._replace(**edges) if view.id == camera_id else view
-                                                          for view in self.more_views))
+        return self._with_view(camera_id, observations=np.asarray(observations, np.float64),
+                               observed=np.asarray(observed, bool), has_edges=np.ones(self.num_frames, dtype=bool))
 
     def with_base_pose(self, base_pose: Any, camera_id: str | None = None) -> Dataset:
         """A copy with ``base_pose`` (``(4, 4)`` array-like, or None) in place of the current one: the first
@@ -196,12 +190,32 @@ class Dataset:
             InputError: ``base_pose`` is not a rigid transform, or no camera has the id ``camera_id``.
         """
         pose = None if base_pose is None else _checked_pose(_matrix(base_pose), _Where())
+        return self._with_view(camera_id, base_pose=pose)
+
+    def with_base_poses(self, base_poses: Any) -> Dataset:
+        """A copy with every camera's base pose: ``base_poses`` one ``(4, 4)`` (or None) per camera, in the order
+        of :attr:`views` (one for a one-camera dataset), e.g. what calibration found.
+
+        Raises:
+            InputError: a pose is not a rigid transform, or there is not one per camera.
+        """
+        if len(base_poses) != len(self.views):
+            raise InputError(f"expected {len(self.views)} base poses, one per camera, got {len(base_poses)}",
+                             key="base_pose")
+        dataset = self
+        for view, pose in zip(self.views, base_poses, strict=True):
+            dataset = dataset.with_base_pose(pose, view.id)
+        return dataset
+
+    def _with_view(self, camera_id: str | None, **fields: Any) -> Dataset:
+        """A copy with ``fields`` of the first camera (``camera_id`` None or its id) or of camera ``camera_id``
+        replaced; an unknown id is refused, naming the cameras."""
         if camera_id is None or camera_id == self.camera_id:
-            return dataclasses.replace(self, base_pose=pose)
+            return dataclasses.replace(self, **fields)
         if camera_id not in self.camera_ids:
             self.view(camera_id)  # refuses, naming the cameras
-        return dataclasses.replace(self, more_views=tuple(view._replace(base_pose=pose) if view.id == camera_id
-                                                          else view for view in self.more_views))
+        return dataclasses.replace(self, more_views=tuple(view._replace(**fields) if view.id == camera_id else view
+                                                          for view in self.more_views))
 
     def __repr__(self) -> str:
         return f"Dataset({str(self.path)!r}, num_frames={self.num_frames}, num_markers={self.num_markers})"
