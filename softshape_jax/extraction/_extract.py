@@ -182,15 +182,14 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
 def _extract_views(dataset: Any, config: ExtractConfig, **options: bool) -> Extraction:
     """:func:`extract` of a several-camera dataset, camera by camera."""
     raw = copy.deepcopy(dataset.raw)
-    first = None
-    for view in dataset.views:
-        found = extract(dataset.view(view.id), config, **options)
-        first = first or found
-        dataset = dataset.with_edges(found.dataset.observations, found.dataset.observed, view.id)
-        for frame, done in zip(raw["frames"], found.dataset.raw["frames"], strict=True):
+    views = dataset.views
+    found = [extract(dataset.view(view.id), config, **options) for view in views]
+    for view, extraction in zip(views, found, strict=True):
+        dataset = dataset.with_edges(extraction.dataset.observations, extraction.dataset.observed, view.id)
+        for frame, done in zip(raw["frames"], extraction.dataset.raw["frames"], strict=True):
             if "extraction" in done:
                 frame.setdefault("views", {}).setdefault(view.id, {})["extraction"] = done["extraction"]
-    return Extraction(dataclasses.replace(dataset, raw=raw), first.frames, first.filled)
+    return Extraction(dataclasses.replace(dataset, raw=raw), found[0].frames, found[0].filled)
 
 
 def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtraction:
