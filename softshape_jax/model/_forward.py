@@ -94,25 +94,24 @@ def num_views(model: ShapeModel) -> int:
     return model.camera.num_views if isinstance(model.camera, Rig) else 1
 
 
-def _views(model: ShapeModel, poses: jax.Array) -> list[tuple[Any, jax.Array]]:
-    """Each camera with the cross-sections ``(..., 4, 4)`` (first camera's frame) moved into its own frame."""
+def _view_edges(model: ShapeModel, poses: jax.Array) -> list[tuple[Any, jax.Array]]:
+    """Each camera with the silhouette points ``(..., 2, 3)`` of cross-sections ``(..., 4, 4)`` (first camera's
+    frame) in its own frame, seen from its own centre."""
     if not isinstance(model.camera, Rig):
-        return [(model.camera, poses)]
-    return [(camera, transform @ poses) for camera, transform in zip(model.camera.cameras, model.camera.from_first,
-                                                                     strict=True)]
+        return [(model.camera, edge_points(model, poses))]
+    return [(camera, edge_points(model, transform @ poses))
+            for camera, transform in zip(model.camera.cameras, model.camera.from_first, strict=True)]
 
 
 def edge_pixels(model: ShapeModel, poses: jax.Array) -> jax.Array:
     """Left/right edge pixels of cross-sections ``(Q, 4, 4)`` through every camera: ``(V Q, 2, 2)`` (each
     camera's silhouette from its own centre, the spec's formula; view-major)."""
-    return jnp.concatenate([camera.project(silhouette(moved, model.arm.radius_mm))
-                            for camera, moved in _views(model, poses)])
+    return jnp.concatenate([camera.project(points) for camera, points in _view_edges(model, poses)])
 
 
 def edge_visible(model: ShapeModel, poses: jax.Array) -> jax.Array:
     """Whether each of :func:`edge_pixels`'s points lies in its camera's view and image: ``(V Q, 2)``."""
-    return jnp.concatenate([camera.visible(silhouette(moved, model.arm.radius_mm))
-                            for camera, moved in _views(model, poses)])
+    return jnp.concatenate([camera.visible(points) for camera, points in _view_edges(model, poses)])
 
 
 def pixels_single(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) -> jax.Array:
@@ -140,7 +139,9 @@ def forward(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) ->
 
     def single(a, x0):
         poses = poses_single(model, a, x0)
-        return poses, edge_pixels(model, poses), edge_visible(model, poses)
+        views = _view_edges(model, poses)  # one silhouette per camera for both pixels and visibility
+        return (poses, jnp.concatenate([camera.project(points) for camera, points in views]),
+                jnp.concatenate([camera.visible(points) for camera, points in views]))
 
     coefficients, base_pose = jnp.asarray(coefficients, jnp.float64), jnp.asarray(base_pose, jnp.float64)
     expected = model.basis.num_coefficients
