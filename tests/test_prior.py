@@ -32,19 +32,22 @@ GRID = 4
 
 
 def _subset(source: Path, out: Path, keep, occluded_above_mm=None, drop_input=None) -> Path:
-    """A copy of ``source`` with the frames ``keep``, their markers beyond ``occluded_above_mm`` nulled, and
-    ``drop_input`` = (frame index, input name) removed."""
+    """A copy of ``source`` with the frames ``keep``, their markers beyond ``occluded_above_mm`` nulled (in every
+    camera's view), and ``drop_input`` = (frame index, input name) removed."""
     doc = json.loads((source / "dataset.json").read_text())
     markers = np.asarray(doc["markers_s_mm"])
     doc["frames"] = [frame for frame, taken in zip(doc["frames"], keep, strict=True) if taken]
     for frame in doc["frames"]:
-        for side in ("left_px", "right_px"):
-            if occluded_above_mm is not None:
-                frame[side] = [None if s > occluded_above_mm else e for s, e in zip(markers, frame[side], strict=True)]
+        for edges in frame.get("views", {"": frame}).values():
+            for side in ("left_px", "right_px"):
+                if occluded_above_mm is not None:
+                    edges[side] = [None if s > occluded_above_mm else e
+                                   for s, e in zip(markers, edges[side], strict=True)]
     if drop_input is not None:
         del doc["frames"][drop_input[0]]["inputs"][drop_input[1]]
     out.mkdir(parents=True)
-    shutil.copy(source / "calib_results.txt", out / "calib_results.txt")
+    for calibration in source.glob("calib*.txt"):
+        shutil.copy(calibration, out / calibration.name)
     (out / "dataset.json").write_text(json.dumps(doc))
     return out
 
@@ -155,6 +158,25 @@ def test_occluded_frames_are_reported_with_the_prior(split):
     errors = np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - split["tips"], axis=1)
     assert errors.mean() < 10.0  # 8 training frames on a 4 x 4 grid; the benchmark's 9 x 9 grid: README
     assert np.all(np.isfinite(np.asarray(result.tip_covariance)))
+
+
+def test_two_cameras_with_a_prior_report_their_occluded_frames(simulated_rig, tmp_path):
+    """The prior and the rig together: an arm bending every way, seen by two cameras, its distal half hidden from
+    both; the inputs (bending pressure, direction, twist pressure) determine what neither camera sees."""
+    source = simulated_rig(5, 5, cameras=2, pixel_noise=1.0)
+    i, j = np.divmod(np.arange(25), 5)
+    fit_frames = (i + j) % 2 == 0
+    fit_set = ss.load_dataset(_subset(source, tmp_path / "fit", fit_frames))
+    test = ss.load_dataset(_subset(source, tmp_path / "test", ~fit_frames, 0.5 * 287.0))
+    assert test.camera_ids == ("cam0", "cam1") and set(test.inputs) == {"bend_psi", "bend_direction_deg",
+                                                                        "twist_psi"}
+    assert not reconstruct(test, "pwc2").converged.any()
+    prior, _ = fit_prior(fit_set, "pwc2")
+    result = reconstruct(test, "pwc2", prior=prior)
+    assert result.converged.all() and np.asarray(result.prior_determined).all()
+    tips = truth_tip_poses(source / "truth.json", test.frame_ids)[:, :3, 3]
+    # Measured 4.6 mm from 13 training frames (3 bending directions).
+    assert np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - tips, axis=1).mean() < 8.0
 
 
 def test_frames_the_camera_determines_are_not_flagged(split):
