@@ -57,6 +57,10 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
                          prior=prior)
     result.coefficients.block_until_ready()
     elapsed = time.perf_counter() - start
+    import jax
+
+    if jax.process_index() != 0:  # several processes: process 0 writes and reports for all
+        return
     about_prior = None if prior is None else {"file": str(Path(args.prior).resolve()), "kernel": prior.kernel,
                                               "inputs": list(prior.input_names)}
     write_results(result, out, dataset.frame_ids, chosen.name,
@@ -90,8 +94,9 @@ def _devices(config) -> str:
     """What a run's compiled calls were spread over, for its summary line (``on 4 cpu devices``)."""
     import jax
 
-    count = config.batching.num_devices
-    return f"on {count} {jax.default_backend()} device{'s' if count > 1 else ''}"
+    count, processes = config.batching.num_devices, jax.process_count()
+    return (f"on {count} {jax.default_backend()} device{'s' if count > 1 else ''}"
+            + (f" in {processes} processes" if processes > 1 else ""))
 
 
 def _checked_prior(args: argparse.Namespace, dataset, chosen):
@@ -221,10 +226,33 @@ def _cmd_extract(args: argparse.Namespace) -> None:
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> None:
+    _join_processes(args)
     from .io import load_dataset
 
     dataset = load_dataset(args.dataset)  # a missing or malformed input is named before any output is
     _reconstruct_and_report(dataset, Path(args.out) if args.out else dataset.path / "results.json", args)
+
+
+def _join_processes(args: argparse.Namespace) -> None:
+    """With ``--coordinator --num-processes --process-id`` (all three or none), join the other processes before
+    any computation (:func:`~softshape_jax.reconstruction.join_processes`)."""
+    given = {"--coordinator": args.coordinator, "--num-processes": args.num_processes,
+             "--process-id": args.process_id}
+    if all(value is None for value in given.values()):
+        return
+    missing = [flag for flag, value in given.items() if value is None]
+    if missing:
+        raise InputError(f"--coordinator, --num-processes and --process-id go together: {', '.join(missing)} "
+                         "missing (give the same --coordinator and --num-processes to every process)")
+    if args.process_id >= args.num_processes:
+        raise InputError(f"--process-id {args.process_id} is not one of the {args.num_processes} processes "
+                         f"(0 .. {args.num_processes - 1})")
+    host, _, port = args.coordinator.rpartition(":")
+    if not host or not port.isdigit():
+        raise InputError(f"--coordinator {args.coordinator!r}: expected HOST:PORT (process 0's address)")
+    from .reconstruction import join_processes
+
+    join_processes(args.coordinator, args.num_processes, args.process_id)
 
 
 def _cmd_demo(args: argparse.Namespace) -> None:
@@ -415,6 +443,7 @@ def _number(kind: type, accept, expected: str):
 
 
 _positive_int = _number(int, lambda v: v >= 1, "a positive whole number")
+_natural_int = _number(int, lambda v: v >= 0, "a whole number, 0 or more")
 _positive_float = _number(float, lambda v: 0 < v < float("inf"), "a positive number")
 _non_negative_float = _number(float, lambda v: 0 <= v < float("inf"), "a non-negative number")
 _probability = _number(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
@@ -484,6 +513,11 @@ def _parser() -> argparse.ArgumentParser:
                                        "and, for frames with an image or mask, overlays/FRAME.png")
     rec.add_argument("--prior", help="a softshape-prior/1 file (softshape fit-prior): each frame's actuation inputs "
                                      "predict its coefficients, which fills in what the camera cannot see")
+    rec.add_argument("--coordinator", metavar="HOST:PORT",
+                     help="several processes or hosts: process 0's address, the same on every process; each runs "
+                          "this same command with its own --process-id, and process 0 writes the outputs")
+    rec.add_argument("--num-processes", type=_positive_int, metavar="N", help="how many processes join")
+    rec.add_argument("--process-id", type=_natural_int, metavar="I", help="this process's number, 0 .. N-1")
     basis_option(rec)
     solver_options(rec)
     rec.set_defaults(run=_cmd_reconstruct)

@@ -1,17 +1,20 @@
-"""Frames spread over several devices (``BatchPolicy.shard``): results equal a single device's. Run in a fresh
-process with four forced host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=4``: the flag only
-acts before JAX starts)."""
+"""Frames spread over several devices (``BatchPolicy.shard``) and over several processes joined by
+``jax.distributed`` (``reconstruct --coordinator --num-processes --process-id``): results equal a single
+device's. Run in fresh processes with forced host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=4``:
+the flag only acts before JAX starts)."""
 
 from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
+from softshape_jax import cli
 from softshape_jax.reconstruction import BatchPolicy
 
 _COMPARE = """
@@ -31,9 +34,12 @@ print(json.dumps({"devices": jax.device_count(), "policy_devices": BatchPolicy()
 """
 
 
+def _environment(devices: int) -> dict:
+    return dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
+
+
 def _four_devices(*argv: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    return subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=900, env=env)
+    return subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=900, env=_environment(4))
 
 
 def test_results_on_four_devices_equal_one_devices(simulated_rig):
@@ -59,3 +65,46 @@ def test_sizes_hold_a_whole_number_of_frames_per_device():
     assert BatchPolicy(shard=False).sharding() is None
     with pytest.raises(ValueError, match="shard must be True or False"):
         BatchPolicy(shard=1)
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_two_processes_reconstruct_as_one(simulated_rig, tmp_path):
+    """Two processes of two host devices each, joined through a coordinator on 127.0.0.1 (gloo collectives):
+    the same command on both, process 0 writes the whole results file and reports, process 1 writes nothing
+    and prints no report; costs equal one process on one device to 1e-9 relative."""
+    dataset = str(simulated_rig(3, 2))  # 9 frames: not a multiple of the 4 devices
+    command = [sys.executable, "-m", "softshape_jax.cli", "reconstruct", dataset]
+    single = subprocess.run([*command, "--out", str(tmp_path / "single.json")], capture_output=True, text=True,
+                            timeout=900, env=_environment(1))
+    assert single.returncode == 0, single.stderr[-2000:]
+    joined = [*command, "--out", str(tmp_path / "joined.json"), "--coordinator", f"127.0.0.1:{_free_port()}",
+              "--num-processes", "2", "--process-id"]
+    processes = [subprocess.Popen([*joined, str(index)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                  env=_environment(2)) for index in range(2)]
+    outputs = [process.communicate(timeout=900) for process in processes]
+    assert [process.returncode for process in processes] == [0, 0], [err[-2000:] for _, err in outputs]
+    # (gloo itself prints its connections on every process)
+    assert "on 4 cpu devices in 2 processes" in outputs[0][0] and "converged" not in outputs[1][0]
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["joined.json", "single.json"]
+    one, two = (json.loads((tmp_path / name).read_text())["frames"] for name in ("single.json", "joined.json"))
+    assert [frame["status"] for frame in two] == [frame["status"] for frame in one]
+    np.testing.assert_allclose([frame["cost"] for frame in two], [frame["cost"] for frame in one], rtol=1e-9)
+    np.testing.assert_allclose([frame["coefficients"] for frame in two], [frame["coefficients"] for frame in one],
+                               rtol=1e-7, atol=1e-12)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--coordinator", "127.0.0.1:1234", "--process-id", "0"], "--num-processes missing"),
+    (["--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"],
+     "--process-id 2 is not one of the 2 processes"),
+    (["--coordinator", "localhost", "--num-processes", "2", "--process-id", "0"], "expected HOST:PORT"),
+])
+def test_refuses_an_incomplete_or_wrong_process_group(flags, message, tmp_path, capsys):
+    assert cli.main(["reconstruct", "no-such-dataset", "--out", str(tmp_path / "r.json"), *flags]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1 and not any(tmp_path.iterdir())

@@ -1,5 +1,6 @@
 """Batches of problems through the compiled solver: fixed-size slots, the stragglers gathered into slots of their
-own (:class:`BatchPolicy` says how big)."""
+own (:class:`BatchPolicy` says how big), spread over the devices of one process or of several
+(:func:`join_processes`)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 
 from ..model import FrameData, ShapeModel
 from ..solve import Solution, SolverOptions, Status, levenberg_marquardt
@@ -50,6 +52,27 @@ def placed(tree: Any, sharding: Any) -> Any:
     return jax.device_put(tree, sharding)
 
 
+def fetched(tree: Any) -> Any:
+    """Every leaf of ``tree`` as numpy on this process; an array spread over several processes' devices is
+    gathered from all of them first (every process calls this at the same point, as it calls the compiled
+    programs)."""
+    def one(leaf: Any) -> np.ndarray:
+        if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
+            leaf = multihost_utils.process_allgather(leaf, tiled=True)
+        return np.asarray(leaf)
+
+    return jax.tree_util.tree_map(one, tree)
+
+
+def join_processes(coordinator: str, num_processes: int, process_id: int) -> None:
+    """Join ``num_processes`` processes (hosts) into one JAX runtime through ``coordinator`` (``HOST:PORT``, the
+    process 0's address), before any computation: afterwards ``jax.devices()`` lists every process's devices, so
+    :meth:`BatchPolicy.sharding`'s mesh spans them all. Every process runs the same program on the same inputs
+    (each places and computes its own devices' frames); on the CPU their collectives go through gloo."""
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)
+
+
 def rows(tree: Any, index: np.ndarray) -> Any:
     """The rows ``index`` of every leaf of ``tree`` (numpy)."""
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[index], tree)
@@ -77,7 +100,7 @@ def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_
                       sharding)
         pending.append(solve_batch(problem.model, problem.prior, problem.options, *part, max_iterations,
                                    loss=loss))
-    return jax.tree_util.tree_map(lambda *parts: np.concatenate([np.asarray(x) for x in parts])[:count], *pending)
+    return jax.tree_util.tree_map(lambda *parts: np.concatenate(parts)[:count], *fetched(pending))
 
 
 def final_solve(problem: Problem, frames: FrameData, start: np.ndarray, *, max_iterations: int, slot: int,

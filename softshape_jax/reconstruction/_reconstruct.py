@@ -11,7 +11,7 @@ from tqdm.auto import tqdm
 
 from .._errors import InputError
 from ..model import Basis, FrameData
-from ._batching import final_solve, padded, placed, rows
+from ._batching import fetched, final_solve, padded, placed, rows
 from ._config import BatchPolicy, ReconstructConfig, configured
 from ._memory import check_memory
 from ._problem import Problem, make_problem
@@ -132,7 +132,7 @@ def reconstruct(
             part = jax.tree_util.tree_map(lambda x, s=start: padded(x[s:s + chunk], chunk), frames)
             out = solve_frames(problem, part, max_iterations=config.max_iterations, loss=config.loss,
                                lifts=config.lifts, policy=config.batching)
-            pieces.append(jax.tree_util.tree_map(lambda x, s=start: np.asarray(x)[: min(chunk, count - s)], out))
+            pieces.append(jax.tree_util.tree_map(lambda x, s=start: x[: min(chunk, count - s)], fetched(out)))
             bar.update(min(chunk, count - start))
     summary = jax.tree_util.tree_map(lambda *parts: np.concatenate(parts), *pieces)
     return Result.from_summary(summary, frames.base_pose, problem.model)

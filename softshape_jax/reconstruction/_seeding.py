@@ -21,7 +21,7 @@ import numpy as np
 
 from ..model import FrameData, contour_pixels, edge_pixels, num_views, poses_single
 from ..solve import robust_loss
-from ._batching import placed, rows, solve_batch, solve_in_slots
+from ._batching import fetched, placed, rows, solve_batch, solve_in_slots
 from ._problem import CONSTANT_GRID_POINTS, Problem
 
 STAGE1_ITERATIONS = 3
@@ -127,17 +127,18 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
     poses, group = np.unique(np.asarray(frames.base_pose).reshape(count, 16), axis=0, return_inverse=True)
     for index, pose in enumerate(poses):
         members = np.flatnonzero(group.reshape(-1) == index)
-        starts[members], zero_cost[members] = grid_search(problem, pose.reshape(4, 4),
-                                                           placed(rows(frames, members), sharding), count=lifts,
-                                                           loss=loss)
+        starts[members], zero_cost[members] = fetched(grid_search(problem, pose.reshape(4, 4),
+                                                                   placed(rows(frames, members), sharding),
+                                                                   count=lifts, loss=loss))
     # The coefficient prior is on the target basis's coefficients: the constant-strain stage goes without it.
     repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, lifts, axis=0), frames._replace(coefficient_prior=None))
     stage1 = solve_batch(problem.constant_model, problem.constant_prior, problem.options,
                           *placed((starts.reshape(count * lifts, -1), repeated), sharding),
                           min(max_iterations, STAGE1_ITERATIONS), loss=loss)
-    cost = np.asarray(stage1.cost).reshape(count, lifts)
+    cost, reached = fetched((stage1.cost, stage1.x))
+    cost = cost.reshape(count, lifts)
     order = np.argsort(np.where(np.isfinite(cost), cost, np.inf), axis=1)
-    best = np.take_along_axis(np.asarray(stage1.x).reshape(count, lifts, -1), order[..., None], axis=1)
+    best = np.take_along_axis(reached.reshape(count, lifts, -1), order[..., None], axis=1)
     constant = np.concatenate([best, np.zeros_like(best[:, :1])], axis=1)  # (B, K, C), zero strain last
     gap = np.max(np.abs(constant[:, :, None] - constant[:, None, :]), axis=-1) * problem.model.arm.length_mm
     earlier = np.tril(np.ones(gap.shape[1:], dtype=bool), k=-1)
