@@ -32,13 +32,18 @@ def _measure(dataset: str, basis: str) -> dict:
     return {"first_s": times[0], "warm_s": times[1]}
 
 
+def in_fresh_process(module: str, arguments: list[str], **environment: str) -> dict:
+    """Run ``python -m module arguments`` in a new process with ``environment`` added to this one's; the JSON
+    object it printed last."""
+    done = subprocess.run([sys.executable, "-m", module, *arguments], env=dict(os.environ, **environment),
+                          check=True, capture_output=True, text=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def compile_seconds(dataset: Path, basis: str, cache: Path) -> float:
     """First call minus warm call of ``reconstruct(dataset, basis)`` in a new process whose persistent cache is
     ``cache`` (empty: a cold compile; filled by an earlier run: loaded from the cache)."""
-    env = dict(os.environ, SOFTSHAPE_CACHE_DIR=str(cache))
-    done = subprocess.run([sys.executable, "-m", __name__, str(dataset), basis], env=env, check=True,
-                          capture_output=True, text=True)
-    times = json.loads(done.stdout.strip().splitlines()[-1])
+    times = in_fresh_process(__name__, [str(dataset), basis], SOFTSHAPE_CACHE_DIR=str(cache))
     return times["first_s"] - times["warm_s"]
 
 

@@ -80,7 +80,8 @@ def markdown(run: BenchRun, command: str) -> str:
              f"basis {run.config.basis}, {m['frames']} simulated frames.", "",
              "| metric | measured | target |", "|---|---|---|"]
     headline = ["compile_cold_s", "compile_cached_s", "batch_ms", "frames_per_s", "per_frame_ms", "tip_mm",
-                "stage_constant_ms", "stage_screen_ms", "stage_final_ms", "stage_summary_ms", "track_median_ms",
+                "stage_constant_ms", "stage_screen_ms", "stage_final_ms", "stage_summary_ms", "devices_4_batch_ms",
+                "devices_4_single_ms", "devices_4_speedup", "track_median_ms",
                 "track_p99_ms", "image_to_shape_median_ms", "image_to_shape_p99_ms", "size_flatness"]
     for name in (n for n in headline if n in m):
         target = TARGETS.get(name)

@@ -7,6 +7,8 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
 - ``batch_ms``, ``frames_per_s``, ``per_frame_ms``: the warm 100-frame batch (best of the repeats), and where its
   time goes, ``stage_constant_ms`` (grid search and ``pwc1`` solve), ``stage_screen_ms``, ``stage_final_ms``,
   ``stage_summary_ms``.
+- ``devices_4_batch_ms``, ``devices_4_single_ms``, ``devices_4_speedup``: the warm batch with its frames over 4
+  forced host devices and on one, in a fresh process (``_devices``; the forced devices share this machine's cores).
 - ``track_median_ms``, ``track_p99_ms``: :class:`~softshape_jax.Tracker` steps over the grid walked back and forth
   (a video of slowly changing pressures), after a lap that warms up.
 - ``image_to_shape_median_ms``, ``image_to_shape_p99_ms`` (with images): decode a JPEG, extract its edges, one
@@ -59,6 +61,7 @@ from ..reconstruction import (
 from ..simulation import RigConfig, simulate, truth_tip_poses
 from . import _peers
 from ._compile import compile_seconds
+from ._devices import sharded_batch
 
 COST_TOLERANCE = 1e-9
 """Relative cost difference below which the package and a peer reached the same minimum (both stop on tolerances
@@ -69,6 +72,7 @@ QUICK_SIZES = (100, 1000)
 ALL_BASES = ("pwc1", "pwc2", "pwc3", "poly1", "poly2", "poly3", "cheb2", "fourier1", "lin3")
 INTEGRATORS = ("poe", "magnus2", "magnus4")
 STEPS = (10, 20, 50, 100, 200)
+SHARDED_DEVICES = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,7 +138,7 @@ def _best(call, repeats: int):
     return min(times), out
 
 
-def _batch_ms(dataset, basis: str, repeats: int, *, compiled: bool = False, **settings) -> tuple[float, object]:
+def batch_ms(dataset, basis: str, repeats: int, *, compiled: bool = False, **settings) -> tuple[float, object]:
     """Warm time (ms) of reconstructing ``dataset``, after a first call that compiles (unless ``compiled``: the
     programs of its shapes ran before), and the result."""
     if not compiled:
@@ -259,7 +263,7 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
                         base_pose=dataset.base_pose)
         # Sizes with the same chunk and slot make calls of the same shapes (chunks padded): compiled once.
         compiled = any(config.batching.sizes(s) == (chunk, slot) for s in sizes[:sizes.index(size)])
-        milliseconds, _ = _batch_ms(observations, basis, repeats if size <= 1000 else 1, compiled=compiled,
+        milliseconds, _ = batch_ms(observations, basis, repeats if size <= 1000 else 1, compiled=compiled,
                                     **settings)
         metrics.update({f"size_{size}_ms_per_frame": milliseconds / size, f"size_{size}_frames_per_s":
                         1e3 * size / milliseconds,
@@ -276,7 +280,7 @@ def _integration(dataset, truth: np.ndarray, config: BenchConfig) -> dict:
     metrics = {}
     for integrator in config.integrators:
         for steps in config.steps:
-            milliseconds, result = _batch_ms(dataset, "poly2", config.repeats, integrator=integrator, steps=steps)
+            milliseconds, result = batch_ms(dataset, "poly2", config.repeats, integrator=integrator, steps=steps)
             reference = make_model(dataset.arm, result.model.basis, dataset.camera, [dataset.arm.length_mm],
                                    steps=REFERENCE_STEPS)
             tips = np.asarray(forward(reference, np.nan_to_num(result.coefficients), result.base_poses).poses)
@@ -290,7 +294,7 @@ def _integration(dataset, truth: np.ndarray, config: BenchConfig) -> dict:
 def _bases(dataset, truth: np.ndarray, config: BenchConfig) -> dict:
     metrics = {}
     for name in config.bases:
-        milliseconds, result = _batch_ms(dataset, name, config.repeats)
+        milliseconds, result = batch_ms(dataset, name, config.repeats)
         metrics.update({f"basis_{name}_ms": milliseconds, f"basis_{name}_tip_mm": _tip_error_mm(result, truth)})
     return metrics
 
@@ -319,11 +323,13 @@ def run_suite(config: BenchConfig = BenchConfig(), *, progress=print) -> BenchRu
         metrics["compile_cached_s"] = compile_seconds(folder, config.basis, scratch / "cache")
 
         progress(f"warm {count}-frame batch and its stages")
-        milliseconds, result = _batch_ms(dataset, config.basis, config.repeats)
+        milliseconds, result = batch_ms(dataset, config.basis, config.repeats)
         metrics.update({"frames": count, "batch_ms": milliseconds, "per_frame_ms": milliseconds / count,
                         "frames_per_s": 1e3 * count / milliseconds, "tip_mm": _tip_error_mm(result, truth)})
         stages, start = _stages(dataset, config.basis, config.repeats)
         metrics.update(stages)
+        progress(f"the warm batch over {SHARDED_DEVICES} forced host devices and on one (a fresh process)")
+        metrics.update(sharded_batch(folder, config.basis, SHARDED_DEVICES, config.repeats))
 
         progress("tracking latency over a sequence")
         metrics.update(_tracking(dataset, config.basis, config.grid, config.sequence_laps))
