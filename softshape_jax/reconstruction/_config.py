@@ -58,12 +58,17 @@ class BatchPolicy:
         shard: spread every call's problems over all visible devices (``jax.devices()``), frames along the one
             axis of a ``Mesh``; chunks and slots then hold ``chunk_frames`` and ``slot_problems`` per device.
             With one device (or False) everything runs on the default device.
+        device_program: reconstruct each chunk as one compiled program (``reconstruct_on_device``: no return to
+            the host between the stages, stragglers gathered on the device ``slot_problems`` at a time) instead of
+            the slotted path; None chooses by backend (:meth:`on_device`). Marker costs only: a contour
+            cost always takes the slotted path.
     """
 
     chunk_frames: int = 256
     slot_problems: int = 20
     first_round_iterations: int = 6
     shard: bool = True
+    device_program: bool | None = None
 
     def __post_init__(self):
         for field in dataclasses.fields(self):
@@ -71,6 +76,9 @@ class BatchPolicy:
             if field.name == "shard":
                 if not isinstance(value, bool):
                     raise ValueError(f"BatchPolicy.shard must be True or False, got {value!r}")
+            elif field.name == "device_program":
+                if value is not None and not isinstance(value, bool):
+                    raise ValueError(f"BatchPolicy.device_program must be True, False or None, got {value!r}")
             elif isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"BatchPolicy.{field.name} must be a positive whole number, got {value!r}")
 
@@ -93,6 +101,19 @@ class BatchPolicy:
         per_device = -(-count // devices)
         chunk = devices * min(per_device, self.chunk_frames)
         return chunk, devices * min(per_device, self.slot_problems)
+
+    def on_device(self, backend: str | None = None) -> bool:
+        """Whether chunks run as one device program: ``device_program`` where it is set, else on an accelerator.
+
+        A CPU keeps the slotted path at every size: measured on 2 cores (simulated ``pwc2`` frames, warm), the
+        device program took 0.312 / 0.327 ms per frame for 10^3 / 10^4 frames against the slots' 0.276 / 0.289
+        (43.5 against 40.4 ms for 100 frames; chunks of 1024 or 4096 frames were slower still): on a CPU the
+        vmapped loop's lanes run one after another, so solving the stragglers' slots beside the rest costs more
+        than the host's round trips save. On a GPU the lanes run together and the round trips are what remains.
+        """
+        if self.device_program is not None:
+            return self.device_program
+        return (backend or jax.default_backend()) != "cpu"
 
     @classmethod
     def for_backend(cls, backend: str | None = None) -> BatchPolicy:

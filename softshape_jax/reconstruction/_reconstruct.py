@@ -13,6 +13,7 @@ from .._errors import InputError
 from ..model import Basis, FrameData
 from ._batching import fetched, final_solve, padded, placed, rows
 from ._config import BatchPolicy, ReconstructConfig, configured
+from ._device import reconstruct_on_device
 from ._memory import check_memory
 from ._problem import Problem, make_problem
 from ._result import Result
@@ -35,6 +36,9 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     sharding = policy.sharding()
     settings = dict(max_iterations=max_iterations, slot=policy.sizes(frames.pixels.shape[0])[1], loss=loss,
                     sharding=sharding)
+    if frames.outline is None and policy.on_device():
+        return _solved_on_device(problem, frames, lifts=lifts, first_round=policy.first_round_iterations,
+                                 **settings)
 
     def start_of(batch: FrameData) -> np.ndarray:
         candidates, distinct = seeds(problem, batch, max_iterations=max_iterations, loss=loss, lifts=lifts,
@@ -51,6 +55,30 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
             start[~marked] = start_of(rows(frames, np.flatnonzero(~marked)))
     best = final_solve(problem, frames, start, policy=policy, **settings)
     return summarise_batch(problem, *placed((best, frames), sharding), loss=loss)
+
+
+def _solved_on_device(problem: Problem, frames: FrameData, *, max_iterations: int, slot: int, loss: str,
+                      lifts: int, first_round: int, sharding: Any) -> FrameSummary:
+    """:func:`solve_frames` by :func:`reconstruct_on_device`: one program per base pose the frames share (each
+    group padded to the batch's length, so one compiled program serves them all)."""
+    count = frames.pixels.shape[0]
+    poses, group = np.unique(np.asarray(frames.base_pose).reshape(count, 16), axis=0, return_inverse=True)
+    group = group.reshape(-1)
+    settings = dict(loss=loss, lifts=lifts, first_round=first_round, straggler_slot=slot)
+    if len(poses) == 1:
+        return reconstruct_on_device(problem, poses[0].reshape(4, 4), placed(frames, sharding), max_iterations,
+                                     **settings)
+    summary = None
+    for index, pose in enumerate(poses):
+        members = np.flatnonzero(group == index)
+        part = jax.tree_util.tree_map(lambda x: padded(x, count), rows(frames, members))
+        found = fetched(reconstruct_on_device(problem, pose.reshape(4, 4), placed(part, sharding), max_iterations,
+                                              **settings))
+        if summary is None:
+            summary = jax.tree_util.tree_map(lambda x: np.empty((count,) + x.shape[1:], x.dtype), found)
+        for whole, piece in zip(jax.tree_util.tree_leaves(summary), jax.tree_util.tree_leaves(found), strict=True):
+            whole[members] = piece[: members.size]
+    return summary
 
 
 def check_contour_cost(dataset: Any, cost: str) -> None:

@@ -136,24 +136,32 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
                           *placed((starts.reshape(count * lifts, -1), repeated), sharding),
                           min(max_iterations, STAGE1_ITERATIONS), loss=loss)
     cost, reached = fetched((stage1.cost, stage1.x))
-    cost = cost.reshape(count, lifts)
-    order = np.argsort(np.where(np.isfinite(cost), cost, np.inf), axis=1)
-    best = np.take_along_axis(reached.reshape(count, lifts, -1), order[..., None], axis=1)
-    constant = np.concatenate([best, np.zeros_like(best[:, :1])], axis=1)  # (B, K, C), zero strain last
-    gap = np.max(np.abs(constant[:, :, None] - constant[:, None, :]), axis=-1) * problem.model.arm.length_mm
-    earlier = np.tril(np.ones(gap.shape[1:], dtype=bool), k=-1)
-    distinct = ~np.any((gap <= SEED_TOLERANCE) & earlier, axis=2)
+    return fetched(candidates(problem, cost.reshape(count, lifts), reached.reshape(count, lifts, -1), zero_cost,
+                              frames.coefficient_prior))
+
+
+@jax.jit
+def candidates(problem: Problem, cost: jax.Array, reached: jax.Array, zero_cost: jax.Array,
+               coefficient_prior: Any) -> tuple[jax.Array, jax.Array]:
+    """The target-basis seeds ``(B, K, n)`` and which are distinct ``(B, K)`` from the constant-strain solves'
+    costs ``(B, lifts)`` and strains ``(B, lifts, C)``, the objective at zero strain ``(B,)`` and the frames'
+    coefficient prior (or None): cheapest first, zero strain, then the prior's mean (see :func:`seeds`)."""
+    order = jnp.argsort(jnp.where(jnp.isfinite(cost), cost, jnp.inf), axis=1)
+    best = jnp.take_along_axis(reached, order[..., None], axis=1)
+    constant = jnp.concatenate([best, jnp.zeros_like(best[:, :1])], axis=1)  # (B, K, C), zero strain last
+    gap = jnp.max(jnp.abs(constant[:, :, None] - constant[:, None, :]), axis=-1) * problem.model.arm.length_mm
+    earlier = jnp.tril(jnp.ones(gap.shape[1:], dtype=bool), k=-1)
+    distinct = ~jnp.any((gap <= SEED_TOLERANCE) & earlier, axis=2)
     # Seeds whose constant-strain cost (zero strain's is on the grid) is far above the best are dropped.
-    seed_cost = np.concatenate([np.take_along_axis(cost, order, axis=1), zero_cost[:, None]], axis=1)
-    distinct[:, 1:] &= seed_cost[:, 1:] <= SEED_COST_RATIO * seed_cost[:, :1]
-    lifted = constant @ np.asarray(problem.lift).T
-    if frames.coefficient_prior is None:
+    seed_cost = jnp.concatenate([jnp.take_along_axis(cost, order, axis=1), zero_cost[:, None]], axis=1)
+    distinct = distinct.at[:, 1:].set(distinct[:, 1:] & (seed_cost[:, 1:] <= SEED_COST_RATIO * seed_cost[:, :1]))
+    lifted = constant @ problem.lift.T
+    if coefficient_prior is None:
         return lifted, distinct
     # The actuation inputs' prediction is one more seed (screened like the others), where a frame has a prior.
-    prior = frames.coefficient_prior
-    with_prior = np.any(np.asarray(prior.factor) != 0, axis=(1, 2))
-    return (np.concatenate([lifted, np.asarray(prior.mean)[:, None]], axis=1),
-            np.concatenate([distinct, with_prior[:, None]], axis=1))
+    with_prior = jnp.any(coefficient_prior.factor != 0, axis=(1, 2))
+    return (jnp.concatenate([lifted, coefficient_prior.mean[:, None]], axis=1),
+            jnp.concatenate([distinct, with_prior[:, None]], axis=1))
 
 
 def screen(problem: Problem, frames: FrameData, seeds: np.ndarray, distinct: np.ndarray, *,
