@@ -80,7 +80,7 @@ def test_every_peer_reaches_the_package_final_cost(solved, name):
 NAMED = ["compile_cold_s", "compile_cached_s", "batch_ms", "frames_per_s", "per_frame_ms", "stage_constant_ms",
          "stage_screen_ms", "stage_final_ms", "stage_summary_ms", "track_median_ms", "track_p99_ms",
          "package_mean_cost", "size_4_ms_per_frame", "size_4_frames_per_s", "size_4_peak_mb_per_frame",
-         "devices_4_batch_ms", "devices_4_single_ms", "devices_4_speedup"]
+         "devices_4_batch_ms", "devices_4_single_ms", "devices_4_speedup", "size_4_device_ms_per_frame"]
 
 
 @pytest.fixture(scope="module")

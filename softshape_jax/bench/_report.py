@@ -104,11 +104,14 @@ def markdown(run: BenchRun, command: str) -> str:
                  f"{m[f'{key}_costlier_frames']} / {m[f'{key}_worse_frames']}",
                  f"{m[f'{key}_worst_relative_cost']:+.1e}"]
         lines.append("| " + " | ".join(map(str, cells)) + " |")
-    sizes = sorted(int(k.split("_")[1]) for k in m if k.startswith("size_") and k.endswith("_ms_per_frame"))
+    sizes = _batch_sizes(m)
     if sizes:
-        lines += ["", "| batch (frames) | ms per frame | frames/s | peak memory per frame (MB) |", "|---|---|---|---|"]
+        lines += ["", "| batch (frames) | ms per frame | frames/s | peak memory per frame (MB) | as one device "
+                  "program: ms per frame |", "|---|---|---|---|---|"]
         lines += [f"| {s} | {_number(m[f'size_{s}_ms_per_frame'])} | {_number(m[f'size_{s}_frames_per_s'])} | "
-                  f"{_number(m[f'size_{s}_peak_mb_per_frame'])} |" for s in sizes]
+                  f"{_number(m[f'size_{s}_peak_mb_per_frame'])} | "
+                  f"{_number(m[f'size_{s}_device_ms_per_frame']) if f'size_{s}_device_ms_per_frame' in m else ''} |"
+                  for s in sizes]
     steps = [k[: -len("_ms")] for k in m if k.startswith("steps_") and k.endswith("_ms")]
     if steps:
         lines += ["", "poly2 by integrator and steps: warm batch, mean tip error against the truth, and the "
@@ -126,6 +129,11 @@ def markdown(run: BenchRun, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _batch_sizes(metrics: dict) -> list[int]:
+    """The scaling sweep's batch sizes, ascending."""
+    return sorted(int(k.split("_")[1]) for k in metrics if k.startswith("size_") and k.endswith("_frames_per_s"))
+
+
 def figure(run: BenchRun, path: Path) -> Path:
     """``bench.png``: time per frame and frames/s against batch size, peak memory per frame, and (with the
     integration sweep) each setting's time against its tip error."""
@@ -135,10 +143,13 @@ def figure(run: BenchRun, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     m = run.metrics
-    sizes = sorted(int(k.split("_")[1]) for k in m if k.startswith("size_") and k.endswith("_ms_per_frame"))
+    sizes = _batch_sizes(m)
     fig, axes = plt.subplots(2, 2, figsize=(11, 8))
     (times, memory), (peers, steps) = axes
     times.loglog(sizes, [m[f"size_{s}_ms_per_frame"] for s in sizes], "o-", label="ms per frame")
+    on_device = [s for s in sizes if f"size_{s}_device_ms_per_frame" in m]
+    times.loglog(on_device, [m[f"size_{s}_device_ms_per_frame"] for s in on_device], "^:",
+                 label="ms per frame, one device program")
     times.loglog(sizes, [m[f"size_{s}_frames_per_s"] / 1e3 for s in sizes], "s--", label="thousand frames/s")
     times.set(xlabel="batch size (frames)", title=f"warm batch, {run.config.basis}")
     times.legend()

@@ -21,7 +21,8 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
 - ``size_<B>_ms_per_frame``, ``size_<B>_frames_per_s``, ``size_<B>_peak_mb_per_frame``: batches of ``B`` frames
   (the 100 tiled), up to what the memory allows; the last is the growth of the process's peak resident memory
   over the sweep's start, per frame. ``size_flatness`` is the spread (max / min - 1) of the time per frame from
-  10^3 frames on.
+  10^3 frames on. ``size_<B>_device_ms_per_frame`` (up to ``DEVICE_PROGRAM_MAX_SIZE`` frames): the same batch as
+  one device program, the policy's other path.
 - ``steps_<integrator>_<steps>_ms``, ``..._tip_mm``, ``..._integration_mm``: ``poly2`` (a smooth basis: a
   piecewise-constant one is integrated exactly by every rule) by each integrator and step count, warm batch time,
   mean tip error against the simulator's truth, and mean tip distance from the same coefficients integrated by
@@ -73,6 +74,8 @@ ALL_BASES = ("pwc1", "pwc2", "pwc3", "poly1", "poly2", "poly3", "cheb2", "fourie
 INTEGRATORS = ("poe", "magnus2", "magnus4")
 STEPS = (10, 20, 50, 100, 200)
 SHARDED_DEVICES = 4
+DEVICE_PROGRAM_MAX_SIZE = 10_000
+"""Largest batch of the scaling sweep also timed as one device program (``BatchPolicy(device_program=True)``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,6 +271,11 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
         metrics.update({f"size_{size}_ms_per_frame": milliseconds / size, f"size_{size}_frames_per_s":
                         1e3 * size / milliseconds,
                         f"size_{size}_peak_mb_per_frame": max(_peak_rss_bytes() - floor, 0) / 1e6 / size})
+        if size <= DEVICE_PROGRAM_MAX_SIZE:  # the policy's other path, for the crossover
+            on_device = dataclasses.replace(config.batching, device_program=True)
+            milliseconds, _ = batch_ms(observations, basis, repeats if size <= 1000 else 1, batching=on_device,
+                                       compiled=compiled and size > sizes[0], **settings)
+            metrics[f"size_{size}_device_ms_per_frame"] = milliseconds / size
     large = [metrics[f"size_{s}_ms_per_frame"] for s in sizes if s >= 1000 and f"size_{s}_ms_per_frame" in metrics]
     if len(large) > 1:
         metrics["size_flatness"] = max(large) / min(large) - 1.0
