@@ -274,7 +274,7 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
         if size <= DEVICE_PROGRAM_MAX_SIZE:  # the policy's other path, for the crossover
             on_device = dataclasses.replace(config.batching, device_program=True)
             milliseconds, _ = batch_ms(observations, basis, repeats if size <= 1000 else 1, batching=on_device,
-                                       compiled=compiled and size > sizes[0], **settings)
+                                       compiled=compiled, **settings)
             metrics[f"size_{size}_device_ms_per_frame"] = milliseconds / size
     large = [metrics[f"size_{s}_ms_per_frame"] for s in sizes if s >= 1000 and f"size_{s}_ms_per_frame" in metrics]
     if len(large) > 1:

@@ -59,13 +59,12 @@ from ._seeding import grid_search, screen, seeds
 from ._summary import FrameSummary, summarise, summarise_batch
 from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
-__all__ = ["COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX", "DEFAULT_STRAIN_PRIOR",
-           "KERNELS", "MAX_STEPS", "MEMORY_FRACTION", "PRIOR_FORMAT", "BatchPolicy",
-           "Estimate", "FrameSummary", "InputPrior", "Problem", "ReconstructConfig", "Result", "Tracker",
-           "available_memory", "check_contour_cost", "check_memory", "check_prior", "configured",
-           "constant_strain_grid", "final_solve", "fit_input_prior", "fit_prior", "frame_inputs", "frame_priors",
-           "grid_search", "join_processes", "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate",
-           "objective_and_tip", "objective_residual", "predict", "predict_frames", "reconstruct",
-           "reconstruct_on_device", "reconstruct_sequence", "save_prior", "screen", "seeds", "solve_batch",
-           "solve_frames", "solve_in_slots", "strain_prior_factor", "summarise", "summarise_batch", "track_step",
-           "with_extraction"]
+__all__ = ["BatchPolicy", "COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX",
+           "DEFAULT_STRAIN_PRIOR", "Estimate", "FrameSummary", "InputPrior", "KERNELS", "MAX_STEPS",
+           "MEMORY_FRACTION", "PRIOR_FORMAT", "Problem", "ReconstructConfig", "Result", "Tracker", "available_memory",
+           "check_contour_cost", "check_memory", "check_prior", "configured", "constant_strain_grid", "final_solve",
+           "fit_input_prior", "fit_prior", "frame_inputs", "frame_priors", "grid_search", "join_processes",
+           "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate", "objective_and_tip",
+           "objective_residual", "predict", "predict_frames", "reconstruct", "reconstruct_on_device",
+           "reconstruct_sequence", "save_prior", "screen", "seeds", "solve_batch", "solve_frames", "solve_in_slots",
+           "strain_prior_factor", "summarise", "summarise_batch", "track_step", "with_extraction"]

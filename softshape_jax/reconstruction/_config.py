@@ -105,11 +105,12 @@ class BatchPolicy:
     def on_device(self, backend: str | None = None) -> bool:
         """Whether chunks run as one device program: ``device_program`` where it is set, else on an accelerator.
 
-        A CPU keeps the slotted path at every size: measured on 2 cores (simulated ``pwc2`` frames, warm), the
-        device program took 0.312 / 0.327 ms per frame for 10^3 / 10^4 frames against the slots' 0.276 / 0.289
-        (43.5 against 40.4 ms for 100 frames; chunks of 1024 or 4096 frames were slower still): on a CPU the
-        vmapped loop's lanes run one after another, so solving the stragglers' slots beside the rest costs more
-        than the host's round trips save. On a GPU the lanes run together and the round trips are what remains.
+        A CPU keeps the slotted path: measured on 2 cores (simulated ``pwc2`` frames, warm, ms per frame, device
+        program against slots), 22.7 / 14.9 for one frame, 0.633 / 0.406 for 100, and from 10^3 frames on within
+        the machine's noise either way (0.312 / 0.276 and 0.333 / 0.380 at 10^3, 0.327 / 0.289 and 0.358 / 0.311
+        at 10^4, in two runs; chunks of 1024 or 4096 frames were slower): on a CPU the vmapped loop's lanes run
+        one after another, so the host's round trips cost little and screening every seed costs more. On a GPU
+        the lanes run together and the round trips are what remains (not yet measured: no GPU was lent).
         """
         if self.device_program is not None:
             return self.device_program
