@@ -34,6 +34,23 @@ print(json.dumps({"devices": jax.device_count(), "policy_devices": BatchPolicy()
 """
 
 
+_LEARN = """
+import json
+import numpy as np
+import jax
+import softshape_jax as ss
+from softshape_jax.learning import LearnConfig, learn_basis
+from softshape_jax.reconstruction import BatchPolicy, ReconstructConfig
+runs = {}
+for name, shard in (("single", False), ("spread", True)):
+    config = LearnConfig(max_steps=2, validate_every=1, chunk_frames=8, progress=False,
+                         reconstruct=ReconstructConfig(batching=BatchPolicy(shard=shard)))
+    learned = learn_basis([ss.io.demo_folder()], config)
+    runs[name] = {"train": [h["train"] for h in learned.history], "raw": np.asarray(learned.raw).tolist()}
+print(json.dumps({"devices": jax.device_count(), **runs}))
+"""
+
+
 def _environment(devices: int) -> dict:
     return dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
 
@@ -50,6 +67,17 @@ def test_results_on_four_devices_equal_one_devices(simulated_rig):
     assert out["devices"] == 4 and out["policy_devices"] == 4
     np.testing.assert_allclose(out["spread"], out["single"], rtol=1e-9)
     assert out["tips"] < 1e-9 and out["status"]
+
+
+def test_basis_learning_on_four_devices_equals_one_devices():
+    """learn-basis's chunks spread over 4 forced host devices: the losses and the learned weights of two Adam
+    steps equal one device's."""
+    done = _four_devices("-c", _LEARN)
+    assert done.returncode == 0, done.stderr[-2000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 4 and len(out["spread"]["train"]) == 3  # the start and two steps
+    np.testing.assert_allclose(out["spread"]["train"], out["single"]["train"], rtol=1e-9)
+    np.testing.assert_allclose(out["spread"]["raw"], out["single"]["raw"], rtol=1e-7, atol=1e-12)
 
 
 def test_the_summary_line_says_on_how_many_devices(simulated_rig, tmp_path):

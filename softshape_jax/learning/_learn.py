@@ -26,7 +26,7 @@ from .._errors import InputError, check_fields
 from ..evaluation import tracked_tips
 from ..io import Dataset, load_dataset
 from ..model import DEFAULT_STEPS, Basis, dictionary_functions, make_model, poses_single, save_basis
-from ..reconstruction import BatchPolicy, ReconstructConfig, make_problem, solve_frames
+from ..reconstruction import BatchPolicy, ReconstructConfig, fetched, make_problem, placed, solve_frames
 from ..simulation import truth_strains
 from ..solve import ImplicitAdjoint
 from ._layout import BasisLayout, dictionary_gram, initial_raw, learned_basis, orthonormal_weights, roughness
@@ -132,13 +132,15 @@ class _Split:
     def __init__(self, problem, frames, coefficients, index, reference, has_reference, raw, config: LearnConfig):
         size = config.chunk_frames
         self.raw = raw
+        self.sharding = config.reconstruct.batching.sharding()
         padded = -(-index.size // size) * size
         take = np.concatenate([index, np.repeat(index[-1:], padded - index.size)])
         mask = np.concatenate([np.ones(index.size), np.zeros(padded - index.size)]) * has_reference[take]
         taken = jax.tree_util.tree_map(lambda x: np.asarray(x)[take], frames)
+        # Each chunk's frames spread over the devices (where its length divides among them), as reconstruct's are.
         self.chunks = [Chunk(problem.model, problem.options, jnp.sqrt(config.reconstruct.strain_prior),
-                             jax.tree_util.tree_map(lambda x, b=b: x[b:b + size], taken),
-                             jnp.asarray(mask[b:b + size]), jnp.asarray(reference[take][b:b + size]))
+                             *placed((jax.tree_util.tree_map(lambda x, b=b: x[b:b + size], taken), mask[b:b + size],
+                                      reference[take][b:b + size]), self.sharding))
                        for b in range(0, padded, size)]
         self.starts = np.asarray(coefficients)[take]
 
@@ -311,14 +313,14 @@ def _evaluate_parts(parts, raw, gram, config, layout, *, gradient: bool):
         solutions = []
         for i, chunk in enumerate(part.chunks):
             size = config.chunk_frames
-            out = program(raw, part.raw, jnp.asarray(part.starts[i * size:(i + 1) * size]), chunk, gram,
+            out = program(raw, part.raw, placed(part.starts[i * size:(i + 1) * size], part.sharding), chunk, gram,
                           config.reconstruct.max_iterations, layout=layout, loss=config.reconstruct.loss,
                           target=target, adjoint=config.adjoint or TARGET_ADJOINTS[target])
             (value, (x, _, _)), g = out if gradient else (out, None)
             total = total + value
             grad = grad + g if gradient else grad
             solutions.append(x)
-        part.starts, part.raw = np.concatenate([np.asarray(x) for x in solutions]), raw
+        part.starts, part.raw = np.concatenate(fetched(solutions)), raw
     return total, grad
 
 

@@ -6,7 +6,8 @@ blocks: :func:`make_problem` (the objective's inputs), :func:`objective_and_tip`
 ``data = (model, prior, frame)``), :func:`lift_matrix` and :func:`strain_prior_factor` (differentiable in the
 basis), :func:`solve_frames` (seeding, slotted solve and summary of one batch), :func:`with_extraction`
 (edges and outlines from a dataset's images), :func:`check_contour_cost` (a contour needs images or masks) and
-:func:`join_processes` (several processes or hosts as one runtime).
+:func:`join_processes` (several processes or hosts as one runtime), with :func:`placed` and :func:`fetched`
+(a batch spread over the devices, and brought back from every process).
 The actuation inputs' prior: :func:`fit_prior` (from a dataset) or :func:`fit_input_prior` (from arrays), an
 :class:`InputPrior` that :func:`predict` turns into a Gaussian on a frame's coefficients, saved and read by
 :func:`save_prior` / :func:`load_prior` (``softshape-prior/1``); ``reconstruct(..., prior=)`` and
@@ -14,7 +15,7 @@ The actuation inputs' prior: :func:`fit_prior` (from a dataset) or :func:`fit_in
 """
 
 from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
-from ._batching import final_solve, join_processes, solve_batch, solve_in_slots
+from ._batching import fetched, final_solve, join_processes, placed, solve_batch, solve_in_slots
 from ._config import (
     COSTS,
     DEFAULT_CONTOUR_WEIGHT,
@@ -62,9 +63,10 @@ from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 __all__ = ["BatchPolicy", "COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX",
            "DEFAULT_STRAIN_PRIOR", "Estimate", "FrameSummary", "InputPrior", "KERNELS", "MAX_STEPS",
            "MEMORY_FRACTION", "PRIOR_FORMAT", "Problem", "ReconstructConfig", "Result", "Tracker", "available_memory",
-           "check_contour_cost", "check_memory", "check_prior", "configured", "constant_strain_grid", "final_solve",
-           "fit_input_prior", "fit_prior", "frame_inputs", "frame_priors", "grid_search", "join_processes",
-           "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate", "objective_and_tip",
-           "objective_residual", "predict", "predict_frames", "reconstruct", "reconstruct_on_device",
-           "reconstruct_sequence", "save_prior", "screen", "seeds", "solve_batch", "solve_frames", "solve_in_slots",
-           "strain_prior_factor", "summarise", "summarise_batch", "track_step", "with_extraction"]
+           "check_contour_cost", "check_memory", "check_prior", "configured", "constant_strain_grid", "fetched",
+           "final_solve", "fit_input_prior", "fit_prior", "frame_inputs", "frame_priors", "grid_search",
+           "join_processes", "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate",
+           "objective_and_tip", "objective_residual", "placed", "predict", "predict_frames", "reconstruct",
+           "reconstruct_on_device", "reconstruct_sequence", "save_prior", "screen", "seeds", "solve_batch",
+           "solve_frames", "solve_in_slots", "strain_prior_factor", "summarise", "summarise_batch", "track_step",
+           "with_extraction"]
