@@ -187,7 +187,9 @@ def test_trainable_hat_basis_reconstructs_like_the_custom_basis_of_its_samples(t
     np.testing.assert_allclose(np.asarray(trainable.matrix(s)), np.asarray(custom.matrix(s)), atol=1e-15)
     ours, theirs = reconstruct(dataset, trainable), reconstruct(dataset, custom)
     np.testing.assert_allclose(np.asarray(ours.cost), np.asarray(theirs.cost), rtol=1e-9)
-    np.testing.assert_allclose(np.asarray(ours.coefficients), np.asarray(theirs.coefficients), rtol=1e-9,
+    # The two bases agree to 1e-15, so their seeds do too; the solver stops within its tolerances of the minimum,
+    # and along a flat direction two such stops differ by more (measured: 2e-8 relative on one frame of 16).
+    np.testing.assert_allclose(np.asarray(ours.coefficients), np.asarray(theirs.coefficients), rtol=1e-7,
                                atol=1e-12)
 
 

@@ -27,8 +27,11 @@ dataset = load_dataset(sys.argv[1])
 single = reconstruct(dataset, "pwc2", batching=BatchPolicy(shard=False))
 # chunks of 2 and slots of 1 frame per device: padding, several chunks and slots, stragglers across devices
 spread = reconstruct(dataset, "pwc2", batching=BatchPolicy(chunk_frames=2, slot_problems=1))
+# the device program partitioned over the mesh: its repeats, sorts and scatters across devices
+on_device = reconstruct(dataset, "pwc2", batching=BatchPolicy(device_program=True, first_round_iterations=2))
 print(json.dumps({"devices": jax.device_count(), "policy_devices": BatchPolicy().num_devices,
                   "single": np.asarray(single.cost).tolist(), "spread": np.asarray(spread.cost).tolist(),
+                  "on_device": np.asarray(on_device.cost).tolist(),
                   "tips": float(np.max(np.abs(np.asarray(single.tip_poses) - np.asarray(spread.tip_poses)))),
                   "status": bool((np.asarray(single.status) == np.asarray(spread.status)).all())}))
 """
@@ -60,12 +63,14 @@ def _four_devices(*argv: str) -> subprocess.CompletedProcess:
 
 
 def test_results_on_four_devices_equal_one_devices(simulated_rig):
-    """9 frames (not a multiple of 4) on a Mesh of 4 host devices: costs equal to 1e-9 relative."""
+    """9 frames (not a multiple of 4) on a Mesh of 4 host devices, by the slotted path and as one device program:
+    costs equal to 1e-9 relative."""
     done = _four_devices("-c", _COMPARE, str(simulated_rig(3, 2)))
     assert done.returncode == 0, done.stderr[-2000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["devices"] == 4 and out["policy_devices"] == 4
     np.testing.assert_allclose(out["spread"], out["single"], rtol=1e-9)
+    np.testing.assert_allclose(out["on_device"], out["single"], rtol=1e-9)
     assert out["tips"] < 1e-9 and out["status"]
 
 
