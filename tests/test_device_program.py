@@ -4,11 +4,21 @@ new frames of the same shapes, and the policy's choice."""
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 
 from softshape_jax.io import load_dataset
-from softshape_jax.reconstruction import BatchPolicy, fit_prior, reconstruct, reconstruct_on_device
+from softshape_jax.reconstruction import (
+    BatchPolicy,
+    ReconstructConfig,
+    fit_prior,
+    make_problem,
+    memory_estimate,
+    reconstruct,
+    reconstruct_on_device,
+)
+from softshape_jax.reconstruction._device import screened_problems
 
 # Small slots and a short first round: stragglers in several rounds, on the device and on the host alike.
 SMALL = dict(slot_problems=2, first_round_iterations=2)
@@ -68,3 +78,17 @@ def test_the_policy_chooses_by_backend():
     assert not BatchPolicy(device_program=False).on_device("gpu")
     with pytest.raises(ValueError, match="device_program must be True, False or None"):
         BatchPolicy(device_program=1)
+
+
+def test_memory_estimate_bounds_what_xla_allocates_for_the_device_program(rig):
+    """``check_memory``'s estimate for the device program (every seed of a chunk at once) against XLA's own
+    account of the compiled program's working memory (measured 91 MB against 130 MB estimated)."""
+    config = ReconstructConfig(steps=2000)
+    problem, frames = make_problem(rig, "poly2", config)
+    chunk = 8
+    part = jax.tree_util.tree_map(lambda x: x[:chunk], frames)
+    program = reconstruct_on_device.lower(problem, np.asarray(rig.base_pose), part, 100, loss="linear",
+                                          lifts=config.lifts, first_round=6, straggler_slot=4)
+    used = program.compile().memory_analysis().temp_size_in_bytes
+    estimate = memory_estimate(problem, chunk, screened_problems(chunk, config.lifts))
+    assert used <= estimate <= 1.6 * used, (used, estimate)

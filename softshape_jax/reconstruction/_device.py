@@ -24,6 +24,12 @@ from ._seeding import SCREEN_ITERATIONS, STAGE1_ITERATIONS, candidates, grid_sea
 from ._summary import FrameSummary, summarise_batch
 
 
+def screened_problems(chunk: int, lifts: int) -> int:
+    """Problems the device program solves at once, at most: every seed of every frame of a chunk (``lifts``
+    constant-strain minima, zero strain and the prior's mean); what its working memory scales with."""
+    return chunk * (lifts + 2)
+
+
 @functools.partial(jax.jit, static_argnames=("loss", "lifts", "first_round", "straggler_slot"))
 def reconstruct_on_device(problem: Problem, base_pose: jax.Array, frames: FrameData, max_iterations: jax.Array, *,
                           loss: str, lifts: int, first_round: int, straggler_slot: int) -> FrameSummary:
