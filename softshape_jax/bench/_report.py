@@ -28,8 +28,8 @@ exact Jacobians, 11.3-30.6x over optimistix and 0.65-1.52x over the plain LM: a 
 and at 43 % of the committed baseline (the third quick run)."""
 TARGETS = {"batch_ms": ("<=", 15.0), "peer_plain_lm_speedup": (">=", 10.0), "peer_scipy_exact_speedup": (">=", 100.0),
            "peer_scipy_fd_speedup": (">=", 1000.0), "compile_cold_s": ("<=", 5.0), "compile_cached_s": ("<=", 1.0),
-           "size_flatness": ("<=", 0.2)}
-"""The issue's targets (2-core CPU, ``pwc2``, 100 frames)."""
+           "size_flatness": ("<=", 0.2), "extract_and_fit_median_ms": ("<=", 10.0)}
+"""The issues' targets (2-core CPU, ``pwc2``, 100 frames; extraction and fit per 1280 x 960 frame)."""
 
 
 def _gated(name: str) -> str | None:
@@ -82,7 +82,8 @@ def markdown(run: BenchRun, command: str) -> str:
     headline = ["compile_cold_s", "compile_cached_s", "batch_ms", "frames_per_s", "per_frame_ms", "tip_mm",
                 "stage_constant_ms", "stage_screen_ms", "stage_final_ms", "stage_summary_ms", "devices_4_batch_ms",
                 "devices_4_single_ms", "devices_4_speedup", "track_median_ms",
-                "track_p99_ms", "image_to_shape_median_ms", "image_to_shape_p99_ms", "size_flatness"]
+                "track_p99_ms", "image_to_shape_median_ms", "image_to_shape_p99_ms", "extract_and_fit_median_ms",
+                "extract_and_fit_p99_ms", "size_flatness"]
     for name in (n for n in headline if n in m):
         target = TARGETS.get(name)
         lines.append(f"| `{name}` | {_number(m[name])} | {' '.join(map(str, target)) if target else ''} |")

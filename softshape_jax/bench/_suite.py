@@ -12,7 +12,8 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
 - ``track_median_ms``, ``track_p99_ms``: :class:`~softshape_jax.Tracker` steps over the grid walked back and forth
   (a video of slowly changing pressures), after a lap that warms up.
 - ``image_to_shape_median_ms``, ``image_to_shape_p99_ms`` (with images): decode a JPEG, extract its edges, one
-  tracker step, per frame of a rendered 4 x 4 sequence.
+  tracker step, per frame of a rendered 4 x 4 sequence; ``extract_and_fit_median_ms``, ``..._p99_ms``: the same
+  without the decoding (a camera hands over raw frames).
 - ``peer_<name>_ms_per_frame``, ``peer_<name>_speedup`` (the peer's time per frame over the package's in its
   100-frame batch), ``peer_<name>_costlier_frames`` (frames where the package's final cost exceeds the peer's by
   more than ``COST_TOLERANCE`` relative), ``peer_<name>_worse_frames`` (the peer's exceeds the package's),
@@ -198,16 +199,18 @@ def _image_to_shape(folder: Path, basis: str, laps: int) -> dict:
     dataset = load_dataset(simulate(folder, RigConfig(grid=4, images=True, seed=21), force=True))
     tracker = Tracker(dataset, basis)
     base_px = np.asarray(dataset.camera.project(np.asarray(dataset.base_pose)[:3, 3]))
-    order, seconds = _serpentine(4), []
+    order, seconds, after_decode = _serpentine(4), [], []
     for lap in range(laps + 1):
         for index in order:
             began = time.perf_counter()
-            frame = extract_frame(read_image(dataset.images[index], grey=True), None, dataset.markers_s_mm,
-                                  dataset.arm, base_px)
+            image = read_image(dataset.images[index], grey=True)
+            decoded = time.perf_counter()
+            frame = extract_frame(image, None, dataset.markers_s_mm, dataset.arm, base_px)
             jax.block_until_ready(tracker.step(np.where(frame.found[..., None], frame.edges, np.nan)).cost)
             if lap:
                 seconds.append(time.perf_counter() - began)
-    return _percentiles("image_to_shape", seconds)
+                after_decode.append(time.perf_counter() - decoded)
+    return {**_percentiles("image_to_shape", seconds), **_percentiles("extract_and_fit", after_decode)}
 
 
 def _peer_metrics(name: str, run: _peers.PeerRun, ours: np.ndarray, per_frame_ms: float) -> dict:
