@@ -17,7 +17,7 @@ from ._device import reconstruct_on_device
 from ._memory import check_memory
 from ._problem import Problem, make_problem
 from ._result import Result
-from ._seeding import screen, seeds
+from ._seeding import base_pose_groups, screen, seeds
 from ._summary import FrameSummary, summarise_batch
 
 
@@ -61,19 +61,14 @@ def _solved_on_device(problem: Problem, frames: FrameData, *, max_iterations: in
                       lifts: int, first_round: int, sharding: Any) -> FrameSummary:
     """:func:`solve_frames` by :func:`reconstruct_on_device`: one program per base pose the frames share (each
     group padded to the batch's length, so one compiled program serves them all)."""
-    count = frames.pixels.shape[0]
-    poses, group = np.unique(np.asarray(frames.base_pose).reshape(count, 16), axis=0, return_inverse=True)
-    group = group.reshape(-1)
+    count, groups = frames.pixels.shape[0], base_pose_groups(frames)
     settings = dict(loss=loss, lifts=lifts, first_round=first_round, straggler_slot=slot)
-    if len(poses) == 1:
-        return reconstruct_on_device(problem, poses[0].reshape(4, 4), placed(frames, sharding), max_iterations,
-                                     **settings)
+    if len(groups) == 1:
+        return reconstruct_on_device(problem, groups[0][0], placed(frames, sharding), max_iterations, **settings)
     summary = None
-    for index, pose in enumerate(poses):
-        members = np.flatnonzero(group == index)
+    for pose, members in groups:
         part = jax.tree_util.tree_map(lambda x: padded(x, count), rows(frames, members))
-        found = fetched(reconstruct_on_device(problem, pose.reshape(4, 4), placed(part, sharding), max_iterations,
-                                              **settings))
+        found = fetched(reconstruct_on_device(problem, pose, placed(part, sharding), max_iterations, **settings))
         if summary is None:
             summary = jax.tree_util.tree_map(lambda x: np.empty((count,) + x.shape[1:], x.dtype), found)
         for whole, piece in zip(jax.tree_util.tree_leaves(summary), jax.tree_util.tree_leaves(found), strict=True):

@@ -109,6 +109,14 @@ def _coarse_contour_cost(model, grid: jax.Array, base_pose: jax.Array, frames: F
     return jax.lax.map(one, (outline.points, outline.valid, outline.sqrt_weight))
 
 
+def base_pose_groups(frames: FrameData) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The distinct base poses ``(4, 4)`` of frames ``(B, ...)`` (numpy), each with the indices of its frames:
+    the grid search shares one forward pass per point among the frames of a pose."""
+    count = frames.pixels.shape[0]
+    poses, group = np.unique(np.asarray(frames.base_pose).reshape(count, 16), axis=0, return_inverse=True)
+    return [(pose.reshape(4, 4), np.flatnonzero(group.reshape(-1) == index)) for index, pose in enumerate(poses)]
+
+
 def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int,
           sharding: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """Stage 1: target-basis seeds ``(B, K, n)`` of a batch of frames ``(B, ...)`` and which of them are distinct
@@ -124,10 +132,8 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
     """
     count, grid = frames.pixels.shape[0], np.asarray(problem.constant_grid)
     starts, zero_cost = np.empty((count, lifts, grid.shape[1])), np.empty(count)
-    poses, group = np.unique(np.asarray(frames.base_pose).reshape(count, 16), axis=0, return_inverse=True)
-    for index, pose in enumerate(poses):
-        members = np.flatnonzero(group.reshape(-1) == index)
-        starts[members], zero_cost[members] = fetched(grid_search(problem, pose.reshape(4, 4),
+    for pose, members in base_pose_groups(frames):
+        starts[members], zero_cost[members] = fetched(grid_search(problem, pose,
                                                                    placed(rows(frames, members), sharding),
                                                                    count=lifts, loss=loss))
     # The coefficient prior is on the target basis's coefficients: the constant-strain stage goes without it.
