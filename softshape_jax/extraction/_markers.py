@@ -75,21 +75,25 @@ def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop:
     # A band's zone (the band grown by one pixel) joins the pieces a thin far band breaks into; grown further, it
     # would swallow the short tube segment between a far band and the tip's face and merge the two.
     zone_binary = cv2.dilate(band_binary, _ZONE) & arm
-    count, zone, _, zone_centres = cv2.connectedComponentsWithStats(zone_binary, connectivity=8)
-    tube_labels, tube_centres = _pieces((arm & (zone == 0)).astype(np.uint8), 4 * min_band_px, connectivity=4)
-    nodes = np.where(zone > 0, zone, np.where(tube_labels > 0, tube_labels + count, 0))
-    chain = _walk(nodes, count, None if base_px is None else base_px - corner)
+    count, zone, zone_stats, zone_centres = cv2.connectedComponentsWithStats(zone_binary, connectivity=8)
+    tube_labels, tube_stats, tube_centres = _pieces((arm & (zone == 0)).astype(np.uint8), 4 * min_band_px,
+                                                    connectivity=4)
+    nodes = np.where(tube_labels > 0, tube_labels + count, zone)  # (the zones and the tube are apart)
+    chain = _walk(nodes, count, np.concatenate([zone_stats, tube_stats]),
+                  None if base_px is None else base_px - corner)
     if not chain:
         return Markers(*nothing, count - 1, "the arm's bands do not form a chain")
     bands = [(k, node) for k, node in enumerate(chain) if node < count]
     first = 0 if chain[0] < count else int(np.sum(markers_s_mm - band_mm / 2 <= 0))
     if first + len(bands) > num:
         return Markers(*nothing, len(bands), f"{len(bands)} bands for {num} markers")
-    local = (pixels - corner).astype(int)
-    # Along the outline, each band also takes in the partly covered pixels at its rim, so that its runs do not
-    # stop short of where its edge blurs into the tube's (a label wins where two bands' rims meet).
-    rim = np.where((zone == 0) & arm, cv2.dilate(zone.astype(np.float32), _ZONE).astype(zone.dtype), zone)
-    loop_zone = np.where(on_border(pixels, grey.shape), -1, rim[local[:, 1], local[:, 0]])
+    # Along the outline, each band also takes in the partly covered pixels at its rim (the outline's pixels next
+    # to it, the zone grown by ``_ZONE``), so that its runs do not stop short of where its edge blurs into the
+    # tube's (the larger label wins where two bands' rims meet).
+    cols, rows = (pixels - corner).astype(int).T
+    rim = np.max([zone[np.clip(rows + dr, 0, height - 1), np.clip(cols + dc, 0, width - 1)]
+                  for dr, dc in np.argwhere(_ZONE) - 1], axis=0)
+    loop_zone = np.where(on_border(pixels, grey.shape), -1, np.where(zone[rows, cols] > 0, zone[rows, cols], rim))
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(loop, axis=0, append=loop[:1]), axis=1))])
     centres = np.concatenate([zone_centres, tube_centres]) + corner
     centroid = {node: centres[node] for node in chain}
@@ -116,25 +120,26 @@ def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop:
 
 def _without_specks(binary: np.ndarray, min_area: int, connectivity: int) -> np.ndarray:
     """``binary`` without its connected pieces of fewer than ``min_area`` pixels."""
-    labels, keep, _ = _large_pieces(binary, min_area, connectivity)
-    return keep.astype(np.uint8)[labels]
+    labels, keep, _, _ = _large_pieces(binary, min_area, connectivity)
+    return binary if keep[1:].all() else keep.astype(np.uint8)[labels]
 
 
-def _pieces(binary: np.ndarray, min_area: int, connectivity: int) -> tuple[np.ndarray, np.ndarray]:
+def _pieces(binary: np.ndarray, min_area: int, connectivity: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The connected pieces of ``binary`` of at least ``min_area`` pixels: labels ``(H, W)`` (1, 2, ...; 0
-    elsewhere) and their centroids ``(1 + pieces, 2)`` (row 0 unused)."""
-    labels, keep, centres = _large_pieces(binary, min_area, connectivity)
-    renumbered = np.where(keep, np.cumsum(keep), 0).astype(np.int32)
-    return renumbered[labels], np.concatenate([centres[:1], centres[keep]])
+    elsewhere), their OpenCV stats ``(1 + pieces, 5)`` and centroids ``(1 + pieces, 2)`` (row 0 unused)."""
+    labels, keep, stats, centres = _large_pieces(binary, min_area, connectivity)
+    if not keep[1:].all():  # (relabelling is the costliest step here; most images need none)
+        labels = np.where(keep, np.cumsum(keep), 0).astype(np.int32)[labels]
+    return labels, np.concatenate([stats[:1], stats[keep]]), np.concatenate([centres[:1], centres[keep]])
 
 
 def _large_pieces(binary: np.ndarray, min_area: int, connectivity: int):
     """OpenCV's labels of ``binary``, which of them have ``min_area`` pixels or more (the background never), and
-    their centroids."""
+    their stats and centroids."""
     _, labels, stats, centres = cv2.connectedComponentsWithStats(binary, connectivity=connectivity)
     keep = stats[:, cv2.CC_STAT_AREA] >= min_area
     keep[0] = False
-    return labels, keep, centres
+    return labels, keep, stats, centres
 
 
 def _median(counts: np.ndarray) -> float | None:
@@ -143,18 +148,20 @@ def _median(counts: np.ndarray) -> float | None:
     return None if total == 0 else float(np.searchsorted(np.cumsum(counts), total / 2))
 
 
-def _walk(nodes: np.ndarray, count: int, base_px: np.ndarray | None) -> list[int]:
-    """The chain of bands and tube segments (node labels) from the end nearest the base; empty if it branches."""
+def _walk(nodes: np.ndarray, count: int, stats: np.ndarray, base_px: np.ndarray | None) -> list[int]:
+    """The chain of bands and tube segments from the end nearest the base; empty if it branches.
+
+    ``nodes`` labels the bands ``1 .. count - 1`` and the tube segments ``count + 1 ...``; ``stats`` holds each
+    label's OpenCV stats row (row ``count`` unused)."""
     height, width = nodes.shape
-    scale = int(nodes.max()) + 1
+    scale = len(stats)
     codes = []
     for rows, cols in ((0, 1), (1, 0), (1, 1), (1, -1)):  # each pair of 8-neighbours once
         a = nodes[rows:, max(cols, 0): width + min(cols, 0)]
         b = nodes[: height - rows, max(-cols, 0): width - max(cols, 0)]
         touching = (a != b) & (a > 0) & (b > 0)
         codes.append(a[touching].astype(np.int64) * scale + b[touching])
-    labels = np.nonzero(np.bincount(nodes.ravel(), minlength=scale)[1:])[0] + 1
-    neighbours: dict[int, set[int]] = {int(node): set() for node in labels}
+    neighbours: dict[int, set[int]] = {node: set() for node in range(1, scale) if node != count}
     for code in np.unique(np.concatenate(codes)).tolist():
         a, b = divmod(code, scale)
         if (a < count) != (b < count):  # a band meets tube segments only
@@ -166,12 +173,12 @@ def _walk(nodes: np.ndarray, count: int, base_px: np.ndarray | None) -> list[int
     if not ends:
         return []
     if base_px is None:
-        area = {node: np.count_nonzero(nodes == node) for node in ends}
-        start = max(ends, key=area.__getitem__)
+        start = max(ends, key=lambda node: stats[node, cv2.CC_STAT_AREA])
     else:
         def distance(node: int) -> float:
-            rows, cols = np.nonzero(nodes == node)
-            return float(np.min(np.hypot(cols - base_px[0], rows - base_px[1])))
+            left, top, box_width, box_height = stats[node, :4]
+            rows, cols = np.nonzero(nodes[top: top + box_height, left: left + box_width] == node)
+            return float(np.min(np.hypot(cols + left - base_px[0], rows + top - base_px[1])))
 
         start = min(ends, key=distance)
     chain, previous = [start], None
@@ -201,9 +208,9 @@ def _band_knots(loop, loop_zone, arc, node, centre, direction, s_lo, s_hi, *, at
     the inner one for a band cut by an end of the arm; a run touching the image border gives none."""
     ends: list[list[tuple[float, float]]] = [[], []]
     indices = np.nonzero(loop_zone == node)[0]
-    border = np.nonzero(loop_zone < 0)[0]
     for run in _runs(indices, len(loop)):
-        if border.size and np.any(np.isin(np.concatenate([run - 1, run + 1]) % len(loop), border)):
+        span = (run[0] + np.arange(-1, (run[-1] - run[0]) % len(loop) + 2)) % len(loop)  # and one point beyond
+        if np.any(loop_zone[span] < 0):
             continue
         first, last = run[0], run[-1]
         along = [float(np.dot(loop[i] - centre, direction)) for i in (first, last)]
@@ -245,10 +252,9 @@ def _on_outline(closed, arc, position) -> tuple[np.ndarray, np.ndarray] | None:
     """The outline's point and unit tangent at arc-length ``position`` (the tangent over +-2 px)."""
     if position is None:
         return None
-    total = arc[-1]
-    tangent = _along(closed, arc, (position + 2.0) % total) - _along(closed, arc, (position - 2.0) % total)
-    norm = np.linalg.norm(tangent)
-    return None if norm == 0 else (_along(closed, arc, position % total), tangent / norm)
+    before, at, after = _along(closed, arc, (position + np.array([-2.0, 0.0, 2.0])) % arc[-1])
+    norm = np.linalg.norm(after - before)
+    return None if norm == 0 else (at, (after - before) / norm)
 
 
 def _end_corners(closed, arc, ends, *, face: bool, reach: float) -> list[tuple[np.ndarray, np.ndarray] | None]:

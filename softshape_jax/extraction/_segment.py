@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 _KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+_REMAP_WIDTH = 512
 MIN_CONTRAST = 20.0
 """Grey levels by which the arm must stand out from the background."""
 
@@ -30,7 +31,7 @@ def segment_arm(grey: np.ndarray, base_px: np.ndarray | None, min_area_px: int) 
     """
     small = cv2.resize(grey, (grey.shape[1] // 2, grey.shape[0] // 2), interpolation=cv2.INTER_AREA)
     level, binary = cv2.threshold(small, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    counts = np.bincount(small.ravel(), minlength=256).astype(np.float64)
+    counts = cv2.calcHist([small], [0], None, [256], [0, 256]).ravel().astype(np.float64)
     below, above = counts[: int(level) + 1], counts[int(level) + 1:]
     if below.sum() == 0 or above.sum() == 0 or (
             np.dot(above, np.arange(int(level) + 1, 256)) / above.sum()
@@ -100,7 +101,13 @@ def subpixel_outline(grey: np.ndarray, loop: np.ndarray, reach: float = 3.0) -> 
     if np.sum(normal * (loop - loop.mean(axis=0))) < 0:
         normal = -normal  # outwards
     steps = np.arange(-reach, reach + 1e-9, 0.25)
-    profile = bilinear(grey, loop[:, None, :] + steps[None, :, None] * normal[:, None, :])  # (K, T)
+    # Sampled within the loop's bounding box (grown by the reach), not the whole image.
+    low = np.maximum(np.floor(loop.min(axis=0) - reach) - 1, 0).astype(int)
+    high = np.ceil(loop.max(axis=0) + reach).astype(int) + 2
+    window = grey[low[1]: high[1], low[0]: high[0]]
+    across = [((loop[:, axis] - low[axis])[:, None] + normal[:, axis, None] * steps).astype(np.float32)
+              for axis in range(2)]
+    profile = bilinear(window, *across)  # (K, T)
     half = 0.5 * (profile.max(axis=1, keepdims=True) + profile.min(axis=1, keepdims=True))
     above = profile >= half
     falling = above[:, :-1] & ~above[:, 1:]
@@ -123,12 +130,19 @@ def on_border(points: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return (u <= 0) | (v <= 0) | (u >= width - 1) | (v >= height - 1)
 
 
-def bilinear(grey: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Intensities ``(...)`` of ``grey`` at sub-pixel points ``(..., 2)`` (bilinear; edge pixels repeat)."""
-    height, width = grey.shape
-    u = np.clip(points[..., 0], 0, width - 1.000001)
-    v = np.clip(points[..., 1], 0, height - 1.000001)
-    j, i = np.floor(u).astype(int), np.floor(v).astype(int)
-    fu, fv = u - j, v - i
-    top = (1 - fu) * grey[i, j] + fu * grey[i, j + 1]  # gathered as uint8, weighed in float64
-    return (1 - fv) * top + fv * ((1 - fu) * grey[i + 1, j] + fu * grey[i + 1, j + 1])
+def bilinear(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """float32 intensities of ``grey`` at the sub-pixel points ``(u, v)`` (two arrays of one shape; bilinear, edge
+    pixels repeat).
+
+    OpenCV's ``remap`` on the float32 image (ten times faster than gathering in numpy): it places each point to
+    1/32 pixel, which moves a half-way crossing on an edge by at most 1/64 pixel.
+    """
+    size = u.size
+    rows = max(-(-size // _REMAP_WIDTH), 1)  # (a map's side must stay under 2^15)
+    maps = []
+    for coordinate in (u, v):
+        padded = np.zeros(rows * _REMAP_WIDTH, np.float32)
+        padded[:size] = coordinate.ravel()
+        maps.append(padded.reshape(rows, _REMAP_WIDTH))
+    sampled = cv2.remap(grey.astype(np.float32), *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return sampled.reshape(-1)[:size].reshape(u.shape)
