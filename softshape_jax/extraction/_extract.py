@@ -98,7 +98,7 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
     border = on_border(pixels, region.shape)
     # Sub-pixel: where the intensity crosses half-way across the edge; a given mask is the authority on where the
     # arm ends (the image's own edge there may be a shadow or the background's), so its boundary is taken.
-    loop = subpixel_outline(region if mask is not None or grey is None else grey, pixels)
+    loop = subpixel_outline(region.full() if mask is not None or grey is None else grey, pixels)
     if grey is None:
         return FrameExtraction(*none, loop, border, "ok", "a mask alone shows no markers")
     markers = find_markers(grey, region, pixels, loop, np.asarray(markers_s_mm, np.float64), arm.length_mm,

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from ._segment import on_border
+from ._segment import Region, on_border
 
 _ZONE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 _RUN_GAP = 3  # outline pixels a run may skip (a speckle on the edge) and stay one run
@@ -50,18 +50,18 @@ def no_markers(num: int) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros((num, 2, 2)), np.zeros((num, 2), dtype=bool)
 
 
-def find_markers(grey: np.ndarray, region: np.ndarray, pixels: np.ndarray, loop: np.ndarray,
+def find_markers(grey: np.ndarray, region: Region, pixels: np.ndarray, loop: np.ndarray,
                  markers_s_mm: np.ndarray, length_mm: float, radius_mm: float, band_mm: float,
                  base_px: np.ndarray | None, min_band_px: int) -> Markers:
-    """The left/right edge points of the markers in ``grey`` ``(H, W)`` within the arm's ``region``, whose outline
+    """The left/right edge points of the markers in ``grey`` ``(H, W)`` within the arm's :class:`Region`, whose outline
     is ``pixels`` ``(K, 2)`` (its boundary pixels, in order) and ``loop`` (the same, sub-pixel)."""
     num = len(markers_s_mm)
     nothing = no_markers(num)
     # Everything below works within the arm's bounding box; ``corner`` is its top-left pixel.
-    left, top, width, height = cv2.boundingRect(region)
-    corner = np.array([left, top], np.float64)
+    (left, top), (height, width) = region.corner, region.mask.shape
+    corner = region.corner.astype(np.float64)
     crop = (slice(top, top + height), slice(left, left + width))
-    arm = region[crop] > 0
+    arm = region.mask > 0
     inside = grey[crop][arm]
     level, _ = cv2.threshold(inside.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     counts = np.bincount(inside, minlength=256)

@@ -6,6 +6,8 @@ package and in OpenCV.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 import numpy as np
 
@@ -20,8 +22,29 @@ def grey_image(image: np.ndarray) -> np.ndarray:
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
-def segment_arm(grey: np.ndarray, base_px: np.ndarray | None, min_area_px: int) -> np.ndarray | None:
-    """The arm's region ``(H, W)`` uint8 (255 on the arm), or None where no region of ``min_area_px`` is found.
+class Region(NamedTuple):
+    """The arm's region in an image, held over its bounding box only.
+
+    Attributes:
+        mask: ``(h, w)`` uint8, 255 on the arm (holes filled).
+        corner: ``(2,)`` int ``(u, v)``, the box's top-left pixel in the image.
+        shape: ``(H, W)``, the image's.
+    """
+
+    mask: np.ndarray
+    corner: np.ndarray
+    shape: tuple[int, int]
+
+    def full(self) -> np.ndarray:
+        """The region as an ``(H, W)`` uint8 image."""
+        image = np.zeros(self.shape, np.uint8)
+        (left, top), (height, width) = self.corner, self.mask.shape
+        image[top: top + height, left: left + width] = self.mask
+        return image
+
+
+def segment_arm(grey: np.ndarray, base_px: np.ndarray | None, min_area_px: int) -> Region | None:
+    """The arm's region, or None where no region of ``min_area_px`` is found.
 
     The arm is brighter than the background: Otsu's threshold splits the intensities, an opening removes the
     speckle that passes it and a closing fills pinholes; of the connected regions, the arm is the one nearest the
@@ -41,7 +64,7 @@ def segment_arm(grey: np.ndarray, base_px: np.ndarray | None, min_area_px: int) 
                                        max(1, min_area_px // 4))
     if coarse is None:
         return None
-    left, top, width, height = cv2.boundingRect(coarse)
+    (left, top), (height, width) = coarse.corner, coarse.mask.shape
     pad = 8
     rows = slice(max(2 * top - pad, 0), min(2 * (top + height) + pad, grey.shape[0]))
     cols = slice(max(2 * left - pad, 0), min(2 * (left + width) + pad, grey.shape[1]))
@@ -50,9 +73,7 @@ def segment_arm(grey: np.ndarray, base_px: np.ndarray | None, min_area_px: int) 
     found = largest_or_nearest_region(_cleaned(window), offset, min_area_px)
     if found is None:
         return None
-    region = np.zeros_like(grey)
-    region[rows, cols] = found
-    return region
+    return Region(found.mask, found.corner + [cols.start, rows.start], grey.shape[:2])
 
 
 def _cleaned(binary: np.ndarray) -> np.ndarray:
@@ -60,9 +81,9 @@ def _cleaned(binary: np.ndarray) -> np.ndarray:
     return cv2.morphologyEx(cv2.morphologyEx(binary, cv2.MORPH_OPEN, _KERNEL), cv2.MORPH_CLOSE, _KERNEL)
 
 
-def largest_or_nearest_region(binary: np.ndarray, base_px: np.ndarray | None, min_area_px: int) -> np.ndarray | None:
+def largest_or_nearest_region(binary: np.ndarray, base_px: np.ndarray | None, min_area_px: int) -> Region | None:
     """The connected region of ``binary`` (non-zero) nearest ``base_px`` (else the largest) among those of about
-    ``min_area_px`` pixels or more, as a uint8 mask; None when there is none. Holes in it are filled.
+    ``min_area_px`` pixels or more; None when there is none. Holes in it are filled.
 
     Regions are told apart by their outer borders (OpenCV's border following, many times faster than labelling
     every pixel): a region's size is its border's area plus half its perimeter, its distance from ``base_px``
@@ -78,15 +99,17 @@ def largest_or_nearest_region(binary: np.ndarray, base_px: np.ndarray | None, mi
     else:
         point = (float(base_px[0]), float(base_px[1]))
         chosen = max(candidates, key=lambda c: cv2.pointPolygonTest(c, point, True))
-    filled = np.zeros_like(binary)
-    cv2.drawContours(filled, [chosen], -1, 255, thickness=cv2.FILLED)
-    return filled
+    left, top, width, height = cv2.boundingRect(chosen)
+    filled = np.zeros((height, width), np.uint8)
+    cv2.drawContours(filled, [chosen], -1, 255, thickness=cv2.FILLED, offset=(-left, -top))
+    return Region(filled, np.array([left, top]), binary.shape[:2])
 
 
-def outline(region: np.ndarray) -> np.ndarray:
+def outline(region: Region) -> np.ndarray:
     """The region's outer boundary as an ordered closed loop of pixel centres ``(K, 2)`` float64 ``(u, v)``
     (OpenCV's border following, every boundary pixel; the longest loop where the region has several)."""
-    contours, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contours, _ = cv2.findContours(region.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE,
+                                   offset=(int(region.corner[0]), int(region.corner[1])))
     return max(contours, key=len)[:, 0, :].astype(np.float64)
 
 
