@@ -8,3 +8,10 @@ jitted code honours, so other JAX code in the same process computes in float64 t
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+
+def floating(value) -> jax.Array:
+    """``value`` as a JAX array of its own floating dtype (a float32 input stays float32, for the float32 mode),
+    anything else (numbers, integers, float64) as float64."""
+    array = jax.numpy.asarray(value)
+    return array if array.dtype == jax.numpy.float32 else array.astype(jax.numpy.float64)

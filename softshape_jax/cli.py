@@ -150,7 +150,7 @@ def _reconstruct_config(args: argparse.Namespace):
                                              ("memory_limit_gb", getattr(args, "memory_limit", None)))
              if value is not None}
     return ReconstructConfig(integrator=args.integrator, steps=args.steps, loss=args.loss, cost=args.cost,
-                             max_iterations=args.max_iterations, progress=_interactive(), **given)
+                             max_iterations=args.max_iterations, dtype=args.dtype, progress=_interactive(), **given)
 
 
 def _interactive() -> bool:
@@ -504,6 +504,8 @@ def _parser() -> argparse.ArgumentParser:
                             "75%% of the memory available)")
         p.add_argument("--cost", default="markers", choices=["markers", "contour", "markers+contour"],
                        help="fit the marker edges, the arm's whole outline in the images or masks, or both")
+        p.add_argument("--dtype", default="float64", choices=["float64", "float32"],
+                       help="precision of the solve (float32: see the README's float32 section)")
 
     rec = command("reconstruct", "reconstruct every frame of a dataset")
     rec.add_argument("dataset", help="dataset folder (or its dataset.json)")

@@ -24,6 +24,7 @@ points). On CPU it beats ``lax.associative_scan`` (measured 0.7 vs 1.7 ms for 10
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -126,10 +127,10 @@ def step_twists(strain: StrainFn, nodes: jax.Array, integrator: str) -> jax.Arra
     if integrator == "magnus2":
         return h * _rod_twist(strain(left + 0.5 * h[:, 0]))
     if integrator == "magnus4":
-        offset = np.sqrt(3.0) / 6.0
+        offset = math.sqrt(3.0) / 6.0  # (Python numbers: a numpy one would make float32 inputs float64)
         xi1 = _rod_twist(strain(left + (0.5 - offset) * h[:, 0]))
         xi2 = _rod_twist(strain(left + (0.5 + offset) * h[:, 0]))
-        return 0.5 * h * (xi1 + xi2) + (np.sqrt(3.0) / 12.0) * h**2 * lie_bracket(xi1, xi2)
+        return 0.5 * h * (xi1 + xi2) + (math.sqrt(3.0) / 12.0) * h**2 * lie_bracket(xi1, xi2)
     raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
 
 

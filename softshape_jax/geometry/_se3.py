@@ -73,7 +73,7 @@ def _exp_coefficients(theta_sq: jax.Array) -> tuple[jax.Array, ...]:
 def _horner(coefficients: np.ndarray, x: jax.Array) -> jax.Array:
     value = jnp.full_like(x, coefficients[-1])
     for coefficient in coefficients[-2::-1]:
-        value = value * x + coefficient
+        value = value * x + float(coefficient)  # (a Python number takes ``x``'s dtype, a numpy one float64)
     return value
 
 

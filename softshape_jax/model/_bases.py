@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import InputError
+from .._float64 import floating
 from .._pytree import static_field
 from ._arm import STRAIN_NAMES, Arm
 
@@ -124,9 +125,10 @@ class Basis:
 
     def matrix(self, s: jax.Array) -> jax.Array:
         """``Phi(s)``: arc lengths ``(...,)`` -> ``(..., 3, n)``, zero rows for inactive strains."""
-        s = jnp.asarray(s, dtype=jnp.float64)
+        s = floating(s)
         select = np.zeros((3, len(self.strain_indices)))
         select[list(self.strain_indices), np.arange(len(self.strain_indices))] = 1.0
+        select = jnp.asarray(select, s.dtype)
         if self.family == "custom":
             return jnp.einsum("rc,...cn->...rn", select, self._interpolated_samples(s))
         if self.family == "dictionary":
@@ -156,7 +158,7 @@ def dictionary_functions(kind: str, size: int, length_mm: float, s: jax.Array) -
     ``B(x) = 2/3 - x^2 + |x|^3 / 2`` for ``|x| < 1``, ``(2 - |x|)^3 / 6`` for ``1 <= |x| < 2``, else 0.
     ``hat``: ``b_d(s) = max(0, 1 - |s / h - d|)``, ``h = L / (size - 1)``.
     """
-    s = jnp.asarray(s, jnp.float64)[..., None]
+    s = floating(s)[..., None]
     index = jnp.arange(size)
     if kind == "hat":
         return jnp.maximum(0.0, 1.0 - jnp.abs(s * ((size - 1) / length_mm) - index))

@@ -25,6 +25,11 @@ DEFAULT_CONTOUR_WEIGHT = 1.0
 DEFAULT_LOSS_SCALE_PX = 1.0
 """Pixels where a robust loss starts to bend: about the edge noise of a hand-picked or extracted edge."""
 MAX_STEPS = 10_000
+DTYPES = ("float64", "float32")
+"""The precisions a reconstruction computes in (``ReconstructConfig.dtype``)."""
+FLOAT32_TOLERANCE = 1e-6
+"""The least ``ftol``, ``xtol`` and ``gtol`` in float32 (8 eps: float32 cannot see a cost change or a step
+below about that, and the 1e-10 defaults would never stop the solver)."""
 """Most integration steps a reconstruction takes: more buy nothing in float64. Measured on a doubly bent and
 twisted quadratic strain of 0.75 turns over the 287 mm arm (the seeding grid's widest bend), the tip's distance from
 a 131072-step reference: ``magnus4`` 3.3e-5 mm at 48 steps, 8.1e-9 at 384, 3.5e-11 at 1536, and from 3072 steps on
@@ -130,8 +135,8 @@ class ReconstructConfig:
     """Settings of :func:`reconstruct`, :func:`reconstruct_sequence` and :class:`Tracker`.
 
     Static (a change compiles new programs): ``integrator``, ``steps``, ``loss``, ``cost``, ``lifts``,
-    ``batching``. Traced (change them freely): ``loss_scale``, ``contour_weight``, ``max_iterations`` (the batch
-    solver's cap; the tracker's is static), ``max_rms_px``, ``strain_prior``, ``options``.
+    ``batching``, ``dtype``. Traced (change them freely): ``loss_scale``, ``contour_weight``, ``max_iterations``
+    (the batch solver's cap; the tracker's is static), ``max_rms_px``, ``strain_prior``, ``options``.
 
     Attributes:
         integrator: ``"magnus4"``, ``"magnus2"`` or ``"poe"`` (see ``softshape_jax.geometry``).
@@ -151,6 +156,12 @@ class ReconstructConfig:
         memory_limit_gb: a reconstruction whose working memory is estimated above this (GB, 1e9 bytes) is refused
             before anything is compiled (``memory_estimate``); ``None``: ``MEMORY_FRACTION`` of the memory
             available when it starts.
+        dtype: ``"float64"`` (the default) or ``"float32"``: the precision of every array the solve computes
+            with (the camera, the model, the frames and the solver's state; the results come back in it). In
+            float32 the tolerances are at least ``FLOAT32_TOLERANCE`` and the rank test of the summary is
+            float32's (45 eps), so a direction the image barely sees (the twist of a near-straight arm) is
+            reported ``underdetermined`` where float64 still resolves it. The README's "float32" section has
+            its measured cost and speed.
     """
 
     integrator: str = "magnus4"
@@ -167,9 +178,12 @@ class ReconstructConfig:
     batching: BatchPolicy | None = None
     progress: bool = False
     memory_limit_gb: float | None = None
+    dtype: str = "float64"
 
     def __post_init__(self):
         check_loss(self.loss)
+        if self.dtype not in DTYPES:
+            raise InputError(f"must be one of {DTYPES}, got {self.dtype!r}", key="dtype")
         if self.steps is not None and not 1 <= self.steps <= MAX_STEPS:
             raise InputError(f"must be a whole number from 1 to {MAX_STEPS} (more steps buy nothing in float64: "
                              f"magnus4 reaches its floor, 5e-12 mm at the tip, by 3072), got {self.steps}",
@@ -182,8 +196,12 @@ class ReconstructConfig:
             object.__setattr__(self, "batching", BatchPolicy.for_backend())
 
     def solver_options(self) -> SolverOptions:
-        """``options`` with this configuration's loss scale."""
-        return self.options._replace(loss_scale=self.loss_scale)
+        """``options`` with this configuration's loss scale (and in float32 its tolerances' floor)."""
+        options = self.options._replace(loss_scale=self.loss_scale)
+        if self.dtype == "float32":
+            options = options._replace(**{name: np.maximum(getattr(options, name), FLOAT32_TOLERANCE)
+                                          for name in ("ftol", "xtol", "gtol")})
+        return options
 
 
 def configured(config: ReconstructConfig | None, overrides: dict) -> ReconstructConfig:

@@ -78,6 +78,11 @@ class Problem(NamedTuple):
     options: SolverOptions
     max_rms_px: jax.Array
 
+    @property
+    def dtype(self) -> np.dtype:
+        """The floating-point type everything is computed in (``ReconstructConfig.dtype``)."""
+        return self.constant_grid.dtype
+
 
 def _basis_samples(*bases: Basis) -> np.ndarray:
     """Arc lengths ``(S,)`` for integrals over ``[0, L]``: even samples plus every knot of ``bases``."""
@@ -260,4 +265,17 @@ def make_problem(
                                          else inputs, frame_ids, file=getattr(dataset, "file", None))
     frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, weights.size)),
                        np.broadcast_to(base_pose, (count, 4, 4)), outline, coefficient_prior)
-    return problem, frames
+    return in_precision((problem, frames), config.dtype)
+
+
+def in_precision(tree: Any, dtype: str) -> Any:
+    """``tree`` with its floating-point leaves in ``dtype`` (``ReconstructConfig.dtype``); others unchanged."""
+    if dtype == "float64":
+        return tree
+
+    def cast(leaf):
+        if not jnp.issubdtype(jnp.result_type(leaf), jnp.floating):
+            return leaf
+        return leaf.astype(dtype) if hasattr(leaf, "astype") else np.asarray(leaf, dtype)
+
+    return jax.tree_util.tree_map(cast, tree)

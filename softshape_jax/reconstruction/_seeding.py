@@ -131,7 +131,7 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
     frames over ``sharding``'s devices where the frames divide among them.
     """
     count, grid = frames.pixels.shape[0], np.asarray(problem.constant_grid)
-    starts, zero_cost = np.empty((count, lifts, grid.shape[1])), np.empty(count)
+    starts, zero_cost = np.empty((count, lifts, grid.shape[1]), grid.dtype), np.empty(count, grid.dtype)
     for pose, members in base_pose_groups(frames):
         starts[members], zero_cost[members] = fetched(grid_search(problem, pose,
                                                                    placed(rows(frames, members), sharding),
@@ -188,7 +188,7 @@ def screen(problem: Problem, frames: FrameData, seeds: np.ndarray, distinct: np.
                                min(max_iterations, SCREEN_ITERATIONS), slot=slot, loss=loss, sharding=sharding)
     cost = np.full(distinct.shape, np.inf)
     cost[frame_of, seed_of] = np.where(np.isfinite(screened.cost), screened.cost, np.inf)
-    reached = np.zeros(seeds.shape)
+    reached = np.zeros(seeds.shape, seeds.dtype)
     reached[frame_of, seed_of] = screened.x
     pick = np.argmin(cost[contested], axis=1)
     # Where every seed of a frame went non-finite, the final solve starts from (and reports on) a seed itself.

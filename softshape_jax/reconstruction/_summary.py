@@ -85,9 +85,14 @@ def summarise(problem: Problem, solution: Solution, frame: FrameData, *, loss: s
     # Gauss-Newton covariance for equal, independent pixel noise: the weights shape the estimator, not the
     # noise, so it is the sandwich sigma^2 A^+ (J_w^T W J_w) A^+ with A = J_w^T J_w, and sigma^2 comes from the
     # unweighted residuals. A^+ inverts only the directions the data determine.
-    jac = solution.jacobian[:data_rows]
+    # In float64 whatever the solve's precision: a float32 Jacobian's singular values stand out of its rounding
+    # down to about eps_32^2 = 1.4e-14 of the largest squared, the rank test's threshold, but a float32 Gram
+    # matrix's eigenvalues only down to 1e-7 (the twist of a straight arm, 1e-7 to 5e-7, would be lost).
+    jac, tip_jacobian = solution.jacobian[:data_rows].astype(jnp.float64), tip_jacobian.astype(jnp.float64)
+    row_weights, safe_weights = row_weights.astype(jnp.float64), safe_weights.astype(jnp.float64)
     dof = 2 * points - n
-    sigma_sq = jnp.sum(solution.residuals[:data_rows] ** 2 / safe_weights) / jnp.where(dof > 0, dof, 1)
+    sigma_sq = jnp.sum(solution.residuals[:data_rows].astype(jnp.float64) ** 2 / safe_weights) / jnp.where(
+        dof > 0, dof, 1)
     gauss_newton = jac.T @ jac
     pseudo_inverse, camera_deficient = _pseudo_inverse(gauss_newton, tip_jacobian)
     camera_underdetermined = camera_deficient | (2 * points < n)
@@ -100,7 +105,8 @@ def summarise(problem: Problem, solution: Solution, frame: FrameData, *, loss: s
         # The prior's rows a ~ N(mean, Sigma) join the sandwich: H = A + Sigma^-1 and the meat gains
         # Sigma^-1 Sigma Sigma^-1. Without pixel degrees of freedom sigma^2 is 1 px^2, the unit the prior is
         # weighted in.
-        precision = frame.coefficient_prior.factor.T @ frame.coefficient_prior.factor
+        factor = frame.coefficient_prior.factor.astype(jnp.float64)
+        precision = factor.T @ factor
         has_prior = jnp.any(frame.coefficient_prior.factor != 0)
         pseudo_inverse, deficient = _pseudo_inverse(gauss_newton + precision, tip_jacobian)
         meat = jnp.where(dof > 0, sigma_sq, 1.0) * weighted_gram + precision
@@ -108,7 +114,7 @@ def summarise(problem: Problem, solution: Solution, frame: FrameData, *, loss: s
         prior_determined = camera_underdetermined & ~underdetermined
         covariance_known = (dof > 0) | has_prior
     coefficient_cov = pseudo_inverse @ meat @ pseudo_inverse
-    tip_cov = jnp.where(covariance_known, tip_jacobian @ coefficient_cov @ tip_jacobian.T, jnp.nan)
+    tip_cov = jnp.where(covariance_known, tip_jacobian @ coefficient_cov @ tip_jacobian.T, jnp.nan).astype(a.dtype)
 
     status = jnp.where(underdetermined, Status.UNDERDETERMINED, solution.status)
     status = jnp.where(converged(status) & (quality > problem.max_rms_px), Status.HIGH_RESIDUAL, status)

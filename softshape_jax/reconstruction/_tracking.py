@@ -16,7 +16,7 @@ from ..solve import Status, converged, levenberg_marquardt
 from ._batching import rows
 from ._config import ReconstructConfig, configured
 from ._prior import InputPrior, as_prior, check_prior, predict
-from ._problem import Problem, make_problem, masked, objective_and_tip
+from ._problem import Problem, in_precision, make_problem, masked, objective_and_tip
 from ._reconstruct import solve_frames
 from ._result import Result
 from ._summary import FrameSummary, summarise
@@ -78,7 +78,7 @@ def reconstruct_sequence(dataset: Any, basis: str | Basis = "pwc2", config: Reco
         first = jax.tree_util.tree_map(lambda x: x[:1], frames)
         initial = _from_scratch(problem, first, config).coefficients[0]
         initial = jnp.nan_to_num(initial)
-    summary = _track_frames(problem, jnp.asarray(initial, jnp.float64), frames, max_iterations=max_iterations,
+    summary = _track_frames(problem, jnp.asarray(initial, problem.dtype), frames, max_iterations=max_iterations,
                             loss=config.loss)
     return Result.from_summary(summary, frames.base_pose, problem.model)
 
@@ -131,14 +131,15 @@ class Tracker:
             self.prior = as_prior(prior)
             check_prior(self.prior, problem.model.basis, problem.model.arm,
                         file=None if isinstance(prior, InputPrior) else prior)
+            self.prior = in_precision(self.prior, config.dtype)
             count = frames.pixels.shape[0]
-            frames = frames._replace(coefficient_prior=CoefficientPrior(np.zeros((count, n)),
-                                                                        np.zeros((count, n, n))))
+            frames = frames._replace(coefficient_prior=CoefficientPrior(np.zeros((count, n), problem.dtype),
+                                                                        np.zeros((count, n, n), problem.dtype)))
         self._frame = rows(frames, np.zeros(1, dtype=int))  # a one-frame batch: the recovery's template
         self._views = num_views(problem.model)
         self._shape = ((self._views,) if self._views > 1 else ()) + (frames.pixels.shape[1] // self._views, 2, 2)
         template = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), frames)
-        self.coefficients = jnp.zeros(n) if initial is None else jnp.asarray(initial, jnp.float64)
+        self.coefficients = jnp.asarray(np.zeros(n) if initial is None else initial, problem.dtype)
         self._recover = recover
 
         def advance(previous, pixels, input_prior, input_values):
@@ -164,13 +165,13 @@ class Tracker:
         for name in self.prior.input_names:
             if name not in inputs or not np.isfinite(inputs[name]):
                 raise InputError("the tracker's prior needs this input at every step", key=f"inputs.{name}")
-        return np.array([inputs[name] for name in self.prior.input_names], np.float64)
+        return np.array([inputs[name] for name in self.prior.input_names], self.problem.dtype)
 
     def step(self, pixels: Any, inputs: Any = None) -> Estimate:
         """Solve one frame: ``pixels (M, 2, 2)`` (``(V, M, 2, 2)`` for a dataset's ``V`` cameras) with NaN for
         unseen edges, and with a prior the frame's actuation ``inputs`` (name -> number, every input of the
         prior); returns its :class:`Estimate`."""
-        pixels = np.asarray(pixels, np.float64)
+        pixels = np.asarray(pixels, self.problem.dtype)
         if pixels.shape != self._shape:
             axes = "camera, marker" if self._views > 1 else "marker"
             raise ValueError(f"Tracker.step expects pixels of shape {self._shape} ([{axes}, left/right, u/v], NaN "
@@ -188,7 +189,7 @@ class Tracker:
         return Estimate(*summary, converged=bool(converged(status)), recovered=recovered)
 
     def _solve_from_scratch(self, pixels: np.ndarray, values: np.ndarray | None) -> FrameSummary:
-        pixels, observed = masked(pixels[None])
+        pixels, observed = masked(np.asarray(pixels, self.problem.dtype)[None])
         frame = self._frame._replace(pixels=pixels, observed=observed)
         if values is not None:
             gaussian = self._predict(self.prior, values)

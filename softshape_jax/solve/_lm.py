@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .._float64 import floating
 from ._adjoint import ImplicitAdjoint, adjoint_policy
 from ._losses import check_loss, robust_loss
 from ._status import Status
@@ -143,10 +144,11 @@ def init(problem: Problem, x0: jax.Array, data: Any, options: SolverOptions) -> 
     """
     r_shape, outputs_shape = jax.eval_shape(problem._residual_and_outputs, x0, data)[0]
     m, k, n = r_shape.shape[0], outputs_shape.shape[0], x0.shape[0]
-    zero = jnp.zeros((), jnp.float64)
-    return LMState(x0, jnp.zeros(m), jnp.zeros((m, n)), jnp.zeros(k), jnp.zeros((k, n)), jnp.asarray(jnp.inf),
-                   jnp.asarray(options.initial_damping, jnp.float64), jnp.asarray(2.0), jnp.ones(n), jnp.zeros(n),
-                   zero, jnp.asarray(-1), jnp.asarray(int(Status.RUNNING)))
+    dtype = x0.dtype  # (float64, or float32 in the float32 mode: every float of the state follows ``x0``)
+    return LMState(x0, jnp.zeros(m, dtype), jnp.zeros((m, n), dtype), jnp.zeros(k, dtype), jnp.zeros((k, n), dtype),
+                   jnp.asarray(jnp.inf, dtype), jnp.asarray(options.initial_damping, dtype), jnp.asarray(2.0, dtype),
+                   jnp.ones(n, dtype), jnp.zeros(n, dtype), jnp.zeros((), dtype), jnp.asarray(-1),
+                   jnp.asarray(int(Status.RUNNING)))
 
 
 def step(problem: Problem, state: LMState, data: Any, options: SolverOptions,
@@ -154,7 +156,7 @@ def step(problem: Problem, state: LMState, data: Any, options: SolverOptions,
     """One iteration: evaluate ``x + step``, accept it if it lowers the cost, update the damping, test convergence,
     and solve for the next step. A problem that has stopped comes back unchanged."""
     s = state
-    tiny = jnp.finfo(jnp.float64).tiny
+    tiny = jnp.finfo(s.x.dtype).tiny
     first = s.iterations < 0
     x_trial = s.x + s.step
     (r_trial, outputs_trial), (jac_trial, outputs_jac_trial) = problem.evaluate(x_trial, data)
@@ -181,14 +183,18 @@ def step(problem: Problem, state: LMState, data: Any, options: SolverOptions,
     # More's running maximum; a column that is zero at the start (e.g. twist of a straight arm) still gets
     # a little damping.
     diagonal = jnp.diag(hessian)
-    scaling = jnp.where(first, jnp.maximum(diagonal, jnp.finfo(jnp.float64).eps * jnp.max(diagonal)),
+    scaling = jnp.where(first, jnp.maximum(diagonal, jnp.finfo(s.x.dtype).eps * jnp.max(diagonal)),
                         jnp.maximum(s.scaling, diagonal))
 
     column_norms = jnp.sqrt(jnp.sum(jw * jw, axis=0))
     cosine = jnp.abs(gradient) / jnp.maximum(column_norms * jnp.linalg.norm(rw), tiny)
     small_gradient = jnp.max(cosine) < options.gtol
     small_step = jnp.linalg.norm(s.step) < options.xtol * (options.xtol + jnp.linalg.norm(s.x))
-    small_gain = accept & (actual < options.ftol * s.cost) & (gain > 0.25)
+    # MINPACK's relative-reduction test: an accepted step that gained little and as predicted, or any step when
+    # both the actual and the predicted reductions are below ``ftol`` (where the cost's own rounding hides any
+    # gain: a float32 solve's last steps are rejected on noise, not on the model).
+    small_gain = (accept & (actual < options.ftol * s.cost) & (gain > 0.25)) | (
+        (jnp.abs(actual) <= options.ftol * s.cost) & (s.predicted <= options.ftol * s.cost))
     status = jnp.select(
         [first & ~trial_finite, accept & small_gradient, ~first & small_gain, ~first & small_step,
          iterations >= max_iterations, ~jnp.isfinite(mu)],
@@ -238,9 +244,9 @@ def levenberg_marquardt(
     """
     problem = Problem(residual_fn, check_loss(loss), with_outputs)
     options = SolverOptions() if options is None else options
-    options = SolverOptions(*(jnp.asarray(value, jnp.float64) for value in options))
-    return _solve(problem, adjoint_policy(adjoint), jnp.asarray(x0, jnp.float64), data, options,
-                  jnp.asarray(max_iterations))
+    x0 = floating(x0)  # float64, or float32 where ``x0`` is (the float32 mode)
+    options = SolverOptions(*(jnp.asarray(value, x0.dtype) for value in options))
+    return _solve(problem, adjoint_policy(adjoint), x0, data, options, jnp.asarray(max_iterations))
 
 
 def _iterate(problem: Problem, x0, data, options: SolverOptions, max_iterations) -> Solution:
