@@ -4,6 +4,8 @@ precision, near-straight arms (the twist barely seen) included."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 import jax.extend as jex
 import jax.numpy as jnp
@@ -19,6 +21,7 @@ from softshape_jax.reconstruction import (
     make_problem,
     reconstruct,
     reconstruct_on_device,
+    with_extraction,
 )
 
 
@@ -87,3 +90,16 @@ def test_float32_tracker_steps_in_float32(rig):
 def test_an_unknown_precision_is_refused():
     with pytest.raises(InputError, match="dtype"):
         ReconstructConfig(dtype="float16")
+
+
+REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "moss_mask"
+
+
+@pytest.mark.skipif(not REALDATA.is_dir(), reason="shared/realdata/moss_mask is not beside the checkout")
+def test_float32_fits_a_masks_outline_as_float64_does():
+    dataset, outlines = with_extraction(load_dataset(REALDATA), contour=True)
+    double = reconstruct(dataset, "pwc2", cost="contour", outlines=outlines)
+    single = reconstruct(dataset, "pwc2", cost="contour", outlines=outlines, dtype="float32")
+    assert single.status_names == double.status_names == ["converged"] and single.cost.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(single.tip_poses, np.float64)[0, :3, 3],
+                               np.asarray(double.tip_poses)[0, :3, 3], atol=0.1)

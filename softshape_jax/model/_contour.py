@@ -93,7 +93,7 @@ def _cap_points(tip: jax.Array, radius_mm, camera) -> jax.Array:
     body = camera.project(p - 2.0 * radius_mm * t)
     near_middle, far_middle = camera.project(p - radius_mm * u), camera.project(p + radius_mm * u)
     near = jnp.sum((near_middle - body) ** 2) >= jnp.sum((far_middle - body) ** 2)
-    fraction = jnp.linspace(-1.0, 1.0, CAP_SAMPLES)
+    fraction = jnp.linspace(-1.0, 1.0, CAP_SAMPLES, dtype=tip.dtype)
     angle = jnp.where(near, half * fraction, jnp.pi + (jnp.pi - half) * fraction)
     return p + radius_mm * (jnp.cos(angle)[:, None] * (-u) + jnp.sin(angle)[:, None] * side)
 
