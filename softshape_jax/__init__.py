@@ -15,10 +15,11 @@ The pipeline, one subpackage per stage (each uses the earlier ones only through 
     simulation   a BR2 rig with truth and rendered images
     bench        the benchmark suite: peers, sweeps, bench.json / bench.md, the gate (softshape bench)
 
-Everything is float64: the first use of a stage that computes with JAX switches on ``jax_enable_x64`` for the
-whole process (``softshape_jax._float64``; JAX has no scoped switch that jitted code honours), so other JAX code in
-the same process computes in float64 too. The stages and public names load on first use (PEP 562), so
-``import softshape_jax`` and ``softshape --help`` load neither JAX nor OpenCV.
+Everything is float64 unless ``ReconstructConfig(dtype="float32")`` asks for a float32 solve: the first use of a
+stage that computes with JAX switches on ``jax_enable_x64`` for the whole process (``softshape_jax._float64``; JAX
+has no scoped switch that jitted code honours), so other JAX code in the same process computes in float64 too. The
+stages and public names load on first use (PEP 562), so ``import softshape_jax`` and ``softshape --help`` load
+neither JAX nor OpenCV.
 """
 
 import importlib

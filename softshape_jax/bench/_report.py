@@ -80,7 +80,9 @@ def markdown(run: BenchRun, command: str) -> str:
              f"basis {run.config.basis}, {m['frames']} simulated frames.", "",
              "| metric | measured | target |", "|---|---|---|"]
     headline = ["compile_cold_s", "compile_cached_s", "batch_ms", "frames_per_s", "per_frame_ms", "tip_mm",
-                "stage_constant_ms", "stage_screen_ms", "stage_final_ms", "stage_summary_ms", "devices_4_batch_ms",
+                "stage_constant_ms", "stage_screen_ms", "stage_final_ms", "stage_summary_ms", "float32_batch_ms",
+                "float32_speedup", "float32_tip_mm", "float32_tip_shift_max_mm", "float32_worst_relative_cost",
+                "float32_converged", "devices_4_batch_ms",
                 "devices_4_single_ms", "devices_4_speedup", "track_median_ms",
                 "track_p99_ms", "image_to_shape_median_ms", "image_to_shape_p99_ms", "extract_and_fit_median_ms",
                 "extract_and_fit_p99_ms", "size_flatness"]

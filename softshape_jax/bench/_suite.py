@@ -7,6 +7,9 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
 - ``batch_ms``, ``frames_per_s``, ``per_frame_ms``: the warm 100-frame batch (best of the repeats), and where its
   time goes, ``stage_constant_ms`` (grid search and ``pwc1`` solve), ``stage_screen_ms``, ``stage_final_ms``,
   ``stage_summary_ms``.
+- ``float32_batch_ms``, ``float32_speedup`` (float64's time over float32's), ``float32_tip_mm``,
+  ``float32_tip_shift_max_mm`` (the largest tip distance from float64's solution), ``float32_worst_relative_cost``
+  (the largest ``(float32 - float64) / float64`` final cost), ``float32_converged``: the warm batch in float32.
 - ``devices_4_batch_ms``, ``devices_4_single_ms``, ``devices_4_speedup``: the warm batch with its frames over 4
   forced host devices and on one, in a fresh process (``_devices``; the forced devices share this machine's cores).
 - ``track_median_ms``, ``track_p99_ms``: :class:`~softshape_jax.Tracker` steps over the grid walked back and forth
@@ -180,6 +183,19 @@ def _stages(dataset, basis: str, repeats: int) -> tuple[dict, np.ndarray]:
             "stage_summary_ms": 1e3 * summary}, start
 
 
+def _float32(dataset, basis: str, repeats: int, double, double_ms: float, truth: np.ndarray) -> dict:
+    """The warm batch in float32 (``ReconstructConfig(dtype="float32")``) against float64's ``double``."""
+    milliseconds, single = batch_ms(dataset, basis, repeats, dtype="float32")
+    cost, reference = np.asarray(single.cost, np.float64), np.asarray(double.cost)
+    relative = (cost - reference) / reference
+    tip = np.asarray(single.tip_poses, np.float64)[:, :3, 3] - np.asarray(double.tip_poses)[:, :3, 3]
+    return {"float32_batch_ms": milliseconds, "float32_speedup": double_ms / milliseconds,
+            "float32_tip_mm": _tip_error_mm(single, truth),
+            "float32_tip_shift_max_mm": float(np.nanmax(np.linalg.norm(tip, axis=1))),
+            "float32_worst_relative_cost": float(np.max(relative)),
+            "float32_converged": int(np.sum(np.asarray(single.converged)))}
+
+
 def _tracking(dataset, basis: str, grid: int, laps: int) -> dict:
     tracker = Tracker(dataset, basis)
     pixels = np.where(np.asarray(dataset.observed)[..., None], np.asarray(dataset.observations), np.nan)
@@ -339,6 +355,8 @@ def run_suite(config: BenchConfig = BenchConfig(), *, progress=print) -> BenchRu
                         "frames_per_s": 1e3 * count / milliseconds, "tip_mm": _tip_error_mm(result, truth)})
         stages, start = _stages(dataset, config.basis, config.repeats)
         metrics.update(stages)
+        progress("the warm batch in float32")
+        metrics.update(_float32(dataset, config.basis, config.repeats, result, milliseconds, truth))
         progress(f"the warm batch over {SHARDED_DEVICES} forced host devices and on one (a fresh process)")
         metrics.update(sharded_batch(folder, config.basis, SHARDED_DEVICES, config.repeats))
 

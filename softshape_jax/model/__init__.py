@@ -17,6 +17,7 @@ from ._bases import (
 )
 from ._contour import (
     CAP_SAMPLES,
+    CONTOUR_POINTS,
     CONTOUR_SAMPLES,
     MAX_OUTLINE_POINTS,
     Outline,
@@ -51,9 +52,10 @@ from ._markers import (
 from ._silhouette import silhouette
 
 __all__ = ["BASIS_FORMAT", "BR2", "CAP_SAMPLES", "CONTOUR_SAMPLES", "DEFAULT_STEPS", "DICTIONARIES", "FAMILIES",
-           "MAX_OUTLINE_POINTS", "STRAIN_NAMES", "Arm", "Basis", "CoefficientPrior", "FrameData", "Outline",
-           "Projection", "ShapeModel", "basis", "contour_pixels", "contour_residuals", "contour_s", "default_weights",
-           "dictionary_functions", "dictionary_weights", "edge_pixels", "edge_points", "edge_residuals",
+           "CONTOUR_POINTS", "MAX_OUTLINE_POINTS", "STRAIN_NAMES", "Arm", "Basis", "CoefficientPrior",
+           "FrameData", "Outline", "Projection", "ShapeModel", "basis", "contour_pixels",
+           "contour_residuals", "contour_s", "default_weights", "dictionary_functions",
+           "dictionary_weights", "edge_pixels", "edge_points", "edge_residuals",
            "edge_residuals_from_poses", "edge_visible", "forward", "load_basis", "make_model", "num_views",
-           "observation_counts", "observation_residuals", "outline_from_points", "pixels_single", "poses_single",
-           "prior_residuals", "save_basis", "silhouette", "trainable_basis"]
+           "observation_counts", "observation_residuals", "outline_from_points", "pixels_single",
+           "poses_single", "prior_residuals", "save_basis", "silhouette", "trainable_basis"]

@@ -5,7 +5,8 @@ The model's side points are the left/right silhouette points (the spec's tangent
 ``CONTOUR_SAMPLES`` arc lengths, and the tip's end cap adds ``CAP_SAMPLES`` points of the rim arc between the
 two tip silhouette points that bounds the image (the arc whose middle projects farther from the arm's body).
 Each point's residual is its offset from the nearest point of the detected outline, a closed polyline whose
-segments on the image border (where the image cuts the arm, not its edge) are left out. The nearest segment is a
+segments on the image border (where the image cuts the arm, not its edge) are left out, and so are the model
+points an :class:`Outline` marks as not ``kept`` (occluded: see the reconstruction's trimming). The nearest segment is a
 piecewise-constant choice, so the residual is differentiable wherever that choice does not switch, and its
 Jacobian is the projection onto the outline's normal: Gauss-Newton sees point-to-line distances (ICP's
 point-to-plane form). A model point out of the camera's view or image costs nothing.
@@ -25,6 +26,8 @@ CONTOUR_SAMPLES = 32
 """Arc lengths per side at which the silhouette is compared with the outline (evenly over ``(0, L]``)."""
 CAP_SAMPLES = 7
 """Points of the tip's end-cap arc compared with the outline."""
+CONTOUR_POINTS = 2 * CONTOUR_SAMPLES + CAP_SAMPLES
+"""The model's contour points: both sides' at the ``CONTOUR_SAMPLES`` arc lengths, then the tip's cap."""
 MAX_OUTLINE_POINTS = 400
 """Detected outlines are resampled to at most this many points (evenly along their length)."""
 
@@ -36,11 +39,14 @@ class Outline(NamedTuple):
         points: ``(K, 2)`` a closed polyline of outline pixels.
         valid: ``(K,)`` bool, whether the segment from point ``k`` to ``k + 1`` (cyclic) is the arm's edge.
         sqrt_weight: ``()`` square root of each contour point's weight against a marker edge's.
+        kept: ``(P,)`` bool, which of the model's ``CONTOUR_POINTS`` contour points are compared with the
+            outline (all, until a fit finds some of them hidden: the arm behind its mount, an occluder).
     """
 
     points: jax.Array
     valid: jax.Array
     sqrt_weight: jax.Array
+    kept: jax.Array
 
 
 def contour_s(length_mm: float) -> np.ndarray:
@@ -53,7 +59,8 @@ def outline_from_points(points: np.ndarray | None, on_border: np.ndarray | None,
     """An :class:`Outline` of ``size`` points (numpy) from a detected closed outline ``(K, 2)`` and which of its
     points lie on the image border ``(K,)``; None gives an outline with no valid segment."""
     if points is None or len(points) < 3:
-        return Outline(np.zeros((size, 2)), np.zeros(size, dtype=bool), np.float64(sqrt_weight))
+        return Outline(np.zeros((size, 2)), np.zeros(size, dtype=bool), np.float64(sqrt_weight),
+                       np.ones(CONTOUR_POINTS, dtype=bool))
     closed = np.vstack([points, points[:1]])
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
     count = min(size, len(points))
@@ -67,7 +74,7 @@ def outline_from_points(points: np.ndarray | None, on_border: np.ndarray | None,
     out_points[count:] = resampled[-1]
     if count < size:
         out_valid[count - 1] = False  # the padding does not close the loop: its last real segment goes nowhere
-    return Outline(out_points, out_valid, np.float64(sqrt_weight))
+    return Outline(out_points, out_valid, np.float64(sqrt_weight), np.ones(CONTOUR_POINTS, dtype=bool))
 
 
 def contour_pixels(model: ShapeModel, poses: jax.Array, markers: int) -> tuple[jax.Array, jax.Array]:
@@ -111,5 +118,5 @@ def contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Outline) -
     distance_sq = jnp.where(outline.valid[None], jnp.sum((pixels[:, None, :] - closest) ** 2, axis=-1), jnp.inf)
     nearest = jnp.argmin(distance_sq, axis=1)
     offset = pixels - jnp.take_along_axis(closest, nearest[:, None, None], axis=1)[:, 0]
-    counted = visible & jnp.any(outline.valid)
+    counted = visible & jnp.any(outline.valid) & outline.kept
     return (outline.sqrt_weight * jnp.where(counted[:, None], offset, 0.0)).reshape(-1)

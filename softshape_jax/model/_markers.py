@@ -88,7 +88,7 @@ def observation_counts(model: ShapeModel, poses: jax.Array, frame: FrameData) ->
     if frame.outline is None:
         return weights, counted
     _, visible = contour_pixels(model, poses, markers)
-    seen = visible & jnp.any(frame.outline.valid)
+    seen = visible & jnp.any(frame.outline.valid) & frame.outline.kept
     return (jnp.concatenate([weights, jnp.full(2 * seen.shape[0], frame.outline.sqrt_weight**2)]),
             jnp.concatenate([counted, jnp.repeat(seen, 2)]))
 

@@ -78,10 +78,15 @@ def rows(tree: Any, index: np.ndarray) -> Any:
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[index], tree)
 
 
-def _with_rows(whole: np.ndarray, index: np.ndarray, values: np.ndarray) -> np.ndarray:
-    out = np.array(whole)
-    out[index] = values
-    return out
+def with_rows(whole: Any, index: np.ndarray, part: Any) -> Any:
+    """``whole`` (a pytree of arrays) with the rows ``index`` of every leaf replaced by ``part``'s (numpy)."""
+
+    def replaced(leaf, values):
+        out = np.array(leaf)
+        out[index] = values
+        return out
+
+    return jax.tree_util.tree_map(replaced, whole, part)
 
 
 def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_iterations: int, *,
@@ -114,4 +119,4 @@ def final_solve(problem: Problem, frames: FrameData, start: np.ndarray, *, max_i
     rest = solve_in_slots(problem, solution.x[late], rows(frames, late), max_iterations - first, slot=slot,
                           loss=loss, sharding=sharding)
     rest = rest._replace(iterations=rest.iterations + first)
-    return jax.tree_util.tree_map(lambda whole, part: _with_rows(whole, late, part), solution, rest)
+    return with_rows(solution, late, rest)

@@ -11,7 +11,7 @@ from tqdm.auto import tqdm
 
 from .._errors import InputError
 from ..model import Basis, FrameData
-from ._batching import fetched, final_solve, padded, placed, rows
+from ._batching import fetched, final_solve, padded, placed, rows, with_rows
 from ._config import BatchPolicy, ReconstructConfig, configured
 from ._device import reconstruct_on_device
 from ._memory import check_memory
@@ -19,6 +19,7 @@ from ._problem import Problem, make_problem
 from ._result import Result
 from ._seeding import base_pose_groups, screen, seeds
 from ._summary import FrameSummary, summarise_batch
+from ._trimming import contour_misfits, trimmed
 
 
 def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int,
@@ -31,7 +32,8 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     summary. With outlines, frames that also have marker edges are solved on their markers first and refined
     with the contour from there (the contour's nearest-segment matching has local minima far from the solution:
     measured, seeding the combined cost directly ended two strongly bent frames of 16 in minima 3x costlier);
-    frames without markers are seeded by their outline.
+    frames without markers are seeded by their outline. A frame whose fit finds contour points hidden (the
+    arm behind its mount: ``_trimming``) is solved once more without them.
     """
     sharding = policy.sharding()
     settings = dict(max_iterations=max_iterations, slot=policy.sizes(frames.pixels.shape[0])[1], loss=loss,
@@ -54,6 +56,12 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
         if not marked.all():
             start[~marked] = start_of(rows(frames, np.flatnonzero(~marked)))
     best = final_solve(problem, frames, start, policy=policy, **settings)
+    if frames.outline is not None:
+        frames, changed = trimmed(frames, fetched(contour_misfits(problem, *placed((best.x, frames), sharding))))
+        if changed.any():
+            again = np.flatnonzero(changed)
+            resolved = final_solve(problem, rows(frames, again), best.x[again], policy=policy, **settings)
+            best = with_rows(best, again, resolved)
     return summarise_batch(problem, *placed((best, frames), sharding), loss=loss)
 
 

@@ -99,14 +99,14 @@ def _coarse_contour_cost(model, grid: jax.Array, base_pose: jax.Array, frames: F
     outline = frames.outline
 
     def one(frame_outline):
-        points, valid, sqrt_weight = frame_outline
+        points, valid, sqrt_weight, kept = frame_outline
         points, valid = points[::COARSE_OUTLINE_STRIDE], valid[::COARSE_OUTLINE_STRIDE]
         distance_sq = jnp.sum((pixels[:, :, None, :] - points[None, None]) ** 2, axis=-1)
         nearest = jnp.min(jnp.where(valid[None, None], distance_sq, jnp.inf), axis=-1)
-        counted = visible & jnp.any(valid)
+        counted = visible & jnp.any(valid) & kept
         return sqrt_weight**2 * jnp.sum(jnp.where(counted, nearest, 0.0), axis=1)
 
-    return jax.lax.map(one, (outline.points, outline.valid, outline.sqrt_weight))
+    return jax.lax.map(one, (outline.points, outline.valid, outline.sqrt_weight, outline.kept))
 
 
 def base_pose_groups(frames: FrameData) -> list[tuple[np.ndarray, np.ndarray]]:

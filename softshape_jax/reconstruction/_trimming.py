@@ -1,0 +1,52 @@
+"""Contour points that a fit finds hidden: trimmed, and the frame solved again without them.
+
+A mask or an image shows only what is in view: where the arm runs behind its mount or an occluder, the model's
+silhouette points there have no outline to meet, and the nearest outline point is the region's cut end, many pixels
+away. Those few residuals then outweigh the rest of the outline and bend the fit (measured on the real MoSS mask:
+the 4 points of the first 16 mm, which its mount hides, 4-19 px off against at most 1.9 px for the other 67, bowed
+the arm 19 mm in depth and made the fit's RMS 3.0 px; trimmed, it is 0.5 px). As trimmed ICP does, a fit's contour
+points farther from the outline than ``TRIM_SIGMAS`` robust deviations (``1.4826 x`` their median distance) and
+``TRIM_FLOOR_PX`` are dropped (the outline's ``kept``), and the frame is solved again from its solution, once.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..model import FrameData, contour_pixels, contour_residuals, poses_single
+from ._problem import Problem
+
+TRIM_SIGMAS = 3.0
+"""Robust deviations beyond which a contour point is taken for hidden."""
+TRIM_FLOOR_PX = 3.0
+"""Distance (px) below which no contour point is trimmed (an outline's own edge blur and rounding are ~1 px)."""
+
+
+@jax.jit
+def contour_misfits(problem: Problem, coefficients: jax.Array, frames: FrameData) -> jax.Array:
+    """Each model contour point's distance (px) from the outline at ``coefficients (B, n)``: ``(B, P)``, NaN for
+    points not compared (out of view, trimmed already, or a frame without an outline)."""
+
+    def one(a, frame):
+        poses = poses_single(problem.model, a, frame.base_pose)
+        pixels, visible = contour_pixels(problem.model, poses, frame.pixels.shape[0])
+        outline = frame.outline._replace(sqrt_weight=jnp.ones_like(frame.outline.sqrt_weight))
+        distance = jnp.linalg.norm(contour_residuals(pixels, visible, outline).reshape(-1, 2), axis=1)
+        counted = visible & jnp.any(outline.valid) & outline.kept
+        return jnp.where(counted, distance, jnp.nan)
+
+    return jax.vmap(one)(coefficients, frames)
+
+
+def trimmed(frames: FrameData, misfits: np.ndarray) -> tuple[FrameData, np.ndarray]:
+    """``frames`` (numpy) with the contour points whose ``misfits (B, P)`` mark them hidden no longer kept, and
+    which frames ``(B,)`` lost a point."""
+    misfits = np.asarray(misfits, np.float64)
+    compared = np.isfinite(misfits)
+    scale = 1.4826 * np.nanmedian(np.where(compared.any(axis=1, keepdims=True), misfits, 0.0), axis=1)
+    limit = np.maximum(TRIM_FLOOR_PX, TRIM_SIGMAS * scale)[:, None]
+    hidden = compared & (np.where(compared, misfits, 0.0) > limit)
+    kept = np.asarray(frames.outline.kept) & ~hidden
+    return frames._replace(outline=frames.outline._replace(kept=kept)), hidden.any(axis=1)
