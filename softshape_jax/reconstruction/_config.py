@@ -25,11 +25,6 @@ DEFAULT_CONTOUR_WEIGHT = 1.0
 DEFAULT_LOSS_SCALE_PX = 1.0
 """Pixels where a robust loss starts to bend: about the edge noise of a hand-picked or extracted edge."""
 MAX_STEPS = 10_000
-DTYPES = ("float64", "float32")
-"""The precisions a reconstruction computes in (``ReconstructConfig.dtype``)."""
-FLOAT32_TOLERANCE = 1e-6
-"""The least ``ftol``, ``xtol`` and ``gtol`` in float32 (8 eps: float32 cannot see a cost change or a step
-below about that, and the 1e-10 defaults would never stop the solver)."""
 """Most integration steps a reconstruction takes: more buy nothing in float64. Measured on a doubly bent and
 twisted quadratic strain of 0.75 turns over the 287 mm arm (the seeding grid's widest bend), the tip's distance from
 a 131072-step reference: ``magnus4`` 3.3e-5 mm at 48 steps, 8.1e-9 at 384, 3.5e-11 at 1536, and from 3072 steps on
@@ -37,6 +32,11 @@ it stays at float64's floor, 4-6e-12 mm; ``magnus2`` (second order) is within 9.
 1.5e-7 mm at 24576 steps, thousands of times below a pixel's width on the arm either way. The working memory grows
 with the steps (see ``MEMORY_FRACTION``): 10000 steps of ``poly5`` need about 0.8 GB on a CPU (slots of 20, chunks
 of 256 frames)."""
+DTYPES = ("float64", "float32")
+"""The precisions a reconstruction computes in (``ReconstructConfig.dtype``)."""
+FLOAT32_TOLERANCE = 1e-6
+"""The least ``ftol``, ``xtol`` and ``gtol`` in float32 (8 eps: float32 cannot see a cost change or a step
+below about that, and the 1e-10 defaults would never stop the solver)."""
 MEMORY_FRACTION = 0.75
 """Share of the memory available when a reconstruction starts (the accelerator's, else the host's) that its
 estimated working memory may take unless ``memory_limit_gb`` says otherwise: the rest is for the Python process,
@@ -158,10 +158,9 @@ class ReconstructConfig:
             available when it starts.
         dtype: ``"float64"`` (the default) or ``"float32"``: the precision of every array the solve computes
             with (the camera, the model, the frames and the solver's state; the results come back in it). In
-            float32 the tolerances are at least ``FLOAT32_TOLERANCE`` and the rank test of the summary is
-            float32's (45 eps), so a direction the image barely sees (the twist of a near-straight arm) is
-            reported ``underdetermined`` where float64 still resolves it. The README's "float32" section has
-            its measured cost and speed.
+            float32 the tolerances are at least ``FLOAT32_TOLERANCE``; the summary's rank test and covariance
+            stay in float64, so that a direction the image barely sees (the twist of a near-straight arm) is
+            still resolved. The README's "float32" section has its measured cost and speed.
     """
 
     integrator: str = "magnus4"

@@ -230,7 +230,8 @@ def levenberg_marquardt(
     Args:
         residual_fn: ``(x (n,), data) -> (m,)``; masked-out residuals should be exactly 0. It must reach every
             traced value through ``data`` (a closure over a tracer is an error).
-        x0: ``(n,)`` starting point (the solution's derivative with respect to it is zero).
+        x0: ``(n,)`` starting point (the solution's derivative with respect to it is zero); a float32 ``x0``
+            makes a float32 solve (its state and tolerances in float32; anything else is solved in float64).
         data: any pytree passed through to ``residual_fn``; its floating-point leaves are what the solution is
             differentiated with respect to.
         options: traced tolerances and damping (default ``SolverOptions()``).
