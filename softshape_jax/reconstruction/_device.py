@@ -19,9 +19,16 @@ import jax.numpy as jnp
 from ..model import FrameData
 from ..solve import Solution, Status
 from ._batching import solve_batch
+from ._config import BatchPolicy
 from ._problem import Problem
 from ._seeding import SCREEN_ITERATIONS, STAGE1_ITERATIONS, candidates, grid_search
 from ._summary import FrameSummary, summarise_batch
+
+
+def runs_on_device(policy: BatchPolicy, frames: FrameData) -> bool:
+    """Whether ``frames`` are reconstructed by :func:`reconstruct_on_device`: where ``policy`` says so
+    (:meth:`BatchPolicy.on_device`) and the cost is the markers' (a contour keeps the slotted path)."""
+    return frames.outline is None and policy.on_device()
 
 
 def screened_problems(chunk: int, lifts: int) -> int:

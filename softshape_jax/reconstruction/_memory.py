@@ -11,7 +11,7 @@ from .._errors import InputError
 from ..geometry import PieceGrid
 from ..model import FrameData, ShapeModel
 from ._config import MEMORY_FRACTION, ReconstructConfig
-from ._device import screened_problems
+from ._device import runs_on_device, screened_problems
 from ._problem import Problem
 from ._seeding import COARSE_OUTLINE_STRIDE
 
@@ -69,7 +69,7 @@ def check_memory(problem: Problem, frames: FrameData, config: ReconstructConfig)
     its chunks; as one device program, every seed of a chunk solved at once) exceeds ``config.memory_limit_gb``
     (default ``MEMORY_FRACTION`` of :func:`available_memory`)."""
     chunk, slot = config.batching.sizes(frames.pixels.shape[0])
-    if frames.outline is None and config.batching.on_device():
+    if runs_on_device(config.batching, frames):
         slot = screened_problems(chunk, config.lifts)
     outline_points = 0 if frames.outline is None else frames.outline.points.shape[1]
     needed = memory_estimate(problem, chunk, slot, outline_points=outline_points)

@@ -13,7 +13,7 @@ from .._errors import InputError
 from ..model import Basis, FrameData
 from ._batching import fetched, final_solve, padded, placed, rows, with_rows
 from ._config import BatchPolicy, ReconstructConfig, configured
-from ._device import reconstruct_on_device
+from ._device import reconstruct_on_device, runs_on_device
 from ._memory import check_memory
 from ._problem import Problem, make_problem
 from ._result import Result
@@ -38,7 +38,7 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     sharding = policy.sharding()
     settings = dict(max_iterations=max_iterations, slot=policy.sizes(frames.pixels.shape[0])[1], loss=loss,
                     sharding=sharding)
-    if frames.outline is None and policy.on_device():
+    if runs_on_device(policy, frames):
         return _solved_on_device(problem, frames, lifts=lifts, first_round=policy.first_round_iterations,
                                  **settings)
 
@@ -77,10 +77,8 @@ def _solved_on_device(problem: Problem, frames: FrameData, *, max_iterations: in
     for pose, members in groups:
         part = jax.tree_util.tree_map(lambda x: padded(x, count), rows(frames, members))
         found = fetched(reconstruct_on_device(problem, pose, placed(part, sharding), max_iterations, **settings))
-        if summary is None:
-            summary = jax.tree_util.tree_map(lambda x: np.empty((count,) + x.shape[1:], x.dtype), found)
-        for whole, piece in zip(jax.tree_util.tree_leaves(summary), jax.tree_util.tree_leaves(found), strict=True):
-            whole[members] = piece[: members.size]
+        summary = found if summary is None else summary  # (every row is overwritten by its own group's)
+        summary = with_rows(summary, members, rows(found, np.arange(members.size)))
     return summary
 
 
