@@ -93,7 +93,8 @@ def find_markers(grey: np.ndarray, region: Region, pixels: np.ndarray, loop: np.
     cols, rows = (pixels - corner).astype(int).T
     rim = np.max([zone[np.clip(rows + dr, 0, height - 1), np.clip(cols + dc, 0, width - 1)]
                   for dr, dc in np.argwhere(_ZONE) - 1], axis=0)
-    loop_zone = np.where(on_border(pixels, grey.shape), -1, np.where(zone[rows, cols] > 0, zone[rows, cols], rim))
+    own = zone[rows, cols]
+    loop_zone = np.where(on_border(pixels, grey.shape), -1, np.where(own > 0, own, rim))
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(loop, axis=0, append=loop[:1]), axis=1))])
     centres = np.concatenate([zone_centres, tube_centres]) + corner
     centroid = {node: centres[node] for node in chain}

@@ -21,6 +21,7 @@ from ._contour import (
     CONTOUR_SAMPLES,
     MAX_OUTLINE_POINTS,
     Outline,
+    compared,
     contour_pixels,
     contour_residuals,
     contour_s,
@@ -53,7 +54,7 @@ from ._silhouette import silhouette
 
 __all__ = ["BASIS_FORMAT", "BR2", "CAP_SAMPLES", "CONTOUR_SAMPLES", "DEFAULT_STEPS", "DICTIONARIES", "FAMILIES",
            "CONTOUR_POINTS", "MAX_OUTLINE_POINTS", "STRAIN_NAMES", "Arm", "Basis", "CoefficientPrior",
-           "FrameData", "Outline", "Projection", "ShapeModel", "basis", "contour_pixels",
+           "FrameData", "Outline", "Projection", "ShapeModel", "basis", "compared", "contour_pixels",
            "contour_residuals", "contour_s", "default_weights", "dictionary_functions",
            "dictionary_weights", "edge_pixels", "edge_points", "edge_residuals",
            "edge_residuals_from_poses", "edge_visible", "forward", "load_basis", "make_model", "num_views",

@@ -105,6 +105,11 @@ def _cap_points(tip: jax.Array, radius_mm, camera) -> jax.Array:
     return p + radius_mm * (jnp.cos(angle)[:, None] * (-u) + jnp.sin(angle)[:, None] * side)
 
 
+def compared(visible: jax.Array, outline: Outline) -> jax.Array:
+    """``(P,)`` bool: which contour points meet ``outline``: visible, kept, and the outline has a valid segment."""
+    return visible & jnp.any(outline.valid) & outline.kept
+
+
 def contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Outline) -> jax.Array:
     """Weighted offsets ``(2 P,)`` of the model's contour points ``(P, 2)`` from the nearest valid outline
     segment; 0 for points not visible or where the outline has no valid segment."""
@@ -118,5 +123,4 @@ def contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Outline) -
     distance_sq = jnp.where(outline.valid[None], jnp.sum((pixels[:, None, :] - closest) ** 2, axis=-1), jnp.inf)
     nearest = jnp.argmin(distance_sq, axis=1)
     offset = pixels - jnp.take_along_axis(closest, nearest[:, None, None], axis=1)[:, 0]
-    counted = visible & jnp.any(outline.valid) & outline.kept
-    return (outline.sqrt_weight * jnp.where(counted[:, None], offset, 0.0)).reshape(-1)
+    return (outline.sqrt_weight * jnp.where(compared(visible, outline)[:, None], offset, 0.0)).reshape(-1)

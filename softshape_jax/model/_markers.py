@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._contour import Outline, contour_pixels, contour_residuals
+from ._contour import Outline, compared, contour_pixels, contour_residuals
 from ._forward import ShapeModel, edge_pixels, num_views, poses_single
 
 
@@ -88,7 +88,7 @@ def observation_counts(model: ShapeModel, poses: jax.Array, frame: FrameData) ->
     if frame.outline is None:
         return weights, counted
     _, visible = contour_pixels(model, poses, markers)
-    seen = visible & jnp.any(frame.outline.valid) & frame.outline.kept
+    seen = compared(visible, frame.outline)
     return (jnp.concatenate([weights, jnp.full(2 * seen.shape[0], frame.outline.sqrt_weight**2)]),
             jnp.concatenate([counted, jnp.repeat(seen, 2)]))
 

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model import FrameData, contour_pixels, edge_pixels, num_views, poses_single
+from ..model import FrameData, compared, contour_pixels, edge_pixels, num_views, poses_single
 from ..solve import robust_loss
 from ._batching import fetched, placed, rows, solve_batch, solve_in_slots
 from ._problem import CONSTANT_GRID_POINTS, Problem
@@ -99,14 +99,13 @@ def _coarse_contour_cost(model, grid: jax.Array, base_pose: jax.Array, frames: F
     outline = frames.outline
 
     def one(frame_outline):
-        points, valid, sqrt_weight, kept = frame_outline
-        points, valid = points[::COARSE_OUTLINE_STRIDE], valid[::COARSE_OUTLINE_STRIDE]
+        points, valid = frame_outline.points[::COARSE_OUTLINE_STRIDE], frame_outline.valid[::COARSE_OUTLINE_STRIDE]
         distance_sq = jnp.sum((pixels[:, :, None, :] - points[None, None]) ** 2, axis=-1)
         nearest = jnp.min(jnp.where(valid[None, None], distance_sq, jnp.inf), axis=-1)
-        counted = visible & jnp.any(valid) & kept
-        return sqrt_weight**2 * jnp.sum(jnp.where(counted, nearest, 0.0), axis=1)
+        counted = compared(visible, frame_outline._replace(valid=valid))  # (valid as strided)
+        return frame_outline.sqrt_weight**2 * jnp.sum(jnp.where(counted, nearest, 0.0), axis=1)
 
-    return jax.lax.map(one, (outline.points, outline.valid, outline.sqrt_weight, outline.kept))
+    return jax.lax.map(one, outline)
 
 
 def base_pose_groups(frames: FrameData) -> list[tuple[np.ndarray, np.ndarray]]:

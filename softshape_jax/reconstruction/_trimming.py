@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model import FrameData, contour_pixels, contour_residuals, poses_single
+from ..model import FrameData, compared, contour_pixels, contour_residuals, poses_single
 from ._problem import Problem
 
 TRIM_SIGMAS = 3.0
@@ -34,8 +34,7 @@ def contour_misfits(problem: Problem, coefficients: jax.Array, frames: FrameData
         pixels, visible = contour_pixels(problem.model, poses, frame.pixels.shape[0])
         outline = frame.outline._replace(sqrt_weight=jnp.ones_like(frame.outline.sqrt_weight))
         distance = jnp.linalg.norm(contour_residuals(pixels, visible, outline).reshape(-1, 2), axis=1)
-        counted = visible & jnp.any(outline.valid) & outline.kept
-        return jnp.where(counted, distance, jnp.nan)
+        return jnp.where(compared(visible, outline), distance, jnp.nan)
 
     return jax.vmap(one)(coefficients, frames)
 
