@@ -1,14 +1,38 @@
-"""The persistent compilation cache: compiled programs kept on disk between processes."""
+"""Compiled and traced programs kept on disk between processes.
+
+JAX's persistent compilation cache keeps what XLA compiled, but a new process still traces every program again
+before it can look the compilation up: for a 100-frame ``reconstruct`` that is most of a second run's start (the
+solver, traced through the forward model's ``jacfwd``). :func:`persistent_jit` also keeps the traced program, as
+a serialized ``jax.export.Exported`` in ``programs/`` beside the compilation cache, keyed by everything its trace
+depends on; a later process loads it instead of tracing, and its compilation from the cache.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import dataclasses
+import functools
+import hashlib
+import inspect
 import os
+import tempfile
+import types
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
+
+PROGRAMS_FOLDER = "programs"
+"""The folder under the compilation cache where :func:`persistent_jit` keeps its traced programs."""
+_FORMAT = "softshape-programs/1"
+
+_programs_kept = contextvars.ContextVar("programs_kept", default=True)
 
 
 def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     """Keep JAX's compiled programs in a persistent cache, so that a later process loads them instead of
-    compiling (a cold ``reconstruct`` spends most of its first seconds compiling).
+    compiling (a cold ``reconstruct`` spends most of its first seconds compiling), and the reconstruction's traced
+    programs beside them (:func:`persistent_jit`), so that it does not trace them again either.
 
     ``path`` defaults to ``$SOFTSHAPE_CACHE_DIR``, else ``$XDG_CACHE_HOME/softshape-jax`` (``~/.cache/...``);
     ``$SOFTSHAPE_CACHE_DIR`` set empty turns the cache off. The setting is JAX's and process-wide. Returns the
@@ -27,3 +51,181 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     # reconstruct recompiled some 190 small ones (11 s of compiling on a loaded 2-core machine, 2 s to load them).
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return Path(path)
+
+
+@contextlib.contextmanager
+def programs_kept(kept: bool) -> Iterator[None]:
+    """Within the block, :func:`persistent_jit` programs are traced as plain ``jax.jit`` ones (``False``: to
+    inspect their jaxprs, say) or kept on disk where the compilation cache is on (``True``, the default)."""
+    token = _programs_kept.set(kept)
+    try:
+        yield
+    finally:
+        _programs_kept.reset(token)
+
+
+def persistent_jit(function: Callable | None = None, *, static_argnames: tuple[str, ...] = ()) -> Callable:
+    """``jax.jit(function, static_argnames=...)`` whose traced program is also kept on disk.
+
+    Where JAX's persistent compilation cache is on (:func:`use_compilation_cache`) and one device is visible,
+    the first trace of each signature in a process looks for the program in ``programs/`` beside the cache, keyed
+    by the package's source, the JAX and numpy versions, the backend, the function, its static arguments and the
+    structure (static fields included), shapes and dtypes of the others; it is exported there
+    (``jax.export``) when missing. Elsewhere, and for programs nested in one being exported, it is ``jax.jit``.
+    Calls within a process are ``jax.jit``'s: traced once per signature, then dispatched from its cache.
+
+    A kept program is not differentiable: use it for the top-level programs of a pipeline (the reconstruction's
+    stages), not for functions that callers transform.
+    """
+    if function is None:
+        return functools.partial(persistent_jit, static_argnames=static_argnames)
+    import jax
+
+    signature = inspect.signature(function)
+
+    @functools.wraps(function)
+    def traced(*args, **kwargs):
+        folder = _programs_folder()
+        if folder is None:
+            return function(*args, **kwargs)
+        arguments = signature.bind(*args, **kwargs).arguments
+        statics = {name: arguments.pop(name) for name in static_argnames if name in arguments}
+        leaves, tree = jax.tree_util.tree_flatten(arguments)
+        specs = [jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, weak_type=leaf.aval.weak_type) for leaf in leaves]
+        try:
+            key = _key(function, statics, tree, specs)
+        except _Unkeyable:
+            return function(*args, **kwargs)
+        path = folder / f"{key}.jaxexport"
+        exported = _loaded(path) or _exported(function, statics, tree, specs, path)
+        return exported.call(*leaves)
+
+    return jax.jit(traced, static_argnames=static_argnames)
+
+
+def exportable(cls: type) -> type:
+    """Register a NamedTuple that a :func:`persistent_jit` program returns, so that the program can be kept (a
+    kept program records its output's structure by the types' registered names)."""
+    import jax
+
+    jax.export.register_namedtuple_serialization(cls, serialized_name=f"{cls.__module__}.{cls.__qualname__}")
+    return cls
+
+
+class _Unkeyable(Exception):
+    """A static value with no faithful text (an object known only by its address): its program is not kept."""
+
+
+_exporting = contextvars.ContextVar("exporting", default=False)
+
+
+def _programs_folder() -> Path | None:
+    import jax
+
+    cache = jax.config.jax_compilation_cache_dir
+    if not cache or not _programs_kept.get() or _exporting.get() or jax.device_count() != 1:
+        return None
+    return Path(cache) / PROGRAMS_FOLDER
+
+
+def _loaded(path: Path):
+    import jax
+
+    try:
+        return jax.export.deserialize(bytearray(path.read_bytes()))
+    except Exception:  # missing, or damaged: exported again (over it)
+        return None
+
+
+def _exported(function: Callable, statics: dict, tree: Any, specs: list, path: Path):
+    import jax
+
+    def flat(*leaves):
+        return function(**jax.tree_util.tree_unflatten(tree, leaves), **statics)
+
+    token = _exporting.set(True)
+    try:
+        exported = jax.export.export(jax.jit(flat))(*specs)
+    finally:
+        _exporting.reset(token)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=path.name, suffix=".tmp", delete=False) as file:
+            file.write(exported.serialize())
+        os.replace(file.name, path)  # whole or not at all: another process may be reading
+    except OSError:  # a read-only or full cache: the program is used, only not kept
+        pass
+    return exported
+
+
+def _key(function: Callable, statics: dict, tree: Any, specs: list) -> str:
+    import jax
+
+    parts = [_FORMAT, _source_digest(), _versions(), jax.default_backend(), str(jax.config.jax_enable_x64),
+             f"{function.__module__}.{function.__qualname__}", _canonical(statics), _canonical_tree(tree),
+             ";".join(f"{s.shape}{s.dtype}{'w' if s.weak_type else ''}" for s in specs)]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
+@functools.cache
+def _source_digest() -> str:
+    """SHA-256 of the package's Python sources: any change to the code is a new program."""
+    digest = hashlib.sha256()
+    root = Path(__file__).parent
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+@functools.cache
+def _versions() -> str:
+    import jax
+    import jaxlib
+    import numpy
+
+    return f"jax {jax.__version__} jaxlib {jaxlib.__version__} numpy {numpy.__version__}"
+
+
+def _canonical_tree(tree: Any) -> str:
+    """A pytree structure as text: node types and their static data (:func:`_canonical`), children in order."""
+    import jax
+
+    if jax.tree_util.treedef_is_leaf(tree):
+        return "*"
+    node_type, data = tree.node_data()
+    children = ",".join(_canonical_tree(child) for child in tree.children())
+    return f"{_canonical(node_type)}[{_canonical(data)}]({children})"
+
+
+def _canonical(value: Any) -> str:
+    """Text that determines ``value``: exact for numbers (``repr`` of a float round-trips), arrays by their
+    bytes, dataclasses by their fields, types and functions by their qualified names."""
+    import numpy as np
+
+    if value is None or isinstance(value, (bool, int, float, complex, str, bytes)):
+        return repr(value)
+    if isinstance(value, np.generic):
+        return f"{value.dtype}:{value.item()!r}"
+    if isinstance(value, np.ndarray):
+        return f"array:{value.dtype}:{value.shape}:{hashlib.sha256(np.ascontiguousarray(value).tobytes()).hexdigest()}"
+    if isinstance(value, (tuple, list)):
+        return f"{type(value).__name__}({','.join(_canonical(item) for item in value)})"
+    if isinstance(value, dict):
+        return "{" + ",".join(f"{_canonical(k)}:{_canonical(v)}" for k, v in sorted(value.items(), key=repr)) + "}"
+    if isinstance(value, (frozenset, set)):
+        return "set{" + ",".join(sorted(_canonical(item) for item in value)) + "}"
+    if isinstance(value, (type, types.FunctionType, types.BuiltinFunctionType)):
+        name = f"{value.__module__}.{value.__qualname__}"
+        if "<" in name:  # a lambda or a local function: its name does not say what it computes
+            raise _Unkeyable(name)
+        return name
+    if dataclasses.is_dataclass(value):
+        fields = ",".join(f"{f.name}={_canonical(getattr(value, f.name))}" for f in dataclasses.fields(value))
+        return f"{_canonical(type(value))}({fields})"
+    if hasattr(value, "__array__"):
+        return _canonical(np.asarray(value))
+    text = repr(value)
+    if " at 0x" in text:
+        raise _Unkeyable(text)
+    return f"{_canonical(type(value))}:{text}"

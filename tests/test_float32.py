@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from softshape_jax import InputError
+from softshape_jax._cache import programs_kept
 from softshape_jax.io import load_dataset
 from softshape_jax.reconstruction import (
     BatchPolicy,
@@ -58,7 +59,8 @@ def test_the_whole_device_program_computes_in_float32(rig, basis):
         return reconstruct_on_device(problem, frames.base_pose[0], frames, jnp.asarray(100), loss="linear", lifts=2,
                                      first_round=6, straggler_slot=4)
 
-    jaxpr = jax.make_jaxpr(program)(problem, frames)
+    with programs_kept(False):  # (a kept program is one opaque call in the jaxpr)
+        jaxpr = jax.make_jaxpr(program)(problem, frames)
     assert _float64_sources(jaxpr.jaxpr) == {"summarise"}, "float64 made outside the summary's rank test"
     floats = [v.aval.dtype for v in jaxpr.jaxpr.outvars if jnp.issubdtype(v.aval.dtype, jnp.floating)]
     assert set(floats) == {np.dtype("float32")}

@@ -4,20 +4,20 @@ own (:class:`BatchPolicy` says how big), spread over the devices of one process 
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
+from .._cache import persistent_jit
 from ..model import FrameData, ShapeModel
 from ..solve import Solution, SolverOptions, Status, levenberg_marquardt
 from ._config import BatchPolicy
 from ._problem import Problem, objective_and_tip
 
 
-@functools.partial(jax.jit, static_argnames=("loss",))
+@persistent_jit(static_argnames=("loss",))
 def solve_batch(model: ShapeModel, prior: jax.Array, options: SolverOptions, starts: jax.Array,
                 frames: FrameData, max_iterations: jax.Array, *, loss: str) -> Solution:
     """Levenberg-Marquardt on every frame of a batch ``(B, ...)`` from ``starts (B, n)``; the residual sees

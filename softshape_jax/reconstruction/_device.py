@@ -11,11 +11,10 @@ the stragglers of the final solve's first round are gathered by sorting, ``strag
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 
+from .._cache import persistent_jit
 from ..model import FrameData
 from ..solve import Solution, Status
 from ._batching import solve_batch
@@ -37,7 +36,7 @@ def screened_problems(chunk: int, lifts: int) -> int:
     return chunk * (lifts + 2)
 
 
-@functools.partial(jax.jit, static_argnames=("loss", "lifts", "first_round", "straggler_slot"))
+@persistent_jit(static_argnames=("loss", "lifts", "first_round", "straggler_slot"))
 def reconstruct_on_device(problem: Problem, base_pose: jax.Array, frames: FrameData, max_iterations: jax.Array, *,
                           loss: str, lifts: int, first_round: int, straggler_slot: int) -> FrameSummary:
     """Reconstruct frames ``(B, ...)`` that share ``base_pose (4, 4)``: their summaries ``(B, ...)``.

@@ -11,7 +11,6 @@ inputs') adds the prior's mean to its seeds.
 
 from __future__ import annotations
 
-import functools
 import itertools
 from typing import Any
 
@@ -19,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import persistent_jit
 from ..model import FrameData, compared, contour_pixels, edge_pixels, num_views, poses_single
 from ..solve import robust_loss
 from ._batching import fetched, placed, rows, solve_batch, solve_in_slots
@@ -40,7 +40,7 @@ simulated 100-frame sets: a second minimum never ended cheaper than the first; w
 near tie, like a mirrored shape)."""
 
 
-@functools.partial(jax.jit, static_argnames=("count", "loss"))
+@persistent_jit(static_argnames=("count", "loss"))
 def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, *, count: int,
                  loss: str) -> tuple[jax.Array, jax.Array]:
     """Each frame's ``count`` cheapest local minima of the constant-strain objective on the search grid
@@ -145,7 +145,7 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
                               frames.coefficient_prior))
 
 
-@jax.jit
+@persistent_jit
 def candidates(problem: Problem, cost: jax.Array, reached: jax.Array, zero_cost: jax.Array,
                coefficient_prior: Any) -> tuple[jax.Array, jax.Array]:
     """The target-basis seeds ``(B, K, n)`` and which are distinct ``(B, K)`` from the constant-strain solves'

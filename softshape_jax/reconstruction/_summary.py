@@ -18,11 +18,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .._cache import exportable, persistent_jit
 from ..model import FrameData, observation_counts, observation_residuals, poses_single
 from ..solve import Solution, Status, converged
 from ._problem import Problem
 
 
+@exportable
 class FrameSummary(NamedTuple):
     """One frame's reconstruction (a pytree; batched ``(F, ...)`` leaves for many frames).
 
@@ -50,7 +52,7 @@ class FrameSummary(NamedTuple):
     prior_determined: jax.Array
 
 
-@functools.partial(jax.jit, static_argnames=("loss",))
+@persistent_jit(static_argnames=("loss",))
 def summarise_batch(problem: Problem, solutions: Solution, frames: FrameData, *, loss: str) -> FrameSummary:
     """:func:`summarise` of every frame of a batch ``(B, ...)``."""
     return jax.vmap(functools.partial(summarise, problem, loss=loss))(solutions, frames)

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import persistent_jit
 from ..model import FrameData, compared, contour_pixels, contour_residuals, poses_single
 from ._problem import Problem
 
@@ -24,7 +25,7 @@ TRIM_FLOOR_PX = 3.0
 """Distance (px) below which no contour point is trimmed (an outline's own edge blur and rounding are ~1 px)."""
 
 
-@jax.jit
+@persistent_jit
 def contour_misfits(problem: Problem, coefficients: jax.Array, frames: FrameData) -> jax.Array:
     """Each model contour point's distance (px) from the outline at ``coefficients (B, n)``: ``(B, P)``, NaN for
     points not compared (out of view, trimmed already, or a frame without an outline)."""

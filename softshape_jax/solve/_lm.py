@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .._cache import exportable
 from .._float64 import floating
 from ._adjoint import ImplicitAdjoint, adjoint_policy
 from ._losses import check_loss, robust_loss
@@ -60,6 +61,7 @@ class SolverOptions(NamedTuple):
     loss_scale: float = 1.0
 
 
+@exportable
 class Solution(NamedTuple):
     """Per-problem result (batched under ``vmap``), differentiable with respect to ``data`` (see the module).
 

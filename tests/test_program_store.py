@@ -1,0 +1,150 @@
+"""Traced programs kept on disk (``softshape_jax._cache.persistent_jit``): loaded instead of traced, keyed by
+what their trace depends on, and the same results as ``jax.jit``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softshape_jax._cache import PROGRAMS_FOLDER, persistent_jit, programs_kept
+from softshape_jax._pytree import static_field
+
+traces: list[tuple[int, str]] = []
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Weights:
+    scale: jax.Array
+    label: object = static_field()
+
+
+@persistent_jit(static_argnames=("power",))
+def weighted_power(x, weights, *, power):
+    traces.append((power, weights.label))
+    return {"total": jnp.sum(weights.scale * x**power), "first": x[0]}
+
+
+@pytest.fixture
+def store(tmp_path):
+    """The compilation cache (and with it the program store) in a folder of the test's own; JAX's in-memory
+    programs dropped before and after, so every call below is a first call of its process."""
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "cache"))
+    jax.clear_caches()
+    traces.clear()
+    yield tmp_path / "cache" / PROGRAMS_FOLDER
+    jax.config.update("jax_compilation_cache_dir", before)
+    jax.clear_caches()
+
+
+@pytest.fixture(scope="module")
+def rig_folder(simulated_rig) -> Path:
+    return simulated_rig(3, 4)
+
+
+@pytest.fixture(scope="module")
+def rig(rig_folder):
+    from softshape_jax.io import load_dataset
+
+    return load_dataset(rig_folder)
+
+
+def _kept(folder: Path) -> list[str]:
+    return sorted(path.name for path in folder.glob("*.jaxexport")) if folder.exists() else []
+
+
+def test_a_kept_program_is_loaded_not_traced(store):
+    x, weights = np.arange(1.0, 4.0), Weights(np.array([1.0, 2.0, 3.0]), "a")
+    first = weighted_power(x, weights, power=2)
+    assert traces == [(2, "a")] and len(_kept(store)) == 1
+    jax.clear_caches()  # as a new process would start
+    second = weighted_power(x + 1.0, weights, power=2)
+    assert traces == [(2, "a")], "traced again instead of loaded"
+    assert float(first["total"]) == pytest.approx(1 + 8 + 27)
+    assert float(second["total"]) == pytest.approx(4 + 18 + 48) and float(second["first"]) == 2.0
+
+
+def test_every_input_of_the_trace_is_in_the_key(store):
+    x, weights = np.arange(1.0, 4.0), Weights(np.array([1.0, 2.0, 3.0]), "a")
+    weighted_power(x, weights, power=2)
+    weighted_power(x, weights, power=3)  # a static argument
+    weighted_power(x, Weights(weights.scale, "b"), power=2)  # a static field
+    weighted_power(np.arange(1.0, 5.0), Weights(np.ones(4), "a"), power=2)  # shapes
+    weighted_power(x.astype(np.float32), weights, power=2)  # a dtype
+    assert len(_kept(store)) == 5 and len(traces) == 5
+    jax.clear_caches()
+    assert float(weighted_power(x, Weights(weights.scale, "b"), power=2)["total"]) == pytest.approx(36.0)
+    assert len(traces) == 5
+
+
+def test_unkeyable_or_switched_off_programs_are_traced_as_jax_jit_ones(store):
+    x = np.arange(1.0, 4.0)
+    nameless = Weights(np.ones(3), lambda: None)  # known only by its address: no faithful key
+    assert float(weighted_power(x, nameless, power=1)["total"]) == pytest.approx(6.0)
+    with programs_kept(False):
+        assert float(weighted_power(x, Weights(np.ones(3), "a"), power=1)["total"]) == pytest.approx(6.0)
+    assert len(traces) == 2 and _kept(store) == []
+
+
+def test_a_damaged_program_file_is_exported_again(store):
+    x, weights = np.arange(1.0, 4.0), Weights(np.ones(3), "a")
+    weighted_power(x, weights, power=2)
+    (path,) = store.glob("*.jaxexport")
+    path.write_bytes(b"not a program")
+    jax.clear_caches()
+    assert float(weighted_power(x, weights, power=2)["total"]) == pytest.approx(14.0)
+    assert len(traces) == 2 and path.stat().st_size > 100
+
+
+def test_reconstruct_is_the_same_with_its_programs_kept(rig, store):
+    from softshape_jax.reconstruction import reconstruct
+
+    with programs_kept(False):
+        plain = reconstruct(rig, "pwc2")
+    assert _kept(store) == []
+    jax.clear_caches()
+    kept = reconstruct(rig, "pwc2")
+    assert len(_kept(store)) >= 4  # grid search, candidates, the two solvers, the summary
+    jax.clear_caches()
+    loaded = reconstruct(rig, "pwc2")
+    for result in (kept, loaded):
+        np.testing.assert_allclose(result.cost, plain.cost, rtol=1e-12)
+        np.testing.assert_allclose(result.coefficients, plain.coefficients, rtol=1e-9, atol=1e-15)
+        np.testing.assert_array_equal(result.status, plain.status)
+
+
+_SECOND_PROCESS = """
+import json, sys
+import jax
+from softshape_jax import _cache, use_compilation_cache
+from softshape_jax.io import load_dataset
+from softshape_jax.reconstruction import reconstruct
+exported = []
+original = jax.export.export
+jax.export.export = lambda *a, **k: exported.append(1) or original(*a, **k)
+use_compilation_cache(sys.argv[2])
+result = reconstruct(load_dataset(sys.argv[1]), "pwc2")
+print(json.dumps({"exported": len(exported), "cost": [float(c) for c in result.cost]}))
+"""
+
+
+@pytest.mark.slow
+def test_a_second_process_traces_no_solver_program(rig_folder, tmp_path):
+    def run() -> dict:
+        done = subprocess.run([sys.executable, "-c", _SECOND_PROCESS, str(rig_folder), str(tmp_path / "cache")],
+                              capture_output=True, text=True, check=True, env=dict(os.environ))
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    first, second = run(), run()
+    assert first["exported"] >= 4 and second["exported"] == 0
+    np.testing.assert_allclose(second["cost"], first["cost"], rtol=1e-12)
