@@ -16,8 +16,8 @@ import functools
 import hashlib
 import inspect
 import os
-import tempfile
 import types
+import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -25,6 +25,9 @@ from typing import Any
 PROGRAMS_FOLDER = "programs"
 """The folder under the compilation cache where :func:`persistent_jit` keeps its traced programs."""
 _FORMAT = "softshape-programs/1"
+
+_VERSIONED = ("softshape_jax", "jax", "jaxlib", "numpy", "builtins")
+"""Packages whose code the key covers (the package's source digest, the versions): their functions may be static."""
 
 _programs_kept = contextvars.ContextVar("programs_kept", default=True)
 
@@ -148,13 +151,13 @@ def _exported(function: Callable, statics: dict, tree: Any, specs: list, path: P
         exported = jax.export.export(jax.jit(flat))(*specs)
     finally:
         _exporting.reset(token)
+    partial = path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")  # (the umask's permissions)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=path.name, suffix=".tmp", delete=False) as file:
-            file.write(exported.serialize())
-        os.replace(file.name, path)  # whole or not at all: another process may be reading
+        partial.write_bytes(exported.serialize())
+        os.replace(partial, path)  # whole or not at all: another process may be reading
     except OSError:  # a read-only or full cache: the program is used, only not kept
-        pass
+        partial.unlink(missing_ok=True)
     return exported
 
 
@@ -219,6 +222,8 @@ def _canonical(value: Any) -> str:
         name = f"{value.__module__}.{value.__qualname__}"
         if "<" in name:  # a lambda or a local function: its name does not say what it computes
             raise _Unkeyable(name)
+        if isinstance(value, types.FunctionType) and value.__module__.split(".")[0] not in _VERSIONED:
+            raise _Unkeyable(name)  # another package's function may change under the same name
         return name
     if dataclasses.is_dataclass(value):
         fields = ",".join(f"{f.name}={_canonical(getattr(value, f.name))}" for f in dataclasses.fields(value))

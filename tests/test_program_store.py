@@ -91,9 +91,13 @@ def test_unkeyable_or_switched_off_programs_are_traced_as_jax_jit_ones(store):
     x = np.arange(1.0, 4.0)
     nameless = Weights(np.ones(3), lambda: None)  # known only by its address: no faithful key
     assert float(weighted_power(x, nameless, power=1)["total"]) == pytest.approx(6.0)
+    unversioned = Weights(np.ones(3), _kept)  # a function of code outside the key (this test's): may change
+    assert float(weighted_power(x, unversioned, power=1)["total"]) == pytest.approx(6.0)
     with programs_kept(False):
         assert float(weighted_power(x, Weights(np.ones(3), "a"), power=1)["total"]) == pytest.approx(6.0)
-    assert len(traces) == 2 and _kept(store) == []
+    assert len(traces) == 3 and _kept(store) == []
+    weighted_power(x, Weights(np.ones(3), np.cumsum), power=1)  # numpy's: its version is in the key
+    assert len(_kept(store)) == 1
 
 
 def test_a_damaged_program_file_is_exported_again(store):
@@ -148,3 +152,11 @@ def test_a_second_process_traces_no_solver_program(rig_folder, tmp_path):
     first, second = run(), run()
     assert first["exported"] >= 4 and second["exported"] == 0
     np.testing.assert_allclose(second["cost"], first["cost"], rtol=1e-12)
+
+
+def test_a_cache_where_programs_cannot_be_written_still_runs(store):
+    store.parent.mkdir(parents=True)
+    store.write_text("a file where the folder should be")  # (as root, a read-only folder would still be written)
+    x, weights = np.arange(1.0, 4.0), Weights(np.ones(3), "a")
+    assert float(weighted_power(x, weights, power=2)["total"]) == pytest.approx(14.0)
+    assert store.read_text() == "a file where the folder should be" and list(store.parent.glob("*.tmp")) == []
