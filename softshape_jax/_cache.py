@@ -16,6 +16,7 @@ import functools
 import hashlib
 import inspect
 import os
+import platform
 import types
 import uuid
 from collections.abc import Callable, Iterator
@@ -72,7 +73,7 @@ def persistent_jit(function: Callable | None = None, *, static_argnames: tuple[s
 
     Where JAX's persistent compilation cache is on (:func:`use_compilation_cache`) and one device is visible,
     the first trace of each signature in a process looks for the program in ``programs/`` beside the cache, keyed
-    by the package's source, the JAX and numpy versions, the backend, the function, its static arguments and the
+    by the package's source, the Python, JAX and numpy versions, the backend, the function, its static arguments and the
     structure (static fields included), shapes and dtypes of the others; it is exported there
     (``jax.export``) when missing. Elsewhere, and for programs nested in one being exported, it is ``jax.jit``.
     Calls within a process are ``jax.jit``'s: traced once per signature, then dispatched from its cache.
@@ -157,7 +158,8 @@ def _exported(function: Callable, statics: dict, tree: Any, specs: list, path: P
         partial.write_bytes(exported.serialize())
         os.replace(partial, path)  # whole or not at all: another process may be reading
     except OSError:  # a read-only or full cache: the program is used, only not kept
-        partial.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            partial.unlink(missing_ok=True)
     return exported
 
 
@@ -187,7 +189,8 @@ def _versions() -> str:
     import jaxlib
     import numpy
 
-    return f"jax {jax.__version__} jaxlib {jaxlib.__version__} numpy {numpy.__version__}"
+    return (f"python {platform.python_version()} jax {jax.__version__} jaxlib {jaxlib.__version__} "
+            f"numpy {numpy.__version__}")
 
 
 def _canonical_tree(tree: Any) -> str:

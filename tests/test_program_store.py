@@ -96,7 +96,7 @@ def test_unkeyable_or_switched_off_programs_are_traced_as_jax_jit_ones(store):
     with programs_kept(False):
         assert float(weighted_power(x, Weights(np.ones(3), "a"), power=1)["total"]) == pytest.approx(6.0)
     assert len(traces) == 3 and _kept(store) == []
-    weighted_power(x, Weights(np.ones(3), np.cumsum), power=1)  # numpy's: its version is in the key
+    weighted_power(x, Weights(np.ones(3), len), power=1)  # Python's own: its version is in the key
     assert len(_kept(store)) == 1
 
 

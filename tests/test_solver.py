@@ -110,3 +110,21 @@ def test_outputs_and_their_jacobian_come_with_the_solution():
     expected_jacobian = jax.jacfwd(lambda x: with_peak(x, data)[1])(solution.x)
     np.testing.assert_allclose(np.asarray(solution.outputs), np.asarray(expected), rtol=1e-14)
     np.testing.assert_allclose(np.asarray(solution.outputs_jacobian), np.asarray(expected_jacobian), rtol=1e-14)
+
+
+def _large_residual(x, curvature):
+    """Dennis and Schnabel's example 10.2.4: ``r = (x + 1, c x^2 + x - 1)``; for ``c < 7/16`` the minimum is at
+    ``x = 0`` with ``|r|^2 = 2``, where Gauss-Newton converges only linearly (at a rate of about ``c``)."""
+    return jnp.stack([x[0] + 1.0, curvature * x[0] ** 2 + x[0] - 1.0])
+
+
+@pytest.mark.parametrize("curvature", [0.1, 0.3])
+def test_the_secant_model_converges_faster_than_gauss_newton_on_a_large_residual(curvature):
+    secant = levenberg_marquardt(_large_residual, jnp.asarray([1.0]), curvature)
+    # A Huber loss whose bend lies far beyond these residuals has the same cost, and Gauss-Newton steps only.
+    gauss_newton = levenberg_marquardt(_large_residual, jnp.asarray([1.0]), curvature,
+                                       SolverOptions(loss_scale=1e6), loss="huber")
+    assert int(secant.status) in (Status.GTOL, Status.FTOL, Status.XTOL)
+    assert abs(float(secant.x[0])) < 1e-8 and float(secant.cost) == pytest.approx(1.0, abs=1e-14)
+    assert int(secant.iterations) < int(gauss_newton.iterations)
+    assert abs(float(secant.x[0])) < abs(float(gauss_newton.x[0]))  # (linear convergence stops farther off)

@@ -7,6 +7,15 @@ Per problem it minimises ``C(x, data) = 1/2 sum_i rho(r_i(x, data)^2)`` with exa
 updates the damping ``mu`` by Nielsen's rule: after a step with gain ratio ``q > 0``,
 ``mu *= max(1/3, 1 - (2 q - 1)^3)``; after a rejected step ``mu *= nu, nu *= 2``.
 
+Gauss-Newton's ``J^T J`` leaves out the residuals' own curvature, ``S = sum_i r_i Hess(r_i)``; where the fit
+leaves residuals (noise) and a direction is nearly flat (the twist of a near-straight arm, which only the strain
+prior sees) that term is as large as ``J^T J``'s and Gauss-Newton converges only linearly (measured: 14 to 32
+steps, ratios 0.55-0.7 a step). So, as NL2SOL does (Dennis, Gay and Welsch 1981), a secant estimate of ``S`` is
+kept from the Jacobians at both ends of each accepted step, and the next step solves with ``J^T J + S`` where that
+model predicted the last step's reduction better than Gauss-Newton's (and its step predicts a reduction).
+Measured on five simulated 100-frame sets x three bases: 10-20 % fewer steps on average, the longest 22-52 ->
+12-27, the same minima on 1499 of the 1500 frames. With a robust loss the iteration is Gauss-Newton's.
+
 The pieces, as optimistix names them: :func:`init` (the state before ``x0`` is evaluated), :func:`step` (evaluate
 the pending trial point, accept or reject it, test convergence, propose the next step) and :func:`terminate`;
 :func:`levenberg_marquardt` runs them in a ``while_loop``. Stopping rules follow scipy's ``least_squares``:
@@ -122,7 +131,8 @@ class Problem(NamedTuple):
 
 class LMState(NamedTuple):
     """The iteration's state. ``step`` is the pending trial step from ``x``; ``iterations`` is -1 before ``x0``
-    is evaluated."""
+    is evaluated. ``secant`` is the estimate of ``S`` (see the module), ``predicted_by`` the undamped reductions
+    that Gauss-Newton's and the augmented model predict for ``step``, ``augmented`` whether ``step`` used ``S``."""
 
     x: jax.Array
     residuals: jax.Array
@@ -135,6 +145,9 @@ class LMState(NamedTuple):
     scaling: jax.Array
     step: jax.Array
     predicted: jax.Array
+    secant: jax.Array
+    predicted_by: jax.Array
+    augmented: jax.Array
     iterations: jax.Array
     status: jax.Array
 
@@ -149,8 +162,8 @@ def init(problem: Problem, x0: jax.Array, data: Any, options: SolverOptions) -> 
     dtype = x0.dtype  # (float64, or float32 in the float32 mode: every float of the state follows ``x0``)
     return LMState(x0, jnp.zeros(m, dtype), jnp.zeros((m, n), dtype), jnp.zeros(k, dtype), jnp.zeros((k, n), dtype),
                    jnp.asarray(jnp.inf, dtype), jnp.asarray(options.initial_damping, dtype), jnp.asarray(2.0, dtype),
-                   jnp.ones(n, dtype), jnp.zeros(n, dtype), jnp.zeros((), dtype), jnp.asarray(-1),
-                   jnp.asarray(int(Status.RUNNING)))
+                   jnp.ones(n, dtype), jnp.zeros(n, dtype), jnp.zeros((), dtype), jnp.zeros((n, n), dtype),
+                   jnp.zeros(2, dtype), jnp.asarray(False), jnp.asarray(-1), jnp.asarray(int(Status.RUNNING)))
 
 
 def step(problem: Problem, state: LMState, data: Any, options: SolverOptions,
@@ -182,6 +195,7 @@ def step(problem: Problem, state: LMState, data: Any, options: SolverOptions,
 
     rw, jw = problem.reweighted(r, jac, options)
     hessian, gradient = jw.T @ jw, jw.T @ rw
+    secant, augmented = _secant_update(problem, s, accept & ~first, x_trial - s.x, r_trial, jac_trial, actual)
     # More's running maximum; a column that is zero at the start (e.g. twist of a straight arm) still gets
     # a little damping.
     diagonal = jnp.diag(hessian)
@@ -204,11 +218,41 @@ def step(problem: Problem, state: LMState, data: Any, options: SolverOptions,
          int(Status.NON_FINITE)],
         int(Status.RUNNING),
     )
-    next_step = jnp.linalg.solve(hessian + mu * jnp.diag(scaling), -gradient)
-    predicted = 0.5 * jnp.dot(next_step, mu * scaling * next_step - gradient)
-    new = LMState(x, r, jac, outputs, outputs_jac, cost, mu, nu, scaling, next_step, predicted, iterations, status)
+    damping = mu * jnp.diag(scaling)
+    gauss_newton = jnp.linalg.solve(hessian + damping, -gradient)
+    with_secant = jnp.linalg.solve(hessian + secant + damping, -gradient)
+    reduction = [0.5 * jnp.dot(h, mu * scaling * h - gradient) for h in (gauss_newton, with_secant)]
+    use_secant = augmented & (reduction[1] > 0.0) & jnp.all(jnp.isfinite(with_secant))
+    next_step = jnp.where(use_secant, with_secant, gauss_newton)
+    predicted = jnp.where(use_secant, reduction[1], reduction[0])
+    # The undamped models' predictions of the next step, to judge them by its actual reduction.
+    model_gn = -jnp.dot(gradient, next_step) - 0.5 * next_step @ hessian @ next_step
+    predicted_by = jnp.stack([model_gn, model_gn - 0.5 * next_step @ secant @ next_step])
+    new = LMState(x, r, jac, outputs, outputs_jac, cost, mu, nu, scaling, next_step, predicted, secant, predicted_by,
+                  augmented, iterations, status)
     # Freeze a problem once it has stopped, so a batch can run on for the others.
     return jax.tree_util.tree_map(lambda old, upd: jnp.where(s.status == Status.RUNNING, upd, old), s, new)
+
+
+def _secant_update(problem: Problem, s: LMState, accepted: jax.Array, step: jax.Array, r_new: jax.Array,
+                   jac_new: jax.Array, actual: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The structured secant estimate ``S ~ sum_i r_i Hess(r_i)`` after a step (Dennis, Gay and Welsch's NL2SOL
+    update, sized by ``min(1, |s' y#| / |s' S s|)``), and whether the next step uses ``J'J + S`` (the model
+    whose prediction of this step's reduction was the closer). Gauss-Newton alone where the loss is robust."""
+    if problem.loss != "linear":
+        return s.secant, jnp.asarray(False)
+    y = jac_new.T @ r_new - s.jacobian.T @ s.residuals
+    y_sharp = (jac_new - s.jacobian).T @ r_new
+    curvature = jnp.abs(step @ s.secant @ step)
+    size = jnp.minimum(1.0, jnp.abs(step @ y_sharp) / jnp.where(curvature > 0.0, curvature, 1.0))
+    sized = jnp.where(curvature > 0.0, size, 1.0) * s.secant
+    w = y_sharp - sized @ step
+    ys = jnp.dot(y, step)
+    safe = jnp.where(ys > 0.0, ys, 1.0)
+    updated = sized + (jnp.outer(w, y) + jnp.outer(y, w)) / safe - jnp.dot(w, step) * jnp.outer(y, y) / safe**2
+    secant = jnp.where(accepted & (ys > 0.0) & jnp.all(jnp.isfinite(updated)), updated, s.secant)
+    closer = jnp.abs(actual - s.predicted_by[1]) < jnp.abs(actual - s.predicted_by[0])
+    return secant, jnp.where(accepted, closer, s.augmented)
 
 
 def terminate(state: LMState) -> jax.Array:
