@@ -101,7 +101,12 @@ def persistent_jit(function: Callable | None = None, *, static_argnames: tuple[s
         except _Unkeyable:
             return function(*args, **kwargs)
         path = folder / f"{key}.jaxexport"
-        exported = _loaded(path) or _exported(function, statics, tree, specs, path)
+        exported = _loaded(path)
+        if exported is None:
+            try:
+                exported = _exported(function, statics, tree, specs, path)
+            except Exception:  # what jax.export cannot keep (a kernel without a stable ABI): traced as usual
+                return function(*args, **kwargs)  # (and an error of the function's own is raised from here)
         return exported.call(*leaves)
 
     return jax.jit(traced, static_argnames=static_argnames)

@@ -160,3 +160,13 @@ def test_a_cache_where_programs_cannot_be_written_still_runs(store):
     x, weights = np.arange(1.0, 4.0), Weights(np.ones(3), "a")
     assert float(weighted_power(x, weights, power=2)["total"]) == pytest.approx(14.0)
     assert store.read_text() == "a file where the folder should be" and list(store.parent.glob("*.tmp")) == []
+
+
+def test_a_program_that_cannot_be_exported_is_traced_as_usual(store, monkeypatch):
+    def refused(*args, **kwargs):
+        raise ValueError("custom call without a stable ABI")
+
+    monkeypatch.setattr(jax.export, "export", refused)
+    x, weights = np.arange(1.0, 4.0), Weights(np.ones(3), "a")
+    assert float(weighted_power(x, weights, power=2)["total"]) == pytest.approx(14.0)
+    assert _kept(store) == []
