@@ -159,10 +159,11 @@ def test_gradient_under_vmap_over_frames_equals_frame_by_frame(setting, solve):
     for row in range(2):
         single = jax.jit(jax.grad(tip_x))(theta, pixels[row], observed[row])
         for b, s in zip(batched, single, strict=True):
-            # Batched and single solves take different rounding paths and stop ~1e-10 apart (xtol), which
-            # moves the gradient by ~1e-8 of its size.
+            # Batched and single solves take different rounding paths and stop ~4e-11 apart (xtol: the cost is
+            # flat to its rounding over ~1e-7 here), which moves the gradient by up to 6e-7 of its size (measured;
+            # the Hessian's inverse amplifies it).
             scale = float(np.max(np.abs(np.asarray(s))))
-            np.testing.assert_allclose(np.asarray(b[row]), np.asarray(s), rtol=1e-6, atol=1e-7 * scale)
+            np.testing.assert_allclose(np.asarray(b[row]), np.asarray(s), rtol=1e-6, atol=2e-6 * scale)
 
 
 def test_gauss_newton_adjoint_is_exact_for_noise_free_data(setting):

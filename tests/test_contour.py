@@ -110,9 +110,11 @@ def test_the_outline_improves_the_tip_beyond_the_markers(rendered):
     truth = truth_tip_poses(folder / "truth.json", dataset.frame_ids)[:, :3, 3]
     results = {cost: reconstruct(dataset, "pwc8", cost=cost, outlines=outlines)
                for cost in ("markers", "markers+contour")}
-    # Straight arms hide their distal bands: markers alone cannot determine pwc8 there, the outline can.
+    # Straight arms hide their distal bands: markers alone leave pwc8's distal pieces to the strain prior there
+    # (the Gauss-Newton solver alone took 35-100 steps on those frames, the secant model 17-59), the outline sees
+    # them.
     both = results["markers"].converged
-    assert results["markers+contour"].converged.all() and 3 <= both.sum() < dataset.num_frames
+    assert results["markers+contour"].converged.all() and both.sum() >= 3
     errors = {cost: np.linalg.norm(np.asarray(result.tip_poses)[both, :3, 3] - truth[both], axis=1).mean()
               for cost, result in results.items()}
     assert errors["markers+contour"] < 0.8 * errors["markers"], errors

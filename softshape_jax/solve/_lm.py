@@ -52,6 +52,11 @@ from ._losses import check_loss, robust_loss
 from ._status import Status
 
 
+_MEASURABLE = 1e4
+"""A step's cost reduction, in machine epsilons of the cost, below which it judges neither model (and the secant
+estimate is not updated from it): rounding, not curvature."""
+
+
 class SolverOptions(NamedTuple):
     """Traced solver settings (a pytree: change them without recompiling).
 
@@ -250,9 +255,11 @@ def _secant_update(problem: Problem, s: LMState, accepted: jax.Array, step: jax.
     ys = jnp.dot(y, step)
     safe = jnp.where(ys > 0.0, ys, 1.0)
     updated = sized + (jnp.outer(w, y) + jnp.outer(y, w)) / safe - jnp.dot(w, step) * jnp.outer(y, y) / safe**2
-    secant = jnp.where(accepted & (ys > 0.0) & jnp.all(jnp.isfinite(updated)), updated, s.secant)
+    # Reductions at the cost's rounding level say nothing of either model: the last steps are Gauss-Newton's.
+    measured = accepted & (actual > _MEASURABLE * jnp.finfo(actual.dtype).eps * s.cost)
+    secant = jnp.where(measured & (ys > 0.0) & jnp.all(jnp.isfinite(updated)), updated, s.secant)
     closer = jnp.abs(actual - s.predicted_by[1]) < jnp.abs(actual - s.predicted_by[0])
-    return secant, jnp.where(accepted, closer, s.augmented)
+    return secant, jnp.where(accepted, measured & closer, s.augmented)
 
 
 def terminate(state: LMState) -> jax.Array:
