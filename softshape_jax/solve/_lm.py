@@ -137,7 +137,8 @@ class Problem(NamedTuple):
 class LMState(NamedTuple):
     """The iteration's state. ``step`` is the pending trial step from ``x``; ``iterations`` is -1 before ``x0``
     is evaluated. ``secant`` is the estimate of ``S`` (see the module), ``predicted_by`` the undamped reductions
-    that Gauss-Newton's and the augmented model predict for ``step``, ``augmented`` whether ``step`` used ``S``."""
+    that Gauss-Newton's and the augmented model predict for ``step``, ``augmented`` whether the augmented model is
+    the one preferred (the step uses it where it also predicts a reduction)."""
 
     x: jax.Array
     residuals: jax.Array
