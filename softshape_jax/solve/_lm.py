@@ -51,7 +51,6 @@ from ._adjoint import ImplicitAdjoint, adjoint_policy
 from ._losses import check_loss, robust_loss
 from ._status import Status
 
-
 _MEASURABLE = 1e4
 """A step's cost reduction, in machine epsilons of the cost, below which it judges neither model (and the secant
 estimate is not updated from it): rounding, not curvature."""
