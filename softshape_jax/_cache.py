@@ -125,14 +125,11 @@ class _Unkeyable(Exception):
     """A static value with no faithful text (an object known only by its address): its program is not kept."""
 
 
-_exporting = contextvars.ContextVar("exporting", default=False)
-
-
 def _programs_folder() -> Path | None:
     import jax
 
     cache = jax.config.jax_compilation_cache_dir
-    if not cache or not _programs_kept.get() or _exporting.get() or jax.device_count() != 1:
+    if not cache or not _programs_kept.get() or jax.device_count() != 1:
         return None
     return Path(cache) / PROGRAMS_FOLDER
 
@@ -152,11 +149,8 @@ def _exported(function: Callable, statics: dict, tree: Any, specs: list, path: P
     def flat(*leaves):
         return function(**jax.tree_util.tree_unflatten(tree, leaves), **statics)
 
-    token = _exporting.set(True)
-    try:
+    with programs_kept(False):  # programs nested in this one are part of its export
         exported = jax.export.export(jax.jit(flat))(*specs)
-    finally:
-        _exporting.reset(token)
     partial = path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")  # (the umask's permissions)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
