@@ -23,10 +23,11 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
   ``peer_<name>_worst_relative_cost`` (the largest ``(ours - peer) /
   peer``), ``peer_<name>_mean_cost`` and ``peer_<name>_package_mean_cost`` (on the peer's frames; see ``_peers``).
 - ``size_<B>_ms_per_frame``, ``size_<B>_frames_per_s``, ``size_<B>_peak_mb_per_frame``: batches of ``B`` frames
-  (the 100 tiled), up to what the memory allows; the last is the growth of the process's peak resident memory
-  over the sweep's start, per frame. ``size_flatness`` is the spread (max / min - 1) of the time per frame from
-  10^3 frames on. ``size_<B>_device_ms_per_frame`` (up to ``DEVICE_PROGRAM_MAX_SIZE`` frames): the same batch as
-  one device program, the policy's other path.
+  (the 100 tiled), up to what the memory allows, timed by the median of the repeats (one run from 10^4 frames on:
+  the same statistic at every size, where the best of five against one run made 10^3 look faster); the last is
+  the growth of the process's peak resident memory over the sweep's start, per frame. ``size_flatness`` is the
+  spread (max / min - 1) of the time per frame from 10^3 frames on. ``size_<B>_device_ms_per_frame`` (up to
+  ``DEVICE_PROGRAM_MAX_SIZE`` frames): the same batch as one device program, the policy's other path.
 - ``steps_<integrator>_<steps>_ms``, ``..._tip_mm``, ``..._integration_mm``: ``poly2`` (a smooth basis: a
   piecewise-constant one is integrated exactly by every rule) by each integrator and step count, warm batch time,
   mean tip error against the simulator's truth, and mean tip distance from the same coefficients integrated by
@@ -135,22 +136,24 @@ class BenchRun:
     machine: dict
 
 
-def _best(call, repeats: int):
+def _best(call, repeats: int, statistic=min):
+    """``statistic`` (the best by default) of ``repeats`` timed calls, in seconds, and the last call's result."""
     times, out = [], None
     for _ in range(repeats):
         began = time.perf_counter()
         out = call()
         jax.block_until_ready(out)
         times.append(time.perf_counter() - began)
-    return min(times), out
+    return statistic(times), out
 
 
-def batch_ms(dataset, basis: str, repeats: int, *, compiled: bool = False, **settings) -> tuple[float, object]:
-    """Warm time (ms) of reconstructing ``dataset``, after a first call that compiles (unless ``compiled``: the
-    programs of its shapes ran before), and the result."""
+def batch_ms(dataset, basis: str, repeats: int, *, compiled: bool = False, statistic=min,
+             **settings) -> tuple[float, object]:
+    """Warm time (ms; ``statistic`` of the repeats, the best by default) of reconstructing ``dataset``, after a
+    first call that compiles (unless ``compiled``: the programs of its shapes ran before), and the result."""
     if not compiled:
         reconstruct(dataset, basis, **settings)
-    seconds, result = _best(lambda: reconstruct(dataset, basis, **settings), repeats)
+    seconds, result = _best(lambda: reconstruct(dataset, basis, **settings), repeats, statistic)
     return 1e3 * seconds, result
 
 
@@ -285,15 +288,15 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
                         base_pose=dataset.base_pose)
         # Sizes with the same chunk and slot make calls of the same shapes (chunks padded): compiled once.
         compiled = any(config.batching.sizes(s) == (chunk, slot) for s in sizes[:sizes.index(size)])
-        milliseconds, _ = batch_ms(observations, basis, repeats if size <= 1000 else 1, compiled=compiled,
-                                    **settings)
+        timing = dict(compiled=compiled, statistic=statistics.median)
+        milliseconds, _ = batch_ms(observations, basis, repeats if size <= 1000 else 1, **timing, **settings)
         metrics.update({f"size_{size}_ms_per_frame": milliseconds / size, f"size_{size}_frames_per_s":
                         1e3 * size / milliseconds,
                         f"size_{size}_peak_mb_per_frame": max(_peak_rss_bytes() - floor, 0) / 1e6 / size})
         if size <= DEVICE_PROGRAM_MAX_SIZE:  # the policy's other path, for the crossover
             on_device = dataclasses.replace(config.batching, device_program=True)
             milliseconds, _ = batch_ms(observations, basis, repeats if size <= 1000 else 1, batching=on_device,
-                                       compiled=compiled, **settings)
+                                       **timing, **settings)
             metrics[f"size_{size}_device_ms_per_frame"] = milliseconds / size
     large = [metrics[f"size_{s}_ms_per_frame"] for s in sizes if s >= 1000 and f"size_{s}_ms_per_frame" in metrics]
     if len(large) > 1:
