@@ -1,4 +1,5 @@
-"""Compiled and traced programs kept on disk between processes.
+"""How the package compiles its programs (:func:`jit`), and compiled and traced programs kept on disk between
+processes.
 
 JAX's persistent compilation cache keeps what XLA compiled, but a new process still traces every program again
 before it can look the compilation up: for a 100-frame ``reconstruct`` that is most of a second run's start (the
@@ -31,6 +32,56 @@ _VERSIONED = ("softshape_jax", "jax", "jaxlib", "numpy", "builtins")
 """Packages whose code the key covers (the package's source digest, the versions): their functions may be static."""
 
 _programs_kept = contextvars.ContextVar("programs_kept", default=True)
+
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+"""XLA options of the package's compiled programs (:func:`jit`). XLA:CPU's MLIR fusion emitters, its default,
+took about twice the processor time to compile the reconstruction and ran its Jacobians slower (measured on 2
+cores, ``pwc2``, 100 frames, old against new: the bench's cold compile 12.7-13.0 s against 9.1-9.5 s, the warm
+batch 29.9-30.6 ms against 26.0-28.5 ms, final costs equal to 2e-14; ``poly2`` warm within 5 %). Other backends
+ignore a CPU option."""
+
+
+def jit(function: Callable | None = None, **options: Any) -> Callable:
+    """``jax.jit(function, **options)``, compiled with :data:`COMPILER_OPTIONS` where it runs as a program of its
+    own (:class:`_Compiled`). Every program of the package is made by it; a decorator, with or without options."""
+    if function is None:
+        return functools.partial(jit, **options)
+    return _Compiled(function, options)
+
+
+class _Compiled:
+    """A jitted function with :data:`COMPILER_OPTIONS`, and without them where it is traced into another program
+    (JAX takes compiler options only at the top level) or where this XLA lacks one of them. Attributes not its
+    own (``lower``, ``_cache_size``, ...) are the top-level program's."""
+
+    def __init__(self, function: Callable, options: dict):
+        import jax
+
+        functools.update_wrapper(self, function)
+        self._tuned = jax.jit(function, compiler_options=COMPILER_OPTIONS, **options)
+        self._plain = jax.jit(function, **options)
+
+    def __call__(self, *args, **kwargs):
+        import jax
+
+        leaves = jax.tree_util.tree_leaves((args, kwargs))
+        if self._tuned is not None and not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+            try:
+                return self._tuned(*args, **kwargs)
+            except jax.errors.JaxRuntimeError as error:
+                if "compile option" not in str(error):
+                    raise
+                self._tuned = None  # an XLA without the option: every call compiles plainly from now on
+        return self._plain(*args, **kwargs)
+
+    def __get__(self, instance, owner=None):
+        """As a method: the instance is the first argument (a pytree, like any other)."""
+        return self if instance is None else functools.partial(self, instance)
+
+    def __getattr__(self, name):
+        if name in ("_tuned", "_plain"):  # (before __init__ has set them)
+            raise AttributeError(name)
+        return getattr(self._tuned if self._tuned is not None else self._plain, name)
 
 
 def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
@@ -69,7 +120,7 @@ def programs_kept(kept: bool) -> Iterator[None]:
 
 
 def persistent_jit(function: Callable | None = None, *, static_argnames: tuple[str, ...] = ()) -> Callable:
-    """``jax.jit(function, static_argnames=...)`` whose traced program is also kept on disk.
+    """:func:`jit` ``(function, static_argnames=...)`` whose traced program is also kept on disk.
 
     Where JAX's persistent compilation cache is on (:func:`use_compilation_cache`) and one device is visible,
     the first trace of each signature in a process looks for the program in ``programs/`` beside the cache, keyed
@@ -109,7 +160,7 @@ def persistent_jit(function: Callable | None = None, *, static_argnames: tuple[s
                 return function(*args, **kwargs)  # (and an error of the function's own is raised from here)
         return exported.call(*leaves)
 
-    return jax.jit(traced, static_argnames=static_argnames)
+    return jit(traced, static_argnames=static_argnames)
 
 
 def exportable(cls: type) -> type:

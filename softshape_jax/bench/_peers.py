@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import jit
 from ..model import FrameData
 from ..reconstruction import Problem, objective_residual
 from . import _numpy_model
@@ -74,8 +75,8 @@ def scipy_fd(problem: Problem, frames: list[FrameData], starts: np.ndarray) -> P
 
 def scipy_exact(problem: Problem, frames: list[FrameData], starts: np.ndarray) -> PeerRun:
     """scipy TRF fed the package's jitted residual and ``jacfwd`` Jacobian, frame by frame."""
-    residual = jax.jit(_residual_fn(problem))
-    jacobian = jax.jit(jax.jacfwd(_residual_fn(problem)))
+    residual = jit(_residual_fn(problem))
+    jacobian = jit(jax.jacfwd(_residual_fn(problem)))
     jax.block_until_ready((residual(starts[0], frames[0]), jacobian(starts[0], frames[0])))  # compile first
     return _scipy(lambda frame: (lambda a: np.asarray(residual(a, frame))), starts, frames,
                   lambda frame: (lambda a: np.asarray(jacobian(a, frame))), problem)
@@ -106,7 +107,7 @@ def optimistix_lm(problem: Problem, frames: FrameData, starts: np.ndarray, repea
     solver = optimistix.LevenbergMarquardt(rtol=float(options.ftol), atol=float(options.xtol))
     residual = _residual_fn(problem)
 
-    @jax.jit
+    @jit
     def solve(starts, frames):
         def single(x0, frame):
             return optimistix.least_squares(residual, solver, x0, args=frame, max_steps=256, throw=False).value
@@ -134,7 +135,7 @@ def plain_lm(problem: Problem, frames: FrameData, repeats: int) -> PeerRun:
 
         return jax.lax.fori_loop(0, PLAIN_ITERATIONS, iteration, (jnp.zeros(n), jnp.asarray(1e-3)))[0]
 
-    solve = jax.jit(jax.vmap(single))
+    solve = jit(jax.vmap(single))
     frames = FrameData(*frames[:4])
     seconds = _best_of(lambda: solve(frames), repeats)
     return PeerRun(seconds, _costs(problem, solve(frames), frames))

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from .._cache import jit
 from .._errors import InputError
 from ..camera import Rig, rig_from_base_poses
 from ..geometry import se3_exp
@@ -163,7 +164,7 @@ def _base_only_fit(dataset: Any, start: np.ndarray) -> np.ndarray:
         predicted = camera.project(silhouette(moved(shift), radius))  # (2, 2)
         return jnp.where(observed[..., None], predicted - target, 0.0).reshape(-1)
 
-    solution = jax.jit(lambda x0: levenberg_marquardt(residual, x0, None))(jnp.zeros(3))
+    solution = jit(lambda x0: levenberg_marquardt(residual, x0, None))(jnp.zeros(3))
     return np.asarray(moved(solution.x))
 
 
@@ -215,7 +216,7 @@ def _reduced_residual(xi: jax.Array, data, loss: str, free: tuple[int, ...]) -> 
     return jax.vmap(solved)(starts, frames).reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations", "loss", "free"))
+@functools.partial(jit, static_argnames=("max_iterations", "loss", "free"))
 def _joint_solution(data, *, max_iterations: int, loss: str, free: tuple[int, ...]):
     return levenberg_marquardt(functools.partial(_reduced_residual, loss=loss, free=free), jnp.zeros(6 * len(free)),
                                data, data[2], max_iterations=max_iterations, loss=loss)
@@ -317,7 +318,7 @@ def _place_camera(view: Any, shapes: np.ndarray, usable: np.ndarray) -> np.ndarr
     candidates = [_roll(start, angle) for angle in np.linspace(0.0, 2 * np.pi, ROLL_CANDIDATES, endpoint=False)]
     costs = [float(jnp.sum(residual(jnp.zeros(6), jnp.asarray(c)) ** 2)) for c in candidates]
     best = jnp.asarray(candidates[int(np.argmin(costs))])
-    solution = jax.jit(lambda pose: levenberg_marquardt(residual, jnp.zeros(6), pose, max_iterations=100))(best)
+    solution = jit(lambda pose: levenberg_marquardt(residual, jnp.zeros(6), pose, max_iterations=100))(best)
     return np.asarray(_perturbed(best, solution.x))
 
 
@@ -430,7 +431,7 @@ def _tracker_transforms(dataset: Any, base_pose: np.ndarray, result: Result, con
         return jnp.where(observed[..., None], predicted - target, 0.0).reshape(-1)
 
     x0 = jnp.concatenate([jnp.zeros(6), jnp.asarray(sen_start)])
-    solution = jax.jit(functools.partial(levenberg_marquardt, residual, data=None, max_iterations=200))(x0)
+    solution = jit(functools.partial(levenberg_marquardt, residual, data=None, max_iterations=200))(x0)
     mag = np.asarray(jnp.asarray(mag_start) @ se3_exp(solution.x[:6]))
     sensed = mag @ readings @ np.asarray(_tip_from_sensor(solution.x[6:]))  # (U, 4, 4) right but for the roll
     lift = lift_matrix(result.model.basis, make_basis(ROLL_BASIS, dataset.arm))
@@ -477,7 +478,7 @@ def sensor_roll(dataset: Any, base_pose: np.ndarray, sensed: np.ndarray, start: 
                                 (tip[:3, 0] - tracked[:3, 0]) / TRACKER_DIRECTION_RAD,
                                 (tip[:3, 3] - tracked[:3, 3]) / TRACKER_POSITION_MM])
 
-    @jax.jit
+    @jit
     @jax.vmap
     def per_frame(a, frame, tracked):
         solution = levenberg_marquardt(residual, a, (frame, tracked), problem.options, max_iterations=50,

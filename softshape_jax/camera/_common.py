@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .._cache import jit
 from .._errors import InputError
 
 NEWTON_STEPS = 10
@@ -112,13 +113,13 @@ def invert_K(K: jax.Array, uv: jax.Array) -> jax.Array:
 class CameraBase:
     """What every camera model shares: the image rectangle and visibility (subclasses set width, height)."""
 
-    @jax.jit
+    @jit
     def in_image(self, uv: jax.Array) -> jax.Array:
         """Whether pixels ``(..., 2)`` are in ``[-0.5, width-0.5] x [-0.5, height-0.5]``: bool ``(...)``."""
         u, v = uv[..., 0], uv[..., 1]
         return (u >= -0.5) & (u <= self.width - 0.5) & (v >= -0.5) & (v <= self.height - 0.5)
 
-    @jax.jit
+    @jit
     def visible(self, points: jax.Array) -> jax.Array:
         """Whether points ``(..., 3)`` are in the field of view and project into the image: bool ``(...)``."""
         return self.in_field_of_view(points) & self.in_image(self.project(points))

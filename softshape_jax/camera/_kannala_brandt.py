@@ -8,6 +8,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
+from .._cache import jit
 from .._pytree import static_field
 from ._common import (
     CameraBase,
@@ -57,14 +58,14 @@ class KannalaBrandt(CameraBase):
         t2 = theta * theta
         return 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
 
-    @jax.jit
+    @jit
     def in_field_of_view(self, points: jax.Array) -> jax.Array:
         """Whether points ``(..., 3)`` are off the backward axis where ``theta_d(theta)`` still increases."""
         theta = jnp.arctan2(jnp.hypot(points[..., 0], points[..., 1]), points[..., 2])
         nonzero = jnp.any(points != 0, axis=-1)
         return nonzero & (theta < jnp.pi) & increasing_up_to(self._distortion_slope, theta)
 
-    @jax.jit
+    @jit
     def project(self, points: jax.Array) -> jax.Array:
         """Points ``(..., 3)`` -> pixels ``(..., 2)``, as ``cv2.fisheye.projectPoints`` for ``z > 0``."""
         x, y, z = points[..., 0], points[..., 1], points[..., 2]
@@ -76,7 +77,7 @@ class KannalaBrandt(CameraBase):
         scale = theta_per_rho * self._distortion_factor(theta)
         return apply_K(self.K, scale[..., None] * points[..., :2])
 
-    @jax.jit
+    @jit
     def unproject(self, uv: jax.Array) -> jax.Array:
         """Pixels ``(..., 2)`` -> unit rays ``(..., 3)``, inverting ``theta_d(theta)`` by Newton's method."""
         xy = invert_K(self.K, uv)  # theta_d times the unit direction

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .._cache import jit
 from .._errors import InputError
 from .._pytree import static_field
 from ._common import (
@@ -88,7 +89,7 @@ class OCamCalib(CameraBase):
         """Largest angle from the optical axis (+z) in the field of view, radians (may exceed pi / 2)."""
         return self.lut_theta[-1]
 
-    @jax.jit
+    @jit
     def in_field_of_view(self, points: jax.Array) -> jax.Array:
         """Whether points ``(..., 3)``, the origin excepted, are within ``theta_max`` of the axis.
 
@@ -98,7 +99,7 @@ class OCamCalib(CameraBase):
         rho = jnp.hypot(x, y)
         return (jnp.arctan2(rho, z) < self.theta_max) & (rho + jnp.abs(z) > 0)
 
-    @jax.jit
+    @jit
     def project(self, points: jax.Array) -> jax.Array:
         """Points ``(..., 3)`` -> pixels ``(..., 2)``; beyond the field of view, clamped to ``r_max``."""
         x, y, z = points[..., 0], points[..., 1], points[..., 2]
@@ -146,7 +147,7 @@ class OCamCalib(CameraBase):
         col = e * x_sensor + y_sensor + self.center[1]
         return jnp.stack([col, row], axis=-1)
 
-    @jax.jit
+    @jit
     def unproject(self, uv: jax.Array) -> jax.Array:
         """Pixels ``(..., 2)`` -> unit rays ``(..., 3)``: OCamCalib's ``cam2world``, in our frame."""
         c, d, e = self.affine

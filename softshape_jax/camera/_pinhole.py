@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import jit
 from .._pytree import static_field
 from ._common import (
     CameraBase,
@@ -52,7 +53,7 @@ class Pinhole(CameraBase):
         return jnp.stack([x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
                           y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], axis=-1)
 
-    @jax.jit
+    @jit
     def in_field_of_view(self, points: jax.Array) -> jax.Array:
         """Whether points ``(..., 3)`` are in front (``z > 0``) where the radial distortion increases."""
         z = points[..., 2]
@@ -62,14 +63,14 @@ class Pinhole(CameraBase):
         # d/dr [r (1 + k1 r^2 + k2 r^4 + k3 r^6)] as a function of s = r^2
         return front & increasing_up_to(lambda s: 1 + s * (3 * k1 + s * (5 * k2 + s * 7 * k3)), r2)
 
-    @jax.jit
+    @jit
     def project(self, points: jax.Array) -> jax.Array:
         """Points ``(..., 3)`` -> pixels ``(..., 2)``, exactly ``cv2.projectPoints`` (with the skew added)."""
         z = points[..., 2:]
         z = jnp.where(z == 0, 1.0, z)  # as OpenCV: a point in the focal plane is divided by 1
         return apply_K(self.K, self._distort(points[..., :2] / z))
 
-    @jax.jit
+    @jit
     def unproject(self, uv: jax.Array) -> jax.Array:
         """Pixels ``(..., 2)`` -> unit rays ``(..., 3)``, undistorting by Newton's method on the 2x2 map."""
         distorted = invert_K(self.K, uv)

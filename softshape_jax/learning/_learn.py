@@ -22,6 +22,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from .._cache import jit
 from .._errors import InputError, check_fields
 from ..evaluation import tracked_tips
 from ..io import Dataset, load_dataset
@@ -328,7 +329,7 @@ def _penalty(raw, layout, gram, weight):
     return weight * roughness(orthonormal_weights(raw, layout, gram))
 
 
-_penalty_and_gradient = jax.jit(jax.value_and_grad(_penalty), static_argnames=("layout",))
+_penalty_and_gradient = jit(jax.value_and_grad(_penalty), static_argnames=("layout",))
 
 
 def _optimizer(config: LearnConfig) -> optax.GradientTransformation:
@@ -497,7 +498,7 @@ def _final_losses(history: list[dict]) -> dict:
     return {"train": best.get("train"), "validation": best.get("validation"), "best_step": best.get("step")}
 
 
-@jax.jit
+@jit
 def _tip_positions(model, coefficients: jax.Array) -> jax.Array:
     """Tip positions ``(B, 3)`` of coefficients ``(B, n)`` from an identity base."""
     return jax.vmap(poses_single, in_axes=(None, 0, None))(model, coefficients, jnp.eye(4))[:, -1, :3, 3]

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .._cache import jit
 from ..model import FrameData, ShapeModel, poses_single
 from ..reconstruction import lift_matrix, objective_residual, strain_prior_factor
 from ..solve import ImplicitAdjoint, SolverOptions, levenberg_marquardt, robust_loss
@@ -88,7 +89,7 @@ def _masked_sum(values: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.sum(jnp.where(mask > 0, jnp.where(jnp.isfinite(values), values, 0.0), 0.0) * mask)
 
 
-@functools.partial(jax.jit, static_argnames=("layout", "loss", "target", "adjoint"))
+@functools.partial(jit, static_argnames=("layout", "loss", "target", "adjoint"))
 def solved_loss(raw, previous_raw, starts, chunk: Chunk, gram, max_iterations, *, layout: BasisLayout, loss: str,
                 target: str, adjoint: ImplicitAdjoint | None = None):
     """The outer loss of a chunk, summed over its frames, and ``(solutions (B, n), costs (B,), status (B,))``.
@@ -122,12 +123,12 @@ def solved_loss(raw, previous_raw, starts, chunk: Chunk, gram, max_iterations, *
     return value, (solution.x, solution.cost, solution.status)
 
 
-solved_loss_and_gradient = jax.jit(jax.value_and_grad(solved_loss, has_aux=True),
+solved_loss_and_gradient = jit(jax.value_and_grad(solved_loss, has_aux=True),
                                    static_argnames=("layout", "loss", "target", "adjoint"))
 """:func:`solved_loss` and its gradient with respect to ``raw``."""
 
 
-@functools.partial(jax.jit, static_argnames=("layout", "loss"))
+@functools.partial(jit, static_argnames=("layout", "loss"))
 def joint_loss(params, chunk: Chunk, gram, *, layout: BasisLayout, loss: str):
     """The reprojection cost of a chunk at free coefficients, ``params = (raw, L a (B, n))``, summed."""
     raw, scaled = params
@@ -135,7 +136,7 @@ def joint_loss(params, chunk: Chunk, gram, *, layout: BasisLayout, loss: str):
     return _masked_sum(_costs(model, prior, scaled / chunk.model.arm.length_mm, chunk, loss), chunk.mask)
 
 
-joint_loss_and_gradient = jax.jit(jax.value_and_grad(joint_loss), static_argnames=("layout", "loss"))
+joint_loss_and_gradient = jit(jax.value_and_grad(joint_loss), static_argnames=("layout", "loss"))
 
 
 def trapezoid_weights(s_mm: jax.Array) -> jax.Array:
@@ -156,10 +157,10 @@ def projection_residuals(basis_, truth: Truth) -> jax.Array:
     return jnp.sum(observed**2, axis=1) - jnp.sum((observed @ q) ** 2, axis=1)
 
 
-@functools.partial(jax.jit, static_argnames=("layout", "arm"))
+@functools.partial(jit, static_argnames=("layout", "arm"))
 def supervised_loss(raw, truth: Truth, gram, *, layout: BasisLayout, arm):
     """:func:`projection_residuals` of the learned basis of ``raw``, summed over the counted frames."""
     return _masked_sum(projection_residuals(learned_basis(arm, raw, layout, gram), truth), truth.mask)
 
 
-supervised_loss_and_gradient = jax.jit(jax.value_and_grad(supervised_loss), static_argnames=("layout", "arm"))
+supervised_loss_and_gradient = jit(jax.value_and_grad(supervised_loss), static_argnames=("layout", "arm"))

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 
+from .._cache import jit
 from .._errors import InputError
 from ..model import Arm, Basis, CoefficientPrior
 
@@ -143,7 +144,7 @@ def _negative_log_likelihood(kind: str, degree: int, log_lengthscales, log_signa
     return n * jnp.sum(jnp.log(jnp.diag(factor))) + 0.5 * count * jnp.linalg.slogdet(output)[1]
 
 
-@functools.partial(jax.jit, static_argnames=("kind", "degree"))
+@functools.partial(jit, static_argnames=("kind", "degree"))
 def _likelihood_and_gradient(free: jax.Array, x: jax.Array, centred: jax.Array, *, kind: str, degree: int):
     def value(free):
         d = x.shape[1]
@@ -235,7 +236,7 @@ def predict(prior: InputPrior, inputs: jax.Array) -> CoefficientPrior:
     return CoefficientPrior(mean, whitening / jnp.sqrt(variance))
 
 
-@jax.jit
+@jit
 def predict_frames(prior: InputPrior, inputs: jax.Array) -> CoefficientPrior:
     """:func:`predict` of every frame of ``inputs (F, d)``: means ``(F, n)``, factors ``(F, n, n)``."""
     return jax.vmap(predict, in_axes=(None, 0))(prior, inputs)

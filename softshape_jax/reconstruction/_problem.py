@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import jit
 from .._errors import InputError
 from ..camera import Rig, rig_from_base_poses
 from ..model import (
@@ -90,7 +91,7 @@ def _basis_samples(*bases: Basis) -> np.ndarray:
     return np.union1d(np.linspace(0.0, length, BASIS_SAMPLES), np.concatenate([b.knots_mm for b in bases]))
 
 
-@jax.jit  # (one dispatch, not dozens of eager ones: 5 ms of a 100-frame reconstruction's host time)
+@jit  # (one dispatch, not dozens of eager ones: 5 ms of a 100-frame reconstruction's host time)
 def lift_matrix(source: Basis, target: Basis) -> jax.Array:
     """``T (n_target, n_source)`` with ``Phi_target T ~= Phi_source`` in least squares over ``[0, L]``.
 
@@ -103,7 +104,7 @@ def lift_matrix(source: Basis, target: Basis) -> jax.Array:
     return jnp.linalg.pinv(phi_target) @ phi_source
 
 
-@jax.jit
+@jit
 def strain_prior_factor(basis_: Basis) -> jax.Array:
     """Upper-triangular ``R (n, n)`` with ``|R a|^2 = L int_0^L |kappa(s; a)|^2 ds`` (radians squared).
 

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import jit
 from ..model import ShapeModel, make_model, poses_single
 from ..solve import converged, status_words
 from ._summary import FrameSummary
@@ -69,7 +70,7 @@ class Result:
         return _solved_poses(model, self.coefficients, self.base_poses)
 
 
-@jax.jit
+@jit
 def _solved_poses(model: ShapeModel, coefficients: jax.Array, base_poses: jax.Array) -> jax.Array:
     """:meth:`Result.poses` as one compiled program (op by op, it compiled some twenty small ones in every
     process, about 3 s of a warm ``softshape reconstruct``)."""

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import jit
 from .._errors import InputError
 from ..camera import Rig
 from ..model import Basis, CoefficientPrior, FrameData, num_views
@@ -44,7 +45,7 @@ class Estimate(NamedTuple):
     recovered: bool
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))
+@functools.partial(jit, static_argnames=("max_iterations", "loss"))
 def track_step(problem: Problem, previous: jax.Array, frame: FrameData, *, max_iterations: int,
                loss: str) -> tuple[jax.Array, FrameSummary]:
     """One tracking step: solve ``frame`` from ``previous`` coefficients; returns (next start, summary)."""
@@ -54,7 +55,7 @@ def track_step(problem: Problem, previous: jax.Array, frame: FrameData, *, max_i
     return jnp.where(converged(summary.status), solution.x, previous), summary
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations", "loss"))
+@functools.partial(jit, static_argnames=("max_iterations", "loss"))
 def _track_frames(problem: Problem, initial: jax.Array, frames: FrameData, *, max_iterations: int, loss: str):
     def advance(previous, frame):
         return track_step(problem, previous, frame, max_iterations=max_iterations, loss=loss)
@@ -149,8 +150,8 @@ class Tracker:
                 frame = frame._replace(coefficient_prior=predict(input_prior, input_values))
             return track_step(problem, previous, frame, max_iterations=max_iterations, loss=config.loss)
 
-        self._step = jax.jit(advance)
-        self._predict = jax.jit(predict)
+        self._step = jit(advance)
+        self._predict = jit(predict)
         if recover:
             self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan), self._no_inputs())  # compile now
 

@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from .._cache import jit
 from .._errors import InputError, check_fields
 from ..camera import ocamcalib_from_polynomial, write_ocamcalib
 from ..geometry import integrate, make_grid, se3_exp
@@ -240,7 +241,7 @@ def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
     def strain(s, bend, twist, direction):
         return true_strain(s, bend, twist, arm.length_mm, config.out_of_plane, config.profile, direction)
 
-    @jax.jit
+    @jit
     def shape(bend, twist, direction, transform):
         poses = transform @ integrate(lambda s: strain(s, bend, twist, direction), jnp.asarray(base_pose), grid,
                                       "magnus4")
