@@ -68,6 +68,9 @@ class _Compiled:
         if self._tuned is not None and not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
             try:
                 return self._tuned(*args, **kwargs)
+            except ValueError as error:  # traced into another program, from constant arguments (``eval_shape``)
+                if "top-level" not in str(error):
+                    raise
             except jax.errors.JaxRuntimeError as error:
                 if "compile option" not in str(error):
                     raise

@@ -52,6 +52,8 @@ def test_a_program_traced_into_another_compiles_with_it():
     assert float(jax.jit(lambda x: inner(x) + 1.0)(X)) == 37.0
     np.testing.assert_allclose(jax.grad(inner)(X), 3.0 * X**2)
     np.testing.assert_allclose(jax.vmap(inner)(X[:, None]), X**3)
+    assert jax.eval_shape(lambda: inner(X)).shape == ()  # traced, though from constant arguments
+    assert float(jax.jit(lambda: inner(X))()) == 36.0
 
 
 def test_static_arguments_and_methods():

@@ -475,7 +475,7 @@ def test_grid_search_brackets_a_constant_strain_shape(rig, twist_rad, bend_rad):
     truth = np.array([twist_rad, bend_rad]) / length
     pixels = forward(problem.constant_model, truth, dataset.base_pose).pixels[:-1]
     frames = frames._replace(pixels=np.broadcast_to(pixels, frames.pixels.shape))
-    starts, zero_cost = reconstruction.grid_search(problem, dataset.base_pose, frames, count=2, loss="linear")
+    starts, _, zero_cost = reconstruction.grid_search(problem, dataset.base_pose, frames, count=2, loss="linear")
     grid = np.asarray(problem.constant_grid)
     spacing = np.max(np.diff(np.unique(grid[:, 0])))
     assert np.all(np.abs(np.asarray(starts)[:, 0] - truth) <= 0.5 * spacing + 1e-12)
@@ -483,6 +483,30 @@ def test_grid_search_brackets_a_constant_strain_shape(rig, twist_rad, bend_rad):
     zero_residual = reconstruction.objective_residual(jnp.zeros(2), (problem.constant_model, problem.constant_prior,
                                                                      first))
     np.testing.assert_allclose(zero_cost, 0.5 * np.sum(np.asarray(zero_residual) ** 2), rtol=1e-10)
+
+
+def test_the_grid_minima_left_unsolved_would_have_seeded_nothing(rig):
+    """Stage 1 solves a further grid minimum only within ``GRID_COST_RATIO`` of the frame's cheapest. On the
+    10 x 10 set most second minima are left out; solved anyway, every one of them ends costlier than
+    ``SEED_COST_RATIO`` times the frame's cheapest (so it would have been dropped, seeding nothing)."""
+    from softshape_jax.reconstruction._seeding import SEED_COST_RATIO, STAGE1_ITERATIONS
+
+    dataset = rig["dataset"]
+    problem, frames = reconstruction.make_problem(dataset, "pwc2", ReconstructConfig())
+    starts, minimum_cost, _ = reconstruction.grid_search(problem, dataset.base_pose, frames, count=2,
+                                                          loss="linear")
+    starts, minimum_cost = np.asarray(starts), np.asarray(minimum_cost)
+    solved = reconstruction.solved_minima(minimum_cost)
+    left_out = np.flatnonzero(~solved[:, 1] & np.isfinite(minimum_cost[:, 1]))
+    assert solved[:, 0].all() and left_out.size > FRAMES // 2
+    part = jax.tree_util.tree_map(lambda x: np.asarray(x)[left_out], frames)
+
+    def stage1_cost(which):
+        return np.asarray(reconstruction.solve_batch(problem.constant_model, problem.constant_prior, problem.options,
+                                                     starts[left_out, which], part, STAGE1_ITERATIONS,
+                                                     loss="linear").cost)
+
+    assert np.all(stage1_cost(1) > SEED_COST_RATIO * stage1_cost(0))
 
 
 def test_second_dataset_of_the_same_shape_does_not_recompile(batch, simulated_rig):

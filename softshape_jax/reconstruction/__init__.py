@@ -56,7 +56,7 @@ from ._problem import (
 )
 from ._reconstruct import check_contour_cost, reconstruct, solve_frames, with_extraction
 from ._result import Result
-from ._seeding import grid_search, screen, seeds
+from ._seeding import grid_search, screen, seeds, solved_minima
 from ._summary import FrameSummary, summarise, summarise_batch
 from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
@@ -68,5 +68,5 @@ __all__ = ["BatchPolicy", "COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE
            "join_processes", "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate",
            "objective_and_tip", "objective_residual", "placed", "predict", "predict_frames", "reconstruct",
            "reconstruct_on_device", "reconstruct_sequence", "save_prior", "screen", "seeds", "solve_batch",
-           "solve_frames", "solve_in_slots", "strain_prior_factor", "summarise", "summarise_batch", "track_step",
-           "with_extraction"]
+           "solve_frames", "solve_in_slots", "solved_minima", "strain_prior_factor", "summarise", "summarise_batch",
+           "track_step", "with_extraction"]

@@ -90,21 +90,22 @@ def with_rows(whole: Any, index: np.ndarray, part: Any) -> Any:
 
 
 def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_iterations: int, *,
-                   slot: int, loss: str, sharding: Any = None) -> Solution:
-    """The target-basis solve of ``P`` problems ``starts (P, n)``, ``frames (P, ...)``, ``slot`` at a time
-    (each slot spread over ``sharding``'s devices, when given).
+                   slot: int, loss: str, sharding: Any = None, constant: bool = False) -> Solution:
+    """The target-basis solve (with ``constant``, the constant-strain basis's) of ``P`` problems
+    ``starts (P, n)``, ``frames (P, ...)``, ``slot`` at a time (each slot spread over ``sharding``'s devices, when
+    given).
 
     Every call has the same shape, so one compiled program serves the screening, the final solve and its
     stragglers. All slots are dispatched before any result is read, so Python overlaps the computation.
     Returns numpy arrays.
     """
     count = starts.shape[0]
+    model, prior = (problem.constant_model, problem.constant_prior) if constant else (problem.model, problem.prior)
     pending = []
     for begin in range(0, count, slot):
         part = placed(jax.tree_util.tree_map(lambda x, b=begin: padded(x[b:b + slot], slot), (starts, frames)),
                       sharding)
-        pending.append(solve_batch(problem.model, problem.prior, problem.options, *part, max_iterations,
-                                   loss=loss))
+        pending.append(solve_batch(model, prior, problem.options, *part, max_iterations, loss=loss))
     return jax.tree_util.tree_map(lambda *parts: np.concatenate(parts)[:count], *fetched(pending))
 
 

@@ -49,14 +49,14 @@ def reconstruct_on_device(problem: Problem, base_pose: jax.Array, frames: FrameD
         straggler_slot: problems per call of the stragglers' rounds (at most ``B``).
     """
     count = frames.pixels.shape[0]
-    starts, zero_cost = grid_search(problem, base_pose, frames, count=lifts, loss=loss)
+    starts, minimum_cost, zero_cost = grid_search(problem, base_pose, frames, count=lifts, loss=loss)
     repeated = jax.tree_util.tree_map(lambda x: jnp.repeat(x, lifts, axis=0),
                                       frames._replace(coefficient_prior=None))
     stage1 = solve_batch(problem.constant_model, problem.constant_prior, problem.options,
                          starts.reshape(count * lifts, -1), repeated, jnp.minimum(max_iterations, STAGE1_ITERATIONS),
                          loss=loss)
     seeds, distinct = candidates(problem, stage1.cost.reshape(count, lifts), stage1.x.reshape(count, lifts, -1),
-                                 zero_cost, frames.coefficient_prior)
+                                 zero_cost, minimum_cost, frames.coefficient_prior)
     start = _screened(problem, frames, seeds, distinct, max_iterations, loss=loss)
     first = jnp.minimum(max_iterations, first_round)
     solution = solve_batch(problem.model, problem.prior, problem.options, start, frames, first, loss=loss)

@@ -21,7 +21,7 @@ import numpy as np
 from .._cache import persistent_jit
 from ..model import FrameData, compared, contour_pixels, edge_pixels, num_views, poses_single
 from ..solve import robust_loss
-from ._batching import fetched, placed, rows, solve_batch, solve_in_slots
+from ._batching import fetched, placed, rows, solve_in_slots
 from ._problem import CONSTANT_GRID_POINTS, Problem
 
 STAGE1_ITERATIONS = 3
@@ -38,14 +38,23 @@ SEED_COST_RATIO = 4.0
 """A constant-strain minimum costlier than this times the frame's cheapest seeds nothing (measured on three
 simulated 100-frame sets: a second minimum never ended cheaper than the first; where it survives this test it is a
 near tie, like a mirrored shape)."""
+GRID_COST_RATIO = 30.0
+"""A further minimum of the grid costlier than this times the frame's cheapest is not solved in constant strain
+(it seeds nothing). Measured on five simulated 100-frame sets x ``pwc2``, ``poly2``, ``pwc3``: not solving those
+above 10x or 30x left every final cost as it was; 52-65 frames of 100 have their second grid minimum above 30x,
+27-40 have none, 6-11 have one to solve."""
+STAGE1_SPARE = 0.25
+"""Lanes of the constant-strain solve for the further minima, as a share of ``frames x (lifts - 1)``: the solve
+is one compiled width per chunk (frames plus these), and more minima than fit take another call."""
 
 
 @persistent_jit(static_argnames=("count", "loss"))
 def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, *, count: int,
-                 loss: str) -> tuple[jax.Array, jax.Array]:
+                 loss: str) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Each frame's ``count`` cheapest local minima of the constant-strain objective on the search grid
-    (``constant_strain_grid``; no neighbour, diagonals included, is cheaper), cheapest first, as strains
-    ``(B, count, C)`` (a frame with fewer minima repeats its cheapest), and the objective at zero strain ``(B,)``.
+    (``constant_strain_grid``; no neighbour, diagonals included, is cheaper), cheapest first: their strains
+    ``(B, count, C)`` and objective ``(B, count)`` (a frame with fewer minima repeats its cheapest, at an infinite
+    cost), and the objective at zero strain ``(B,)``.
 
     The frames ``(B, ...)`` share ``base_pose (4, 4)``, so the grid costs one forward pass per point, none per frame.
     """
@@ -86,8 +95,22 @@ def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, *, co
         picks.append(jnp.argmin(ranked, axis=1))
         ranked = ranked.at[jnp.arange(frame_count), picks[-1]].set(jnp.inf)
     index = jnp.stack(picks, axis=1)
-    found = jnp.isfinite(jnp.take_along_axis(jnp.where(minimum.reshape(frame_count, -1), costs, jnp.inf), index, 1))
-    return grid[jnp.where(found, index, index[:, :1])], costs[:, grid.shape[0] // 2]
+    found = jnp.take_along_axis(jnp.where(minimum.reshape(frame_count, -1), costs, jnp.inf), index, 1)
+    found = jnp.where(jnp.isfinite(found), found, jnp.inf)
+    return grid[jnp.where(jnp.isfinite(found), index, index[:, :1])], found, costs[:, grid.shape[0] // 2]
+
+
+def solved_minima(minimum_cost: Any) -> Any:
+    """Which grid minima ``(B, lifts)`` (their costs, from :func:`grid_search`) the constant-strain stage solves:
+    each frame's cheapest, and the others within ``GRID_COST_RATIO`` of it (numpy or jax)."""
+    return (minimum_cost <= GRID_COST_RATIO * minimum_cost[:, :1]) | (np.arange(minimum_cost.shape[1]) == 0)
+
+
+def stage1_lanes(frames: int, lifts: int, devices: int = 1) -> int:
+    """Problems per call of the constant-strain solve of ``frames`` frames: one lane per frame and
+    ``STAGE1_SPARE`` of the further minima, a whole number per device."""
+    spare = -(-int(np.ceil(STAGE1_SPARE * (lifts - 1) * frames)) // devices) * devices
+    return frames + spare
 
 
 def _coarse_contour_cost(model, grid: jax.Array, base_pose: jax.Array, frames: FrameData) -> jax.Array:
@@ -123,40 +146,46 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
 
     The constant-strain objective is evaluated on a grid (``constant_strain_grid``: a forward pass per grid
     point, shared by the frames with the same base pose); each frame's ``lifts`` cheapest local minima of the grid
-    are solved in constant strain (``B * lifts`` problems; they only seed stage 2, so they stop early) and lifted
-    into the target basis, and zero strain (the prior's minimum, which wins on some near-straight frames) is
-    added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is not distinct. A frame with a
-    coefficient prior adds its mean last (distinct where the prior is not zero). The compiled calls spread their
-    frames over ``sharding``'s devices where the frames divide among them.
+    (those :func:`solved_minima` keeps, ``stage1_lanes`` at a time) are solved in constant strain (they only seed
+    stage 2, so they stop early) and lifted into the target basis, and zero strain (the prior's minimum, which
+    wins on some near-straight frames) is added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is
+    not distinct. A frame with a coefficient prior adds its mean last (distinct where the prior is not zero). The
+    compiled calls spread their frames over ``sharding``'s devices where the frames divide among them.
     """
     count, grid = frames.pixels.shape[0], np.asarray(problem.constant_grid)
-    starts, zero_cost = np.empty((count, lifts, grid.shape[1]), grid.dtype), np.empty(count, grid.dtype)
+    starts, minimum_cost = np.empty((count, lifts, grid.shape[1]), grid.dtype), np.empty((count, lifts), grid.dtype)
+    zero_cost = np.empty(count, grid.dtype)
     for pose, members in base_pose_groups(frames):
-        starts[members], zero_cost[members] = fetched(grid_search(problem, pose,
-                                                                   placed(rows(frames, members), sharding),
-                                                                   count=lifts, loss=loss))
+        starts[members], minimum_cost[members], zero_cost[members] = fetched(
+            grid_search(problem, pose, placed(rows(frames, members), sharding), count=lifts, loss=loss))
+    frame_of, minimum_of = np.nonzero(solved_minima(minimum_cost))
     # The coefficient prior is on the target basis's coefficients: the constant-strain stage goes without it.
-    repeated = jax.tree_util.tree_map(lambda x: np.repeat(x, lifts, axis=0), frames._replace(coefficient_prior=None))
-    stage1 = solve_batch(problem.constant_model, problem.constant_prior, problem.options,
-                          *placed((starts.reshape(count * lifts, -1), repeated), sharding),
-                          min(max_iterations, STAGE1_ITERATIONS), loss=loss)
-    cost, reached = fetched((stage1.cost, stage1.x))
-    return fetched(candidates(problem, cost.reshape(count, lifts), reached.reshape(count, lifts, -1), zero_cost,
-                              frames.coefficient_prior))
+    constant_frames = rows(frames._replace(coefficient_prior=None), frame_of)
+    lanes = stage1_lanes(count, lifts, 1 if sharding is None else sharding.mesh.size)
+    stage1 = solve_in_slots(problem, starts[frame_of, minimum_of], constant_frames,
+                            min(max_iterations, STAGE1_ITERATIONS), slot=lanes, loss=loss, sharding=sharding,
+                            constant=True)
+    cost, reached = np.full((count, lifts), np.inf), starts.copy()
+    cost[frame_of, minimum_of], reached[frame_of, minimum_of] = stage1.cost, stage1.x
+    return fetched(candidates(problem, cost, reached, zero_cost, minimum_cost, frames.coefficient_prior))
 
 
 @persistent_jit
-def candidates(problem: Problem, cost: jax.Array, reached: jax.Array, zero_cost: jax.Array,
+def candidates(problem: Problem, cost: jax.Array, reached: jax.Array, zero_cost: jax.Array, minimum_cost: jax.Array,
                coefficient_prior: Any) -> tuple[jax.Array, jax.Array]:
     """The target-basis seeds ``(B, K, n)`` and which are distinct ``(B, K)`` from the constant-strain solves'
-    costs ``(B, lifts)`` and strains ``(B, lifts, C)``, the objective at zero strain ``(B,)`` and the frames'
-    coefficient prior (or None): cheapest first, zero strain, then the prior's mean (see :func:`seeds`)."""
+    costs ``(B, lifts)`` and strains ``(B, lifts, C)``, the objective at zero strain ``(B,)``, the grid minima's
+    costs ``(B, lifts)`` (a minimum :func:`solved_minima` leaves out seeds nothing) and the frames' coefficient
+    prior (or None): cheapest first, zero strain, then the prior's mean (see :func:`seeds`)."""
+    solved = solved_minima(minimum_cost)
+    cost = jnp.where(solved, cost, jnp.inf)
     order = jnp.argsort(jnp.where(jnp.isfinite(cost), cost, jnp.inf), axis=1)
     best = jnp.take_along_axis(reached, order[..., None], axis=1)
     constant = jnp.concatenate([best, jnp.zeros_like(best[:, :1])], axis=1)  # (B, K, C), zero strain last
     gap = jnp.max(jnp.abs(constant[:, :, None] - constant[:, None, :]), axis=-1) * problem.model.arm.length_mm
     earlier = jnp.tril(jnp.ones(gap.shape[1:], dtype=bool), k=-1)
-    distinct = ~jnp.any((gap <= SEED_TOLERANCE) & earlier, axis=2)
+    seeded = jnp.concatenate([jnp.take_along_axis(solved, order, axis=1), jnp.ones_like(solved[:, :1])], axis=1)
+    distinct = ~jnp.any((gap <= SEED_TOLERANCE) & earlier & seeded[:, None, :], axis=2) & seeded
     # Seeds whose constant-strain cost (zero strain's is on the grid) is far above the best are dropped.
     seed_cost = jnp.concatenate([jnp.take_along_axis(cost, order, axis=1), zero_cost[:, None]], axis=1)
     distinct = distinct.at[:, 1:].set(distinct[:, 1:] & (seed_cost[:, 1:] <= SEED_COST_RATIO * seed_cost[:, :1]))
