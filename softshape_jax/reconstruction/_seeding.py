@@ -95,9 +95,10 @@ def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, *, co
         picks.append(jnp.argmin(ranked, axis=1))
         ranked = ranked.at[jnp.arange(frame_count), picks[-1]].set(jnp.inf)
     index = jnp.stack(picks, axis=1)
-    found = jnp.take_along_axis(jnp.where(minimum.reshape(frame_count, -1), costs, jnp.inf), index, 1)
-    found = jnp.where(jnp.isfinite(found), found, jnp.inf)
-    return grid[jnp.where(jnp.isfinite(found), index, index[:, :1])], found, costs[:, grid.shape[0] // 2]
+    minimum_cost = jnp.take_along_axis(jnp.where(minimum.reshape(frame_count, -1), costs, jnp.inf), index, 1)
+    found = jnp.isfinite(minimum_cost)
+    return (grid[jnp.where(found, index, index[:, :1])], jnp.where(found, minimum_cost, jnp.inf),
+            costs[:, grid.shape[0] // 2])
 
 
 def solved_minima(minimum_cost: Any) -> Any:
