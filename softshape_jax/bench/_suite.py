@@ -23,11 +23,12 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
   ``peer_<name>_worst_relative_cost`` (the largest ``(ours - peer) /
   peer``), ``peer_<name>_mean_cost`` and ``peer_<name>_package_mean_cost`` (on the peer's frames; see ``_peers``).
 - ``size_<B>_ms_per_frame``, ``size_<B>_frames_per_s``, ``size_<B>_peak_mb_per_frame``: batches of ``B`` frames
-  (the 100 tiled), up to what the memory allows, timed by the median of the repeats (one run from 10^4 frames on:
-  the same statistic at every size, where the best of five against one run made 10^3 look faster); the last is
-  the growth of the process's peak resident memory over the sweep's start, per frame. ``size_flatness`` is the
-  spread (max / min - 1) of the time per frame from 10^3 frames on. ``size_<B>_device_ms_per_frame`` (up to
-  ``DEVICE_PROGRAM_MAX_SIZE`` frames): the same batch as one device program, the policy's other path.
+  (the 100 tiled), up to what the memory allows, timed by the median of the repeats, and from 10^3 frames on by
+  the median of ``FLATNESS_ROUNDS`` runs taken in turns (every size once a round: a slow minute of a shared machine
+  falls on every size alike); the last is the growth of the process's peak resident memory over the sweep's start,
+  per frame. ``size_flatness`` is the spread (max / min - 1) of the time per frame from 10^3 frames on.
+  ``size_<B>_device_ms_per_frame`` (up to ``DEVICE_PROGRAM_MAX_SIZE`` frames): the same batch as one device
+  program, the policy's other path.
 - ``steps_<integrator>_<steps>_ms``, ``..._tip_mm``, ``..._integration_mm``: ``poly2`` (a smooth basis: a
   piecewise-constant one is integrated exactly by every rule) by each integrator and step count, warm batch time,
   mean tip error against the simulator's truth, and mean tip distance from the same coefficients integrated by
@@ -80,6 +81,10 @@ INTEGRATORS = ("poe", "magnus2", "magnus4")
 STEPS = (10, 20, 50, 100, 200)
 SHARDED_DEVICES = 4
 DEVICE_PROGRAM_MAX_SIZE = 10_000
+FLATNESS_ROUNDS = 3
+"""Runs of each batch size from 10^3 frames on, in turns, whose median ``size_flatness`` compares (measured: a
+single run of 10^4 frames read 0.306 ms per frame in a sweep whose 10^3 and 10^5 read 0.208 and 0.247; the best
+of five at 10^3 against single runs had read 33 % where runs in turns read 0.30-0.33 against 0.30-0.31)."""
 """Largest batch of the scaling sweep also timed as one device program (``BatchPolicy(device_program=True)``)."""
 
 
@@ -275,6 +280,9 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
     count = frames.pixels.shape[0]
     per_frame_bytes = sum(np.asarray(leaf).nbytes for leaf in frames[:4]) / count
     floor = _peak_rss_bytes()
+    settings = dict(arm=dataset.arm, camera=dataset.camera, markers_s_mm=dataset.markers_s_mm,
+                    base_pose=dataset.base_pose)
+    per_frame, in_turns = {}, []  # ms per frame by size; the sizes the flatness compares, with their frames
     for size in sizes:
         chunk, slot = config.batching.sizes(size)
         needed = memory_estimate(problem, chunk, slot) + 4 * size * per_frame_bytes
@@ -284,21 +292,26 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
             break
         tiled = np.arange(size) % count
         observations = np.where(np.asarray(dataset.observed)[tiled][..., None], dataset.observations[tiled], np.nan)
-        settings = dict(arm=dataset.arm, camera=dataset.camera, markers_s_mm=dataset.markers_s_mm,
-                        base_pose=dataset.base_pose)
         # Sizes with the same chunk and slot make calls of the same shapes (chunks padded): compiled once.
         compiled = any(config.batching.sizes(s) == (chunk, slot) for s in sizes[:sizes.index(size)])
         timing = dict(compiled=compiled, statistic=statistics.median)
-        milliseconds, _ = batch_ms(observations, basis, repeats if size <= 1000 else 1, **timing, **settings)
-        metrics.update({f"size_{size}_ms_per_frame": milliseconds / size, f"size_{size}_frames_per_s":
-                        1e3 * size / milliseconds,
-                        f"size_{size}_peak_mb_per_frame": max(_peak_rss_bytes() - floor, 0) / 1e6 / size})
+        milliseconds, _ = batch_ms(observations, basis, repeats if size < 1000 else 1, **timing, **settings)
+        per_frame[size] = [milliseconds / size]
+        if size >= 1000:
+            in_turns.append((size, observations))
+        metrics[f"size_{size}_peak_mb_per_frame"] = max(_peak_rss_bytes() - floor, 0) / 1e6 / size
         if size <= DEVICE_PROGRAM_MAX_SIZE:  # the policy's other path, for the crossover
             on_device = dataclasses.replace(config.batching, device_program=True)
             milliseconds, _ = batch_ms(observations, basis, repeats if size <= 1000 else 1, batching=on_device,
                                        **timing, **settings)
             metrics[f"size_{size}_device_ms_per_frame"] = milliseconds / size
-    large = [metrics[f"size_{s}_ms_per_frame"] for s in sizes if s >= 1000 and f"size_{s}_ms_per_frame" in metrics]
+    for _ in range(FLATNESS_ROUNDS - 1):
+        for size, observations in in_turns:
+            per_frame[size].append(batch_ms(observations, basis, 1, compiled=True, **settings)[0] / size)
+    for size, values in per_frame.items():
+        metrics[f"size_{size}_ms_per_frame"] = statistics.median(values)
+        metrics[f"size_{size}_frames_per_s"] = 1e3 / statistics.median(values)
+    large = [metrics[f"size_{size}_ms_per_frame"] for size, _ in in_turns]
     if len(large) > 1:
         metrics["size_flatness"] = max(large) / min(large) - 1.0
     return metrics, notes
