@@ -309,8 +309,8 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
         for size, observations in in_turns:
             per_frame[size].append(batch_ms(observations, basis, 1, compiled=True, **settings)[0] / size)
     for size, values in per_frame.items():
-        metrics[f"size_{size}_ms_per_frame"] = statistics.median(values)
-        metrics[f"size_{size}_frames_per_s"] = 1e3 / statistics.median(values)
+        milliseconds = statistics.median(values)
+        metrics[f"size_{size}_ms_per_frame"], metrics[f"size_{size}_frames_per_s"] = milliseconds, 1e3 / milliseconds
     large = [metrics[f"size_{size}_ms_per_frame"] for size, _ in in_turns]
     if len(large) > 1:
         metrics["size_flatness"] = max(large) / min(large) - 1.0
