@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from softshape_jax.solve import SolverOptions, Status, levenberg_marquardt
+from softshape_jax.solve import SolverOptions, Status, levenberg_marquardt, levenberg_marquardt_batch
 
 GTOL, FTOL, XTOL, MAX_ITERATIONS, NON_FINITE = (Status.GTOL, Status.FTOL, Status.XTOL, Status.MAX_ITERATIONS,
                                                 Status.NON_FINITE)
@@ -38,6 +38,30 @@ def test_batched_solutions_match_scipy_trf_costs():
                             method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
         assert float(ours.cost[k]) <= ref.cost * (1 + 1e-6)
         np.testing.assert_allclose(np.asarray(ours.x[k]), ref.x, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_the_batch_solver_returns_what_vmap_of_the_single_one_does(dtype):
+    # Problems that stop at different steps (one capped), a shared part of the data (the times) and a robust loss.
+    truths, datas = zip(*(_data(seed) for seed in range(6)), strict=True)
+    times, values = jnp.asarray(T, dtype), jnp.stack([d[1] for d in datas]).astype(dtype)
+    x0 = jnp.asarray(np.stack(truths) * np.linspace(0.5, 0.9, 6)[:, None], dtype)
+    options = SolverOptions(ftol=1e-6, xtol=1e-6, gtol=1e-6) if dtype == jnp.float32 else SolverOptions()
+
+    def residual(x, data):
+        t, y = data
+        return _exp_model(x, (t, y)), x[:2] ** 2
+
+    settings = dict(max_iterations=12, loss="huber", with_outputs=True)
+    single = jax.jit(jax.vmap(lambda x, y: levenberg_marquardt(residual, x, (times, y), options, **settings)))
+    batch = jax.jit(lambda x, y: levenberg_marquardt_batch(residual, x, (times, y), options, data_axes=(None, 0),
+                                                           **settings))
+    expected, found = single(x0, values), batch(x0, values)
+    assert len(set(np.asarray(expected.iterations).tolist())) > 1  # (the problems do stop at different steps)
+    assert found.x.dtype == dtype and found.x.shape == (6, 4) and found.outputs_jacobian.shape == (6, 2, 4)
+    for name, want, got in zip(expected._fields, expected, found, strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12 if dtype == jnp.float64 else 1e-5,
+                                   atol=0, err_msg=name)
 
 
 def test_rosenbrock_converges_from_the_classic_start():

@@ -12,7 +12,7 @@ from jax.experimental import multihost_utils
 
 from .._cache import persistent_jit
 from ..model import FrameData, ShapeModel
-from ..solve import Solution, SolverOptions, Status, levenberg_marquardt
+from ..solve import Solution, SolverOptions, Status, levenberg_marquardt_batch
 from ._config import BatchPolicy
 from ._problem import Problem, objective_and_tip
 
@@ -25,11 +25,9 @@ def solve_batch(model: ShapeModel, prior: jax.Array, options: SolverOptions, sta
 
     The iteration cap is traced, so the short screening solves and the final solve are one compiled program.
     """
-    def single(x0, frame):
-        return levenberg_marquardt(objective_and_tip, x0, (model, prior, frame), options,
-                                   max_iterations=max_iterations, loss=loss, with_outputs=True)
-
-    return jax.vmap(single)(starts, frames)
+    return levenberg_marquardt_batch(objective_and_tip, starts, (model, prior, frames), options,
+                                     data_axes=(None, None, 0), max_iterations=max_iterations, loss=loss,
+                                     with_outputs=True)
 
 
 def padded(x: np.ndarray, size: int) -> np.ndarray:

@@ -1,17 +1,29 @@
 """Stage: solve. Batched, differentiable Levenberg-Marquardt for small dense least-squares problems.
 
 ``levenberg_marquardt(residual_fn, x0, data, options, *, max_iterations, loss, adjoint)`` solves one problem
-(``vmap`` it for many) and returns a :class:`Solution`; its pieces :func:`init`, :func:`step` and
-:func:`terminate` are public for callers that drive their own loop. Gradients of anything computed from the
-solution flow to ``data`` through the implicit function theorem (:class:`ImplicitAdjoint`).
+(``vmap`` it for many; ``levenberg_marquardt_batch`` solves many at once, traces faster and is not differentiable)
+and returns a :class:`Solution`; its pieces :func:`init`, :func:`step` and :func:`terminate` are public for
+callers that drive their own loop. Gradients of anything computed from the solution flow to ``data`` through the
+implicit function theorem (:class:`ImplicitAdjoint`).
 """
 
 from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
 from ._adjoint import HESSIANS, ImplicitAdjoint
-from ._lm import LMState, Problem, Solution, SolverOptions, init, levenberg_marquardt, step, terminate
+from ._lm import (
+    LMState,
+    Problem,
+    Solution,
+    SolverOptions,
+    init,
+    levenberg_marquardt,
+    levenberg_marquardt_batch,
+    step,
+    terminate,
+)
 from ._losses import LOSSES, check_loss, robust_loss
 from ._status import Status, converged, status_words
 
 __all__ = ["HESSIANS", "LOSSES", "ImplicitAdjoint", "LMState", "Problem", "Solution", "SolverOptions", "Status",
-           "check_loss", "converged", "init", "levenberg_marquardt", "robust_loss", "status_words", "step",
+           "check_loss", "converged", "init", "levenberg_marquardt", "levenberg_marquardt_batch",
+           "robust_loss", "status_words", "step",
            "terminate"]

@@ -303,11 +303,49 @@ def levenberg_marquardt(
     return _solve(problem, adjoint_policy(adjoint), x0, data, options, jnp.asarray(max_iterations))
 
 
+def levenberg_marquardt_batch(
+    residual_fn: Callable[[jax.Array, Any], Any],
+    x0: jax.Array,
+    data: Any,
+    options: SolverOptions | None = None,
+    *,
+    data_axes: Any = 0,
+    max_iterations: int | jax.Array = 100,
+    loss: str = "linear",
+    with_outputs: bool = False,
+) -> Solution:
+    """:func:`levenberg_marquardt` of ``B`` problems at once, ``x0 (B, n)``: the same iterates and
+    :class:`Solution` ``(B, ...)`` as ``vmap``-ping it, in one ``while_loop`` over the batch whose body is the
+    ``vmap`` of :func:`step`, which freezes each problem once it stops.
+
+    ``vmap`` of the per-problem loop traces its body twice (the second time with every state entry batched) and
+    selects each state entry again per problem; this traces it once (measured for the ``pwc2`` reconstruction's
+    solver, 20 problems: 0.9 -> 0.45 s to trace, the same run time and bitwise equal results). Not
+    differentiable: differentiate a ``vmap`` of :func:`levenberg_marquardt`.
+
+    Args:
+        data_axes: ``data``'s batch axes, as ``jax.vmap``'s ``in_axes`` (0: every leaf; None for a shared part).
+        residual_fn, options, max_iterations, loss, with_outputs: as :func:`levenberg_marquardt`.
+    """
+    problem = Problem(residual_fn, check_loss(loss), with_outputs)
+    x0 = floating(x0)
+    options = SolverOptions(*(jnp.asarray(value, x0.dtype) for value in (options or SolverOptions())))
+    max_iterations = jnp.asarray(max_iterations)
+    state = jax.vmap(lambda x, d: init(problem, x, d, options), in_axes=(0, data_axes))(x0, data)
+    advance = jax.vmap(lambda s, d: step(problem, s, d, options, max_iterations), in_axes=(0, data_axes))
+    final = lax.while_loop(lambda s: jnp.any(~terminate(s)), lambda s: advance(s, data), state)
+    return _solution(problem, final)
+
+
+def _solution(problem: Problem, final: LMState) -> Solution:
+    outputs = (final.outputs, final.outputs_jacobian) if problem.with_outputs else (None, None)
+    return Solution(final.x, final.cost, final.residuals, final.jacobian, final.iterations, final.status, *outputs)
+
+
 def _iterate(problem: Problem, x0, data, options: SolverOptions, max_iterations) -> Solution:
     final = lax.while_loop(lambda s: ~terminate(s), lambda s: step(problem, s, data, options, max_iterations),
                            init(problem, x0, data, options))
-    outputs = (final.outputs, final.outputs_jacobian) if problem.with_outputs else (None, None)
-    return Solution(final.x, final.cost, final.residuals, final.jacobian, final.iterations, final.status, *outputs)
+    return _solution(problem, final)
 
 
 def _solve_primal(problem: Problem, adjoint: ImplicitAdjoint, x0, data, options, max_iterations) -> Solution:
