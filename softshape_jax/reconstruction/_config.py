@@ -67,6 +67,9 @@ class BatchPolicy:
             the host between the stages, stragglers gathered on the device ``slot_problems`` at a time) instead of
             the slotted path; None chooses by backend (:meth:`on_device`). Marker costs only: a contour
             cost always takes the slotted path.
+        compile_ahead: on the slotted path of one process, compile the target-basis solver and the summary in a
+            worker thread while the seeds are found (``_ahead``: it saves a cold start a second or more, and does
+            nothing once they are compiled). A group of processes (``jax.distributed``) compiles in turn.
     """
 
     chunk_frames: int = 256
@@ -74,13 +77,14 @@ class BatchPolicy:
     first_round_iterations: int = 6
     shard: bool = True
     device_program: bool | None = None
+    compile_ahead: bool = True
 
     def __post_init__(self):
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
-            if field.name == "shard":
+            if field.name in ("shard", "compile_ahead"):
                 if not isinstance(value, bool):
-                    raise ValueError(f"BatchPolicy.shard must be True or False, got {value!r}")
+                    raise ValueError(f"BatchPolicy.{field.name} must be True or False, got {value!r}")
             elif field.name == "device_program":
                 if value is not None and not isinstance(value, bool):
                     raise ValueError(f"BatchPolicy.device_program must be True, False or None, got {value!r}")

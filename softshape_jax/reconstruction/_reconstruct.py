@@ -11,6 +11,7 @@ from tqdm.auto import tqdm
 
 from .._errors import InputError
 from ..model import Basis, FrameData
+from ._ahead import Ahead, compile_ahead
 from ._batching import fetched, final_solve, padded, placed, rows, with_rows
 from ._config import BatchPolicy, ReconstructConfig, configured
 from ._device import reconstruct_on_device, runs_on_device
@@ -42,19 +43,25 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
         return _solved_on_device(problem, frames, lifts=lifts, first_round=policy.first_round_iterations,
                                  **settings)
 
+    marked = np.any(frames.observed, axis=(1, 2))
+    on_markers = frames if frames.outline is None or not marked.any() else frames._replace(outline=None)
+    # (Not in a group of processes: there the worker's compile of a program spanning them hung the group.)
+    ahead = (compile_ahead(problem, frames, on_markers, **settings) if policy.compile_ahead
+             and jax.process_count() == 1 else Ahead())
+
     def start_of(batch: FrameData) -> np.ndarray:
         candidates, distinct = seeds(problem, batch, max_iterations=max_iterations, loss=loss, lifts=lifts,
                                      sharding=sharding)
+        ahead.solver(batch)
         return screen(problem, batch, candidates, distinct, **settings)
 
-    marked = np.any(frames.observed, axis=(1, 2))
-    if frames.outline is None or not marked.any():
+    if on_markers is frames:
         start = start_of(frames)
     else:
-        on_markers = frames._replace(outline=None)
         start = final_solve(problem, on_markers, start_of(on_markers), policy=policy, **settings).x
         if not marked.all():
             start[~marked] = start_of(rows(frames, np.flatnonzero(~marked)))
+    ahead.solver(frames)
     best = final_solve(problem, frames, start, policy=policy, **settings)
     if frames.outline is not None:
         frames, changed = trimmed(frames, fetched(contour_misfits(problem, *placed((best.x, frames), sharding))))
@@ -62,6 +69,7 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
             again = np.flatnonzero(changed)
             resolved = final_solve(problem, rows(frames, again), best.x[again], policy=policy, **settings)
             best = with_rows(best, again, resolved)
+    ahead.summary()
     return summarise_batch(problem, *placed((best, frames), sharding), loss=loss)
 
 

@@ -1,0 +1,96 @@
+"""The later programs of a cold reconstruction compiled in a worker thread while its first stages run.
+
+A cold reconstruction compiles its programs one after another, as each stage first runs: the grid search, the
+constant-strain solver and the candidates while the seeds are found, then the target-basis solver and the
+summary. XLA compiles without holding Python's lock, so :func:`compile_ahead` traces and compiles the last two
+in a thread of their own meanwhile (measured on 2 cores, 100 ``pwc2`` frames, a cold process: see the README's
+Performance section). Each is compiled for exactly the call the stage makes (the same shapes, dtypes, shardings
+and static arguments), so that call finds it in JAX's cache; a stage first waits for its program
+(:meth:`Ahead.wait`), so that nothing is compiled twice.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
+
+import jax
+import numpy as np
+
+from ..model import FrameData
+from ._batching import padded, placed, solve_batch
+from ._problem import Problem
+from ._summary import summarise_batch
+
+_compiled_ahead: set = set()
+"""Signatures whose programs this process has compiled ahead already (a warm call submits nothing)."""
+_lock = threading.Lock()
+_worker: list[ThreadPoolExecutor] = []
+
+
+class Ahead:
+    """The programs being compiled ahead: the target-basis solver for frames with and without outlines, and the
+    summary. A stage waits for its program before its first call, so that it is not compiled twice."""
+
+    def __init__(self, solvers: dict[bool, Future] | None = None, summary: Future | None = None):
+        self._pending = {**(solvers or {}), "summary": summary}
+
+    def solver(self, frames: FrameData) -> None:
+        """Wait for the solver of frames like ``frames`` (with or without outlines)."""
+        self._wait(frames.outline is not None)
+
+    def summary(self) -> None:
+        """Wait for the summary."""
+        self._wait("summary")
+
+    def _wait(self, key) -> None:
+        # A failure in the worker is not raised here: the stage's own call then compiles its program, and raises
+        # whatever error is really its own.
+        future = self._pending.pop(key, None)
+        if future is not None:
+            future.exception()
+
+
+def compile_ahead(problem: Problem, frames: FrameData, first: FrameData, *, max_iterations: int, slot: int,
+                  loss: str, sharding: Any) -> Ahead:
+    """Start compiling, in the worker thread, what :func:`~softshape_jax.reconstruction.solve_frames` calls for
+    frames ``(B, ...)`` (numpy): the target-basis solver for slots of ``first`` (the frames as they are first
+    solved: ``frames``, or without their outlines where those are fitted after the markers), then of ``frames``
+    where that differs, then the summary. Nothing where this process has compiled them ahead before."""
+    leaves, structure = jax.tree_util.tree_flatten((problem, frames, first))
+    signature = (structure, tuple((np.shape(leaf), getattr(leaf, "dtype", type(leaf))) for leaf in leaves), slot,
+                 loss, repr(sharding))
+    with _lock:
+        if solve_batch._cache_size() == 0:  # JAX's caches were cleared (``jax.clear_caches``): compile anew
+            _compiled_ahead.clear()
+        if signature in _compiled_ahead:
+            return Ahead()
+        _compiled_ahead.add(signature)
+        if not _worker:
+            _worker.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="softshape-compile"))
+    count, n = frames.pixels.shape[0], problem.model.basis.num_coefficients
+    context = contextvars.copy_context()  # (the caller's ``programs_kept``, say)
+
+    def solver(solved: FrameData):
+        starts = np.zeros((slot, n), problem.lift.dtype)
+        part = placed(jax.tree_util.tree_map(lambda x: padded(np.asarray(x)[:slot], slot), (starts, solved)),
+                      sharding)
+        lowered = solve_batch.lower(problem.model, problem.prior, problem.options, *part, max_iterations,
+                                    loss=loss)
+        lowered.compile()
+        return lowered.out_info
+
+    def summary(solution_info):
+        solution = jax.tree_util.tree_map(lambda info: np.zeros((count,) + info.shape[1:], info.dtype),
+                                          solution_info)
+        summarise_batch.lower(problem, *placed((solution, frames), sharding), loss=loss).compile()
+
+    # One worker: on 2 cores a second one, compiling the summary beside the solver, made the whole no faster.
+    worker = _worker[0]
+    solvers = {first.outline is not None: worker.submit(context.run, solver, first)}
+    if frames.outline is not None and first.outline is None:
+        solvers[True] = worker.submit(context.run, solver, frames)
+    last = solvers[frames.outline is not None]
+    return Ahead(solvers, worker.submit(lambda: context.run(summary, last.result())))
