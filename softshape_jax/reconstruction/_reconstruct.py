@@ -30,11 +30,12 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
 
     Four compiled programs, each compiled once per problem shape: the constant-strain grid search, the
     constant-strain solve, the target-basis solve (screening, final solve and stragglers alike) and the
-    summary. With outlines, frames that also have marker edges are solved on their markers first and refined
-    with the contour from there (the contour's nearest-segment matching has local minima far from the solution:
-    measured, seeding the combined cost directly ended two strongly bent frames of 16 in minima 3x costlier);
-    frames without markers are seeded by their outline. A frame whose fit finds contour points hidden (the
-    arm behind its mount: ``_trimming``) is solved once more without them.
+    summary; on a cold start the last two are compiled in a worker thread while the seeds are found
+    (``BatchPolicy.compile_ahead``, ``_ahead``). With outlines, frames that also have marker edges are solved on
+    their markers first and refined with the contour from there (the contour's nearest-segment matching has local
+    minima far from the solution: measured, seeding the combined cost directly ended two strongly bent frames of
+    16 in minima 3x costlier); frames without markers are seeded by their outline. A frame whose fit finds contour
+    points hidden (the arm behind its mount: ``_trimming``) is solved once more without them.
     """
     sharding = policy.sharding()
     settings = dict(max_iterations=max_iterations, slot=policy.sizes(frames.pixels.shape[0])[1], loss=loss,
