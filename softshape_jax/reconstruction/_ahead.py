@@ -6,7 +6,7 @@ summary. XLA compiles without holding Python's lock, so :func:`compile_ahead` tr
 in a thread of their own meanwhile (measured on 2 cores, 100 ``pwc2`` frames, a cold process: see the README's
 Performance section). Each is compiled for exactly the call the stage makes (the same shapes, dtypes, shardings
 and static arguments), so that call finds it in JAX's cache; a stage first waits for its program
-(:meth:`Ahead.wait`), so that nothing is compiled twice.
+(:meth:`Ahead.solver`, :meth:`Ahead.summary`), so that nothing is compiled twice.
 """
 
 from __future__ import annotations
