@@ -45,11 +45,11 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     prior = _checked_prior(args, dataset, chosen)
     start = time.perf_counter()
     extraction, outlines = None, None
-    if not np.all(dataset.has_edges) or args.cost != "markers" or overlay is not None:
+    overlaid = overlay is not None or (figures is not None and dataset.pictured.any())  # (they draw the outline)
+    if not np.all(dataset.has_edges) or args.cost != "markers" or overlaid:
         from .extraction import extract
 
-        extraction = extract(dataset, outlines=args.cost != "markers" or overlay is not None,
-                             progress=_interactive())
+        extraction = extract(dataset, outlines=args.cost != "markers" or overlaid, progress=_interactive())
         dataset = extraction.dataset
         _report_extraction(extraction)
         outlines = extraction.outlines

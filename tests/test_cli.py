@@ -531,8 +531,11 @@ def test_reconstruct_figures_overlay_the_frames_that_have_images(simulated_rig, 
     assert code == 0, err
     ids = [frame["id"] for frame in json.loads((folder / "dataset.json").read_text())["frames"]]
     assert sorted(p.name for p in (figures / "overlays").iterdir()) == sorted(f"{i}.png" for i in ids)
-    for path in [figures / "shapes_3d.png", *(figures / "overlays").iterdir()]:
-        _png(path)
+    _png(figures / "shapes_3d.png")
+    for path in (figures / "overlays").iterdir():
+        blue, green, red = np.moveaxis(_png(path).astype(int), -1, 0)
+        # Every frame has its edges, and its overlay still draws the outline found in its image (green).
+        assert np.sum((green > 180) & (blue < 130) & (red < 130)) > 20, path.name
     assert f"wrote {len(ids)} overlays to {figures / 'overlays'}" in out
 
 
