@@ -450,6 +450,35 @@ def test_tracker_steps_give_finite_converged_output(rig, batch):
         np.testing.assert_allclose(np.asarray(tracker.coefficients), np.asarray(out.coefficients))
 
 
+def test_a_built_tracker_s_first_step_compiles_nothing(rig):
+    """The step's program is compiled while the tracker is built (a cap no other test uses: a new program)."""
+    import logging
+
+    compiled = []
+
+    class Recorder(logging.Handler):
+        def emit(self, record):
+            if "XLA compilation" in record.getMessage():
+                compiled.append(record.getMessage())
+
+    tracker = Tracker(rig["dataset"], "pwc2", max_iterations=17)
+    recorder, logger = Recorder(), logging.getLogger("jax")
+    logger.addHandler(recorder)
+    try:
+        with jax.log_compiles():
+            assert tracker.step(rig["pixels"][0]).converged
+    finally:
+        logger.removeHandler(recorder)
+    assert compiled == []
+    with jax.log_compiles():  # (the recorder does see a compile)
+        logger.addHandler(recorder)
+        try:
+            jax.jit(lambda x: x * 3.0 + 1.0)(jnp.ones(7)).block_until_ready()
+        finally:
+            logger.removeHandler(recorder)
+    assert compiled
+
+
 def test_tracker_recovers_from_a_jump_between_frames(rig, batch):
     """Frame 39 (bend 8 psi, twist 20 psi) to 40 (bend 11 psi, twist 0): too far for the warm start, so the step
     is solved from scratch and matches the batch."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextvars
 import threading
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
@@ -68,10 +69,7 @@ def compile_ahead(problem: Problem, frames: FrameData, first: FrameData, *, max_
         if signature in _compiled_ahead:
             return Ahead()
         _compiled_ahead.add(signature)
-        if not _worker:
-            _worker.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="softshape-compile"))
     count, n = frames.pixels.shape[0], problem.model.basis.num_coefficients
-    context = contextvars.copy_context()  # (the caller's ``programs_kept``, say)
 
     def solver(solved: FrameData):
         starts = np.zeros((slot, n), problem.lift.dtype)
@@ -87,10 +85,18 @@ def compile_ahead(problem: Problem, frames: FrameData, first: FrameData, *, max_
                                           solution_info)
         summarise_batch.lower(problem, *placed((solution, frames), sharding), loss=loss).compile()
 
-    # One worker: on 2 cores a second one, compiling the summary beside the solver, made the whole no faster.
-    worker = _worker[0]
-    solvers = {first.outline is not None: worker.submit(context.run, solver, first)}
+    solvers = {first.outline is not None: in_worker(solver, first)}
     if frames.outline is not None and first.outline is None:
-        solvers[True] = worker.submit(context.run, solver, frames)
+        solvers[True] = in_worker(solver, frames)
     last = solvers[frames.outline is not None]
-    return Ahead(solvers, worker.submit(lambda: context.run(summary, last.result())))
+    return Ahead(solvers, in_worker(lambda: summary(last.result())))
+
+
+def in_worker(function: Callable, *args: Any) -> Future:
+    """``function(*args)`` in the worker thread, in a copy of the caller's context (its ``programs_kept``, say),
+    after the work submitted before it. One worker: on 2 cores a second one, compiling the summary beside the
+    solver, made a cold start no faster."""
+    with _lock:
+        if not _worker:
+            _worker.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="softshape-compile"))
+    return _worker[0].submit(contextvars.copy_context().run, function, *args)

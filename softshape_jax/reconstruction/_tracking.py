@@ -14,6 +14,7 @@ from .._errors import InputError
 from ..camera import Rig
 from ..model import Basis, CoefficientPrior, FrameData, num_views
 from ..solve import Status, converged, levenberg_marquardt
+from ._ahead import in_worker
 from ._batching import rows
 from ._config import ReconstructConfig, configured
 from ._prior import InputPrior, as_prior, check_prior, predict
@@ -152,8 +153,13 @@ class Tracker:
 
         self._step = jit(advance)
         self._predict = jit(predict)
+        # The step's program is compiled now, in the worker thread, while the recovery's are compiled here.
+        pixels = np.zeros(frames.pixels.shape[1:], problem.dtype)
+        compiled = in_worker(lambda: self._step.lower(self.coefficients, pixels, self.prior,
+                                                      self._no_inputs()).compile())
         if recover:
             self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan), self._no_inputs())  # compile now
+        compiled.exception()  # (a failure there is the first step's to raise, or not)
 
     def _no_inputs(self) -> np.ndarray | None:
         return None if self.prior is None else np.asarray(self.prior.input_mean)
