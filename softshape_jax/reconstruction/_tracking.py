@@ -110,7 +110,8 @@ class Tracker:
     With ``recover=True`` a frame the warm start does not solve (the arm moved too far since the last frame, so
     the step stops at its iteration cap, goes non-finite or ends at a poor fit) is solved again from scratch as
     :func:`reconstruct` does (grid search and seeds), and its estimate has ``recovered=True``. The programs for
-    that are compiled when the tracker is built, so a jump costs one batch solve of one frame, not a compile.
+    that are compiled when the tracker is built, so a jump costs one batch solve of one frame, not a compile; so
+    is the step's own (in the worker thread, meanwhile), so the first step costs no compile either.
 
     With ``prior`` (an :class:`InputPrior` or its file), every ``step`` takes the frame's actuation ``inputs`` too,
     and the prior's Gaussian on the coefficients, predicted inside the compiled step, joins the frame's objective:
