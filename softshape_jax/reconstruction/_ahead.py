@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from ..model import FrameData
-from ._batching import padded, placed, solve_batch
+from ._batching import placed, slot_of, solve_batch
 from ._problem import Problem
 from ._summary import summarise_batch
 
@@ -59,7 +59,11 @@ def compile_ahead(problem: Problem, frames: FrameData, first: FrameData, *, max_
     """Start compiling, in the worker thread, what :func:`~softshape_jax.reconstruction.solve_frames` calls for
     frames ``(B, ...)`` (numpy): the target-basis solver for slots of ``first`` (the frames as they are first
     solved: ``frames``, or without their outlines where those are fitted after the markers), then of ``frames``
-    where that differs, then the summary. Nothing where this process has compiled them ahead before."""
+    where that differs, then the summary. Nothing where this process has compiled them ahead before, nor in a
+    group of processes (``jax.distributed``: there the worker's compile of a program spanning them hung the
+    group)."""
+    if jax.process_count() > 1:
+        return Ahead()
     leaves, structure = jax.tree_util.tree_flatten((problem, frames, first))
     signature = (structure, tuple((np.shape(leaf), getattr(leaf, "dtype", type(leaf))) for leaf in leaves), slot,
                  loss, repr(sharding))
@@ -72,9 +76,7 @@ def compile_ahead(problem: Problem, frames: FrameData, first: FrameData, *, max_
     count, n = frames.pixels.shape[0], problem.model.basis.num_coefficients
 
     def solver(solved: FrameData):
-        starts = np.zeros((slot, n), problem.lift.dtype)
-        part = placed(jax.tree_util.tree_map(lambda x: padded(np.asarray(x)[:slot], slot), (starts, solved)),
-                      sharding)
+        part = slot_of((np.zeros((slot, n), problem.lift.dtype), solved), 0, slot, sharding)
         lowered = solve_batch.lower(problem.model, problem.prior, problem.options, *part, max_iterations,
                                     loss=loss)
         lowered.compile()

@@ -87,6 +87,12 @@ def with_rows(whole: Any, index: np.ndarray, part: Any) -> Any:
     return jax.tree_util.tree_map(replaced, whole, part)
 
 
+def slot_of(tree: Any, begin: int, slot: int, sharding: Any = None) -> Any:
+    """The rows ``begin, ..., begin + slot - 1`` of every leaf of ``tree`` (numpy; padded by repeating the last
+    row), placed on ``sharding``'s devices: the arguments of one call of :func:`solve_in_slots`."""
+    return placed(jax.tree_util.tree_map(lambda x: padded(np.asarray(x)[begin:begin + slot], slot), tree), sharding)
+
+
 def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_iterations: int, *,
                    slot: int, loss: str, sharding: Any = None, constant: bool = False) -> Solution:
     """The target-basis solve (with ``constant``, the constant-strain basis's) of ``P`` problems
@@ -101,8 +107,7 @@ def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_
     model, prior = (problem.constant_model, problem.constant_prior) if constant else (problem.model, problem.prior)
     pending = []
     for begin in range(0, count, slot):
-        part = placed(jax.tree_util.tree_map(lambda x, b=begin: padded(x[b:b + slot], slot), (starts, frames)),
-                      sharding)
+        part = slot_of((starts, frames), begin, slot, sharding)
         pending.append(solve_batch(model, prior, problem.options, *part, max_iterations, loss=loss))
     return jax.tree_util.tree_map(lambda *parts: np.concatenate(parts)[:count], *fetched(pending))
 

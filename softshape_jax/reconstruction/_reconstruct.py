@@ -46,9 +46,7 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
 
     marked = np.any(frames.observed, axis=(1, 2))
     on_markers = frames if frames.outline is None or not marked.any() else frames._replace(outline=None)
-    # (Not in a group of processes: there the worker's compile of a program spanning them hung the group.)
-    ahead = (compile_ahead(problem, frames, on_markers, **settings) if policy.compile_ahead
-             and jax.process_count() == 1 else Ahead())
+    ahead = compile_ahead(problem, frames, on_markers, **settings) if policy.compile_ahead else Ahead()
 
     def start_of(batch: FrameData) -> np.ndarray:
         candidates, distinct = seeds(problem, batch, max_iterations=max_iterations, loss=loss, lifts=lifts,
