@@ -181,7 +181,8 @@ def _stages(dataset, basis: str, repeats: int) -> tuple[dict, np.ndarray]:
     config = ReconstructConfig()
     problem, frames = make_problem(dataset, basis, config)
     sharding = config.batching.sharding()
-    settings = dict(max_iterations=config.max_iterations, loss=config.loss, sharding=sharding)
+    settings = dict(max_iterations=config.max_iterations, loss=config.loss, sharding=sharding,
+                    threads=config.batching.host_threads())
     slotted = dict(settings, slot=config.batching.sizes(frames.pixels.shape[0])[1])
     constant, (candidates, distinct) = _best(lambda: seeds(problem, frames, lifts=config.lifts, **settings), repeats)
     screening, start = _best(lambda: screen(problem, frames, candidates, distinct, **slotted), repeats)

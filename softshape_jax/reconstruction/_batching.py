@@ -1,9 +1,13 @@
 """Batches of problems through the compiled solver: fixed-size slots, the stragglers gathered into slots of their
 own (:class:`BatchPolicy` says how big), spread over the devices of one process or of several
-(:func:`join_processes`)."""
+(:func:`join_processes`), dispatched from several host threads at once where the policy says so."""
 
 from __future__ import annotations
 
+import contextvars
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
@@ -93,11 +97,38 @@ def slot_of(tree: Any, begin: int, slot: int, sharding: Any = None) -> Any:
     return placed(jax.tree_util.tree_map(lambda x: padded(np.asarray(x)[begin:begin + slot], slot), tree), sharding)
 
 
+_pool_lock = threading.Lock()
+_pools: dict[int, ThreadPoolExecutor] = {}
+
+
+def in_threads(function: Callable[[Any], Any], items: Sequence[Any], threads: int) -> list:
+    """``[function(item) for item in items]`` with the calls dispatched from ``threads`` threads at once: the first
+    from this one (where its program is new, it is compiled once, here, before the others call it), the others
+    from worker threads that wait for their results, each in a copy of the caller's context.
+
+    XLA:CPU runs the programs dispatched from one thread one after another on one core, and those of different
+    threads side by side (measured on 2 cores: five slots of the final solve, 8.0-9.4 ms from one thread,
+    4.8-6.0 ms from two).
+    """
+    if threads <= 1 or len(items) <= 1:
+        return [function(item) for item in items]
+    first = function(items[0])
+    with _pool_lock:
+        if threads not in _pools:
+            _pools[threads] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="softshape-slots")
+
+    def waited(item):
+        return jax.block_until_ready(function(item))
+
+    futures = [_pools[threads].submit(contextvars.copy_context().run, waited, item) for item in items[1:]]
+    return [first] + [future.result() for future in futures]
+
+
 def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_iterations: int, *,
-                   slot: int, loss: str, sharding: Any = None, constant: bool = False) -> Solution:
+                   slot: int, loss: str, sharding: Any = None, threads: int = 1, constant: bool = False) -> Solution:
     """The target-basis solve (with ``constant``, the constant-strain basis's) of ``P`` problems
     ``starts (P, n)``, ``frames (P, ...)``, ``slot`` at a time (each slot spread over ``sharding``'s devices, when
-    given).
+    given), dispatched from ``threads`` host threads at once (:func:`in_threads`).
 
     Every call has the same shape, so one compiled program serves the screening, the final solve and its
     stragglers. All slots are dispatched before any result is read, so Python overlaps the computation.
@@ -105,22 +136,21 @@ def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_
     """
     count = starts.shape[0]
     model, prior = (problem.constant_model, problem.constant_prior) if constant else (problem.model, problem.prior)
-    pending = []
-    for begin in range(0, count, slot):
-        part = slot_of((starts, frames), begin, slot, sharding)
-        pending.append(solve_batch(model, prior, problem.options, *part, max_iterations, loss=loss))
+    parts = [slot_of((starts, frames), begin, slot, sharding) for begin in range(0, count, slot)]
+    pending = in_threads(lambda part: solve_batch(model, prior, problem.options, *part, max_iterations, loss=loss),
+                         parts, threads)
     return jax.tree_util.tree_map(lambda *parts: np.concatenate(parts)[:count], *fetched(pending))
 
 
 def final_solve(problem: Problem, frames: FrameData, start: np.ndarray, *, max_iterations: int, slot: int,
-                policy: BatchPolicy, loss: str, sharding: Any = None) -> Solution:
+                policy: BatchPolicy, loss: str, sharding: Any = None, threads: int = 1) -> Solution:
     """Solve every frame from ``start (B, n)`` to convergence: a first round for all, then the stragglers."""
     first = min(max_iterations, policy.first_round_iterations)
-    solution = solve_in_slots(problem, start, frames, first, slot=slot, loss=loss, sharding=sharding)
+    slots = dict(slot=slot, loss=loss, sharding=sharding, threads=threads)
+    solution = solve_in_slots(problem, start, frames, first, **slots)
     late = np.flatnonzero(solution.status == Status.MAX_ITERATIONS) if max_iterations > first else np.zeros(0, int)
     if late.size == 0:
         return solution
-    rest = solve_in_slots(problem, solution.x[late], rows(frames, late), max_iterations - first, slot=slot,
-                          loss=loss, sharding=sharding)
+    rest = solve_in_slots(problem, solution.x[late], rows(frames, late), max_iterations - first, **slots)
     rest = rest._replace(iterations=rest.iterations + first)
     return with_rows(solution, late, rest)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import numpy as np
@@ -70,6 +71,9 @@ class BatchPolicy:
         compile_ahead: on the slotted path of one process, compile the target-basis solver and the summary in a
             worker thread while the seeds are found (``_ahead``: it saves a cold start a second or more, and does
             nothing once they are compiled). A group of processes (``jax.distributed``) compiles in turn.
+        threads: host threads that dispatch a stage's calls (its slots) at once; None: :meth:`host_threads`
+            chooses. XLA:CPU runs the calls dispatched from one thread one after another, each on one core, so
+            on a CPU the slots of one thread leave the other cores idle.
     """
 
     chunk_frames: int = 256
@@ -78,10 +82,13 @@ class BatchPolicy:
     shard: bool = True
     device_program: bool | None = None
     compile_ahead: bool = True
+    threads: int | None = None
 
     def __post_init__(self):
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
+            if field.name == "threads" and value is None:
+                continue
             if field.name in ("shard", "compile_ahead"):
                 if not isinstance(value, bool):
                     raise ValueError(f"BatchPolicy.{field.name} must be True or False, got {value!r}")
@@ -102,6 +109,20 @@ class BatchPolicy:
     def num_devices(self) -> int:
         """How many devices a reconstruction under this policy runs on."""
         return 1 if self.sharding() is None else len(jax.devices())
+
+    def host_threads(self) -> int:
+        """How many threads dispatch a stage's calls at once: ``threads`` where set, else, on a CPU with one
+        device, the cores this process may run on (measured on 2 cores, ``pwc2``, the warm 100-frame batch: see the
+        README's Performance section), and 1 on an accelerator or over several devices (their calls already run
+        in parallel). A group of processes (``jax.distributed``) dispatches from one thread, so that every
+        process calls its programs in the same order."""
+        if jax.process_count() > 1:
+            return 1
+        if self.threads is not None:
+            return self.threads
+        if jax.default_backend() != "cpu" or self.num_devices > 1:
+            return 1
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
     def sizes(self, count: int) -> tuple[int, int]:
         """Frames per chunk and problems per slot for a batch of ``count`` frames: at most ``count`` (rounded up

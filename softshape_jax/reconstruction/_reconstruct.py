@@ -47,26 +47,28 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     marked = np.any(frames.observed, axis=(1, 2))
     on_markers = frames if frames.outline is None or not marked.any() else frames._replace(outline=None)
     ahead = compile_ahead(problem, frames, on_markers, **settings) if policy.compile_ahead else Ahead()
+    threads = policy.host_threads()
+    slotted = dict(settings, threads=threads)
 
     def start_of(batch: FrameData) -> np.ndarray:
         candidates, distinct = seeds(problem, batch, max_iterations=max_iterations, loss=loss, lifts=lifts,
-                                     sharding=sharding)
+                                     sharding=sharding, threads=threads)
         ahead.solver(batch)
-        return screen(problem, batch, candidates, distinct, **settings)
+        return screen(problem, batch, candidates, distinct, **slotted)
 
     if on_markers is frames:
         start = start_of(frames)
     else:
-        start = final_solve(problem, on_markers, start_of(on_markers), policy=policy, **settings).x
+        start = final_solve(problem, on_markers, start_of(on_markers), policy=policy, **slotted).x
         if not marked.all():
             start[~marked] = start_of(rows(frames, np.flatnonzero(~marked)))
     ahead.solver(frames)
-    best = final_solve(problem, frames, start, policy=policy, **settings)
+    best = final_solve(problem, frames, start, policy=policy, **slotted)
     if frames.outline is not None:
         frames, changed = trimmed(frames, fetched(contour_misfits(problem, *placed((best.x, frames), sharding))))
         if changed.any():
             again = np.flatnonzero(changed)
-            resolved = final_solve(problem, rows(frames, again), best.x[again], policy=policy, **settings)
+            resolved = final_solve(problem, rows(frames, again), best.x[again], policy=policy, **slotted)
             best = with_rows(best, again, resolved)
     ahead.summary()
     return summarise_batch(problem, *placed((best, frames), sharding), loss=loss)

@@ -107,11 +107,11 @@ def solved_minima(minimum_cost: Any) -> Any:
     return (minimum_cost <= GRID_COST_RATIO * minimum_cost[:, :1]) | (np.arange(minimum_cost.shape[1]) == 0)
 
 
-def stage1_lanes(frames: int, lifts: int, devices: int = 1) -> int:
+def stage1_lanes(frames: int, lifts: int, devices: int = 1, threads: int = 1) -> int:
     """Problems per call of the constant-strain solve of ``frames`` frames: one lane per frame and
-    ``STAGE1_SPARE`` of the further minima, a whole number per device."""
+    ``STAGE1_SPARE`` of the further minima, a whole number per device, split into ``threads`` calls."""
     spare = -(-int(np.ceil(STAGE1_SPARE * (lifts - 1) * frames)) // devices) * devices
-    return frames + spare
+    return -(-(frames + spare) // (threads * devices)) * devices
 
 
 def _coarse_contour_cost(model, grid: jax.Array, base_pose: jax.Array, frames: FrameData) -> jax.Array:
@@ -141,7 +141,7 @@ def base_pose_groups(frames: FrameData) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int,
-          sharding: Any = None) -> tuple[np.ndarray, np.ndarray]:
+          sharding: Any = None, threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Stage 1: target-basis seeds ``(B, K, n)`` of a batch of frames ``(B, ...)`` and which of them are distinct
     ``(B, K)`` bool; ``K = lifts + 1``, or ``lifts + 2`` when the frames have a coefficient prior.
 
@@ -151,7 +151,8 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
     stage 2, so they stop early) and lifted into the target basis, and zero strain (the prior's minimum, which
     wins on some near-straight frames) is added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is
     not distinct. A frame with a coefficient prior adds its mean last (distinct where the prior is not zero). The
-    compiled calls spread their frames over ``sharding``'s devices where the frames divide among them.
+    compiled calls spread their frames over ``sharding``'s devices where the frames divide among them; the
+    constant-strain solve is split into ``threads`` calls dispatched at once (``in_threads``).
     """
     count, grid = frames.pixels.shape[0], np.asarray(problem.constant_grid)
     starts, minimum_cost = np.empty((count, lifts, grid.shape[1]), grid.dtype), np.empty((count, lifts), grid.dtype)
@@ -162,10 +163,10 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
     frame_of, minimum_of = np.nonzero(solved_minima(minimum_cost))
     # The coefficient prior is on the target basis's coefficients: the constant-strain stage goes without it.
     constant_frames = rows(frames._replace(coefficient_prior=None), frame_of)
-    lanes = stage1_lanes(count, lifts, 1 if sharding is None else sharding.mesh.size)
+    lanes = stage1_lanes(count, lifts, 1 if sharding is None else sharding.mesh.size, threads)
     stage1 = solve_in_slots(problem, starts[frame_of, minimum_of], constant_frames,
                             min(max_iterations, STAGE1_ITERATIONS), slot=lanes, loss=loss, sharding=sharding,
-                            constant=True)
+                            threads=threads, constant=True)
     cost, reached = np.full((count, lifts), np.inf), starts.copy()
     cost[frame_of, minimum_of], reached[frame_of, minimum_of] = stage1.cost, stage1.x
     return fetched(candidates(problem, cost, reached, zero_cost, minimum_cost, frames.coefficient_prior))
@@ -200,7 +201,7 @@ def candidates(problem: Problem, cost: jax.Array, reached: jax.Array, zero_cost:
 
 
 def screen(problem: Problem, frames: FrameData, seeds: np.ndarray, distinct: np.ndarray, *,
-           max_iterations: int, slot: int, loss: str, sharding: Any = None) -> np.ndarray:
+           max_iterations: int, slot: int, loss: str, sharding: Any = None, threads: int = 1) -> np.ndarray:
     """Stage 2's start ``(B, n)``: the distinct seeds ``(B, K, n)`` of each frame take a few steps and the
     cheapest goes on (a frame with one distinct seed starts from it).
 
@@ -214,7 +215,8 @@ def screen(problem: Problem, frames: FrameData, seeds: np.ndarray, distinct: np.
         return start
     frame_of = contested[frame_of]
     screened = solve_in_slots(problem, seeds[frame_of, seed_of], rows(frames, frame_of),
-                               min(max_iterations, SCREEN_ITERATIONS), slot=slot, loss=loss, sharding=sharding)
+                               min(max_iterations, SCREEN_ITERATIONS), slot=slot, loss=loss, sharding=sharding,
+                               threads=threads)
     cost = np.full(distinct.shape, np.inf)
     cost[frame_of, seed_of] = np.where(np.isfinite(screened.cost), screened.cost, np.inf)
     reached = np.zeros(seeds.shape, seeds.dtype)
