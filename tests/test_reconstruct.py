@@ -504,7 +504,9 @@ def test_grid_search_brackets_a_constant_strain_shape(rig, twist_rad, bend_rad):
     truth = np.array([twist_rad, bend_rad]) / length
     pixels = forward(problem.constant_model, truth, dataset.base_pose).pixels[:-1]
     frames = frames._replace(pixels=np.broadcast_to(pixels, frames.pixels.shape))
-    starts, _, zero_cost = reconstruction.grid_search(problem, dataset.base_pose, frames, count=2, loss="linear")
+    predicted = reconstruction.rig_grid_pixels(problem, dataset.base_pose, frames.pixels.shape[1])
+    starts, _, zero_cost = reconstruction.grid_search(problem, dataset.base_pose, frames, predicted, count=2,
+                                                      loss="linear")
     grid = np.asarray(problem.constant_grid)
     spacing = np.max(np.diff(np.unique(grid[:, 0])))
     assert np.all(np.abs(np.asarray(starts)[:, 0] - truth) <= 0.5 * spacing + 1e-12)
@@ -512,6 +514,33 @@ def test_grid_search_brackets_a_constant_strain_shape(rig, twist_rad, bend_rad):
     zero_residual = reconstruction.objective_residual(jnp.zeros(2), (problem.constant_model, problem.constant_prior,
                                                                      first))
     np.testing.assert_allclose(zero_cost, 0.5 * np.sum(np.asarray(zero_residual) ** 2), rtol=1e-10)
+
+
+def test_the_grid_pixels_are_computed_once_per_rig_and_never_stale(rig):
+    """The search grid's pixels are kept per rig: a second batch of the rig reuses them; another base pose or
+    camera gets its own, equal to a fresh forward pass."""
+    import dataclasses
+
+    dataset = rig["dataset"]
+    problem, frames = reconstruction.make_problem(dataset, "pwc2", ReconstructConfig())
+    markers = frames.pixels.shape[1]
+
+    def fresh(problem, pose):
+        return np.asarray(reconstruction.grid_pixels(problem.constant_model, problem.constant_grid, pose,
+                                                     markers=markers))
+
+    kept = reconstruction.rig_grid_pixels(problem, dataset.base_pose, markers)
+    np.testing.assert_array_equal(kept, fresh(problem, dataset.base_pose))
+    assert reconstruction.rig_grid_pixels(problem, np.array(dataset.base_pose), markers) is kept
+    moved = np.array(dataset.base_pose)
+    moved[0, 3] += 1.0
+    np.testing.assert_array_equal(reconstruction.rig_grid_pixels(problem, moved, markers), fresh(problem, moved))
+    camera = problem.constant_model.camera
+    shifted = problem._replace(constant_model=dataclasses.replace(
+        problem.constant_model, camera=dataclasses.replace(camera, center=np.asarray(camera.center) + 2.0)))
+    other = reconstruction.rig_grid_pixels(shifted, dataset.base_pose, markers)
+    assert not np.allclose(other, kept)
+    np.testing.assert_array_equal(other, fresh(shifted, dataset.base_pose))
 
 
 def test_the_grid_minima_left_unsolved_would_have_seeded_nothing(rig):
@@ -522,7 +551,8 @@ def test_the_grid_minima_left_unsolved_would_have_seeded_nothing(rig):
 
     dataset = rig["dataset"]
     problem, frames = reconstruction.make_problem(dataset, "pwc2", ReconstructConfig())
-    starts, minimum_cost, _ = reconstruction.grid_search(problem, dataset.base_pose, frames, count=2,
+    predicted = reconstruction.rig_grid_pixels(problem, dataset.base_pose, frames.pixels.shape[1])
+    starts, minimum_cost, _ = reconstruction.grid_search(problem, dataset.base_pose, frames, predicted, count=2,
                                                           loss="linear")
     starts, minimum_cost = np.asarray(starts), np.asarray(minimum_cost)
     solved = reconstruction.solved_minima(minimum_cost)

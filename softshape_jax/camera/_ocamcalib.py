@@ -123,12 +123,7 @@ class OCamCalib(CameraBase):
         frozen = lax.stop_gradient
         r = _solve_sensor_radius(*map(frozen, (self.ss, self.lut_theta, self.lut_r, rho, z)))
         t_start = jnp.where(on_axis, frozen(-self.ss[0] / z_front), r / jnp.where(on_axis, 1.0, frozen(rho)))
-        def newton(t):
-            residual = t * z + polyval(self.ss, t * rho)
-            slope = z + rho * polyval(polyder(self.ss), t * rho)
-            return t - residual / jnp.where(in_view, slope, 1.0)
-
-        t = newton(newton(t_start))
+        t = _polished_scale(self.ss, rho, z, in_view, frozen(t_start))
         t_clamped = self.r_max / jnp.where(on_axis, 1.0, rho)
         return jnp.where(in_view, t, t_clamped)
 
@@ -159,6 +154,34 @@ class OCamCalib(CameraBase):
         z_sensor = polyval(self.ss, safe_hypot(x_sensor, y_sensor)[0])
         ray = jnp.stack([y_sensor, x_sensor, -z_sensor], axis=-1)
         return ray / jnp.linalg.norm(ray, axis=-1, keepdims=True)
+
+
+@jax.custom_jvp
+def _polished_scale(ss, rho, z, in_view, t_start):
+    """Two Newton steps on ``H(t) = t z + f(t rho)`` from ``t_start`` (a root to within rounding: they leave it
+    there), differentiated by the implicit function theorem, ``dt = -(t dz + t f'(t rho) drho + f_d(t rho)) /
+    (z + rho f'(t rho))`` with ``f_d`` the polynomial of the tangents of ``ss``: the derivative that the Newton
+    steps' own would reach at the root (see ``_common``), with none of their work per tangent (measured on 2
+    cores, the ``pwc2`` reconstruction's Jacobian: see ``_polished_scale_jvp``). Its second derivatives, taken
+    through this rule, are exact too."""
+
+    def newton(t):
+        residual = t * z + polyval(ss, t * rho)
+        slope = z + rho * polyval(polyder(ss), t * rho)
+        return t - residual / jnp.where(in_view, slope, 1.0)
+
+    return newton(newton(t_start))
+
+
+@_polished_scale.defjvp
+def _polished_scale_jvp(primals, tangents):
+    ss, rho, z, in_view, t_start = primals
+    d_ss, d_rho, d_z, _, _ = tangents
+    t = _polished_scale(ss, rho, z, in_view, t_start)
+    x = t * rho
+    slope_f = polyval(polyder(ss), x)
+    d_residual = t * d_z + t * slope_f * d_rho + polyval(d_ss, x)
+    return t, -d_residual / jnp.where(in_view, z + rho * slope_f, 1.0)
 
 
 def _solve_sensor_radius(ss, lut_theta, lut_r, rho, z):

@@ -15,12 +15,12 @@ import jax
 import jax.numpy as jnp
 
 from .._cache import persistent_jit
-from ..model import FrameData
+from ..model import FrameData, num_views
 from ..solve import Solution, Status
 from ._batching import solve_batch
 from ._config import BatchPolicy
 from ._problem import Problem
-from ._seeding import SCREEN_ITERATIONS, STAGE1_ITERATIONS, candidates, grid_search
+from ._seeding import SCREEN_ITERATIONS, STAGE1_ITERATIONS, candidates, grid_pixels, grid_search
 from ._summary import FrameSummary, summarise_batch
 
 
@@ -49,7 +49,9 @@ def reconstruct_on_device(problem: Problem, base_pose: jax.Array, frames: FrameD
         straggler_slot: problems per call of the stragglers' rounds (at most ``B``).
     """
     count = frames.pixels.shape[0]
-    starts, minimum_cost, zero_cost = grid_search(problem, base_pose, frames, count=lifts, loss=loss)
+    markers = frames.pixels.shape[1] // num_views(problem.constant_model)
+    predicted = grid_pixels(problem.constant_model, problem.constant_grid, base_pose, markers=markers)
+    starts, minimum_cost, zero_cost = grid_search(problem, base_pose, frames, predicted, count=lifts, loss=loss)
     repeated = jax.tree_util.tree_map(lambda x: jnp.repeat(x, lifts, axis=0),
                                       frames._replace(coefficient_prior=None))
     stage1 = solve_batch(problem.constant_model, problem.constant_prior, problem.options,

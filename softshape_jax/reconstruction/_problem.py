@@ -15,7 +15,6 @@ The lift matrix (constant strain into the target basis) and the strain-prior fac
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -126,7 +125,8 @@ def constant_strain_grid(arm: Arm) -> np.ndarray:
     ``-CONSTANT_GRID_TURNS`` to ``+CONSTANT_GRID_TURNS`` turns over the arm, zero included (1/mm)."""
     points = CONSTANT_GRID_POINTS[len(arm.strains)]
     values = np.linspace(-1.0, 1.0, points) * (2.0 * np.pi * CONSTANT_GRID_TURNS / arm.length_mm)
-    return np.array(list(itertools.product(values, repeat=len(arm.strains))), dtype=np.float64)
+    axes = np.meshgrid(*[values] * len(arm.strains), indexing="ij")  # (the last strain varies fastest)
+    return np.stack(axes, axis=-1).reshape(-1, len(arm.strains))
 
 
 def objective_and_tip(a: jax.Array, data: tuple[ShapeModel, jax.Array, FrameData]) -> tuple[jax.Array, jax.Array]:

@@ -11,7 +11,10 @@ inputs') adds the prior's mean to its seeds.
 
 from __future__ import annotations
 
+import collections
+import hashlib
 import itertools
+import threading
 from typing import Any
 
 import jax
@@ -19,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._cache import persistent_jit
-from ..model import FrameData, compared, contour_pixels, edge_pixels, num_views, poses_single
+from ..model import FrameData, ShapeModel, compared, contour_pixels, edge_pixels, num_views, poses_single
 from ..solve import robust_loss
 from ._batching import fetched, placed, rows, solve_in_slots
 from ._problem import CONSTANT_GRID_POINTS, Problem
@@ -48,20 +51,55 @@ STAGE1_SPARE = 0.25
 is one compiled width per chunk (frames plus these), and more minima than fit take another call."""
 
 
+GRID_PIXELS_KEPT = 16
+"""Rigs (camera, arm, markers, base pose) whose search-grid pixels (:func:`grid_pixels`) a process keeps."""
+_grid_pixels_kept: collections.OrderedDict = collections.OrderedDict()
+_grid_pixels_lock = threading.Lock()
+
+
+@persistent_jit(static_argnames=("markers",))
+def grid_pixels(model: ShapeModel, grid: jax.Array, base_pose: jax.Array, *, markers: int) -> jax.Array:
+    """The edge pixels ``(G, V M, 2, 2)`` of the constant strains ``grid (G, C)`` (``Problem.constant_grid``)
+    through the constant-strain ``model`` at its first ``markers`` query points (every camera's, in turn), seen
+    from ``base_pose (4, 4)``: one forward pass per grid point."""
+    return jax.vmap(lambda a: edge_pixels(model, poses_single(model, a, base_pose)[:markers]))(grid)
+
+
+def rig_grid_pixels(problem: Problem, base_pose: np.ndarray, markers: int) -> np.ndarray:
+    """:func:`grid_pixels` (numpy), computed once per rig: they depend on the camera, the arm, the markers and
+    the base pose only, not on the frames (measured: 1.8 ms of a warm 100-frame ``pwc2`` reconstruction's 3.3 ms
+    grid search). The last ``GRID_PIXELS_KEPT`` rigs are kept, by a digest of everything the pixels depend on."""
+    leaves, structure = jax.tree_util.tree_flatten((problem.constant_model, problem.constant_grid, base_pose))
+    digest = hashlib.blake2b(f"{structure}|{markers}".encode(), digest_size=20)
+    for leaf in map(np.asarray, leaves):
+        digest.update(f"{leaf.dtype}{leaf.shape}".encode())
+        digest.update(np.ascontiguousarray(leaf).tobytes())
+    key = digest.digest()
+    with _grid_pixels_lock:
+        if key in _grid_pixels_kept:
+            _grid_pixels_kept.move_to_end(key)
+            return _grid_pixels_kept[key]
+    pixels = np.asarray(grid_pixels(problem.constant_model, problem.constant_grid, base_pose, markers=markers))
+    with _grid_pixels_lock:
+        _grid_pixels_kept[key] = pixels
+        while len(_grid_pixels_kept) > GRID_PIXELS_KEPT:
+            _grid_pixels_kept.popitem(last=False)
+    return pixels
+
+
 @persistent_jit(static_argnames=("count", "loss"))
-def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, *, count: int,
-                 loss: str) -> tuple[jax.Array, jax.Array, jax.Array]:
+def grid_search(problem: Problem, base_pose: jax.Array, frames: FrameData, predicted: jax.Array, *, count: int,
+                loss: str) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Each frame's ``count`` cheapest local minima of the constant-strain objective on the search grid
     (``constant_strain_grid``; no neighbour, diagonals included, is cheaper), cheapest first: their strains
     ``(B, count, C)`` and objective ``(B, count)`` (a frame with fewer minima repeats its cheapest, at an infinite
     cost), and the objective at zero strain ``(B,)``.
 
-    The frames ``(B, ...)`` share ``base_pose (4, 4)``, so the grid costs one forward pass per point, none per frame.
+    The frames ``(B, ...)`` share ``base_pose (4, 4)`` and the grid's pixels ``predicted`` (:func:`grid_pixels`),
+    so the grid costs no forward pass per frame.
     """
     model, grid = problem.constant_model, problem.constant_grid
-    frame_count, view_markers = frames.pixels.shape[:2]
-    markers = view_markers // num_views(model)  # every camera's markers, in turn
-    predicted = jax.vmap(lambda a: edge_pixels(model, poses_single(model, a, base_pose)[:markers]))(grid)
+    frame_count = frames.pixels.shape[0]
     row_weights = jnp.where(frames.observed[..., None], frames.sqrt_weights[:, :, None, None], 0.0)
     row_weights = jnp.broadcast_to(row_weights, frames.pixels.shape).reshape(frame_count, 1, -1)
     prior, _ = robust_loss(loss, (grid @ problem.constant_prior.T) ** 2, problem.options.loss_scale)
@@ -146,7 +184,8 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
     ``(B, K)`` bool; ``K = lifts + 1``, or ``lifts + 2`` when the frames have a coefficient prior.
 
     The constant-strain objective is evaluated on a grid (``constant_strain_grid``: a forward pass per grid
-    point, shared by the frames with the same base pose); each frame's ``lifts`` cheapest local minima of the grid
+    point, shared by the frames with the same base pose and kept for the next batch of the rig,
+    :func:`rig_grid_pixels`); each frame's ``lifts`` cheapest local minima of the grid
     (those :func:`solved_minima` keeps, ``stage1_lanes`` at a time) are solved in constant strain (they only seed
     stage 2, so they stop early) and lifted into the target basis, and zero strain (the prior's minimum, which
     wins on some near-straight frames) is added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is
@@ -157,9 +196,11 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
     count, grid = frames.pixels.shape[0], np.asarray(problem.constant_grid)
     starts, minimum_cost = np.empty((count, lifts, grid.shape[1]), grid.dtype), np.empty((count, lifts), grid.dtype)
     zero_cost = np.empty(count, grid.dtype)
+    markers = frames.pixels.shape[1] // num_views(problem.constant_model)
     for pose, members in base_pose_groups(frames):
+        predicted = rig_grid_pixels(problem, pose, markers)
         starts[members], minimum_cost[members], zero_cost[members] = fetched(
-            grid_search(problem, pose, placed(rows(frames, members), sharding), count=lifts, loss=loss))
+            grid_search(problem, pose, placed(rows(frames, members), sharding), predicted, count=lifts, loss=loss))
     frame_of, minimum_of = np.nonzero(solved_minima(minimum_cost))
     # The coefficient prior is on the target basis's coefficients: the constant-strain stage goes without it.
     constant_frames = rows(frames._replace(coefficient_prior=None), frame_of)
