@@ -75,12 +75,14 @@ def _number(value) -> str:
 def markdown(run: BenchRun, command: str) -> str:
     """``bench.md``: the headline against the targets, the peers, the sweeps, the notes."""
     m = run.metrics
-    lines = [f"Made by `{command}` on {run.machine['cpus']} CPUs ({run.machine['platform']}, jax "
+    lines = [f"Made by `{command}` on {run.machine['cpus']} CPUs, {run.machine['threads']} dispatch "
+             f"threads ({run.machine['platform']}, jax "
              f"{run.machine['jax']} on {run.machine['backend']}), {datetime.date.today().isoformat()}; "
              f"basis {run.config.basis}, {m['frames']} simulated frames.", "",
              "| metric | measured | target |", "|---|---|---|"]
     headline = ["compile_cold_s", "compile_cached_s", "batch_ms", "frames_per_s", "per_frame_ms", "tip_mm",
-                "stage_constant_ms", "stage_screen_ms", "stage_final_ms", "stage_summary_ms", "float32_batch_ms",
+                "one_thread_batch_ms", "threads_speedup", "stage_constant_ms", "stage_screen_ms", "stage_final_ms",
+                "stage_summary_ms", "float32_batch_ms",
                 "float32_speedup", "float32_tip_mm", "float32_tip_shift_max_mm", "float32_worst_relative_cost",
                 "float32_converged", "devices_4_batch_ms",
                 "devices_4_single_ms", "devices_4_speedup", "track_median_ms",

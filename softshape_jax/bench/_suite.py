@@ -7,6 +7,8 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
 - ``batch_ms``, ``frames_per_s``, ``per_frame_ms``: the warm 100-frame batch (best of the repeats), and where its
   time goes, ``stage_constant_ms`` (grid search and ``pwc1`` solve), ``stage_screen_ms``, ``stage_final_ms``,
   ``stage_summary_ms``.
+- ``one_thread_batch_ms``, ``threads_speedup`` (its time over the batch's): the warm batch with every call
+  dispatched from one thread (``BatchPolicy(threads=1)``), where the default policy uses several.
 - ``float32_batch_ms``, ``float32_speedup`` (float64's time over float32's), ``float32_tip_mm``,
   ``float32_tip_shift_max_mm`` (the largest tip distance from float64's solution), ``float32_worst_relative_cost``
   (the largest ``(float32 - float64) / float64`` final cost), ``float32_converged``: the warm batch in float32.
@@ -54,6 +56,7 @@ from .._errors import InputError
 from ..io import load_dataset
 from ..reconstruction import (
     MEMORY_FRACTION,
+    BatchPolicy,
     ReconstructConfig,
     Tracker,
     available_memory,
@@ -81,11 +84,11 @@ INTEGRATORS = ("poe", "magnus2", "magnus4")
 STEPS = (10, 20, 50, 100, 200)
 SHARDED_DEVICES = 4
 DEVICE_PROGRAM_MAX_SIZE = 10_000
+"""Largest batch of the scaling sweep also timed as one device program (``BatchPolicy(device_program=True)``)."""
 FLATNESS_ROUNDS = 3
 """Runs of each batch size from 10^3 frames on, in turns, whose median ``size_flatness`` compares (measured: a
 single run of 10^4 frames read 0.306 ms per frame in a sweep whose 10^3 and 10^5 read 0.208 and 0.247; the best
 of five at 10^3 against single runs had read 33 % where runs in turns read 0.30-0.33 against 0.30-0.31)."""
-"""Largest batch of the scaling sweep also timed as one device program (``BatchPolicy(device_program=True)``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -344,9 +347,10 @@ def _bases(dataset, truth: np.ndarray, config: BenchConfig) -> dict:
 
 
 def machine() -> dict:
-    """Where the suite ran: platform, CPUs, JAX and its backend."""
-    return {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
-            "jax": jax.__version__, "backend": jax.default_backend(), "device": str(jax.devices()[0])}
+    """Where the suite ran: platform, CPUs, the threads that dispatch a stage's calls, JAX and its backend."""
+    return {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": BatchPolicy().host_threads(),
+            "python": platform.python_version(), "jax": jax.__version__, "backend": jax.default_backend(),
+            "device": str(jax.devices()[0])}
 
 
 def run_suite(config: BenchConfig = BenchConfig(), *, progress=print) -> BenchRun:
@@ -370,6 +374,11 @@ def run_suite(config: BenchConfig = BenchConfig(), *, progress=print) -> BenchRu
         milliseconds, result = batch_ms(dataset, config.basis, config.repeats)
         metrics.update({"frames": count, "batch_ms": milliseconds, "per_frame_ms": milliseconds / count,
                         "frames_per_s": 1e3 * count / milliseconds, "tip_mm": _tip_error_mm(result, truth)})
+        threads = BatchPolicy().host_threads()
+        if threads > 1:
+            progress("the warm batch dispatched from one thread")
+            one_thread, _ = batch_ms(dataset, config.basis, config.repeats, batching=BatchPolicy(threads=1))
+            metrics.update({"one_thread_batch_ms": one_thread, "threads_speedup": one_thread / milliseconds})
         stages, start = _stages(dataset, config.basis, config.repeats)
         metrics.update(stages)
         progress("the warm batch in float32")
