@@ -54,3 +54,22 @@ def test_reconstructions_in_several_threads_equal_one_thread_and_compile_once(ri
     again = reconstruct(dataset, "pwc2", batching=BatchPolicy(threads=3))
     assert solve_batch._cache_size() == programs
     np.testing.assert_array_equal(again.cost, several.cost)
+
+
+def test_the_memory_check_counts_the_solves_that_run_at_once(rig_10x10):
+    """Solves dispatched side by side each hold their working memory: a limit that one thread's fits and four
+    threads' exceed refuses the four before anything is compiled."""
+    from softshape_jax import InputError
+    from softshape_jax.reconstruction import ReconstructConfig, check_memory, make_problem, memory_estimate
+
+    config = ReconstructConfig(steps=4000)
+    problem, frames = make_problem(load_dataset(rig_10x10), "poly2", config)
+    chunk, slot = config.batching.sizes(frames.pixels.shape[0])
+    one, four = (memory_estimate(problem, chunk, slot, threads=threads) for threads in (1, 4))
+    assert four > 3 * one  # (the solve is the largest term at this many steps)
+    limit_gb = 2 * one / 1e9
+    check_memory(problem, frames, ReconstructConfig(steps=4000, memory_limit_gb=limit_gb,
+                                                    batching=BatchPolicy(threads=1)))
+    with pytest.raises(InputError, match=r"4 solves at once"):
+        check_memory(problem, frames, ReconstructConfig(steps=4000, memory_limit_gb=limit_gb,
+                                                        batching=BatchPolicy(threads=4)))

@@ -289,7 +289,8 @@ def _sizes(dataset, basis: str, sizes: tuple[int, ...], repeats: int) -> tuple[d
     per_frame, in_turns = {}, []  # ms per frame by size; the sizes the flatness compares, with their frames
     for size in sizes:
         chunk, slot = config.batching.sizes(size)
-        needed = memory_estimate(problem, chunk, slot) + 4 * size * per_frame_bytes
+        needed = (memory_estimate(problem, chunk, slot, threads=config.batching.host_threads())
+                  + 4 * size * per_frame_bytes)
         if needed > MEMORY_FRACTION * available_memory():
             notes.append(f"batch sizes from {size} frames skipped: about {needed / 1e9:.2g} GB needed, more than "
                          f"{MEMORY_FRACTION:.0%} of the memory available")

@@ -38,15 +38,17 @@ def integration_nodes(model: ShapeModel) -> int:
     return grid.nodes.shape[0]
 
 
-def memory_estimate(problem: Problem, chunk: int, slot: int, *, outline_points: int = 0) -> int:
-    """Bytes of working memory a chunk of ``chunk`` frames needs, solved ``slot`` problems per call: the largest
-    of the target-basis solve (nodes x (slot + 1) x (n + 1) Jacobian columns), the summary (nodes x (chunk + 1))
-    and the constant-strain grid search (grid points x chunk x edge coordinates, plus grid points x contour points
-    x outline points searched when frames have outlines of ``outline_points``), one program at a time."""
+def memory_estimate(problem: Problem, chunk: int, slot: int, *, threads: int = 1, outline_points: int = 0) -> int:
+    """Bytes of working memory a chunk of ``chunk`` frames needs, solved ``slot`` problems per call by ``threads``
+    calls at once (``BatchPolicy.host_threads``): the largest of the target-basis solves (threads x nodes x
+    (slot + 1) x (n + 1) Jacobian columns), the summary (nodes x (chunk + 1)) and the constant-strain grid search
+    (grid points x chunk x edge coordinates, plus grid points x contour points x outline points searched when
+    frames have outlines of ``outline_points``), one stage at a time."""
     nodes, columns = integration_nodes(problem.model), problem.lift.shape[0] + 1
     grid_points, queries = problem.constant_grid.shape[0], problem.model.grid.query_s.shape[0]
     searched = -(-outline_points // COARSE_OUTLINE_STRIDE) * problem.constant_model.grid.query_s.shape[0]
-    return max(SOLVE_BYTES_PER_NODE * nodes * (slot + 1) * columns, SUMMARY_BYTES_PER_NODE * nodes * (chunk + 1),
+    return max(threads * SOLVE_BYTES_PER_NODE * nodes * (slot + 1) * columns,
+               SUMMARY_BYTES_PER_NODE * nodes * (chunk + 1),
                SEEDING_BYTES * grid_points * (chunk * 4 * queries + searched))
 
 
@@ -69,16 +71,18 @@ def check_memory(problem: Problem, frames: FrameData, config: ReconstructConfig)
     its chunks; as one device program, every seed of a chunk solved at once) exceeds ``config.memory_limit_gb``
     (default ``MEMORY_FRACTION`` of :func:`available_memory`)."""
     chunk, slot = config.batching.sizes(frames.pixels.shape[0])
+    threads = config.batching.host_threads()
     if runs_on_device(config.batching, frames):
-        slot = screened_problems(chunk, config.lifts)
+        slot, threads = screened_problems(chunk, config.lifts), 1
     outline_points = 0 if frames.outline is None else frames.outline.points.shape[1]
-    needed = memory_estimate(problem, chunk, slot, outline_points=outline_points)
+    needed = memory_estimate(problem, chunk, slot, threads=threads, outline_points=outline_points)
     if config.memory_limit_gb is None:
         limit, which = MEMORY_FRACTION * available_memory(), f"{MEMORY_FRACTION:.0%} of the memory available"
     else:
         limit, which = config.memory_limit_gb * 1e9, "memory_limit_gb"
     if needed > limit:
         raise InputError(f"needs about {needed / 1e9:.3g} GB of working memory ({integration_nodes(problem.model)} "
-                         f"integration nodes, {problem.lift.shape[0]} coefficients, {chunk} frames a chunk), more "
-                         f"than the limit of {limit / 1e9:.3g} GB ({which}): take fewer steps, smaller batches "
-                         f"(BatchPolicy), or raise memory_limit_gb (softshape --memory-limit GB)")
+                         f"integration nodes, {problem.lift.shape[0]} coefficients, {chunk} frames a chunk, {threads} "
+                         f"solves at once), more than the limit of {limit / 1e9:.3g} GB ({which}): take fewer "
+                         f"steps, smaller batches or fewer threads (BatchPolicy), or raise memory_limit_gb "
+                         f"(softshape --memory-limit GB)")
