@@ -127,8 +127,11 @@ def test_two_processes_reconstruct_as_one(simulated_rig, tmp_path):
     one, two = (json.loads((tmp_path / name).read_text())["frames"] for name in ("single.json", "joined.json"))
     assert [frame["status"] for frame in two] == [frame["status"] for frame in one]
     np.testing.assert_allclose([frame["cost"] for frame in two], [frame["cost"] for frame in one], rtol=1e-9)
+    # The calls have other widths (the single process splits its constant-strain solve between its threads), so
+    # the last digits differ, and a near-straight frame's twist, which only the prior pins, then stops up to
+    # 7e-10 /mm apart (2e-7 rad over the arm) within the solver's tolerances.
     np.testing.assert_allclose([frame["coefficients"] for frame in two], [frame["coefficients"] for frame in one],
-                               rtol=1e-7, atol=1e-12)
+                               rtol=1e-7, atol=1e-8)
 
 
 @pytest.mark.parametrize("flags, message", [
