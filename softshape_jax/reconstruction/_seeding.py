@@ -67,8 +67,9 @@ def grid_pixels(model: ShapeModel, grid: jax.Array, base_pose: jax.Array, *, mar
 
 def rig_grid_pixels(problem: Problem, base_pose: np.ndarray, markers: int) -> np.ndarray:
     """:func:`grid_pixels` (numpy), computed once per rig: they depend on the camera, the arm, the markers and
-    the base pose only, not on the frames (measured: 1.8 ms of a warm 100-frame ``pwc2`` reconstruction's 3.3 ms
-    grid search). The last ``GRID_PIXELS_KEPT`` rigs are kept, by a digest of everything the pixels depend on."""
+    the base pose only, not on the frames (measured, a warm 100-frame ``pwc2`` grid search, best of 40 in turns:
+    3.0-3.2 ms with them computed, 1.9-2.2 ms with them kept). The last ``GRID_PIXELS_KEPT`` rigs are kept, by
+    a digest of everything the pixels depend on."""
     leaves, structure = jax.tree_util.tree_flatten((problem.constant_model, problem.constant_grid, base_pose))
     digest = hashlib.blake2b(f"{structure}|{markers}".encode(), digest_size=20)
     for leaf in map(np.asarray, leaves):
