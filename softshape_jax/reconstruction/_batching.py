@@ -107,7 +107,7 @@ def in_threads(function: Callable[[Any], Any], items: Sequence[Any], threads: in
     from worker threads that wait for their results, each in a copy of the caller's context.
 
     XLA:CPU runs the programs dispatched from one thread one after another on one core, and those of different
-    threads side by side (measured on 2 cores: five slots of the final solve, 8.0-9.4 ms from one thread,
+    threads side by side (measured on 2 cores: five slots of the final solve, 7.9-9.4 ms from one thread,
     4.8-6.0 ms from two).
     """
     if threads <= 1 or len(items) <= 1:
