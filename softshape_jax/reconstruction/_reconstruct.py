@@ -26,7 +26,8 @@ from ._trimming import contour_misfits, trimmed
 def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int,
                  policy: BatchPolicy) -> FrameSummary:
     """Reconstruct a batch of frames ``(B, ...)`` (numpy); returns their summaries ``(B, ...)``, every compiled
-    call spread over the policy's devices (:meth:`BatchPolicy.sharding`).
+    call spread over the policy's devices (:meth:`BatchPolicy.sharding`) and each stage's slots dispatched from
+    its host threads (:meth:`BatchPolicy.host_threads`).
 
     Four compiled programs, each compiled once per problem shape: the constant-strain grid search, the
     constant-strain solve, the target-basis solve (screening, final solve and stragglers alike) and the
