@@ -24,6 +24,8 @@ converged root they leave the value unchanged; one step's derivative is exactly 
 ``-(dF/dinput) / (dF/dx)``, with respect to the point and the camera parameters alike, and the second makes the
 second derivatives exact too (a Newton step squares the error as a function of the inputs), which the exact
 Hessian of the solver's implicit adjoint needs (with one step, gradients through a solve were off by 4e-4).
+OCamCalib's projection takes its derivatives from the implicit-function rule itself (a ``custom_jvp`` on its two
+Newton steps, ``_ocamcalib._polished_scale``): the same values, without carrying every tangent through the steps.
 """
 
 from __future__ import annotations

@@ -11,24 +11,22 @@ and static arguments), so that call finds it in JAX's cache; a stage first waits
 
 from __future__ import annotations
 
-import contextvars
 import threading
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from typing import Any
 
 import jax
 import numpy as np
 
 from ..model import FrameData
-from ._batching import placed, slot_of, solve_batch
+from ._batching import in_pool, placed, slot_of, solve_batch
 from ._problem import Problem
 from ._summary import summarise_batch
 
 _compiled_ahead: set = set()
 """Signatures whose programs this process has compiled ahead already (a warm call submits nothing)."""
 _lock = threading.Lock()
-_worker: list[ThreadPoolExecutor] = []
 
 
 class Ahead:
@@ -95,10 +93,7 @@ def compile_ahead(problem: Problem, frames: FrameData, first: FrameData, *, max_
 
 
 def in_worker(function: Callable, *args: Any) -> Future:
-    """``function(*args)`` in the worker thread, in a copy of the caller's context (its ``programs_kept``, say),
-    after the work submitted before it. One worker: on 2 cores a second one, compiling the summary beside the
-    solver, made a cold start no faster."""
-    with _lock:
-        if not _worker:
-            _worker.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="softshape-compile"))
-    return _worker[0].submit(contextvars.copy_context().run, function, *args)
+    """``function(*args)`` in the worker thread (``in_pool``), in a copy of the caller's context, after the work
+    submitted before it. One worker: on 2 cores a second one, compiling the summary beside the solver, made a cold
+    start no faster."""
+    return in_pool("softshape-compile", 1, function, *args)

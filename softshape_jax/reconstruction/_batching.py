@@ -7,7 +7,7 @@ from __future__ import annotations
 import contextvars
 import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import jax
@@ -98,13 +98,22 @@ def slot_of(tree: Any, begin: int, slot: int, sharding: Any = None) -> Any:
 
 
 _pool_lock = threading.Lock()
-_pools: dict[int, ThreadPoolExecutor] = {}
+_pools: dict[tuple[str, int], ThreadPoolExecutor] = {}
+
+
+def in_pool(name: str, workers: int, function: Callable, *args: Any) -> Future:
+    """``function(*args)`` in the process's pool ``name`` of ``workers`` threads (made on first use; its threads
+    are named ``name_0``, ...), in a copy of the caller's context (its ``programs_kept``, say)."""
+    with _pool_lock:
+        if (name, workers) not in _pools:
+            _pools[name, workers] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=name)
+    return _pools[name, workers].submit(contextvars.copy_context().run, function, *args)
 
 
 def in_threads(function: Callable[[Any], Any], items: Sequence[Any], threads: int) -> list:
     """``[function(item) for item in items]`` with the calls dispatched from ``threads`` threads at once: the first
     from this one (where its program is new, it is compiled once, here, before the others call it), the others
-    from worker threads that wait for their results, each in a copy of the caller's context.
+    from worker threads (:func:`in_pool`) that wait for their results.
 
     XLA:CPU runs the programs dispatched from one thread one after another on one core, and those of different
     threads side by side (measured on 2 cores: five slots of the final solve, 7.9-9.4 ms from one thread,
@@ -113,14 +122,11 @@ def in_threads(function: Callable[[Any], Any], items: Sequence[Any], threads: in
     if threads <= 1 or len(items) <= 1:
         return [function(item) for item in items]
     first = function(items[0])
-    with _pool_lock:
-        if threads not in _pools:
-            _pools[threads] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="softshape-slots")
 
     def waited(item):
         return jax.block_until_ready(function(item))
 
-    futures = [_pools[threads].submit(contextvars.copy_context().run, waited, item) for item in items[1:]]
+    futures = [in_pool("softshape-slots", threads, waited, item) for item in items[1:]]
     return [first] + [future.result() for future in futures]
 
 
