@@ -54,7 +54,8 @@ def solved(rig):
     config = R.ReconstructConfig()
     problem, frames = R.make_problem(rig, "pwc2", config)
     frames = jax.tree_util.tree_map(lambda leaf: np.asarray(leaf)[:3], frames)
-    candidates, distinct = R.seeds(problem, frames, max_iterations=100, loss="linear", lifts=2)
+    minima = R.grid_minima(problem, frames, lifts=2, loss="linear")
+    candidates, distinct = R.seeds(problem, frames, minima, max_iterations=100, slot=3, loss="linear")
     start = R.screen(problem, frames, candidates, distinct, max_iterations=100, slot=3, loss="linear")
     ours = np.asarray(R.solve_frames(problem, frames, max_iterations=100, loss="linear", lifts=2,
                                      policy=config.batching).cost)

@@ -1,4 +1,4 @@
-"""A cold reconstruction compiles its target-basis solver and summary in a worker thread (``_ahead``): each
+"""A cold reconstruction compiles its target-basis solver and summary in worker threads (``_ahead``): each
 exactly once, for the very call the stage makes, with the same results as compiling them in turn."""
 
 import json
@@ -48,11 +48,11 @@ def _where(run: dict, program: str) -> list[str]:
 def test_a_cold_start_compiles_the_solvers_and_summary_once_in_the_worker(simulated_rig, tmp_path, cost):
     folder = simulated_rig(3, 0, images=True)
     ahead, in_turn = (_cold(folder, tmp_path / mode, mode, cost) for mode in ("ahead", "in-turn"))
-    # The constant-strain solver in the main thread; the target basis's (on the markers, then with the outline)
-    # and the summary in the worker; none compiled twice.
+    # The solver (on the markers, then with the outline) in the worker, the summary in its own thread; none
+    # compiled twice, and no other solver (the seeds' constant-strain solve is the target basis's).
     workers = ["softshape-compile_0"] * (1 if cost == "markers" else 2)
-    assert _where(ahead, "solve_batch") == ["MainThread", *workers]
-    assert _where(ahead, "summarise_batch") == ["softshape-compile_0"]
+    assert _where(ahead, "solve_batch") == workers
+    assert _where(ahead, "summarise_batch") == ["softshape-summary_0"]
     assert set(_where(in_turn, "solve_batch") + _where(in_turn, "summarise_batch")) == {"MainThread"}
     assert sorted(name for _, name in ahead["compiled"]) == sorted(name for _, name in in_turn["compiled"])
     np.testing.assert_array_equal(ahead["cost"], in_turn["cost"])

@@ -543,6 +543,42 @@ def test_the_grid_pixels_are_computed_once_per_rig_and_never_stale(rig):
     np.testing.assert_array_equal(other, fresh(shifted, dataset.base_pose))
 
 
+@pytest.mark.parametrize("name", ["pwc2", "poly2"])
+def test_the_target_solver_in_span_solves_constant_strain(rig, name):
+    """Stage 1 solves constant strains in the target basis (``Problem.in_span``): its penalised prior is the
+    strain prior plus ``SPAN_PENALTY L |(I - T T^+) a|`` (checked against its formula), and solved to convergence
+    from the lifted grid minima it ends where ``pwc1``'s own solver does, lifted: within 1 mrad over the arm of the
+    span, the same strain to 10 mrad (the objective is flat along near-straight bends), at most 0.1 % cheaper."""
+    from softshape_jax.reconstruction._problem import SPAN_PENALTY
+
+    dataset = rig["dataset"]
+    problem, frames = reconstruction.make_problem(dataset, name, ReconstructConfig())
+    lift, length = np.asarray(problem.lift), dataset.arm.length_mm
+    coefficients = np.random.default_rng(4).normal(size=(5, lift.shape[0])) / length
+    outside = coefficients - coefficients @ np.linalg.pinv(lift).T @ lift.T
+    np.testing.assert_allclose(np.sum((coefficients @ np.asarray(problem.span_prior).T) ** 2, axis=1),
+                               np.sum((coefficients @ np.asarray(problem.prior).T) ** 2, axis=1)
+                               + (SPAN_PENALTY * length) ** 2 * np.sum(outside**2, axis=1), rtol=1e-9)
+
+    part = jax.tree_util.tree_map(lambda x: np.asarray(x)[:12], frames)
+    predicted = reconstruction.rig_grid_pixels(problem, dataset.base_pose, frames.pixels.shape[1])
+    starts = np.asarray(reconstruction.grid_search(problem, dataset.base_pose, part, predicted, count=1,
+                                                   loss="linear")[0][:, 0])
+    constant = reconstruction.solve_batch(problem.constant_model, problem.constant_prior, problem.options, starts,
+                                          part, 100, loss="linear")
+    in_span = problem.in_span()
+    target = reconstruction.solve_batch(problem.model, in_span.prior, in_span.options, starts @ lift.T, part, 100,
+                                        loss="linear")
+    assert np.all(np.asarray(constant.status) != Status.MAX_ITERATIONS)
+    assert np.all(np.asarray(target.status) != Status.MAX_ITERATIONS)
+    # The penalty leaves a little slack off the span, so the penalised minimum is as cheap or a little cheaper.
+    ratio = np.asarray(target.cost) / np.asarray(constant.cost)
+    assert np.all(ratio <= 1 + 1e-9) and np.all(ratio >= 1 - 1e-3)
+    reached = np.asarray(target.x)
+    np.testing.assert_allclose(reached * length, np.asarray(constant.x) @ lift.T * length, atol=1e-2)
+    assert np.max(np.abs(reached - reached @ np.linalg.pinv(lift).T @ lift.T)) * length < 1e-3
+
+
 def test_the_grid_minima_left_unsolved_would_have_seeded_nothing(rig):
     """Stage 1 solves a further grid minimum only within ``GRID_COST_RATIO`` of the frame's cheapest. On the
     10 x 10 set most second minima are left out; solved anyway, every one of them ends costlier than
@@ -560,10 +596,12 @@ def test_the_grid_minima_left_unsolved_would_have_seeded_nothing(rig):
     assert solved[:, 0].all() and left_out.size > FRAMES // 2
     part = jax.tree_util.tree_map(lambda x: np.asarray(x)[left_out], frames)
 
+    in_span = problem.in_span()
+
     def stage1_cost(which):
-        return np.asarray(reconstruction.solve_batch(problem.constant_model, problem.constant_prior, problem.options,
-                                                     starts[left_out, which], part, STAGE1_ITERATIONS,
-                                                     loss="linear").cost)
+        return np.asarray(reconstruction.solve_batch(problem.model, in_span.prior, in_span.options,
+                                                     starts[left_out, which] @ np.asarray(problem.lift).T, part,
+                                                     STAGE1_ITERATIONS, loss="linear").cost)
 
     assert np.all(stage1_cost(1) > SEED_COST_RATIO * stage1_cost(0))
 

@@ -61,6 +61,7 @@ from ..reconstruction import (
     Tracker,
     available_memory,
     final_solve,
+    grid_minima,
     make_problem,
     memory_estimate,
     reconstruct,
@@ -187,7 +188,9 @@ def _stages(dataset, basis: str, repeats: int) -> tuple[dict, np.ndarray]:
     settings = dict(max_iterations=config.max_iterations, loss=config.loss, sharding=sharding,
                     threads=config.batching.host_threads())
     slotted = dict(settings, slot=config.batching.sizes(frames.pixels.shape[0])[1])
-    constant, (candidates, distinct) = _best(lambda: seeds(problem, frames, lifts=config.lifts, **settings), repeats)
+    found = _best(lambda: seeds(problem, frames, grid_minima(problem, frames, lifts=config.lifts, loss=config.loss,
+                                                             sharding=sharding), **slotted), repeats)
+    constant, (candidates, distinct) = found
     screening, start = _best(lambda: screen(problem, frames, candidates, distinct, **slotted), repeats)
     final, solution = _best(lambda: final_solve(problem, frames, start, policy=config.batching, **slotted), repeats)
     summary, _ = _best(lambda: summarise_batch(problem, solution, frames, loss=config.loss), repeats)

@@ -56,16 +56,16 @@ from ._problem import (
 )
 from ._reconstruct import check_contour_cost, reconstruct, solve_frames, with_extraction
 from ._result import Result
-from ._seeding import grid_pixels, grid_search, rig_grid_pixels, screen, seeds, solved_minima
+from ._seeding import grid_minima, grid_pixels, grid_search, rig_grid_pixels, screen, seeds, solved_minima
 from ._summary import FrameSummary, summarise, summarise_batch
 from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
 __all__ = ["BatchPolicy", "COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX",
-           "DEFAULT_STRAIN_PRIOR", "Estimate", "FrameSummary", "InputPrior", "KERNELS", "MAX_STEPS",
-           "MEMORY_FRACTION", "PRIOR_FORMAT", "Problem", "ReconstructConfig", "Result", "Tracker", "available_memory",
+           "DEFAULT_STRAIN_PRIOR", "Estimate", "FrameSummary", "InputPrior", "KERNELS", "MAX_STEPS", "MEMORY_FRACTION",
+           "PRIOR_FORMAT", "Problem", "ReconstructConfig", "Result", "Tracker", "available_memory",
            "check_contour_cost", "check_memory", "check_prior", "configured", "constant_strain_grid", "fetched",
-           "final_solve", "fit_input_prior", "fit_prior", "frame_inputs", "frame_priors", "grid_pixels", "grid_search",
-           "join_processes", "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate",
+           "final_solve", "fit_input_prior", "fit_prior", "frame_inputs", "frame_priors", "grid_minima", "grid_pixels",
+           "grid_search", "join_processes", "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate",
            "objective_and_tip", "objective_residual", "placed", "predict", "predict_frames", "reconstruct",
            "reconstruct_on_device", "reconstruct_sequence", "rig_grid_pixels", "save_prior", "screen", "seeds",
            "solve_batch", "solve_frames", "solve_in_slots", "solved_minima", "strain_prior_factor", "summarise",

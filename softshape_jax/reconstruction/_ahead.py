@@ -1,12 +1,13 @@
-"""The later programs of a cold reconstruction compiled in a worker thread while its first stages run.
+"""The later programs of a cold reconstruction compiled in worker threads while its first stage runs.
 
-A cold reconstruction compiles its programs one after another, as each stage first runs: the grid search, the
-constant-strain solver and the candidates while the seeds are found, then the target-basis solver and the
-summary. XLA compiles without holding Python's lock, so :func:`compile_ahead` traces and compiles the last two
-in a thread of their own meanwhile (measured on 2 cores, 100 ``pwc2`` frames, a cold process: see the README's
-Performance section). Each is compiled for exactly the call the stage makes (the same shapes, dtypes, shardings
-and static arguments), so that call finds it in JAX's cache; a stage first waits for its program
-(:meth:`Ahead.solver`, :meth:`Ahead.summary`), so that nothing is compiled twice.
+A cold reconstruction would compile its programs one after another, as each stage first runs: the grid search,
+then the target-basis solver (the seeds' constant-strain solve is its first call), the candidates and the
+summary. XLA compiles without holding Python's lock, so :func:`compile_ahead` traces and compiles the solver in
+a worker thread while the grid is searched, and the summary in another once the solver's trace has given the
+solution's shapes (measured on 2 cores, 100 ``pwc2`` frames, a cold process: see the README's Performance
+section). Each is compiled for exactly the call the stage makes (the same shapes, dtypes, shardings and static
+arguments), so that call finds it in JAX's cache; a stage first waits for its program (:meth:`Ahead.solver`,
+:meth:`Ahead.summary`), so that nothing is compiled twice.
 """
 
 from __future__ import annotations
@@ -54,12 +55,12 @@ class Ahead:
 
 def compile_ahead(problem: Problem, frames: FrameData, first: FrameData, *, max_iterations: int, slot: int,
                   loss: str, sharding: Any) -> Ahead:
-    """Start compiling, in the worker thread, what :func:`~softshape_jax.reconstruction.solve_frames` calls for
-    frames ``(B, ...)`` (numpy): the target-basis solver for slots of ``first`` (the frames as they are first
-    solved: ``frames``, or without their outlines where those are fitted after the markers), then of ``frames``
-    where that differs, then the summary. Nothing where this process has compiled them ahead before, nor in a
-    group of processes (``jax.distributed``: there the worker's compile of a program spanning them hung the
-    group)."""
+    """Start compiling what :func:`~softshape_jax.reconstruction.solve_frames` calls for frames ``(B, ...)``
+    (numpy): in the worker thread (:func:`in_worker`), the target-basis solver for slots of ``first`` (the frames
+    as they are first solved: ``frames``, or without their outlines where those are fitted after the markers),
+    then of ``frames`` where that differs; in a thread of its own, the summary. Nothing where this process has
+    compiled them ahead before, nor in a group of processes (``jax.distributed``: there the worker's compile of a
+    program spanning them hung the group)."""
     if jax.process_count() > 1:
         return Ahead()
     leaves, structure = jax.tree_util.tree_flatten((problem, frames, first))
@@ -73,23 +74,31 @@ def compile_ahead(problem: Problem, frames: FrameData, first: FrameData, *, max_
         _compiled_ahead.add(signature)
     count, n = frames.pixels.shape[0], problem.model.basis.num_coefficients
 
-    def solver(solved: FrameData):
+    def solver(solved: FrameData, traced: Future | None) -> None:
         part = slot_of((np.zeros((slot, n), problem.lift.dtype), solved), 0, slot, sharding)
-        lowered = solve_batch.lower(problem.model, problem.prior, problem.options, *part, max_iterations,
-                                    loss=loss)
+        try:
+            lowered = solve_batch.lower(problem.model, problem.prior, problem.options, *part, max_iterations,
+                                        loss=loss)
+        except BaseException as error:  # (the summary's thread waits for this trace)
+            if traced is not None:
+                traced.set_exception(error)
+            raise
+        if traced is not None:
+            traced.set_result(lowered.out_info)
         lowered.compile()
-        return lowered.out_info
 
-    def summary(solution_info):
+    def summary(traced: Future) -> None:
         solution = jax.tree_util.tree_map(lambda info: np.zeros((count,) + info.shape[1:], info.dtype),
-                                          solution_info)
+                                          traced.result())
         summarise_batch.lower(problem, *placed((solution, frames), sharding), loss=loss).compile()
 
-    solvers = {first.outline is not None: in_worker(solver, first)}
-    if frames.outline is not None and first.outline is None:
-        solvers[True] = in_worker(solver, frames)
-    last = solvers[frames.outline is not None]
-    return Ahead(solvers, in_worker(lambda: summary(last.result())))
+    # The summary needs the solution's shapes, known once the solver (of the frames as they are last solved) is
+    # traced: it is compiled beside that solver's compile, in a thread of its own.
+    solution_traced: Future = Future()
+    solvers = {first.outline is not None: in_worker(solver, first, solution_traced if first is frames else None)}
+    if first is not frames:
+        solvers[True] = in_worker(solver, frames, solution_traced)
+    return Ahead(solvers, in_pool("softshape-summary", 1, summary, solution_traced))
 
 
 def in_worker(function: Callable, *args: Any) -> Future:

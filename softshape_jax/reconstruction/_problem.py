@@ -53,6 +53,11 @@ CONSTANT_GRID_TURNS = 0.75
 psi; 0.75 turns is 4.7 rad)."""
 BASIS_SAMPLES = 513
 """Arc-length samples (plus the knots) of the integrals over ``[0, L]`` behind the lift and the prior."""
+SPAN_PENALTY = 1e3
+"""Pixels per radian of strain outside the constant strains' span, over the arm, in stage 1's penalty
+(:func:`span_penalised`): 1 mrad costs 1 px (a px^2 of cost, about what a fit leaves per marker edge). Measured
+on five simulated 100-frame sets x ``pwc2``, ``poly2``, ``pwc3`` against ``pwc1``'s own solver: every final cost
+the same to 3e-11 relative, 15 frames of 1500 one step apart."""
 
 
 class Problem(NamedTuple):
@@ -61,6 +66,8 @@ class Problem(NamedTuple):
     Attributes:
         model: the target basis's forward model at the markers and the tip.
         prior: ``(n, n)`` the strain prior's factor times ``sqrt(strain_prior)``.
+        span_prior: ``(n, n)`` ``prior`` with a stiff penalty on the strain outside the constant strains' span
+            (:func:`span_penalised`): the target-basis solver with it solves constant strains (:meth:`in_span`).
         constant_model: the constant-strain (``pwc1``) model that seeds the solve.
         constant_prior: ``(C, C)`` its prior factor.
         lift: ``(n, C)`` constant strains into target coefficients.
@@ -71,12 +78,26 @@ class Problem(NamedTuple):
 
     model: ShapeModel
     prior: jax.Array
+    span_prior: jax.Array
     constant_model: ShapeModel
     constant_prior: jax.Array
     lift: jax.Array
     constant_grid: jax.Array
     options: SolverOptions
     max_rms_px: jax.Array
+
+    def in_span(self) -> Problem:
+        """This problem confined to constant strains (``lift``'s span) by its ``span_prior``: the seeds' constant-
+        strain solve (stage 1) in the target basis's own compiled solver, not a solver of its own (measured, a cold
+        100-frame ``pwc2`` reconstruction: that one took 1.3 s to trace and 2.6 s to compile).
+
+        Its initial damping is divided by ``SPAN_PENALTY**2``: the Jacobi scaling of the coefficients that the
+        penalty couples (``pwcN``'s pieces) holds the penalty's share, which would damp the steps along the span
+        as much (measured on a near-straight frame: 3 steps moved its bend 0.005 rad, against 0.36 rad for
+        ``pwc1``'s solver; 0.357 with the damping divided).
+        """
+        options = self.options._replace(initial_damping=self.options.initial_damping / SPAN_PENALTY**2)
+        return self._replace(prior=self.span_prior, options=options)
 
     @property
     def dtype(self) -> np.dtype:
@@ -101,6 +122,15 @@ def lift_matrix(source: Basis, target: Basis) -> jax.Array:
     phi_source = source.matrix(s).reshape(-1, source.num_coefficients)
     phi_target = target.matrix(s).reshape(-1, target.num_coefficients)
     return jnp.linalg.pinv(phi_target) @ phi_source
+
+
+@jit
+def span_penalised(prior: jax.Array, lift: jax.Array, length_mm: float) -> jax.Array:
+    """Upper-triangular ``R (n, n)`` with ``|R a|^2 = |prior a|^2 + (SPAN_PENALTY L |(I - T T^+) a|)^2``: the
+    strain prior ``prior (n, n)`` plus a stiff penalty on the coefficients ``a`` outside the span of ``lift``
+    ``T (n, C)`` (a QR factor, so a zero prior is allowed)."""
+    outside = length_mm * (jnp.eye(lift.shape[0]) - lift @ jnp.linalg.pinv(lift))
+    return jnp.linalg.qr(jnp.concatenate([prior, SPAN_PENALTY * outside]), mode="r")
 
 
 @jit
@@ -246,8 +276,9 @@ def make_problem(
         raise ValueError(f"weights must be {markers.shape[0]} positive numbers, got {weights}")
     weights = np.tile(weights, num_views(model))
     prior_scale = np.sqrt(config.strain_prior)
-    problem = Problem(model, prior_scale * strain_prior_factor(target), constant_model,
-                      prior_scale * strain_prior_factor(constant), lift_matrix(constant, target),
+    strains_prior, lift = prior_scale * strain_prior_factor(target), lift_matrix(constant, target)
+    problem = Problem(model, strains_prior, span_penalised(strains_prior, lift, arm.length_mm), constant_model,
+                      prior_scale * strain_prior_factor(constant), lift,
                       jnp.asarray(constant_strain_grid(arm)), config.solver_options(),
                       jnp.asarray(config.max_rms_px, jnp.float64))
     count = pixels.shape[0]

@@ -18,7 +18,7 @@ from ._device import reconstruct_on_device, runs_on_device
 from ._memory import check_memory
 from ._problem import Problem, make_problem
 from ._result import Result
-from ._seeding import base_pose_groups, screen, seeds
+from ._seeding import base_pose_groups, grid_minima, screen, seeds
 from ._summary import FrameSummary, summarise_batch
 from ._trimming import contour_misfits, trimmed
 
@@ -29,9 +29,9 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     call spread over the policy's devices (:meth:`BatchPolicy.sharding`) and each stage's slots dispatched from
     its host threads (:meth:`BatchPolicy.host_threads`).
 
-    Four compiled programs, each compiled once per problem shape: the constant-strain grid search, the
-    constant-strain solve, the target-basis solve (screening, final solve and stragglers alike) and the
-    summary; on a cold start the last two are compiled in a worker thread while the seeds are found
+    Three main compiled programs, each compiled once per problem shape: the constant-strain grid search, the
+    target-basis solve (the seeds' constant-strain solve, screening, final solve and stragglers alike) and the
+    summary; on a cold start the last two are compiled in a worker thread while the grid is searched
     (``BatchPolicy.compile_ahead``, ``_ahead``). With outlines, frames that also have marker edges are solved on
     their markers first and refined with the contour from there (the contour's nearest-segment matching has local
     minima far from the solution: measured, seeding the combined cost directly ended two strongly bent frames of
@@ -52,9 +52,9 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     slotted = dict(settings, threads=threads)
 
     def start_of(batch: FrameData) -> np.ndarray:
-        candidates, distinct = seeds(problem, batch, max_iterations=max_iterations, loss=loss, lifts=lifts,
-                                     sharding=sharding, threads=threads)
-        ahead.solver(batch)
+        minima = grid_minima(problem, batch, lifts=lifts, loss=loss, sharding=sharding)
+        ahead.solver(batch)  # (the seeds' constant-strain solve is the target-basis solver's first call)
+        candidates, distinct = seeds(problem, batch, minima, **slotted)
         return screen(problem, batch, candidates, distinct, **slotted)
 
     if on_markers is frames:

@@ -2,11 +2,12 @@
 over-twisted shapes).
 
 The constant-strain (``pwc1``) objective is searched on a dense grid of constant strains (one forward pass per
-grid point, shared by all frames), the best local minima of the grid are solved in ``pwc1`` and lifted into the
-requested basis (the least-squares map between the two spans, exact when ``pwc1``'s span is inside the
-target's); where a second minimum or zero strain comes close in cost, the richer basis takes a few steps from
-each (screening), and the cheapest is solved to convergence. A frame with a coefficient prior (the actuation
-inputs') adds the prior's mean to its seeds.
+grid point, shared by all frames), the best local minima of the grid are lifted into the requested basis (the
+least-squares map between the two spans, exact when ``pwc1``'s span is inside the target's) and solved there
+in constant strain (the target basis's solver, held to the lifted span by a stiff penalty:
+:meth:`Problem.in_span`); where a second minimum or zero strain comes close in cost, the richer basis takes a
+few steps from each (screening), and the cheapest is solved to convergence. A frame with a coefficient prior
+(the actuation inputs') adds the prior's mean to its seeds.
 """
 
 from __future__ import annotations
@@ -46,11 +47,6 @@ GRID_COST_RATIO = 30.0
 (it seeds nothing). Measured on five simulated 100-frame sets x ``pwc2``, ``poly2``, ``pwc3``: not solving those
 above 10x or 30x left every final cost as it was; 52-65 frames of 100 have their second grid minimum above 30x,
 27-40 have none, 6-11 have one to solve."""
-STAGE1_SPARE = 0.25
-"""Lanes of the constant-strain solve for the further minima, as a share of ``frames x (lifts - 1)``: the solve
-is one compiled width per chunk (frames plus these), and more minima than fit take another call."""
-
-
 GRID_PIXELS_KEPT = 16
 """Rigs (camera, arm, markers, base pose) whose search-grid pixels (:func:`grid_pixels`) a process keeps."""
 _grid_pixels_kept: collections.OrderedDict = collections.OrderedDict()
@@ -146,13 +142,6 @@ def solved_minima(minimum_cost: Any) -> Any:
     return (minimum_cost <= GRID_COST_RATIO * minimum_cost[:, :1]) | (np.arange(minimum_cost.shape[1]) == 0)
 
 
-def stage1_lanes(frames: int, lifts: int, devices: int = 1, threads: int = 1) -> int:
-    """Problems per call of the constant-strain solve of ``frames`` frames: one lane per frame and
-    ``STAGE1_SPARE`` of the further minima, a whole number per device, split into ``threads`` calls."""
-    spare = -(-int(np.ceil(STAGE1_SPARE * (lifts - 1) * frames)) // devices) * devices
-    return -(-(frames + spare) // (threads * devices)) * devices
-
-
 def _coarse_contour_cost(model, grid: jax.Array, base_pose: jax.Array, frames: FrameData) -> jax.Array:
     """``(B, G)`` the contour term on the search grid, coarsely: the model's contour points against every
     ``COARSE_OUTLINE_STRIDE``-th outline point (nearest point, not segment), frame by frame to bound memory."""
@@ -179,21 +168,12 @@ def base_pose_groups(frames: FrameData) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(pose.reshape(4, 4), np.flatnonzero(group.reshape(-1) == index)) for index, pose in enumerate(poses)]
 
 
-def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int,
-          sharding: Any = None, threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Stage 1: target-basis seeds ``(B, K, n)`` of a batch of frames ``(B, ...)`` and which of them are distinct
-    ``(B, K)`` bool; ``K = lifts + 1``, or ``lifts + 2`` when the frames have a coefficient prior.
-
-    The constant-strain objective is evaluated on a grid (``constant_strain_grid``: a forward pass per grid
-    point, shared by the frames with the same base pose and kept for the next batch of the rig,
-    :func:`rig_grid_pixels`); each frame's ``lifts`` cheapest local minima of the grid
-    (those :func:`solved_minima` keeps, ``stage1_lanes`` at a time) are solved in constant strain (they only seed
-    stage 2, so they stop early) and lifted into the target basis, and zero strain (the prior's minimum, which
-    wins on some near-straight frames) is added. A seed within ``SEED_TOLERANCE`` of an earlier one of its frame is
-    not distinct. A frame with a coefficient prior adds its mean last (distinct where the prior is not zero). The
-    compiled calls spread their frames over ``sharding``'s devices where the frames divide among them; the
-    constant-strain solve is split into ``threads`` calls dispatched at once (``in_threads``).
-    """
+def grid_minima(problem: Problem, frames: FrameData, *, lifts: int, loss: str,
+                sharding: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`grid_search` of a batch of frames ``(B, ...)`` (numpy), one call per base pose the frames share
+    (:func:`base_pose_groups`) on the rig's kept grid pixels (:func:`rig_grid_pixels`): each frame's ``lifts``
+    cheapest grid minima ``(B, lifts, C)``, their objective ``(B, lifts)`` and the objective at zero strain
+    ``(B,)``. The calls spread their frames over ``sharding``'s devices where the frames divide among them."""
     count, grid = frames.pixels.shape[0], np.asarray(problem.constant_grid)
     starts, minimum_cost = np.empty((count, lifts, grid.shape[1]), grid.dtype), np.empty((count, lifts), grid.dtype)
     zero_cost = np.empty(count, grid.dtype)
@@ -202,29 +182,54 @@ def seeds(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str
         predicted = rig_grid_pixels(problem, pose, markers)
         starts[members], minimum_cost[members], zero_cost[members] = fetched(
             grid_search(problem, pose, placed(rows(frames, members), sharding), predicted, count=lifts, loss=loss))
+    return starts, minimum_cost, zero_cost
+
+
+def seeds(problem: Problem, frames: FrameData, minima: tuple[np.ndarray, np.ndarray, np.ndarray], *,
+          max_iterations: int, slot: int, loss: str, sharding: Any = None,
+          threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 1: target-basis seeds ``(B, K, n)`` of a batch of frames ``(B, ...)`` from their grid ``minima``
+    (:func:`grid_minima`), and which of them are distinct ``(B, K)`` bool; ``K = lifts + 1``, or ``lifts + 2``
+    when the frames have a coefficient prior.
+
+    The minima that :func:`solved_minima` keeps are lifted into the target basis and solved there in constant
+    strain (:meth:`Problem.in_span`: the target-basis solver, ``slot`` problems per call, ``threads`` calls at
+    once); they only seed stage 2, so they stop early. Then :func:`candidates`: zero strain (the prior's minimum,
+    which wins on some near-straight frames) is added, a seed within ``SEED_TOLERANCE`` of an earlier one of its
+    frame is not distinct, and a frame with a coefficient prior adds its mean last (distinct where the prior is
+    not zero).
+    """
+    starts, minimum_cost, zero_cost = minima
     frame_of, minimum_of = np.nonzero(solved_minima(minimum_cost))
-    # The coefficient prior is on the target basis's coefficients: the constant-strain stage goes without it.
-    constant_frames = rows(frames._replace(coefficient_prior=None), frame_of)
-    lanes = stage1_lanes(count, lifts, 1 if sharding is None else sharding.mesh.size, threads)
-    stage1 = solve_in_slots(problem, starts[frame_of, minimum_of], constant_frames,
-                            min(max_iterations, STAGE1_ITERATIONS), slot=lanes, loss=loss, sharding=sharding,
-                            threads=threads, constant=True)
-    cost, reached = np.full((count, lifts), np.inf), starts.copy()
+    stage1 = solve_in_slots(problem.in_span(), starts[frame_of, minimum_of] @ np.asarray(problem.lift).T,
+                            without_coefficient_prior(rows(frames, frame_of)), min(max_iterations, STAGE1_ITERATIONS),
+                            slot=slot, loss=loss, sharding=sharding, threads=threads)
+    cost = np.full(minimum_cost.shape, np.inf)
+    reached = np.zeros(minimum_cost.shape + (stage1.x.shape[1],), stage1.x.dtype)
     cost[frame_of, minimum_of], reached[frame_of, minimum_of] = stage1.cost, stage1.x
     return fetched(candidates(problem, cost, reached, zero_cost, minimum_cost, frames.coefficient_prior))
+
+
+def without_coefficient_prior(frames: FrameData) -> FrameData:
+    """``frames`` with a zero coefficient prior where they have one (the constant-strain stage goes without it:
+    it is on the target basis's full coefficients), kept in their structure so that one program serves both."""
+    prior = frames.coefficient_prior
+    return frames if prior is None else frames._replace(coefficient_prior=prior._replace(
+        factor=np.zeros(np.shape(prior.factor), prior.factor.dtype)))
 
 
 @persistent_jit
 def candidates(problem: Problem, cost: jax.Array, reached: jax.Array, zero_cost: jax.Array, minimum_cost: jax.Array,
                coefficient_prior: Any) -> tuple[jax.Array, jax.Array]:
     """The target-basis seeds ``(B, K, n)`` and which are distinct ``(B, K)`` from the constant-strain solves'
-    costs ``(B, lifts)`` and strains ``(B, lifts, C)``, the objective at zero strain ``(B,)``, the grid minima's
-    costs ``(B, lifts)`` (a minimum :func:`solved_minima` leaves out seeds nothing) and the frames' coefficient
-    prior (or None): cheapest first, zero strain, then the prior's mean (see :func:`seeds`)."""
+    costs ``(B, lifts)`` and target coefficients ``(B, lifts, n)`` (in ``lift``'s span, but for the penalty's
+    slack), the objective at zero strain ``(B,)``, the grid minima's costs ``(B, lifts)`` (a minimum
+    :func:`solved_minima` leaves out seeds nothing) and the frames' coefficient prior (or None): cheapest first,
+    zero strain, then the prior's mean (see :func:`seeds`), each the lift of its constant strain."""
     solved = solved_minima(minimum_cost)
     cost = jnp.where(solved, cost, jnp.inf)
     order = jnp.argsort(jnp.where(jnp.isfinite(cost), cost, jnp.inf), axis=1)
-    best = jnp.take_along_axis(reached, order[..., None], axis=1)
+    best = jnp.take_along_axis(reached, order[..., None], axis=1) @ jnp.linalg.pinv(problem.lift).T
     constant = jnp.concatenate([best, jnp.zeros_like(best[:, :1])], axis=1)  # (B, K, C), zero strain last
     gap = jnp.max(jnp.abs(constant[:, :, None] - constant[:, None, :]), axis=-1) * problem.model.arm.length_mm
     earlier = jnp.tril(jnp.ones(gap.shape[1:], dtype=bool), k=-1)
