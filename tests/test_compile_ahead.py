@@ -1,5 +1,6 @@
-"""A cold reconstruction compiles its target-basis solver and summary in worker threads (``_ahead``): each
-exactly once, for the very call the stage makes, with the same results as compiling them in turn."""
+"""A cold reconstruction compiles its target-basis solver, candidates and summary in worker threads
+(``_ahead``): each exactly once, for the very call the stage makes, with the same results as compiling them in
+turn."""
 
 import json
 import subprocess
@@ -13,13 +14,15 @@ from softshape_jax.reconstruction import BatchPolicy
 _COLD_PROCESS = """
 import json, logging, sys
 import jax
-compiled = []
+compiled, traced = [], []
 
 class Recorder(logging.Handler):
     def emit(self, record):
         message = record.getMessage()
         if message.startswith("Finished XLA compilation of jit("):
             compiled.append([record.threadName, message.split("jit(", 1)[1].split(")", 1)[0]])
+        elif message.startswith("Finished tracing "):
+            traced.append(message.split()[2])
 
 jax.config.update("jax_log_compiles", True)
 logging.getLogger("jax").addHandler(Recorder())
@@ -30,7 +33,8 @@ from softshape_jax.reconstruction import BatchPolicy
 use_compilation_cache(sys.argv[2])
 result = reconstruct(load_dataset(sys.argv[1]), "pwc2", cost=sys.argv[4],
                      batching=BatchPolicy(compile_ahead=sys.argv[3] == "ahead"))
-print(json.dumps({"compiled": compiled, "cost": result.cost.tolist(), "coefficients": result.coefficients.tolist()}))
+print(json.dumps({"compiled": compiled, "traced": traced, "cost": result.cost.tolist(),
+                  "coefficients": result.coefficients.tolist()}))
 """
 
 
@@ -48,11 +52,16 @@ def _where(run: dict, program: str) -> list[str]:
 def test_a_cold_start_compiles_the_solvers_and_summary_once_in_the_worker(simulated_rig, tmp_path, cost):
     folder = simulated_rig(3, 0, images=True)
     ahead, in_turn = (_cold(folder, tmp_path / mode, mode, cost) for mode in ("ahead", "in-turn"))
-    # The solver (on the markers, then with the outline) in the worker, the summary in its own thread; none
-    # compiled twice, and no other solver (the seeds' constant-strain solve is the target basis's).
+    # The solver (on the markers, then with the outline) in the worker, the seeds' candidates and the summary in
+    # a thread of their own; none compiled twice, and no other solver (the seeds' constant-strain solve is the
+    # target basis's).
     workers = ["softshape-compile_0"] * (1 if cost == "markers" else 2)
     assert _where(ahead, "solve_batch") == workers
-    assert _where(ahead, "summarise_batch") == ["softshape-summary_0"]
+    assert _where(ahead, "summarise_batch") == _where(ahead, "candidates") == ["softshape-summary_0"]
+    # The solver, the longest chain, is traced before the other programs (tracing holds Python's lock).
+    first = ahead["traced"].index("solve_batch")
+    assert first < ahead["traced"].index("grid_pixels") and first < ahead["traced"].index("candidates")
+    assert in_turn["traced"].index("grid_pixels") < in_turn["traced"].index("solve_batch")
     assert set(_where(in_turn, "solve_batch") + _where(in_turn, "summarise_batch")) == {"MainThread"}
     assert sorted(name for _, name in ahead["compiled"]) == sorted(name for _, name in in_turn["compiled"])
     np.testing.assert_array_equal(ahead["cost"], in_turn["cost"])

@@ -47,7 +47,8 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
 
     marked = np.any(frames.observed, axis=(1, 2))
     on_markers = frames if frames.outline is None or not marked.any() else frames._replace(outline=None)
-    ahead = compile_ahead(problem, frames, on_markers, **settings) if policy.compile_ahead else Ahead()
+    ahead = compile_ahead(problem, frames, on_markers, lifts=lifts, **settings) if policy.compile_ahead else Ahead()
+    ahead.solver_traced()
     threads = policy.host_threads()
     slotted = dict(settings, threads=threads)
 

@@ -204,8 +204,8 @@ def seeds(problem: Problem, frames: FrameData, minima: tuple[np.ndarray, np.ndar
     stage1 = solve_in_slots(problem.in_span(), starts[frame_of, minimum_of] @ np.asarray(problem.lift).T,
                             without_coefficient_prior(rows(frames, frame_of)), min(max_iterations, STAGE1_ITERATIONS),
                             slot=slot, loss=loss, sharding=sharding, threads=threads)
-    cost = np.full(minimum_cost.shape, np.inf)
-    reached = np.zeros(minimum_cost.shape + (stage1.x.shape[1],), stage1.x.dtype)
+    cost = np.full(minimum_cost.shape, np.inf, problem.dtype)
+    reached = np.zeros(minimum_cost.shape + (stage1.x.shape[1],), problem.dtype)
     cost[frame_of, minimum_of], reached[frame_of, minimum_of] = stage1.cost, stage1.x
     return fetched(candidates(problem, cost, reached, zero_cost, minimum_cost, frames.coefficient_prior))
 
