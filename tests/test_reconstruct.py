@@ -579,6 +579,20 @@ def test_the_target_solver_in_span_solves_constant_strain(rig, name):
     assert np.max(np.abs(reached - reached @ np.linalg.pinv(lift).T @ lift.T)) * length < 1e-3
 
 
+def test_seeding_in_span_ends_where_seeding_in_pwc1_does(rig, batch, monkeypatch):
+    """A ``pwcN`` basis solves its seeds' constant strains in its own solver (``solves_in_span``); with
+    ``pwc1``'s own solver instead (the path of every other basis) the 100 frames end at the same costs."""
+    from softshape_jax.reconstruction import _seeding
+
+    assert reconstruction.solves_in_span(reconstruction.make_problem(rig["dataset"], "pwc2", ReconstructConfig())[0])
+    assert not reconstruction.solves_in_span(reconstruction.make_problem(rig["dataset"], "poly2",
+                                                                         ReconstructConfig())[0])
+    monkeypatch.setattr(_seeding, "solves_in_span", lambda problem: False)
+    in_pwc1 = reconstruct(rig["dataset"], "pwc2")
+    np.testing.assert_allclose(np.asarray(batch.cost), np.asarray(in_pwc1.cost), rtol=1e-9)
+    np.testing.assert_array_equal(np.asarray(batch.converged), np.asarray(in_pwc1.converged))
+
+
 def test_the_grid_minima_left_unsolved_would_have_seeded_nothing(rig):
     """Stage 1 solves a further grid minimum only within ``GRID_COST_RATIO`` of the frame's cheapest. On the
     10 x 10 set most second minima are left out; solved anyway, every one of them ends costlier than

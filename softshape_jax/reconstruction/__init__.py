@@ -56,7 +56,16 @@ from ._problem import (
 )
 from ._reconstruct import check_contour_cost, reconstruct, solve_frames, with_extraction
 from ._result import Result
-from ._seeding import grid_minima, grid_pixels, grid_search, rig_grid_pixels, screen, seeds, solved_minima
+from ._seeding import (
+    grid_minima,
+    grid_pixels,
+    grid_search,
+    rig_grid_pixels,
+    screen,
+    seeds,
+    solved_minima,
+    solves_in_span,
+)
 from ._summary import FrameSummary, summarise, summarise_batch
 from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
@@ -68,5 +77,5 @@ __all__ = ["BatchPolicy", "COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE
            "grid_search", "join_processes", "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate",
            "objective_and_tip", "objective_residual", "placed", "predict", "predict_frames", "reconstruct",
            "reconstruct_on_device", "reconstruct_sequence", "rig_grid_pixels", "save_prior", "screen", "seeds",
-           "solve_batch", "solve_frames", "solve_in_slots", "solved_minima", "strain_prior_factor", "summarise",
-           "summarise_batch", "track_step", "with_extraction"]
+           "solve_batch", "solve_frames", "solve_in_slots", "solved_minima", "solves_in_span", "strain_prior_factor",
+           "summarise", "summarise_batch", "track_step", "with_extraction"]

@@ -131,20 +131,20 @@ def in_threads(function: Callable[[Any], Any], items: Sequence[Any], threads: in
 
 
 def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_iterations: int, *,
-                   slot: int, loss: str, sharding: Any = None, threads: int = 1) -> Solution:
-    """The target-basis solve of ``P`` problems ``starts (P, n)``, ``frames (P, ...)``, ``slot`` at a time (each
-    slot spread over ``sharding``'s devices, when given), dispatched from ``threads`` host threads at once
-    (:func:`in_threads`).
+                   slot: int, loss: str, sharding: Any = None, threads: int = 1, constant: bool = False) -> Solution:
+    """The target-basis solve (with ``constant``, the constant-strain basis's) of ``P`` problems
+    ``starts (P, n)``, ``frames (P, ...)``, ``slot`` at a time (each slot spread over ``sharding``'s devices, when
+    given), dispatched from ``threads`` host threads at once (:func:`in_threads`).
 
-    Every call has the same shape, so one compiled program serves the seeds' constant-strain solve
-    (``problem.in_span()``), the screening, the final solve and its stragglers. All slots are dispatched before
-    any result is read, so Python overlaps the computation. Returns numpy arrays.
+    Every call has the same shape, so one compiled program serves the screening, the final solve and its
+    stragglers, and for a ``pwcN`` basis the seeds' constant-strain solve (``problem.in_span()``). All slots are
+    dispatched before any result is read, so Python overlaps the computation. Returns numpy arrays.
     """
     count = starts.shape[0]
     parts = [slot_of((starts, frames), begin, slot, sharding) for begin in range(0, count, slot)]
-    model, prior, options = problem.model, problem.prior, problem.options
-    pending = in_threads(lambda part: solve_batch(model, prior, options, *part, max_iterations, loss=loss), parts,
-                         threads)
+    model, prior = (problem.constant_model, problem.constant_prior) if constant else (problem.model, problem.prior)
+    pending = in_threads(lambda part: solve_batch(model, prior, problem.options, *part, max_iterations, loss=loss),
+                         parts, threads)
     return jax.tree_util.tree_map(lambda *parts: np.concatenate(parts)[:count], *fetched(pending))
 
 

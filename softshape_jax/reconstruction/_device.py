@@ -26,6 +26,7 @@ from ._seeding import (
     candidates,
     grid_pixels,
     grid_search,
+    solves_in_span,
     without_coefficient_prior,
 )
 from ._summary import FrameSummary, summarise_batch
@@ -59,10 +60,18 @@ def reconstruct_on_device(problem: Problem, base_pose: jax.Array, frames: FrameD
     markers = frames.pixels.shape[1] // num_views(problem.constant_model)
     predicted = grid_pixels(problem.constant_model, problem.constant_grid, base_pose, markers=markers)
     starts, minimum_cost, zero_cost = grid_search(problem, base_pose, frames, predicted, count=lifts, loss=loss)
-    repeated = jax.tree_util.tree_map(lambda x: jnp.repeat(x, lifts, axis=0), without_coefficient_prior(frames))
-    in_span = problem.in_span()
-    stage1 = solve_batch(problem.model, in_span.prior, in_span.options, starts.reshape(count * lifts, -1)
-                         @ problem.lift.T, repeated, jnp.minimum(max_iterations, STAGE1_ITERATIONS), loss=loss)
+    steps, starts = jnp.minimum(max_iterations, STAGE1_ITERATIONS), starts.reshape(count * lifts, -1)
+    if solves_in_span(problem):
+        repeated = jax.tree_util.tree_map(lambda x: jnp.repeat(x, lifts, axis=0), without_coefficient_prior(frames))
+        in_span = problem.in_span()
+        stage1 = solve_batch(problem.model, in_span.prior, in_span.options, starts @ problem.lift.T, repeated,
+                             steps, loss=loss)
+    else:
+        repeated = jax.tree_util.tree_map(lambda x: jnp.repeat(x, lifts, axis=0),
+                                          frames._replace(coefficient_prior=None))
+        stage1 = solve_batch(problem.constant_model, problem.constant_prior, problem.options, starts, repeated,
+                             steps, loss=loss)
+        stage1 = stage1._replace(x=stage1.x @ problem.lift.T)
     seeds, distinct = candidates(problem, stage1.cost.reshape(count, lifts), stage1.x.reshape(count, lifts, -1),
                                  zero_cost, minimum_cost, frames.coefficient_prior)
     start = _screened(problem, frames, seeds, distinct, max_iterations, loss=loss)

@@ -3,11 +3,11 @@ over-twisted shapes).
 
 The constant-strain (``pwc1``) objective is searched on a dense grid of constant strains (one forward pass per
 grid point, shared by all frames), the best local minima of the grid are lifted into the requested basis (the
-least-squares map between the two spans, exact when ``pwc1``'s span is inside the target's) and solved there
-in constant strain (the target basis's solver, held to the lifted span by a stiff penalty:
-:meth:`Problem.in_span`); where a second minimum or zero strain comes close in cost, the richer basis takes a
-few steps from each (screening), and the cheapest is solved to convergence. A frame with a coefficient prior
-(the actuation inputs') adds the prior's mean to its seeds.
+least-squares map between the two spans, exact when ``pwc1``'s span is inside the target's) and solved in
+constant strain (for a ``pwcN`` target in the target basis's solver, held to the lifted span by a stiff
+penalty: :meth:`Problem.in_span`; else in ``pwc1``'s); where a second minimum or zero strain comes close in
+cost, the richer basis takes a few steps from each (screening), and the cheapest is solved to convergence. A
+frame with a coefficient prior (the actuation inputs') adds the prior's mean to its seeds.
 """
 
 from __future__ import annotations
@@ -47,6 +47,12 @@ GRID_COST_RATIO = 30.0
 (it seeds nothing). Measured on five simulated 100-frame sets x ``pwc2``, ``poly2``, ``pwc3``: not solving those
 above 10x or 30x left every final cost as it was; 52-65 frames of 100 have their second grid minimum above 30x,
 27-40 have none, 6-11 have one to solve."""
+STAGE1_SPARE = 0.25
+"""Lanes of ``pwc1``'s own constant-strain solve (:func:`solves_in_span` False) for the further minima, as a
+share of ``frames x (lifts - 1)``: the solve is one compiled width per chunk (frames plus these), and more minima
+than fit take another call."""
+
+
 GRID_PIXELS_KEPT = 16
 """Rigs (camera, arm, markers, base pose) whose search-grid pixels (:func:`grid_pixels`) a process keeps."""
 _grid_pixels_kept: collections.OrderedDict = collections.OrderedDict()
@@ -142,6 +148,23 @@ def solved_minima(minimum_cost: Any) -> Any:
     return (minimum_cost <= GRID_COST_RATIO * minimum_cost[:, :1]) | (np.arange(minimum_cost.shape[1]) == 0)
 
 
+def stage1_lanes(frames: int, lifts: int, devices: int = 1, threads: int = 1) -> int:
+    """Problems per call of ``pwc1``'s own constant-strain solve of ``frames`` frames: one lane per frame and
+    ``STAGE1_SPARE`` of the further minima, a whole number per device, split into ``threads`` calls."""
+    spare = -(-int(np.ceil(STAGE1_SPARE * (lifts - 1) * frames)) // devices) * devices
+    return -(-(frames + spare) // (threads * devices)) * devices
+
+
+def solves_in_span(problem: Problem) -> bool:
+    """Whether stage 1 solves its constant strains in the target basis's own solver (:meth:`Problem.in_span`),
+    not in ``pwc1``'s: where the target basis is piecewise constant (``pwcN``, integrated exactly, a few
+    exponentials a step), so that a cold start compiles one solver, not two (measured on 2 cores, 100 ``pwc2``
+    frames: 4.1-4.5 s against 5.8-6.4 s cold, 21-22 ms against 19.5 ms warm). A basis integrated in steps costs
+    several times ``pwc1``'s per step, and there ``pwc1``'s own solver pays for its compile (measured, ``poly2``:
+    the seeds took 18.5 ms in the target basis against 6.6 ms in ``pwc1``, the warm batch 59.5 ms against 48)."""
+    return problem.model.basis.piecewise_constant
+
+
 def _coarse_contour_cost(model, grid: jax.Array, base_pose: jax.Array, frames: FrameData) -> jax.Array:
     """``(B, G)`` the contour term on the search grid, coarsely: the model's contour points against every
     ``COARSE_OUTLINE_STRIDE``-th outline point (nearest point, not segment), frame by frame to bound memory."""
@@ -192,18 +215,28 @@ def seeds(problem: Problem, frames: FrameData, minima: tuple[np.ndarray, np.ndar
     (:func:`grid_minima`), and which of them are distinct ``(B, K)`` bool; ``K = lifts + 1``, or ``lifts + 2``
     when the frames have a coefficient prior.
 
-    The minima that :func:`solved_minima` keeps are lifted into the target basis and solved there in constant
-    strain (:meth:`Problem.in_span`: the target-basis solver, ``slot`` problems per call, ``threads`` calls at
-    once); they only seed stage 2, so they stop early. Then :func:`candidates`: zero strain (the prior's minimum,
+    The minima that :func:`solved_minima` keeps are solved in constant strain, lifted into the target basis:
+    in the target basis's own solver (:meth:`Problem.in_span`, ``slot`` problems per call) or in ``pwc1``'s
+    (``stage1_lanes`` per call), as :func:`solves_in_span` says, ``threads`` calls at once; they only seed stage
+    2, so they stop early. Then :func:`candidates`: zero strain (the prior's minimum,
     which wins on some near-straight frames) is added, a seed within ``SEED_TOLERANCE`` of an earlier one of its
     frame is not distinct, and a frame with a coefficient prior adds its mean last (distinct where the prior is
     not zero).
     """
     starts, minimum_cost, zero_cost = minima
     frame_of, minimum_of = np.nonzero(solved_minima(minimum_cost))
-    stage1 = solve_in_slots(problem.in_span(), starts[frame_of, minimum_of] @ np.asarray(problem.lift).T,
-                            without_coefficient_prior(rows(frames, frame_of)), min(max_iterations, STAGE1_ITERATIONS),
-                            slot=slot, loss=loss, sharding=sharding, threads=threads)
+    lift, steps = np.asarray(problem.lift), min(max_iterations, STAGE1_ITERATIONS)
+    if solves_in_span(problem):
+        stage1 = solve_in_slots(problem.in_span(), starts[frame_of, minimum_of] @ lift.T,
+                                without_coefficient_prior(rows(frames, frame_of)), steps, slot=slot, loss=loss,
+                                sharding=sharding, threads=threads)
+    else:  # (the coefficient prior is on the target basis's coefficients: pwc1's solve goes without it)
+        lanes = stage1_lanes(frames.pixels.shape[0], minimum_cost.shape[1],
+                             1 if sharding is None else sharding.mesh.size, threads)
+        stage1 = solve_in_slots(problem, starts[frame_of, minimum_of],
+                                rows(frames._replace(coefficient_prior=None), frame_of), steps, slot=lanes,
+                                loss=loss, sharding=sharding, threads=threads, constant=True)
+        stage1 = stage1._replace(x=stage1.x @ lift.T)
     cost = np.full(minimum_cost.shape, np.inf, problem.dtype)
     reached = np.zeros(minimum_cost.shape + (stage1.x.shape[1],), problem.dtype)
     cost[frame_of, minimum_of], reached[frame_of, minimum_of] = stage1.cost, stage1.x
