@@ -1,14 +1,13 @@
 """The later programs of a cold reconstruction compiled in worker threads while its first stage runs.
 
-A cold reconstruction would compile its programs one after another, as each stage first runs: the grid search,
-then the target-basis solver (the seeds' constant-strain solve is its first call), the candidates and the
-summary. XLA compiles without holding Python's lock, so :func:`compile_ahead` traces and compiles the solver in
-a worker thread, the stages' own tracing waiting for its trace (the longest chain), and the candidates and then
-the summary in another, the summary once the solver's trace has given the solution's shapes (measured on 2
-cores, 100 ``pwc2`` frames, a cold process: see the README's Performance section). Each is compiled for exactly
-the call the stage makes (the same shapes, dtypes, shardings and static arguments), so that call finds it in
-JAX's cache; a stage first waits for its program (:meth:`Ahead.solver`, :meth:`Ahead.summary`), so that nothing
-is compiled twice.
+A cold reconstruction would compile its programs one after another, as each stage first runs: the grid search, then the
+target-basis solver (for a ``pwcN`` basis the seeds' constant-strain solve is its first call), the candidates and the
+summary. XLA compiles without holding Python's lock, so :func:`compile_ahead` traces and compiles the solver in a worker
+thread, the stages' own tracing waiting for its trace (the longest chain), and the candidates and then the summary in
+another, the summary once the solver's trace has given the solution's shapes (measured on 2 cores, 100 ``pwc2`` frames,
+a cold process: see the README's Performance section). Each is compiled for exactly the call the stage makes (the same
+shapes, dtypes, shardings and static arguments), so that call finds it in JAX's cache; a stage first waits for its
+program (:meth:`Ahead.solver`, :meth:`Ahead.summary`), so that nothing is compiled twice.
 """
 
 from __future__ import annotations

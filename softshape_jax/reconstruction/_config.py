@@ -68,9 +68,10 @@ class BatchPolicy:
             the host between the stages, stragglers gathered on the device ``slot_problems`` at a time) instead of
             the slotted path; None chooses by backend (:meth:`on_device`). Marker costs only: a contour
             cost always takes the slotted path.
-        compile_ahead: on the slotted path of one process, compile the target-basis solver and the summary in a
-            worker thread while the seeds are found (``_ahead``: it saves a cold start a second or more, and does
-            nothing once they are compiled). A group of processes (``jax.distributed``) compiles in turn.
+        compile_ahead: on the slotted path of one process, compile the target-basis solver, the seeds'
+            candidates and the summary in worker threads while the grid is searched (``_ahead``: it saves a cold
+            start a second or more, and does nothing once they are compiled). A group of processes
+            (``jax.distributed``) compiles in turn.
         threads: host threads that dispatch a stage's calls (its slots) at once; None: :meth:`host_threads`
             chooses. XLA:CPU runs the calls dispatched from one thread one after another, each on one core, so
             on a CPU the slots of one thread leave the other cores idle.

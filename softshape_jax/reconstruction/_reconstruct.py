@@ -29,14 +29,16 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     call spread over the policy's devices (:meth:`BatchPolicy.sharding`) and each stage's slots dispatched from
     its host threads (:meth:`BatchPolicy.host_threads`).
 
-    Three main compiled programs, each compiled once per problem shape: the constant-strain grid search, the
-    target-basis solve (the seeds' constant-strain solve, screening, final solve and stragglers alike) and the
-    summary; on a cold start the last two are compiled in a worker thread while the grid is searched
-    (``BatchPolicy.compile_ahead``, ``_ahead``). With outlines, frames that also have marker edges are solved on
-    their markers first and refined with the contour from there (the contour's nearest-segment matching has local
-    minima far from the solution: measured, seeding the combined cost directly ended two strongly bent frames of
-    16 in minima 3x costlier); frames without markers are seeded by their outline. A frame whose fit finds contour
-    points hidden (the arm behind its mount: ``_trimming``) is solved once more without them.
+    The main compiled programs, each compiled once per problem shape: the constant-strain grid search, the
+    target-basis solve (screening, final solve and stragglers alike, and for a ``pwcN`` basis the seeds'
+    constant-strain solve: ``solves_in_span``; another basis has ``pwc1``'s solver for that), the seeds' candidates
+    and the summary; on a cold start the target-basis solver, the candidates and the summary are compiled in worker
+    threads while the grid is searched (``BatchPolicy.compile_ahead``, ``_ahead``). With outlines, frames that also
+    have marker edges are solved on their markers first and refined with the contour from there (the contour's
+    nearest-segment matching has local minima far from the solution: measured, seeding the combined cost directly
+    ended two strongly bent frames of 16 in minima 3x costlier); frames without markers are seeded by their outline.
+    A frame whose fit finds contour points hidden (the arm behind its mount: ``_trimming``) is solved once more
+    without them.
     """
     sharding = policy.sharding()
     settings = dict(max_iterations=max_iterations, slot=policy.sizes(frames.pixels.shape[0])[1], loss=loss,
@@ -54,7 +56,7 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
 
     def start_of(batch: FrameData) -> np.ndarray:
         minima = grid_minima(problem, batch, lifts=lifts, loss=loss, sharding=sharding)
-        ahead.solver(batch)  # (the seeds' constant-strain solve is the target-basis solver's first call)
+        ahead.solver(batch)  # (for a pwcN basis the seeds' constant-strain solve is the solver's first call)
         candidates, distinct = seeds(problem, batch, minima, **slotted)
         return screen(problem, batch, candidates, distinct, **slotted)
 
