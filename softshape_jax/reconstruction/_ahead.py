@@ -69,9 +69,8 @@ def compile_ahead(problem: Problem, frames: FrameData, first: FrameData, *, max_
     (numpy): in the worker thread (:func:`in_worker`), the target-basis solver for slots of ``first`` (the frames
     as they are first solved: ``frames``, or without their outlines where those are fitted after the markers),
     then of ``frames`` where that differs; in a thread of its own, the seeds' candidates (of ``lifts`` grid minima
-    a frame) and the summary. Nothing where this process has
-    compiled them ahead before, nor in a group of processes (``jax.distributed``: there the worker's compile of a
-    program spanning them hung the group)."""
+    a frame) and the summary. Nothing where this process has compiled them ahead before, nor in a group of
+    processes (``jax.distributed``: there the worker's compile of a program spanning them hung the group)."""
     if jax.process_count() > 1:
         return Ahead()
     leaves, structure = jax.tree_util.tree_flatten((problem, frames, first))
