@@ -31,16 +31,16 @@ from softshape_jax import load_dataset, reconstruct
 from softshape_jax._cache import use_compilation_cache
 from softshape_jax.reconstruction import BatchPolicy
 use_compilation_cache(sys.argv[2])
-result = reconstruct(load_dataset(sys.argv[1]), "pwc2", cost=sys.argv[4],
+result = reconstruct(load_dataset(sys.argv[1]), sys.argv[5], cost=sys.argv[4],
                      batching=BatchPolicy(compile_ahead=sys.argv[3] == "ahead"))
 print(json.dumps({"compiled": compiled, "traced": traced, "cost": result.cost.tolist(),
                   "coefficients": result.coefficients.tolist()}))
 """
 
 
-def _cold(folder, cache, mode: str, cost: str) -> dict:
-    done = subprocess.run([sys.executable, "-c", _COLD_PROCESS, str(folder), str(cache), mode, cost], check=True,
-                          capture_output=True, text=True)
+def _cold(folder, cache, mode: str, cost: str, basis: str) -> dict:
+    done = subprocess.run([sys.executable, "-c", _COLD_PROCESS, str(folder), str(cache), mode, cost, basis],
+                          check=True, capture_output=True, text=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -48,19 +48,20 @@ def _where(run: dict, program: str) -> list[str]:
     return sorted(thread for thread, name in run["compiled"] if name == program)
 
 
-@pytest.mark.parametrize("cost", ["markers", "markers+contour"])
-def test_a_cold_start_compiles_the_solvers_and_summary_once_in_the_worker(simulated_rig, tmp_path, cost):
+@pytest.mark.parametrize("cost, basis", [("markers", "pwc2"), ("markers+contour", "pwc2"), ("markers", "poly2")])
+def test_a_cold_start_compiles_the_solvers_and_summary_once_in_the_worker(simulated_rig, tmp_path, cost, basis):
     folder = simulated_rig(3, 0, images=True)
-    ahead, in_turn = (_cold(folder, tmp_path / mode, mode, cost) for mode in ("ahead", "in-turn"))
+    ahead, in_turn = (_cold(folder, tmp_path / mode, mode, cost, basis) for mode in ("ahead", "in-turn"))
     # The solver (on the markers, then with the outline) in the worker, the seeds' candidates and the summary in
-    # a thread of their own; none compiled twice, and no other solver (the seeds' constant-strain solve is the
-    # target basis's).
+    # a thread of their own; none compiled twice. A pwcN basis has no other solver (the seeds' constant-strain
+    # solve is the target basis's); another basis compiles pwc1's in the main thread meanwhile.
     workers = ["softshape-compile_0"] * (1 if cost == "markers" else 2)
-    assert _where(ahead, "solve_batch") == workers
+    assert _where(ahead, "solve_batch") == sorted(workers + ([] if basis.startswith("pwc") else ["MainThread"]))
     assert _where(ahead, "summarise_batch") == _where(ahead, "candidates") == ["softshape-summary_0"]
-    # The solver, the longest chain, is traced before the other programs (tracing holds Python's lock).
+    # With one solver, the longest chain, it is traced before the other programs (tracing holds Python's lock).
     first = ahead["traced"].index("solve_batch")
-    assert first < ahead["traced"].index("grid_pixels") and first < ahead["traced"].index("candidates")
+    assert first < ahead["traced"].index("candidates")
+    assert first < ahead["traced"].index("grid_pixels") or not basis.startswith("pwc")
     assert in_turn["traced"].index("grid_pixels") < in_turn["traced"].index("solve_batch")
     assert set(_where(in_turn, "solve_batch") + _where(in_turn, "summarise_batch")) == {"MainThread"}
     assert sorted(name for _, name in ahead["compiled"]) == sorted(name for _, name in in_turn["compiled"])

@@ -7,7 +7,8 @@ thread, the stages' own tracing waiting for its trace (the longest chain), and t
 another, the summary once the solver's trace has given the solution's shapes (measured on 2 cores, 100 ``pwc2`` frames,
 a cold process: see the README's Performance section). Each is compiled for exactly the call the stage makes (the same
 shapes, dtypes, shardings and static arguments), so that call finds it in JAX's cache; a stage first waits for its
-program (:meth:`Ahead.solver`, :meth:`Ahead.summary`), so that nothing is compiled twice.
+program (:meth:`Ahead.solver`, :meth:`Ahead.candidates`, :meth:`Ahead.summary`), so that nothing is compiled
+twice.
 """
 
 from __future__ import annotations
@@ -46,9 +47,11 @@ class Ahead:
         self._wait("traced")
 
     def solver(self, frames: FrameData) -> None:
-        """Wait for the solver of frames like ``frames`` (with or without outlines), and the seeds' candidates
-        (compiled long before it)."""
+        """Wait for the solver of frames like ``frames`` (with or without outlines)."""
         self._wait(frames.outline is not None)
+
+    def candidates(self) -> None:
+        """Wait for the seeds' candidates (compiled right after the solver's trace)."""
         self._wait("candidates")
 
     def summary(self) -> None:

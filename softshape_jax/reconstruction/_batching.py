@@ -141,8 +141,8 @@ def solve_in_slots(problem: Problem, starts: np.ndarray, frames: FrameData, max_
     dispatched before any result is read, so Python overlaps the computation. Returns numpy arrays.
     """
     count = starts.shape[0]
-    parts = [slot_of((starts, frames), begin, slot, sharding) for begin in range(0, count, slot)]
     model, prior = (problem.constant_model, problem.constant_prior) if constant else (problem.model, problem.prior)
+    parts = [slot_of((starts, frames), begin, slot, sharding) for begin in range(0, count, slot)]
     pending = in_threads(lambda part: solve_batch(model, prior, problem.options, *part, max_iterations, loss=loss),
                          parts, threads)
     return jax.tree_util.tree_map(lambda *parts: np.concatenate(parts)[:count], *fetched(pending))

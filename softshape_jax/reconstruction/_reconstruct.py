@@ -18,7 +18,7 @@ from ._device import reconstruct_on_device, runs_on_device
 from ._memory import check_memory
 from ._problem import Problem, make_problem
 from ._result import Result
-from ._seeding import base_pose_groups, grid_minima, screen, seeds
+from ._seeding import base_pose_groups, grid_minima, screen, seeds, solves_in_span
 from ._summary import FrameSummary, summarise_batch
 from ._trimming import contour_misfits, trimmed
 
@@ -50,14 +50,18 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     marked = np.any(frames.observed, axis=(1, 2))
     on_markers = frames if frames.outline is None or not marked.any() else frames._replace(outline=None)
     ahead = compile_ahead(problem, frames, on_markers, lifts=lifts, **settings) if policy.compile_ahead else Ahead()
-    ahead.solver_traced()
+    if solves_in_span(problem):  # (else pwc1's solver, traced here, is as long a chain as the worker's)
+        ahead.solver_traced()
     threads = policy.host_threads()
     slotted = dict(settings, threads=threads)
 
     def start_of(batch: FrameData) -> np.ndarray:
         minima = grid_minima(problem, batch, lifts=lifts, loss=loss, sharding=sharding)
-        ahead.solver(batch)  # (for a pwcN basis the seeds' constant-strain solve is the solver's first call)
+        if solves_in_span(problem):  # (the seeds' constant-strain solve is the solver's first call)
+            ahead.solver(batch)
+        ahead.candidates()
         candidates, distinct = seeds(problem, batch, minima, **slotted)
+        ahead.solver(batch)  # (else pwc1's solver compiled here meanwhile)
         return screen(problem, batch, candidates, distinct, **slotted)
 
     if on_markers is frames:
