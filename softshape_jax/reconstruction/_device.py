@@ -27,7 +27,7 @@ from ._seeding import (
     grid_pixels,
     grid_search,
     solves_in_span,
-    without_coefficient_prior,
+    stage1_frames,
 )
 from ._summary import FrameSummary, summarise_batch
 
@@ -61,14 +61,12 @@ def reconstruct_on_device(problem: Problem, base_pose: jax.Array, frames: FrameD
     predicted = grid_pixels(problem.constant_model, problem.constant_grid, base_pose, markers=markers)
     starts, minimum_cost, zero_cost = grid_search(problem, base_pose, frames, predicted, count=lifts, loss=loss)
     steps, starts = jnp.minimum(max_iterations, STAGE1_ITERATIONS), starts.reshape(count * lifts, -1)
+    repeated = jax.tree_util.tree_map(lambda x: jnp.repeat(x, lifts, axis=0), stage1_frames(problem, frames))
     if solves_in_span(problem):
-        repeated = jax.tree_util.tree_map(lambda x: jnp.repeat(x, lifts, axis=0), without_coefficient_prior(frames))
         in_span = problem.in_span()
         stage1 = solve_batch(problem.model, in_span.prior, in_span.options, starts @ problem.lift.T, repeated,
                              steps, loss=loss)
     else:
-        repeated = jax.tree_util.tree_map(lambda x: jnp.repeat(x, lifts, axis=0),
-                                          frames._replace(coefficient_prior=None))
         stage1 = solve_batch(problem.constant_model, problem.constant_prior, problem.options, starts, repeated,
                              steps, loss=loss)
         stage1 = stage1._replace(x=stage1.x @ problem.lift.T)

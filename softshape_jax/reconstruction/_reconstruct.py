@@ -50,14 +50,15 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     marked = np.any(frames.observed, axis=(1, 2))
     on_markers = frames if frames.outline is None or not marked.any() else frames._replace(outline=None)
     ahead = compile_ahead(problem, frames, on_markers, lifts=lifts, **settings) if policy.compile_ahead else Ahead()
-    if solves_in_span(problem):  # (else pwc1's solver, traced here, is as long a chain as the worker's)
+    in_span = solves_in_span(problem)
+    if in_span:  # (else pwc1's solver, traced here, is as long a chain as the worker's)
         ahead.solver_traced()
     threads = policy.host_threads()
     slotted = dict(settings, threads=threads)
 
     def start_of(batch: FrameData) -> np.ndarray:
         minima = grid_minima(problem, batch, lifts=lifts, loss=loss, sharding=sharding)
-        if solves_in_span(problem):  # (the seeds' constant-strain solve is the solver's first call)
+        if in_span:  # (the seeds' constant-strain solve is the solver's first call)
             ahead.solver(batch)
         ahead.candidates()
         candidates, distinct = seeds(problem, batch, minima, **slotted)

@@ -226,15 +226,14 @@ def seeds(problem: Problem, frames: FrameData, minima: tuple[np.ndarray, np.ndar
     starts, minimum_cost, zero_cost = minima
     frame_of, minimum_of = np.nonzero(solved_minima(minimum_cost))
     lift, steps = np.asarray(problem.lift), min(max_iterations, STAGE1_ITERATIONS)
+    constant_frames = rows(stage1_frames(problem, frames), frame_of)
     if solves_in_span(problem):
-        stage1 = solve_in_slots(problem.in_span(), starts[frame_of, minimum_of] @ lift.T,
-                                without_coefficient_prior(rows(frames, frame_of)), steps, slot=slot, loss=loss,
-                                sharding=sharding, threads=threads)
-    else:  # (the coefficient prior is on the target basis's coefficients: pwc1's solve goes without it)
+        stage1 = solve_in_slots(problem.in_span(), starts[frame_of, minimum_of] @ lift.T, constant_frames, steps,
+                                slot=slot, loss=loss, sharding=sharding, threads=threads)
+    else:
         lanes = stage1_lanes(frames.pixels.shape[0], minimum_cost.shape[1],
                              1 if sharding is None else sharding.mesh.size, threads)
-        stage1 = solve_in_slots(problem, starts[frame_of, minimum_of],
-                                rows(frames._replace(coefficient_prior=None), frame_of), steps, slot=lanes,
+        stage1 = solve_in_slots(problem, starts[frame_of, minimum_of], constant_frames, steps, slot=lanes,
                                 loss=loss, sharding=sharding, threads=threads, constant=True)
         stage1 = stage1._replace(x=stage1.x @ lift.T)
     cost = np.full(minimum_cost.shape, np.inf, problem.dtype)
@@ -243,12 +242,15 @@ def seeds(problem: Problem, frames: FrameData, minima: tuple[np.ndarray, np.ndar
     return fetched(candidates(problem, cost, reached, zero_cost, minimum_cost, frames.coefficient_prior))
 
 
-def without_coefficient_prior(frames: FrameData) -> FrameData:
-    """``frames`` with a zero coefficient prior where they have one (the constant-strain stage goes without it:
-    it is on the target basis's full coefficients), kept in their structure so that one program serves both."""
+def stage1_frames(problem: Problem, frames: FrameData) -> FrameData:
+    """``frames`` as stage 1 solves them: without their coefficient prior (it is on the target basis's full
+    coefficients). In the target basis's solver (:func:`solves_in_span`) a zero prior keeps the frames' structure,
+    so that one program serves both; ``pwc1``'s solver takes none."""
     prior = frames.coefficient_prior
-    return frames if prior is None else frames._replace(coefficient_prior=prior._replace(
-        factor=np.zeros(np.shape(prior.factor), prior.factor.dtype)))
+    if prior is None or not solves_in_span(problem):
+        return frames._replace(coefficient_prior=None)
+    return frames._replace(coefficient_prior=prior._replace(factor=np.zeros(np.shape(prior.factor),
+                                                                            prior.factor.dtype)))
 
 
 @persistent_jit
