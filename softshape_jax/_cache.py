@@ -143,27 +143,66 @@ def persistent_jit(function: Callable | None = None, *, static_argnames: tuple[s
 
     @functools.wraps(function)
     def traced(*args, **kwargs):
-        folder = _programs_folder()
-        if folder is None:
-            return function(*args, **kwargs)
         arguments = signature.bind(*args, **kwargs).arguments
         statics = {name: arguments.pop(name) for name in static_argnames if name in arguments}
+
+        def flat(*leaves):
+            return function(**jax.tree_util.tree_unflatten(tree, leaves), **statics)
+
         leaves, tree = jax.tree_util.tree_flatten(arguments)
-        specs = [jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, weak_type=leaf.aval.weak_type) for leaf in leaves]
-        try:
-            key = _key(function, statics, tree, specs)
-        except _Unkeyable:
-            return function(*args, **kwargs)
-        path = folder / f"{key}.jaxexport"
-        exported = _loaded(path)
-        if exported is None:
-            try:
-                exported = _exported(function, statics, tree, specs, path)
-            except Exception:  # what jax.export cannot keep (a kernel without a stable ABI): traced as usual
-                return function(*args, **kwargs)  # (and an error of the function's own is raised from here)
-        return exported.call(*leaves)
+        return _kept_call(function, statics, tree, leaves, flat, lambda: function(*args, **kwargs))
 
     return jit(traced, static_argnames=static_argnames)
+
+
+def baked_program(function: Callable, constants: tuple, **statics: Any) -> Callable:
+    """:func:`jit` of ``lambda *args: function(*constants, *args, **statics)``: the ``constants`` (pytrees of
+    arrays) are baked into the program, where XLA folds them (measured for the ``Tracker``'s step on 2 cores:
+    0.47 against 0.53-0.55 ms a step with them passed as arguments), and its traced program is kept on disk like
+    :func:`persistent_jit`'s, keyed by the constants' values too (``function`` must be a module's own, by name).
+    A later process loads it instead of tracing it."""
+    import jax
+    import numpy as np
+
+    def closed(*args):
+        return function(*constants, *args, **statics)
+
+    @functools.wraps(function)
+    def traced(*args):
+        def flat(*leaves):
+            return closed(*jax.tree_util.tree_unflatten(tree, leaves))
+
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        constant_leaves, constant_tree = jax.tree_util.tree_flatten(constants)
+        keyed = {"statics": statics, "constants": _canonical_tree(constant_tree),
+                 "values": [_canonical(np.asarray(leaf)) for leaf in constant_leaves]}
+        return _kept_call(function, keyed, tree, leaves, flat, lambda: closed(*args))
+
+    return jit(traced)
+
+
+def _kept_call(function: Callable, statics: dict, tree: Any, leaves: list, flat: Callable, plain: Callable):
+    """``flat(*leaves)`` (in a trace) from the program kept on disk for ``function`` with ``statics``, the
+    argument structure ``tree`` and the leaves' shapes and dtypes: loaded, or exported there first; ``plain()``
+    where no program can be kept (the cache off, an unkeyable static, what ``jax.export`` cannot keep)."""
+    import jax
+
+    folder = _programs_folder()
+    if folder is None:
+        return plain()
+    specs = [jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, weak_type=leaf.aval.weak_type) for leaf in leaves]
+    try:
+        key = _key(function, statics, tree, specs)
+    except _Unkeyable:
+        return plain()
+    path = folder / f"{key}.jaxexport"
+    exported = _loaded(path)
+    if exported is None:
+        try:
+            exported = _exported(flat, specs, path)
+        except Exception:  # what jax.export cannot keep (a kernel without a stable ABI): traced as usual
+            return plain()  # (and an error of the function's own is raised from here)
+    return exported.call(*leaves)
 
 
 def exportable(cls: type) -> type:
@@ -197,11 +236,8 @@ def _loaded(path: Path):
         return None
 
 
-def _exported(function: Callable, statics: dict, tree: Any, specs: list, path: Path):
+def _exported(flat: Callable, specs: list, path: Path):
     import jax
-
-    def flat(*leaves):
-        return function(**jax.tree_util.tree_unflatten(tree, leaves), **statics)
 
     with programs_kept(False):  # programs nested in this one are part of its export
         exported = jax.export.export(jax.jit(flat))(*specs)

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from softshape_jax._cache import PROGRAMS_FOLDER, persistent_jit, programs_kept
+from softshape_jax._cache import PROGRAMS_FOLDER, baked_program, persistent_jit, programs_kept
 from softshape_jax._pytree import static_field
 
 traces: list[tuple[int, str]] = []
@@ -32,6 +32,11 @@ class Weights:
 def weighted_power(x, weights, *, power):
     traces.append((power, weights.label))
     return {"total": jnp.sum(weights.scale * x**power), "first": x[0]}
+
+
+def scaled_sum(weights, x, *, power):
+    traces.append((power, weights.label))
+    return jnp.sum(weights.scale * x**power)
 
 
 @pytest.fixture
@@ -108,6 +113,44 @@ def test_a_damaged_program_file_is_exported_again(store):
     jax.clear_caches()
     assert float(weighted_power(x, weights, power=2)["total"]) == pytest.approx(14.0)
     assert len(traces) == 2 and path.stat().st_size > 100
+
+
+def test_a_baked_program_is_loaded_not_traced_and_keyed_by_its_constants(store):
+    """``baked_program``: the constants are in the program (and in its key, by value), the arguments are not."""
+    x, weights = np.arange(1.0, 4.0), Weights(np.array([1.0, 2.0, 3.0]), "a")
+    assert float(baked_program(scaled_sum, (weights,), power=2)(x)) == pytest.approx(1 + 8 + 27)
+    jax.clear_caches()  # as a new process would start
+    assert float(baked_program(scaled_sum, (weights,), power=2)(x + 1.0)) == pytest.approx(4 + 18 + 48)
+    assert traces == [(2, "a")] and len(_kept(store)) == 1, "traced again instead of loaded"
+    other = Weights(np.array([1.0, 2.0, 4.0]), "a")  # another value of a constant: another program
+    assert float(baked_program(scaled_sum, (other,), power=2)(x)) == pytest.approx(1 + 8 + 36)
+    assert float(baked_program(scaled_sum, (weights,), power=3)(x)) == pytest.approx(1 + 16 + 81)
+    assert len(traces) == 3 and len(_kept(store)) == 3
+    with programs_kept(False):
+        assert float(baked_program(scaled_sum, (weights,), power=1)(x)) == pytest.approx(14.0)
+    assert len(traces) == 4 and len(_kept(store)) == 3
+
+
+def test_a_tracker_built_again_loads_its_step(rig, store):
+    """The tracker's step is a baked program: a tracker built after the process's programs are dropped loads
+    it (nothing is exported) and steps as the first did."""
+    from softshape_jax.reconstruction import Tracker
+
+    pixels = np.where(np.asarray(rig.observed)[0][..., None], np.asarray(rig.observations)[0], np.nan)
+    first = Tracker(rig, "pwc2", recover=False).step(pixels)
+    kept = _kept(store)
+    assert len(kept) == 1  # the step (without recovery, the tracker has no other program)
+    jax.clear_caches()
+    exported = []
+    original = jax.export.export
+    jax.export.export = lambda *a, **k: exported.append(1) or original(*a, **k)
+    try:
+        again = Tracker(rig, "pwc2", recover=False).step(pixels)
+    finally:
+        jax.export.export = original
+    assert exported == [] and _kept(store) == kept
+    np.testing.assert_allclose(np.asarray(again.coefficients), np.asarray(first.coefficients), rtol=1e-12)
+    assert first.converged and again.converged
 
 
 def test_reconstruct_is_the_same_with_its_programs_kept(rig, store):

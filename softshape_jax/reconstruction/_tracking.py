@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._cache import jit
+from .._cache import baked_program, jit
 from .._errors import InputError
 from ..camera import Rig
 from ..model import Basis, CoefficientPrior, FrameData, num_views
@@ -54,6 +54,19 @@ def track_step(problem: Problem, previous: jax.Array, frame: FrameData, *, max_i
                                    problem.options, max_iterations=max_iterations, loss=loss, with_outputs=True)
     summary = summarise(problem, solution, frame, loss=loss)
     return jnp.where(converged(summary.status), solution.x, previous), summary
+
+
+def _raw_step(problem: Problem, template: FrameData, previous: jax.Array, pixels: jax.Array, input_prior: Any,
+              input_values: Any, *, max_iterations: int, loss: str) -> tuple[jax.Array, FrameSummary]:
+    """:meth:`Tracker.step`'s program (``baked_program``, with the problem and the one-frame ``template`` baked
+    in): raw ``pixels (V M, 2, 2)`` (NaN where unseen) as the template's observations, with the Gaussian that
+    ``input_prior`` (or None) predicts from ``input_values (d,)``, solved from ``previous (n,)`` as
+    :func:`track_step`."""
+    observed = jnp.all(jnp.isfinite(pixels), axis=-1)
+    frame = template._replace(pixels=jnp.where(observed[..., None], pixels, 0.0), observed=observed)
+    if input_prior is not None:
+        frame = frame._replace(coefficient_prior=predict(input_prior, input_values))
+    return track_step(problem, previous, frame, max_iterations=max_iterations, loss=loss)
 
 
 @functools.partial(jit, static_argnames=("max_iterations", "loss"))
@@ -105,7 +118,9 @@ class Tracker:
     ``Tracker(dataset, "pwc2")`` takes the same ``config`` and settings as :func:`reconstruct` (a dataset supplies
     the arm, camera, markers and base pose; its frames are not used). Each ``step`` is one compiled call that
     takes the raw pixels: the fixed problem (models, camera, priors) is baked into it as constants, so nothing is
-    flattened or masked eagerly per frame (measured on 2 cores: 1.09 -> about 0.7 ms per frame).
+    flattened or masked eagerly per frame (measured on 2 cores: 1.09 -> about 0.7 ms per frame), and the
+    program is kept on disk beside the compilation cache (``baked_program``): a tracker built in a later process
+    loads it instead of tracing it.
 
     With ``recover=True`` a frame the warm start does not solve (the arm moved too far since the last frame, so
     the step stops at its iteration cap, goes non-finite or ends at a poor fit) is solved again from scratch as
@@ -145,14 +160,7 @@ class Tracker:
         self.coefficients = jnp.asarray(np.zeros(n) if initial is None else initial, problem.dtype)
         self._recover = recover
 
-        def advance(previous, pixels, input_prior, input_values):
-            observed = jnp.all(jnp.isfinite(pixels), axis=-1)
-            frame = template._replace(pixels=jnp.where(observed[..., None], pixels, 0.0), observed=observed)
-            if input_prior is not None:
-                frame = frame._replace(coefficient_prior=predict(input_prior, input_values))
-            return track_step(problem, previous, frame, max_iterations=max_iterations, loss=config.loss)
-
-        self._step = jit(advance)
+        self._step = baked_program(_raw_step, (problem, template), max_iterations=max_iterations, loss=config.loss)
         self._predict = jit(predict)
         # The step's program is compiled now, in the worker thread, while the recovery's are compiled here.
         pixels = np.zeros(frames.pixels.shape[1:], problem.dtype)
