@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from softshape_jax import InputError
-from softshape_jax.io import DATASET_FORMAT, load_dataset, save_dataset
+from softshape_jax.io import DATASET_FORMAT, load_dataset, replaced_folder, save_dataset
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CONFORMANCE = SHARED / "examples" / "conformance"
@@ -534,3 +535,35 @@ def test_a_failing_save_keeps_the_previous_dataset(tmp_path):
         save_dataset(dataset, tmp_path / "out")
     assert (tmp_path / "out" / "dataset.json").read_text() == previous
     assert sorted(path.name for path in tmp_path.iterdir()) == ["ds", "out"]
+
+
+def test_a_replaced_folder_is_whole_or_as_it_was(tmp_path, monkeypatch):
+    """``replaced_folder``: a new folder appears whole, an earlier one is replaced whole, and a failure while
+    building (or while moving the new folder in) leaves the earlier one as it was, with no hidden sibling left."""
+    out = tmp_path / "out"
+    with replaced_folder(out) as building:
+        assert not out.exists() and building.is_dir() and not any(building.iterdir())
+        (building / "a.txt").write_text("first")
+    assert sorted(p.name for p in out.iterdir()) == ["a.txt"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o777 & ~umask  # (not the 0700 of a temporary folder)
+    with replaced_folder(out) as building:
+        (building / "b.txt").write_text("second")
+    assert sorted(p.name for p in out.iterdir()) == ["b.txt"]
+
+    with pytest.raises(RuntimeError), replaced_folder(out) as building:
+        (building / "c.txt").write_text("third")
+        raise RuntimeError("failed while building")
+    original = Path.rename
+
+    def refused(self, target):
+        if Path(target) == out and self.name == "new":  # (the new folder's move; putting back the old one works)
+            raise OSError("the move in failed")
+        return original(self, target)
+
+    monkeypatch.setattr(Path, "rename", refused)
+    with pytest.raises(OSError, match="move in"), replaced_folder(out) as building:
+        (building / "d.txt").write_text("fourth")
+    assert sorted(p.name for p in out.iterdir()) == ["b.txt"] and (out / "b.txt").read_text() == "second"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

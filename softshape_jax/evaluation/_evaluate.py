@@ -16,9 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -28,7 +25,7 @@ from tqdm.auto import tqdm
 
 from .._errors import InputError
 from ..calibration import Calibration, calibrate, tracker_poses
-from ..io import load_dataset
+from ..io import load_dataset, replaced_folder
 from ..model import basis as make_basis
 from ..reconstruction import ReconstructConfig, Result, check_contour_cost, reconstruct, with_extraction
 from ..simulation import truth_tip_poses
@@ -181,19 +178,8 @@ def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str 
     calibration = calibrate(dataset, calibration_basis, config, outlines=outlines, progress=progress)
     evaluation = evaluate(dataset, calibration, bases, truth, config, outlines=outlines, progress=progress)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    building = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    building.chmod(0o777 & ~umask)  # mkdtemp's 0700 would hide the results from other users
-    try:
+    with replaced_folder(out) as building:
         _write_outputs(dataset, calibration, evaluation, building)
-        if out.exists():
-            shutil.rmtree(out)
-        building.rename(out)
-    except BaseException:
-        shutil.rmtree(building, ignore_errors=True)
-        raise
     return evaluation, out
 
 

@@ -2,8 +2,8 @@
 atomic writes; every refusal is an :class:`InputError` naming file, frame and key."""
 
 from .._errors import InputError
-from ._dataset import DATASET_FORMAT, Dataset, View, demo_folder, load_dataset, save_dataset
+from ._dataset import DATASET_FORMAT, Dataset, View, demo_folder, load_dataset, replaced_folder, save_dataset
 from ._results import RESULTS_FORMAT, results_document, write_json_atomically, write_results
 
 __all__ = ["DATASET_FORMAT", "RESULTS_FORMAT", "Dataset", "InputError", "demo_folder", "load_dataset",
-           "View", "results_document", "save_dataset", "write_json_atomically", "write_results"]
+           "View", "replaced_folder", "results_document", "save_dataset", "write_json_atomically", "write_results"]

@@ -8,6 +8,7 @@ and renames it into place, so a failure leaves nothing half-written.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import json
@@ -290,12 +291,8 @@ def save_dataset(dataset: Dataset, out_dir: str | os.PathLike, *, base_pose: Any
     out = Path(out_dir).resolve()
     _check_can_replace(out, dataset.path.resolve())
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent,
-                                         ignore_cleanup_errors=True) as staging:
-            built = Path(staging) / "dataset"
+        with replaced_folder(out) as built:
             _write_folder(dataset, built, out if files == "reference" else None)
-            _move_into_place(built, out, trash=Path(staging) / "previous")
     except OSError as err:
         raise InputError(f"could not write the dataset: {err}", file=str(out)) from None
     return out
@@ -767,9 +764,8 @@ def _is_dataset_folder(folder: Path) -> bool:
 
 
 def _write_folder(dataset: Dataset, folder: Path, referenced_from: Path | None) -> None:
-    """Write the dataset into ``folder``; its files copied, or (``referenced_from``: the folder's final place)
-    referred to by relative paths."""
-    folder.mkdir()
+    """Write the dataset into the empty ``folder``; its files copied, or (``referenced_from``: the folder's final
+    place) referred to by relative paths."""
 
     def place(file: Path) -> str:
         if referenced_from is None:
@@ -816,15 +812,23 @@ def _copy_file(file: Path, source: Path, target: Path) -> str:
     return relative.as_posix()
 
 
-def _move_into_place(built: Path, out: Path, trash: Path) -> None:
-    """Rename ``built`` to ``out``, first moving any existing ``out`` to ``trash`` (put back on failure)."""
-    if not out.exists():
-        built.rename(out)
-        return
-    # POSIX cannot swap two folders atomically: move the old one aside, then the new one in.
-    out.rename(trash)
-    try:
-        built.rename(out)
-    except OSError:
-        trash.rename(out)
-        raise
+@contextlib.contextmanager
+def replaced_folder(out: str | os.PathLike) -> Iterator[Path]:
+    """An empty folder to build ``out`` in, in a hidden sibling of it: when the block ends, the folder is moved
+    into place whole, replacing any earlier ``out``; when the block raises, it is removed and ``out`` is left as
+    it was. (POSIX cannot swap two folders atomically: an earlier ``out`` is moved aside first, and put back if
+    the move in fails.)"""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent, ignore_cleanup_errors=True) as staging:
+        built, previous = Path(staging) / "new", Path(staging) / "previous"
+        built.mkdir()  # (with the umask's permissions, not those of the 0700 staging folder)
+        yield built
+        if out.exists():
+            out.rename(previous)
+        try:
+            built.rename(out)
+        except OSError:
+            if previous.exists():
+                previous.rename(out)
+            raise
