@@ -28,7 +28,7 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
 
     from .io import write_results
     from .model import basis as make_basis
-    from .reconstruction import check_contour_cost, reconstruct
+    from .reconstruction import check_contour_cost, needed_extraction, reconstruct
 
     _check_output_file(out, dataset.input_files)
     if dataset.base_pose is None:
@@ -44,12 +44,10 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     check_contour_cost(dataset, config.cost)
     prior = _checked_prior(args, dataset, chosen)
     start = time.perf_counter()
-    extraction, outlines = None, None
+    outlines = None
     overlaid = overlay is not None or (figures is not None and dataset.pictured.any())  # (they draw the outline)
-    if not np.all(dataset.has_edges) or args.cost != "markers" or overlaid:
-        from .extraction import extract
-
-        extraction = extract(dataset, outlines=args.cost != "markers" or overlaid, progress=_interactive())
+    extraction = needed_extraction(dataset, outlines=args.cost != "markers" or overlaid, progress=_interactive())
+    if extraction is not None:
         dataset = extraction.dataset
         _report_extraction(extraction)
         outlines = extraction.outlines
@@ -160,13 +158,20 @@ def _interactive() -> bool:
 
 
 def _report_extraction(extraction) -> None:
-    frame_ids = extraction.dataset.frame_ids
+    """What the images gave: frames extracted and markers found (camera by camera where there are several, from
+    the frames' reports), outlines found, and the (first camera's) frames whose extraction fell short."""
+    dataset = extraction.dataset
+    frame_ids = dataset.frame_ids
     filled = [(i, f) for i, f, taken in zip(frame_ids, extraction.frames, extraction.filled, strict=True) if taken]
     outlined = sum(f is not None and f.outline is not None for f in extraction.frames)
-    if filled:
-        found = sum(f.markers_found for _, f in filled)
-        total = sum(f.found.shape[0] for _, f in filled)
-        print(f"extracted {len(filled)} frames from their images: {found} of {total} markers found")
+    for camera in dataset.camera_ids or (None,):
+        reports = [frame.get("extraction") if camera is None else frame.get("views", {}).get(camera, {}).get(
+            "extraction") for frame in dataset.raw["frames"]]
+        reports = [report for report in reports if report]
+        if reports:
+            found, total = sum(report["markers_found"] for report in reports), len(reports) * dataset.num_markers
+            print(("" if camera is None else f"camera {camera}: ")
+                  + f"extracted {len(reports)} frames from their images: {found} of {total} markers found")
     if outlined > len(filled):
         print(f"outlines of {outlined} frames from their images or masks")
     flagged = [(i, f) for i, f in zip(frame_ids, extraction.frames, strict=True)

@@ -539,6 +539,23 @@ def test_reconstruct_figures_overlay_the_frames_that_have_images(simulated_rig, 
     assert f"wrote {len(ids)} overlays to {figures / 'overlays'}" in out
 
 
+def test_reconstruct_extracts_and_reports_a_second_camera_without_edges(simulated_rig, tmp_path):
+    """Only the second camera's edges are missing: the command extracts them from its images and says so (the
+    decision is every view's, not the first one's)."""
+    source = simulated_rig(2, 3, cameras=2, pixel_noise=0.0, images=True, bend_psi=(0.0, 12.0))
+    doc = json.loads((source / "dataset.json").read_text())
+    for frame in doc["frames"]:
+        frame["views"]["cam1"].pop("left_px"), frame["views"]["cam1"].pop("right_px")
+    folder = tmp_path / "second_without_edges"
+    shutil.copytree(source, folder)
+    (folder / "dataset.json").write_text(json.dumps(doc))
+    code, out, err = _main(["reconstruct", folder, "--basis", "pwc2", "--out", tmp_path / "R.json"])
+    assert code == 0, err
+    count = len(doc["frames"])
+    assert "camera cam0: extracted" not in out and f"camera cam1: extracted {count} frames from their images" in out
+    assert f"{count} frames, {count} converged" in out
+
+
 def test_reconstruct_figures_are_refused_before_the_work_and_nothing_is_written(simulated, tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("in the way")

@@ -5,7 +5,8 @@ frame to frame) take a :class:`ReconstructConfig`; how batches are split is a :c
 blocks: :func:`make_problem` (the objective's inputs), :func:`objective_and_tip` (the residual the solver sees,
 ``data = (model, prior, frame)``), :func:`lift_matrix` and :func:`strain_prior_factor` (differentiable in the
 basis), :func:`solve_frames` (seeding, slotted solve and summary of one batch), :func:`with_extraction`
-(edges and outlines from a dataset's images), :func:`check_contour_cost` (a contour needs images or masks) and
+(edges and outlines from a dataset's images; :func:`needed_extraction`, the whole extraction where one is needed),
+:func:`check_contour_cost` (a contour needs images or masks) and
 :func:`join_processes` (several processes or hosts as one runtime), with :func:`placed` and :func:`fetched`
 (a batch spread over the devices, and brought back from every process).
 The actuation inputs' prior: :func:`fit_prior` (from a dataset) or :func:`fit_input_prior` (from arrays), an
@@ -54,7 +55,7 @@ from ._problem import (
     objective_residual,
     strain_prior_factor,
 )
-from ._reconstruct import check_contour_cost, reconstruct, solve_frames, with_extraction
+from ._reconstruct import check_contour_cost, needed_extraction, reconstruct, solve_frames, with_extraction
 from ._result import Result
 from ._seeding import (
     grid_minima,
@@ -75,6 +76,7 @@ __all__ = ["BatchPolicy", "COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE
            "check_contour_cost", "check_memory", "check_prior", "configured", "constant_strain_grid", "fetched",
            "final_solve", "fit_input_prior", "fit_prior", "frame_inputs", "frame_priors", "grid_minima", "grid_pixels",
            "grid_search", "join_processes", "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate",
+           "needed_extraction",
            "objective_and_tip", "objective_residual", "placed", "predict", "predict_frames", "reconstruct",
            "reconstruct_on_device", "reconstruct_sequence", "rig_grid_pixels", "save_prior", "screen", "seeds",
            "solve_batch", "solve_frames", "solve_in_slots", "solved_minima", "solves_in_span", "strain_prior_factor",

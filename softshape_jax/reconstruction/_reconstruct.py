@@ -110,14 +110,24 @@ def check_contour_cost(dataset: Any, cost: str) -> None:
                          file=str(dataset.file))
 
 
-def with_extraction(dataset: Any, *, contour: bool, progress: bool = False) -> tuple[Any, list | None]:
-    """``dataset`` with the edges of frames that have none extracted from their images, and (with ``contour``)
-    every frame's outline and border flags (None for frames without image or mask); plain arrays pass through."""
-    if not hasattr(dataset, "has_edges") or (all(np.all(view.has_edges) for view in dataset.views) and not contour):
-        return dataset, None
+def needed_extraction(dataset: Any, *, outlines: bool, progress: bool = False) -> Any:
+    """:func:`~softshape_jax.extraction.extract` of ``dataset`` (with ``outlines``, every frame's outline too)
+    where some frame of some camera has no edge lists or outlines are asked for; else None, as for plain
+    arrays."""
+    if not hasattr(dataset, "has_edges") or (all(np.all(view.has_edges) for view in dataset.views) and not outlines):
+        return None
     from ..extraction import extract  # loads OpenCV: only for datasets that need it
 
-    extraction = extract(dataset, outlines=contour, progress=progress)
+    return extract(dataset, outlines=outlines, progress=progress)
+
+
+def with_extraction(dataset: Any, *, contour: bool, progress: bool = False) -> tuple[Any, list | None]:
+    """``dataset`` with the edges of frames that have none extracted from their images, and (with ``contour``)
+    every frame's outline and border flags (None for frames without image or mask); plain arrays pass through
+    (:func:`needed_extraction`)."""
+    extraction = needed_extraction(dataset, outlines=contour, progress=progress)
+    if extraction is None:
+        return dataset, None
     return extraction.dataset, extraction.outlines if contour else None
 
 
