@@ -158,7 +158,7 @@ def persistent_jit(function: Callable | None = None, *, static_argnames: tuple[s
 def baked_program(function: Callable, constants: tuple, **statics: Any) -> Callable:
     """:func:`jit` of ``lambda *args: function(*constants, *args, **statics)``: the ``constants`` (pytrees of
     arrays) are baked into the program, where XLA folds them (measured for the ``Tracker``'s step on 2 cores:
-    0.47 against 0.53-0.55 ms a step with them passed as arguments), and its traced program is kept on disk like
+    0.47-0.51 against 0.53-0.56 ms a step with them passed as arguments), and its traced program is kept on disk like
     :func:`persistent_jit`'s, keyed by the constants' values too (``function`` must be a module's own, by name).
     A later process loads it instead of tracing it."""
     import jax
