@@ -314,8 +314,9 @@ def _report_truth(truth_path: Path, results_path: Path) -> None:
 
     import numpy as np
 
-    truth = {f["id"]: np.asarray(f["tip_pose"]) for f in json.loads(truth_path.read_text())["frames"]}
-    frames = json.loads(results_path.read_text())["frames"]
+    truth_frames = json.loads(truth_path.read_text(encoding="utf-8-sig"))["frames"]
+    truth = {f["id"]: np.asarray(f["tip_pose"]) for f in truth_frames}
+    frames = json.loads(results_path.read_text(encoding="utf-8-sig"))["frames"]
     errors = [np.linalg.norm(np.asarray(f["tip_pose"])[:3, 3] - truth[f["id"]][:3, 3])
               for f in frames if f["tip_pose"] is not None]
     print(f"tip position error against the truth: mean {np.mean(errors):.2f} mm, max {np.max(errors):.2f} mm")

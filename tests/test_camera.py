@@ -304,7 +304,7 @@ GOOD_FILE = """#polynomial coefficients for the DIRECT mapping function (ocam_mo
 """
 
 MALFORMED_FILES = {
-    "missing image size": (GOOD_FILE.replace("960 1280", ""), "missing block"),
+    "missing image size": (GOOD_FILE.replace("960 1280", ""), "no line of numbers after the image size block"),
     "missing center": (GOOD_FILE.split("#center")[0], "missing block"),
     "ss count mismatch": (GOOD_FILE.replace("5 -2.983543e+02", "6 -2.983543e+02"), "count says 6"),
     "invpol count mismatch": (GOOD_FILE.replace("4 469.161579", "3 469.161579"), "count says 3"),
@@ -322,6 +322,26 @@ MALFORMED_FILES = {
 def test_a_good_file_reads(tmp_path):
     (tmp_path / "calib_results.txt").write_text(GOOD_FILE)
     assert read_ocamcalib(tmp_path / "calib_results.txt").invpol.shape == (4,)
+    (tmp_path / "with_bom.txt").write_bytes(b"\xef\xbb\xbf" + GOOD_FILE.encode())  # (as some editors save it)
+    assert read_ocamcalib(tmp_path / "with_bom.txt").invpol.shape == (4,)
+
+
+@pytest.mark.parametrize("block, numbers", [("ss", "5 -2.983543e+02"), ("invpol", "4 469.161579"),
+                                            ("center", "479.690655 647.054982"),
+                                            ("affine", "1.000460 0.000068 -0.000213")])
+def test_a_missing_block_is_named_by_its_comment(tmp_path, block, numbers):
+    """A block's line of numbers left out: the error names that block and its comment's line, not the next
+    block (whose numbers would otherwise be read in its place)."""
+    lines = [line for line in GOOD_FILE.splitlines() if not line.startswith(numbers)]
+    (tmp_path / "calib_results.txt").write_text("\n".join(lines))
+    comment = next(number for number, line in enumerate(lines, start=1)
+                   if line.startswith("#") and _OCAM_HEADING[block] in line.lower())
+    with pytest.raises(InputError, match=f"line {comment}: no line of numbers after the {block} block") as error:
+        read_ocamcalib(tmp_path / "calib_results.txt")
+    assert error.value.key == block
+
+
+_OCAM_HEADING = {"ss": "direct", "invpol": "inverse", "center": "center", "affine": "affine"}
 
 
 @pytest.mark.parametrize("case", MALFORMED_FILES)

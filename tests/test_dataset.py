@@ -166,6 +166,13 @@ def test_small_dataset_arrays_masks_tracker_and_inputs(tmp_path):
     assert dataset.raw["frames"][2]["note"] == "kept"
 
 
+def test_a_byte_order_mark_is_read_past(tmp_path):
+    """A dataset.json saved with a UTF-8 byte-order mark (as some Windows editors do) reads as without one."""
+    folder = _write(tmp_path / "ds", _document())
+    (folder / "dataset.json").write_bytes(b"\xef\xbb\xbf" + (folder / "dataset.json").read_bytes())
+    assert load_dataset(folder).frame_ids == ("a", "b", "c")
+
+
 def test_accepts_null_or_absent_base_pose_and_null_optional_keys(tmp_path):
     doc = _edited(("base_pose",), None)
     doc["frames"][1].update(image=None, tracker=None, inputs=None)

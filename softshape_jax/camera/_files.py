@@ -43,7 +43,7 @@ def load_camera(spec, base_dir: str | os.PathLike | None = None) -> Camera:
     if path.suffix.lower() != ".json":
         return read_ocamcalib(path)
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, ValueError) as error:
         raise InputError(f"cannot read the JSON: {error}", file=str(path)) from None
     if isinstance(data, Mapping) and "model" not in data and "camera" in data:

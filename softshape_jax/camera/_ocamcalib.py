@@ -307,6 +307,8 @@ def _fit_invpol(ss: np.ndarray, radius: float, tolerance_px: float = 0.01, max_d
 
 _OCAM_BLOCKS = ("ss", "invpol", "center", "affine", "image size")
 
+_OCAM_HEADINGS = ("direct", "inverse", "center", "affine", "image size")
+"""A word of each block's comment in the toolbox's file, in order (they tell a missing block from the next one)."""
 _OCAM_COMMENTS = (
     "#polynomial coefficients for the DIRECT mapping function (ocam_model.ss in MATLAB). "
     "These are used by cam2world",
@@ -327,15 +329,15 @@ def read_ocamcalib(path: str | os.PathLike) -> OCamCalib:
     """
     file = str(path)
     try:
-        text = Path(path).read_text()
+        text = Path(path).read_text(encoding="utf-8-sig")  # (a byte-order mark, as some editors write, is dropped)
     except (OSError, UnicodeDecodeError) as error:
         raise InputError(f"cannot read the camera file: {error}", file=file) from None
     lines = [(number, line.split()) for number, line in enumerate(text.splitlines(), start=1)
              if line.strip() and not line.lstrip().startswith("#")]
     try:
         if len(lines) < len(_OCAM_BLOCKS):
-            block = _OCAM_BLOCKS[len(lines)]
-            raise InputError(f"missing block (expected, in order: {', '.join(_OCAM_BLOCKS)})", key=block)
+            block, what = _missing_block(text.splitlines()) or (_OCAM_BLOCKS[len(lines)], "missing block")
+            raise InputError(f"{what} (expected, in order: {', '.join(_OCAM_BLOCKS)})", key=block)
         if len(lines) > len(_OCAM_BLOCKS):
             extra = lines[len(_OCAM_BLOCKS)][0]
             raise InputError(f"line {extra}: unexpected data after the image size block")
@@ -347,6 +349,24 @@ def read_ocamcalib(path: str | os.PathLike) -> OCamCalib:
         return ocamcalib_from_polynomial(ss, center, affine, width, height, invpol=invpol)
     except InputError as error:
         raise InputError(error.reason, file=file, key=error.key) from None
+
+
+def _missing_block(lines: list[str]) -> tuple[str, str] | None:
+    """The first block whose comment (the toolbox's, ``_OCAM_HEADINGS``) no data line follows, and what to say
+    of it (naming the comment's line), where every block's comment is there in order; else None."""
+    found: list[list] = []  # [block, comment's line number, data lines after it]
+    for number, line in enumerate(lines, start=1):
+        text = line.strip()
+        if text.startswith("#"):
+            heading = [block for block, word in zip(_OCAM_BLOCKS, _OCAM_HEADINGS, strict=True) if word in text.lower()]
+            if heading:
+                found.append([heading[0], number, 0])
+        elif text and found:
+            found[-1][2] += 1
+    if [block for block, _, _ in found] != list(_OCAM_BLOCKS):
+        return None
+    return next(((block, f"line {number}: no line of numbers after the {block} block's comment")
+                 for block, number, data in found if data == 0), None)
 
 
 def _counted_numbers(line: tuple[int, list[str]], block: str) -> list[float]:

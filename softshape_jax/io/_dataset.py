@@ -338,7 +338,7 @@ class _Frame(NamedTuple):
 
 def _read_json(json_path: Path, where: _Where) -> Any:
     try:
-        text = json_path.read_text(encoding="utf-8")
+        text = json_path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise where.refuse(None, "no such file") from None
     except UnicodeDecodeError as err:
@@ -757,7 +757,7 @@ def _check_can_replace(out: Path, source: Path) -> None:
 
 def _is_dataset_folder(folder: Path) -> bool:
     try:
-        doc = json.loads((folder / "dataset.json").read_text(encoding="utf-8"))
+        doc = json.loads((folder / "dataset.json").read_text(encoding="utf-8-sig"))
     except (OSError, ValueError):
         return False
     return isinstance(doc, dict) and doc.get("format") == DATASET_FORMAT

@@ -243,7 +243,7 @@ def load_basis(path: str | Path, arm: Arm) -> Basis:
     """Read a custom ``softshape-basis/1`` file and check it fits ``arm``."""
     path = Path(path)
     try:
-        doc = json.loads(path.read_text(), parse_constant=_refuse_constant)
+        doc = json.loads(path.read_text(encoding="utf-8-sig"), parse_constant=_refuse_constant)
     except FileNotFoundError:
         raise InputError("basis file not found", file=str(path)) from None
     except (json.JSONDecodeError, ValueError) as error:

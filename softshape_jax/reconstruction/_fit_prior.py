@@ -62,7 +62,7 @@ def fit_prior(dataset: Any, basis: str | Basis = "pwc2", config: Any = None, *,
 def _read_results(path: Path, frame_ids, chosen: Basis) -> tuple[np.ndarray, np.ndarray]:
     """Coefficients ``(F, n)`` and converged ``(F,)`` of a results file, in the order of ``frame_ids``."""
     try:
-        doc = json.loads(path.read_text())
+        doc = json.loads(path.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise InputError(f"not a readable results file ({error})", file=path) from None
     if not isinstance(doc, dict) or doc.get("format") != RESULTS_FORMAT:

@@ -314,7 +314,7 @@ def load_prior(path: str | os.PathLike) -> InputPrior:
     """Read a ``softshape-prior/1`` file; anything malformed is refused (``InputError`` naming the file and key)."""
     path = Path(path)
     try:
-        doc = json.loads(path.read_text())
+        doc = json.loads(path.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise InputError(f"not a readable prior file ({error})", file=path) from None
 
