@@ -38,8 +38,12 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     chosen = make_basis(args.basis, dataset.arm)
     overlay = Path(args.overlay) if getattr(args, "overlay", None) else None
     figures = Path(args.figures) if getattr(args, "figures", None) else None
-    for folder in (f for f in (overlay, figures) if f is not None):
-        _check_output_folder(folder, [dataset.path])
+    for folder, flag in ((overlay, "--overlay"), (figures, "--figures")):
+        if folder is not None:
+            _check_output_folder(folder, [dataset.path], flag)
+    if overlay is not None and not dataset.pictured.any():
+        raise InputError("--overlay draws on the frames' images or masks, and no frame has one (--figures draws "
+                         "the shapes without them)", file=str(dataset.file))
     config = _reconstruct_config(args)
     check_contour_cost(dataset, config.cost)
     prior = _checked_prior(args, dataset, chosen)
@@ -66,11 +70,11 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     converged = result.converged
     rms = np.asarray(result.rms_px)
     median = float(np.nanmedian(rms[converged])) if converged.any() else float("nan")
-    print(f"{dataset.num_frames} frames, {int(converged.sum())} converged, median RMS {median:.3f} px, "
+    print(f"{_counted(dataset.num_frames, 'frame')}, {int(converged.sum())} converged, median RMS {median:.3f} px, "
           f"{elapsed:.2f} s solving, {time.perf_counter() - args.started:.2f} s in all (basis {chosen.name}, "
           f"{chosen.num_coefficients} coefficients, cost {args.cost}, {_devices(config)}) -> {out}")
     if prior is not None:
-        print(f"  {int(np.sum(result.prior_determined))} frames determined by the prior on "
+        print(f"  {_counted(int(np.sum(result.prior_determined)), 'frame')} determined by the prior on "
               f"{', '.join(prior.input_names)} where the image alone is not")
     flagged = [(i, s) for i, s in zip(dataset.frame_ids, result.status_names, strict=True) if s != "converged"]
     for frame_id, status in flagged[:10]:
@@ -86,6 +90,11 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         print(f"wrote {shapes}")
         if dataset.pictured.any():
             _write_overlays(dataset, figures / "overlays", extraction.frames if extraction else None, result)
+
+
+def _counted(count: int, noun: str) -> str:
+    """``1 frame``, ``2 frames``."""
+    return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
 def _devices(config) -> str:
@@ -171,9 +180,9 @@ def _report_extraction(extraction) -> None:
         if reports:
             found, total = sum(report["markers_found"] for report in reports), len(reports) * dataset.num_markers
             print(("" if camera is None else f"camera {camera}: ")
-                  + f"extracted {len(reports)} frames from their images: {found} of {total} markers found")
+                  + f"extracted {_counted(len(reports), 'frame')} from their images: {found} of {total} markers found")
     if outlined > len(filled):
-        print(f"outlines of {outlined} frames from their images or masks")
+        print(f"outlines of {_counted(outlined, 'frame')} from their images or masks")
     flagged = [(i, f) for i, f in zip(frame_ids, extraction.frames, strict=True)
                if f is not None and f.status != "ok"] + [(i, f) for i, f in filled if f.status == "ok" and f.note]
     for frame_id, frame in flagged[:10]:
@@ -208,7 +217,7 @@ def _write_overlays(dataset, folder: Path, frames, result=None) -> None:
                                edges=dataset.observations[index], found=dataset.observed[index],
                                envelope=None if envelopes is None else envelopes[index], caption=caption)
         write_png(picture, folder / f"{dataset.frame_ids[index]}.png")
-    print(f"wrote {len(pictured)} overlays to {folder}")
+    print(f"wrote {_counted(len(pictured), 'overlay')} to {folder}")
 
 
 def _cmd_extract(args: argparse.Namespace) -> None:
@@ -217,8 +226,9 @@ def _cmd_extract(args: argparse.Namespace) -> None:
 
     dataset = load_dataset(args.dataset)
     out, overlay = Path(args.out), Path(args.overlay) if args.overlay else None
-    for folder in (out, overlay) if overlay else (out,):
-        _check_output_folder(folder, [dataset.path])
+    for folder, flag in ((out, "--out"), (overlay, "--overlay")):
+        if folder is not None:
+            _check_output_folder(folder, [dataset.path], flag)
     start = time.perf_counter()
     extraction = extract(dataset, ExtractConfig(band_mm=args.band_mm), replace=args.replace,
                          progress=_interactive())
@@ -283,17 +293,20 @@ def _check_output_file(out: Path, inputs=()) -> None:
     _check_writable(out.parent)
 
 
-def _check_output_folder(out: Path, inputs=()) -> None:
-    """Refuse, before any work, an output folder that is a file, is or holds an input folder, or cannot be
-    created or written (the nearest existing folder above it is tested)."""
+def _check_output_folder(out: Path, inputs=(), flag: str = "--out") -> None:
+    """Refuse, before any work, an output folder (the option ``flag``'s) that is a file, is or holds an input
+    folder, lies in a folder that is missing (a mistyped path is not created), or cannot be created or
+    written."""
     resolved = out.resolve()
     for folder in inputs:
         folder = Path(folder).resolve()
         if resolved == folder or resolved in folder.parents:
-            raise InputError("--out would replace the input folder of this run", file=out)
+            raise InputError(f"{flag} would replace the input folder of this run", file=out)
     existing = next(p for p in (resolved, *resolved.parents) if p.exists())
     if not existing.is_dir():
-        raise InputError("a file is in the way: --out takes a folder", file=existing)
+        raise InputError(f"a file is in the way: {flag} takes a folder", file=existing)
+    if existing not in (resolved, resolved.parent):
+        raise InputError(f"the folder for {flag} does not exist", file=resolved.parent)
     _check_writable(existing)
 
 
@@ -335,7 +348,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     write_json_atomically(found.to_json(), out / "calibration.json")
     tracker = (f", tracker tip-edge RMS {found.tracker_rms_px:.3f} px" if found.X_mag_cam is not None
                else ", no tracker data")
-    print(f"calibrated {dataset.num_frames} frames in {time.perf_counter() - start:.1f} s: base fit RMS "
+    print(f"calibrated {_counted(dataset.num_frames, 'frame')} in {time.perf_counter() - start:.1f} s: base fit RMS "
           f"{found.base_rms_px:.3f} px{tracker} -> {out / 'dataset.json'}, {out / 'calibration.json'}")
 
 
@@ -361,7 +374,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 def _cmd_simulate(args: argparse.Namespace) -> None:
     from .simulation import RigConfig, simulate
 
-    _check_output_folder(Path(args.out))
+    _check_output_folder(Path(args.out), flag="OUT")
     config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
                        seed=args.seed, profile=args.profile, images=args.images, image_noise=args.image_noise,
                        cameras=args.cameras)

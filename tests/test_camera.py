@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from shared_data import SHARED, absent
 
 from softshape_jax import InputError
 from softshape_jax.camera import (
@@ -33,9 +34,9 @@ from softshape_jax.camera import (
 )
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "cameras"
-CONFORMANCE = Path(__file__).resolve().parents[2] / "shared" / "examples" / "conformance"
+CONFORMANCE = SHARED / "examples" / "conformance"
 REAL_FILE = CONFORMANCE / "calib_results.txt"
-NO_CONFORMANCE = f"{CONFORMANCE} is absent (the shared examples are not checked out)"
+NO_CONFORMANCE = absent(CONFORMANCE)
 needs_conformance = pytest.mark.skipif(not REAL_FILE.is_file(), reason=NO_CONFORMANCE)
 
 OCAM_FILES = [pytest.param(path, id=path.stem) for path in sorted(FIXTURES.glob("*.txt"))] + [

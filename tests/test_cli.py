@@ -93,6 +93,21 @@ def test_reconstruct_writes_every_key_of_the_results_format(simulated, pwc2_run)
     assert sum(f["converged"] for f in document["frames"]) >= 8
 
 
+def test_write_results_refuses_ids_or_a_basis_that_are_not_the_result_s(simulated, tmp_path):
+    from softshape_jax import InputError, reconstruct, write_results
+
+    dataset = load_dataset(simulated)
+    result = reconstruct(dataset, "pwc2")
+    for ids, name, reason in ((dataset.frame_ids[:3], "pwc2", "3 frame ids for a result of 9 frames"),
+                              ((*dataset.frame_ids, "extra"), "pwc2", "10 frame ids"),
+                              (dataset.frame_ids, "poly7", "of basis 'pwc2', not 'poly7'")):
+        with pytest.raises(InputError, match=reason):
+            write_results(result, tmp_path / "R.json", ids, name)
+    assert not (tmp_path / "R.json").exists()
+    write_results(result, tmp_path / "R.json", dataset.frame_ids, "pwc2")
+    assert len(json.loads((tmp_path / "R.json").read_text())["frames"]) == 9
+
+
 def test_reconstruct_prints_a_one_line_summary(pwc2_run):
     document = json.loads(pwc2_run["path"].read_text())
     first = pwc2_run["out"].splitlines()[0]
@@ -559,7 +574,15 @@ def test_reconstruct_extracts_and_reports_a_second_camera_without_edges(simulate
 def test_reconstruct_figures_are_refused_before_the_work_and_nothing_is_written(simulated, tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("in the way")
-    _refused(["reconstruct", simulated, "--figures", blocker / "figures"], tmp_path / "R.json", "a file is in the way")
+    _refused(["reconstruct", simulated, "--figures", blocker / "figures"], tmp_path / "R.json",
+             "a file is in the way: --figures takes a folder")
+    _refused(["reconstruct", simulated, "--overlay", blocker], tmp_path / "R.json",
+             "a file is in the way: --overlay takes a folder")
+    _refused(["reconstruct", simulated, "--overlay", tmp_path / "overlays"], tmp_path / "R.json",
+             "no frame has one")  # (the simulated set has no images)
+    _refused(["reconstruct", simulated, "--figures", tmp_path / "mistyped" / "figures"], tmp_path / "R.json",
+             "the folder for --figures does not exist", str(tmp_path / "mistyped"))
+    assert not (tmp_path / "mistyped").exists()
     _refused(["reconstruct", simulated, "--figures", simulated], tmp_path / "R.json", "replace the input folder")
     folder = _copy_with(simulated, tmp_path / "no_base", lambda d: d.update(base_pose=None))
     _refused(["reconstruct", folder, "--figures", tmp_path / "figures"], tmp_path / "R.json", "base_pose")

@@ -3,12 +3,12 @@
 
 import dataclasses
 import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from shared_data import SHARED
 
 from softshape_jax.extraction import extract
 from softshape_jax.io import load_dataset
@@ -24,7 +24,7 @@ from softshape_jax.reconstruction._trimming import trimmed
 from softshape_jax.simulation import truth_tip_poses
 from softshape_jax.solve import Status
 
-REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "moss_mask"
+REALDATA = SHARED / "realdata" / "moss_mask"
 
 
 def _circle(count: int, radius: float = 50.0, centre=(300.0, 200.0)) -> np.ndarray:

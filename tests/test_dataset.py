@@ -9,14 +9,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import SHARED, absent
 
 from softshape_jax import InputError
 from softshape_jax.io import DATASET_FORMAT, load_dataset, replaced_folder, save_dataset
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 CONFORMANCE = SHARED / "examples" / "conformance"
 MOSS = SHARED / "realdata" / "moss_sample"
-needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason=f"the shared data folder {SHARED} is absent")
+needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason=absent(SHARED))
 
 PINHOLE = {
     "model": "pinhole",

@@ -9,6 +9,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from shared_data import SHARED
 
 from softshape_jax import cli
 from softshape_jax.cli import main
@@ -16,7 +17,7 @@ from softshape_jax.extraction import FRAME_STATUSES, extract, extract_frame, rea
 from softshape_jax.io import InputError, load_dataset, save_dataset
 from softshape_jax.model import silhouette
 
-REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "moss_mask"
+REALDATA = SHARED / "realdata" / "moss_mask"
 
 
 def _true_edges(folder: Path, dataset):

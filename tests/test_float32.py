@@ -4,13 +4,12 @@ precision, near-straight arms (the twist barely seen) included."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import jax
 import jax.extend as jex
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from shared_data import SHARED, absent
 
 from softshape_jax import InputError
 from softshape_jax._cache import programs_kept
@@ -94,10 +93,10 @@ def test_an_unknown_precision_is_refused():
         ReconstructConfig(dtype="float16")
 
 
-REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "moss_mask"
+REALDATA = SHARED / "realdata" / "moss_mask"
 
 
-@pytest.mark.skipif(not REALDATA.is_dir(), reason="shared/realdata/moss_mask is not beside the checkout")
+@pytest.mark.skipif(not REALDATA.is_dir(), reason=absent(REALDATA))
 def test_float32_fits_a_masks_outline_as_float64_does():
     dataset, outlines = with_extraction(load_dataset(REALDATA), contour=True)
     double = reconstruct(dataset, "pwc2", cost="contour", outlines=outlines)

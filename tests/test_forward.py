@@ -7,12 +7,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from shared_data import SHARED, absent
 
 from softshape_jax import Arm, basis, forward, load_dataset, make_model, save_basis
 from softshape_jax.camera import kannala_brandt_from_opencv, pinhole_from_opencv, read_ocamcalib
 from softshape_jax.model import pixels_single, silhouette
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 CONFORMANCE = SHARED / "examples" / "conformance"
 FIXTURES = Path(__file__).parent / "fixtures" / "cameras"
 ARM = Arm(length_mm=287.0, radius_mm=12.0, strains=("twist", "bend_y"))
@@ -20,7 +20,7 @@ MARKERS = np.linspace(0.0, 287.0, 8)
 BASE = np.array([[0.0, 1.0, 0.0, -3.0], [0.0, 0.0, 1.0, 40.0], [1.0, 0.0, 0.0, 60.0], [0.0, 0.0, 0.0, 1.0]])
 
 
-@pytest.mark.skipif(not CONFORMANCE.is_dir(), reason="shared/examples/conformance is not beside the checkout")
+@pytest.mark.skipif(not CONFORMANCE.is_dir(), reason=absent(CONFORMANCE))
 def test_true_poses_reproduce_the_conformance_pixels():
     dataset = load_dataset(CONFORMANCE)
     truth = json.loads((CONFORMANCE / "truth.json").read_text())

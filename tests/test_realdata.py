@@ -1,17 +1,17 @@
 """Real pixels: one MoSS-Real frame (a tendon-driven arm with a shape-sensing fibre as ground truth)."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import SHARED, absent
 
 import softshape_jax as ss
 
-SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "moss_sample"
+SAMPLE = SHARED / "realdata" / "moss_sample"
 
 
-@pytest.mark.skipif(not SAMPLE.is_dir(), reason="shared/realdata/moss_sample is not beside the checkout")
+@pytest.mark.skipif(not SAMPLE.is_dir(), reason=absent(SAMPLE))
 def test_moss_frame_is_reconstructed_close_to_the_fibre():
     dataset = ss.load_dataset(SAMPLE)
     truth = json.loads((SAMPLE / "truth.json").read_text())

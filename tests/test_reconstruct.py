@@ -6,6 +6,7 @@ solved with ``pwc2`` and the linear loss goes through batches of exactly 100 fra
 the single-frame solves share the compile that ``reconstruct_sequence`` makes for its first frame.
 """
 
+import dataclasses
 import json
 import shutil
 
@@ -450,6 +451,14 @@ def test_tracker_steps_give_finite_converged_output(rig, batch):
         np.testing.assert_allclose(np.asarray(tracker.coefficients), np.asarray(out.coefficients))
 
 
+def test_a_tracker_refuses_an_infinite_pixel(rig):
+    """NaN marks an unseen edge; an infinite pixel is a mistake, named, not taken for unseen."""
+    pixels = np.array(rig["pixels"][0])
+    pixels[2, 0, 1] = np.inf
+    with pytest.raises(ValueError, match=r"infinite pixel at \(2, 0, 1\)"):
+        Tracker(rig["dataset"], "pwc2", recover=False).step(pixels)
+
+
 def test_a_built_tracker_s_first_step_compiles_nothing(rig):
     """The step's program is compiled while the tracker is built (a cap no other test uses: a new program)."""
     import logging
@@ -693,6 +702,27 @@ def test_more_steps_than_buy_anything_are_refused():
     ReconstructConfig(steps=MAX_STEPS)
     with pytest.raises(InputError, match=f"from 1 to {MAX_STEPS}"):
         ReconstructConfig(steps=MAX_STEPS + 1)
+
+
+@pytest.mark.parametrize("setting, value", [("max_iterations", 0), ("max_iterations", 2.5), ("lifts", 0),
+                                            ("loss_scale", 0.0), ("max_rms_px", -1.0), ("strain_prior", -0.5),
+                                            ("contour_weight", float("nan"))])
+def test_settings_the_command_line_refuses_are_refused_from_python_too(setting, value):
+    from softshape_jax import InputError
+
+    with pytest.raises(InputError, match=f"key '{setting}': must be a") as error:
+        ReconstructConfig(**{setting: value})
+    assert error.value.key == setting
+
+
+def test_an_uncalibrated_dataset_is_refused_with_what_to_do(rig):
+    from softshape_jax import InputError
+
+    uncalibrated = dataclasses.replace(rig["dataset"], base_pose=None)
+    for attempt in (lambda: reconstruct(uncalibrated), lambda: Tracker(uncalibrated, "pwc2")):
+        with pytest.raises(InputError, match="base_pose.*softshape calibrate DATASET --out CALIBRATED") as error:
+            attempt()
+        assert error.value.key == "base_pose"
 
 
 def test_magnus4_reaches_float64s_floor_within_the_step_bound():

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._errors import InputError
 from ..reconstruction import Result
 
 RESULTS_FORMAT = "softshape-results/1"
@@ -35,7 +36,16 @@ def results_document(result: Result, frame_ids: Sequence[str], basis_name: str,
     """The results file's content for ``result`` (frames in the order of ``frame_ids``); a frame whose edges were
     extracted from its image gets that report (``extraction``: ``status``, ``markers_found``, ``note``). With the
     actuation inputs' prior, ``prior`` (what it was: file, inputs) is written at the top and a frame the image alone
-    leaves underdetermined and the prior determines gets ``"prior_determined": true``."""
+    leaves underdetermined and the prior determines gets ``"prior_determined": true``.
+
+    Raises:
+        InputError: ``frame_ids`` is not one id per frame of ``result``, or ``basis_name`` is not its basis's.
+    """
+    count = int(np.shape(result.coefficients)[0])
+    if len(frame_ids) != count:
+        raise InputError(f"{len(frame_ids)} frame ids for a result of {count} frames", key="frame_ids")
+    if basis_name != result.model.basis.name:
+        raise InputError(f"the result is of basis {result.model.basis.name!r}, not {basis_name!r}", key="basis_name")
     length = result.model.arm.length_mm
     backbone_s = np.linspace(0.0, length, backbone_samples)
     backbone = np.asarray(result.poses(backbone_s)[..., :3, 3])

@@ -156,6 +156,12 @@ class BatchPolicy:
         return cls(chunk_frames=4096, slot_problems=4096, first_round_iterations=100)
 
 
+_NUMBERS = (("max_iterations", True, 1, False), ("lifts", True, 1, False), ("loss_scale", False, 0, True),
+            ("contour_weight", False, 0, False), ("max_rms_px", False, 0, True), ("strain_prior", False, 0, False))
+"""Numeric settings of :class:`ReconstructConfig` checked on construction: name, whole, least value, whether the
+least is excluded."""
+
+
 @dataclasses.dataclass(frozen=True)
 class ReconstructConfig:
     """Settings of :func:`reconstruct`, :func:`reconstruct_sequence` and :class:`Tracker`.
@@ -217,6 +223,16 @@ class ReconstructConfig:
             raise InputError(f"must be a positive number of GB, got {self.memory_limit_gb}", key="memory_limit_gb")
         if self.cost not in COSTS:
             raise ValueError(f"unknown cost {self.cost!r}; choose one of {COSTS}")
+        for name, whole, least, strict in _NUMBERS:
+            value = getattr(self, name)
+            if isinstance(value, jax.core.Tracer):  # (a traced setting: checked by whoever made it)
+                continue
+            number = np.asarray(value)
+            if (number.shape != () or (whole and number.dtype.kind not in "iu") or not np.isfinite(number)
+                    or (number <= least if strict else number < least)):
+                kind = "a whole number" if whole else "a number"
+                raise InputError(f"must be {kind} {'above' if strict else 'at least'} {least}, got {value!r}",
+                                 key=name)
         if self.batching is None:
             object.__setattr__(self, "batching", BatchPolicy.for_backend())
 

@@ -223,7 +223,11 @@ def _frames_from(dataset: Any, arm, camera, markers_s_mm, base_pose):
     missing = [name for name, value in (("arm", arm), ("camera", camera), ("markers_s_mm", markers_s_mm),
                                         ("base_pose", base_pose)) if value is None]
     if missing:
-        raise ValueError(f"reconstruct needs {', '.join(missing)}: pass them, or a dataset that has them")
+        uncalibrated = "base_pose" in missing and hasattr(dataset, "observations")
+        raise InputError(f"the reconstruction needs {', '.join(missing)}: pass them, or a dataset that has them"
+                         + (" (a dataset's base_pose is null until it is calibrated: softshape calibrate DATASET "
+                            "--out CALIBRATED, or softshape_jax.calibrate)" if uncalibrated else ""),
+                         file=str(dataset.file) if uncalibrated else None, key=missing[0])
     views = camera.num_views if isinstance(camera, Rig) else 1
     if pixels.ndim != 4 or pixels.shape[1:] != (views * len(markers_s_mm), 2, 2):
         expected = f"(F, {views}, {len(markers_s_mm)}, 2, 2)" if views > 1 else f"(F, {len(markers_s_mm)}, 2, 2)"
