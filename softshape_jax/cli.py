@@ -69,8 +69,8 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
                   extraction=[frame.get("extraction") for frame in dataset.raw["frames"]], prior=about_prior)
     converged = result.converged
     rms = np.asarray(result.rms_px)
-    median = float(np.nanmedian(rms[converged])) if converged.any() else float("nan")
-    print(f"{_counted(dataset.num_frames, 'frame')}, {int(converged.sum())} converged, median RMS {median:.3f} px, "
+    quality = f"median RMS {float(np.nanmedian(rms[converged])):.3f} px" if converged.any() else "no RMS"
+    print(f"{_counted(dataset.num_frames, 'frame')}, {int(converged.sum())} converged, {quality}, "
           f"{elapsed:.2f} s solving, {time.perf_counter() - args.started:.2f} s in all (basis {chosen.name}, "
           f"{chosen.num_coefficients} coefficients, cost {args.cost}, {_devices(config)}) -> {out}")
     if prior is not None:
@@ -81,6 +81,10 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         print(f"  frame {frame_id}: {status}")
     if len(flagged) > 10:
         print(f"  ... and {len(flagged) - 10} more frames not converged")
+    unmarked = not np.any(dataset.observed)
+    if unmarked and args.cost == "markers" and dataset.pictured.any():
+        print("  no marker edge was seen in any frame: --cost contour fits the arm's outline in the images or "
+              "masks instead")
     if overlay is not None:
         _write_overlays(dataset, overlay, extraction.frames if extraction else None, result)
     if figures is not None:
@@ -179,8 +183,9 @@ def _report_extraction(extraction) -> None:
         reports = [report for report in reports if report]
         if reports:
             found, total = sum(report["markers_found"] for report in reports), len(reports) * dataset.num_markers
+            source = "its image" if len(reports) == 1 else "their images"
             print(("" if camera is None else f"camera {camera}: ")
-                  + f"extracted {_counted(len(reports), 'frame')} from their images: {found} of {total} markers found")
+                  + f"extracted {_counted(len(reports), 'frame')} from {source}: {found} of {total} markers found")
     if outlined > len(filled):
         print(f"outlines of {_counted(outlined, 'frame')} from their images or masks")
     flagged = [(i, f) for i, f in zip(frame_ids, extraction.frames, strict=True)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import SHARED, absent
 
 from softshape_jax import BR2, cli, save_basis
 from softshape_jax import basis as make_basis
@@ -569,6 +570,19 @@ def test_reconstruct_extracts_and_reports_a_second_camera_without_edges(simulate
     count = len(doc["frames"])
     assert "camera cam0: extracted" not in out and f"camera cam1: extracted {count} frames from their images" in out
     assert f"{count} frames, {count} converged" in out
+
+
+def test_reconstruct_of_a_mask_alone_says_to_fit_the_outline(tmp_path):
+    """A mask shows no markers: the markers cost solves nothing, and the summary says what would."""
+    source = SHARED / "realdata" / "moss_mask"
+    if not source.is_dir():
+        pytest.skip(absent(source))
+    folder = tmp_path / "moss_mask"
+    shutil.copytree(source, folder)
+    code, out, err = _main(["reconstruct", folder, "--out", tmp_path / "R.json"])
+    assert code == 0, err
+    assert "extracted 1 frame from its image: 0 of 8 markers found" in out
+    assert "1 frame, 0 converged, no RMS" in out and "--cost contour fits the arm's outline" in out
 
 
 def test_reconstruct_figures_are_refused_before_the_work_and_nothing_is_written(simulated, tmp_path):

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from shared_data import SHARED
+from shared_data import SHARED, absent
 
 from softshape_jax.extraction import extract
 from softshape_jax.io import load_dataset
@@ -123,7 +123,7 @@ def test_the_outline_improves_the_tip_beyond_the_markers(rendered):
 @pytest.mark.slow
 def test_the_real_frame_from_its_mask_alone():
     if not REALDATA.is_dir():
-        pytest.skip("shared/realdata is not beside the project")
+        pytest.skip(absent(REALDATA))
     dataset = load_dataset(REALDATA)
     tip = np.array(json.loads((REALDATA / "truth.json").read_text())["tip_pose_position_mm"])
     mask_only = dataclasses.replace(dataset, images=(None,) * dataset.num_frames)

@@ -9,11 +9,11 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from shared_data import SHARED
+from shared_data import SHARED, absent
 
 from softshape_jax import cli
 from softshape_jax.cli import main
-from softshape_jax.extraction import FRAME_STATUSES, extract, extract_frame, read_image
+from softshape_jax.extraction import FRAME_STATUSES, extract, extract_frame, read_image, write_png
 from softshape_jax.io import InputError, load_dataset, save_dataset
 from softshape_jax.model import silhouette
 
@@ -94,9 +94,32 @@ def test_results_say_each_frames_extraction_status(simulated_rig, tmp_path):
                for k, f in enumerate(frames) if k != 1)
 
 
+def test_an_unreadable_image_beside_a_good_mask_leaves_the_mask_s_outline(tmp_path):
+    """The image cannot be read, or is not the camera's size: the frame keeps the outline of its mask (what the
+    contour cost fits), says why, and finds no markers; a bad mask fails the frame."""
+    if not REALDATA.is_dir():
+        pytest.skip(absent(REALDATA))
+    folder = tmp_path / "moss"
+    shutil.copytree(REALDATA, folder)
+    mask = read_image(folder / "mask.png", grey=True)
+    expected = extract_frame(None, mask, load_dataset(folder).markers_s_mm, load_dataset(folder).arm)
+    for content, reason in ((b"hello", "cannot read"), (None, "the camera's is")):
+        if content is None:
+            write_png(np.zeros((8, 8), np.uint8), folder / "img.png")  # (readable, the wrong size)
+        else:
+            (folder / "img.png").write_bytes(content)
+        frame = extract(load_dataset(folder), outlines=True).frames[0]
+        assert frame.status == "ok" and reason in frame.note and "the mask's outline alone" in frame.note
+        np.testing.assert_array_equal(frame.outline, expected.outline)
+        assert not frame.found.any()
+    (folder / "mask.png").write_bytes(b"hello")
+    frame = extract(load_dataset(folder), outlines=True).frames[0]
+    assert frame.status == "unreadable mask" and frame.outline is None
+
+
 def test_mask_frames_give_an_outline_and_no_invented_markers():
     if not REALDATA.is_dir():
-        pytest.skip("shared/realdata is not beside the project")
+        pytest.skip(absent(REALDATA))
     dataset = load_dataset(REALDATA)
     mask = read_image(dataset.masks[0], grey=True)
     alone = extract_frame(None, mask, dataset.markers_s_mm, dataset.arm)
@@ -115,7 +138,7 @@ def test_mask_frames_give_an_outline_and_no_invented_markers():
 
 def test_dataset_reads_masks_and_refuses_a_missing_one(tmp_path):
     if not REALDATA.is_dir():
-        pytest.skip("shared/realdata is not beside the project")
+        pytest.skip(absent(REALDATA))
     dataset = load_dataset(REALDATA)
     assert dataset.masks[0].name == "mask.png" and dataset.masks[0] in dataset.input_files
     doc = json.loads((REALDATA / "dataset.json").read_text())

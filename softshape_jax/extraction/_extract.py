@@ -193,16 +193,29 @@ def _extract_views(dataset: Any, config: ExtractConfig, **options: bool) -> Extr
 
 
 def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtraction:
-    none = no_markers(dataset.num_markers)
-    image, mask = read_image(image_path, grey=True), read_image(mask_path, grey=True)  # grey decodes faster
-    if image_path is not None and image is None:
-        return FrameExtraction(*none, None, None, "unreadable image", f"cannot read {image_path}")
-    if mask_path is not None and mask is None:
-        return FrameExtraction(*none, None, None, "unreadable mask", f"cannot read {mask_path}")
+    """One frame's extraction from its files. An image that cannot be read (or is not the camera's size) beside a
+    good mask leaves the mask's outline (the contour cost fits it) and no markers; a bad mask fails the frame."""
     size = (dataset.camera.height, dataset.camera.width)
-    for name, array in (("image", image), ("mask", mask)):
-        if array is not None and array.shape[:2] != size:
-            return FrameExtraction(*none, None, None, f"unreadable {name}",
-                                   f"{array.shape[1]} x {array.shape[0]} {name}, the camera's is {size[1]} x "
-                                   f"{size[0]}")
-    return extract_frame(image, mask, dataset.markers_s_mm, dataset.arm, base_px, config)
+    image, image_problem = _picture(image_path, "image", size)
+    mask, mask_problem = _picture(mask_path, "mask", size)
+    if mask_problem or (image_problem and mask is None):
+        return FrameExtraction(*no_markers(dataset.num_markers), None, None, *(mask_problem or image_problem))
+    frame = extract_frame(image, mask, dataset.markers_s_mm, dataset.arm, base_px, config)
+    if image_problem:
+        frame = frame._replace(note="; ".join(filter(None, (f"{image_problem[1]}: the mask's outline alone",
+                                                             frame.note))))
+    return frame
+
+
+def _picture(path, name: str, size: tuple[int, int]) -> tuple[np.ndarray | None, tuple[str, str] | None]:
+    """The grey image at ``path`` (None for no path), or None and why it cannot be used (status, note): it
+    cannot be read, or it is not ``size`` (height, width)."""
+    if path is None:
+        return None, None
+    array = read_image(path, grey=True)  # (grey decodes faster)
+    if array is None:
+        return None, (f"unreadable {name}", f"cannot read {path}")
+    if array.shape[:2] != size:
+        return None, (f"unreadable {name}", f"{array.shape[1]} x {array.shape[0]} {name}, the camera's is "
+                                            f"{size[1]} x {size[0]}")
+    return array, None
