@@ -12,6 +12,7 @@ from softshape_jax import cli
 from softshape_jax import reconstruction as R
 from softshape_jax.bench import BASELINE_FORMAT, COST_TOLERANCE, gate, numpy_model
 from softshape_jax.bench import _peers as peers
+from softshape_jax.bench._report import _number
 from softshape_jax.io import load_dataset
 from softshape_jax.model import FrameData, pixels_single
 
@@ -115,6 +116,8 @@ def test_bench_writes_its_files_with_the_named_metrics(bench_run):
     assert document["skipped"] == {"optimistix": "not asked for"}
     markdown = (out / "bench.md").read_text()
     assert "softshape bench --out OUT --quick --grid 2 --sizes 4" in markdown and "| `batch_ms` |" in markdown
+    verdict = "met" if metrics["batch_ms"] <= 15.0 else "missed"
+    assert f"| `batch_ms` | {_number(metrics['batch_ms'])} | <= 15 ({verdict}) |" in markdown
 
 
 @pytest.mark.slow

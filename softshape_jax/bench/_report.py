@@ -32,6 +32,16 @@ TARGETS = {"batch_ms": ("<=", 15.0), "peer_plain_lm_speedup": (">=", 10.0), "pee
 """The issues' targets (2-core CPU, ``pwc2``, 100 frames; extraction and fit per 1280 x 960 frame)."""
 
 
+def _against_target(name: str, value: float, unit: str = "") -> str:
+    """``"<= 15 (missed)"``: the metric's target (:data:`TARGETS`) and whether ``value`` meets it; empty without
+    one."""
+    if name not in TARGETS:
+        return ""
+    relation, bound = TARGETS[name]
+    met = value <= bound if relation == "<=" else value >= bound
+    return f"{relation} {bound:g}{unit} ({'met' if met else 'missed'})"
+
+
 def _gated(name: str) -> str | None:
     """How a metric is gated: ``"ratio"`` (higher is better), ``"count"`` (may not grow), or None."""
     if name.startswith("peer_") and name.endswith("_speedup"):
@@ -89,8 +99,7 @@ def markdown(run: BenchRun, command: str) -> str:
                 "track_p99_ms", "image_to_shape_median_ms", "image_to_shape_p99_ms", "extract_and_fit_median_ms",
                 "extract_and_fit_p99_ms", "size_flatness"]
     for name in (n for n in headline if n in m):
-        target = TARGETS.get(name)
-        lines.append(f"| `{name}` | {_number(m[name])} | {' '.join(map(str, target)) if target else ''} |")
+        lines.append(f"| `{name}` | {_number(m[name])} | {_against_target(name, m[name])} |")
     lines += ["", f"Peers on the same frames, starts and tolerances (package: {_number(m['per_frame_ms'])} ms per "
               f"frame in its {m['frames']}-frame batch; a cost is the weighted sum of squared pixel residuals plus "
               "the strain prior):", "",
@@ -102,9 +111,8 @@ def markdown(run: BenchRun, command: str) -> str:
             lines.append(f"| {_peers.DESCRIPTIONS[name]} | skipped: {run.skipped[name]} | | | | | | |")
             continue
         key = f"peer_{name}"
-        target = TARGETS.get(f"{key}_speedup")
         cells = [_peers.DESCRIPTIONS[name], m[f"{key}_frames"], _number(m[f"{key}_ms_per_frame"]),
-                 f"{_number(m[f'{key}_speedup'])}x", f">= {target[1]:g}x" if target else "",
+                 f"{_number(m[f'{key}_speedup'])}x", _against_target(f"{key}_speedup", m[f"{key}_speedup"], "x"),
                  f"{_number(m[f'{key}_mean_cost'])} / {_number(m[f'{key}_package_mean_cost'])}",
                  f"{m[f'{key}_costlier_frames']} / {m[f'{key}_worse_frames']}",
                  f"{m[f'{key}_worst_relative_cost']:+.1e}"]
