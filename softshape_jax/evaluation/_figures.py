@@ -93,14 +93,16 @@ def overlay(image_path: Path, camera, poses: np.ndarray, radius_mm: float, obser
     return _save(figure, out)
 
 
-def _equal_box(axes, points: np.ndarray, *, downward: bool = True) -> None:
+def _equal_box(axes, points: np.ndarray, *, downward: bool = True, least: float = 0.0) -> None:
     """Limits just around ``points`` ``(N, 3)`` (plot axes order) with one scale and one tick step on all three
     axes, few enough ticks that their labels do not run into each other; ``downward``: the vertical axis grows
-    down the page."""
+    down the page; ``least``: the shortest span of an axis (a straight arm's box is not a sliver)."""
     from matplotlib.ticker import MultipleLocator
 
     finite = points[np.all(np.isfinite(points), axis=1)]
     low, high = finite.min(axis=0), finite.max(axis=0)
+    widen = 0.5 * np.maximum(least - (high - low), 0.0)
+    low, high = low - widen, high + widen
     pad = 0.04 * max(float(np.max(high - low)), 1.0)
     low, high = low - pad, high + pad
     axes.set_xlim(low[0], high[0])
@@ -183,15 +185,18 @@ def backbones_figure(result, length_mm: float, out: Path, title: str = "", sampl
     for index in np.flatnonzero(solved):
         axes.plot(*plotted[index].T, color=colormaps["viridis"](scale(index)), linewidth=1.4)
     axes.scatter([0.0], [0.0], [0.0], marker="s", s=40, color="black", depthshade=False)
-    _equal_box(axes, plotted[solved].reshape(-1, 3) if solved.any() else np.zeros((1, 3)), downward=False)
+    _equal_box(axes, plotted[solved].reshape(-1, 3) if solved.any() else np.zeros((1, 3)), downward=False,
+               least=0.5 * length_mm)
     axes.set_xlabel("y (mm)", labelpad=8)
     axes.set_ylabel("z (mm)", labelpad=8)
-    axes.set_zlabel("x, base tangent (mm)", labelpad=8)
+    axes.set_zlabel("x, base tangent (mm)", labelpad=12)
     axes.view_init(elev=20, azim=-60)
     left_out = f", {int((~solved).sum())} unsolved left out" if not solved.all() else ""
-    axes.set_title(f"{title or 'backbones'}: {int(solved.sum())} frames in the base frame{left_out}")
-    bar = figure.colorbar(ScalarMappable(scale, "viridis"), ax=axes, shrink=0.6, pad=0.1)
-    bar.set_label("frame (dataset order)")
+    count = int(solved.sum())
+    axes.set_title(f"{title or 'backbones'}: {count} frame{'' if count == 1 else 's'} in the base frame{left_out}")
+    if len(curves) > 1:  # (one frame's colour says nothing)
+        bar = figure.colorbar(ScalarMappable(scale, "viridis"), ax=axes, shrink=0.6, pad=0.1)
+        bar.set_label("frame (dataset order)")
     return _save(figure, out)
 
 
