@@ -158,33 +158,53 @@ def persistent_jit(function: Callable | None = None, *, static_argnames: tuple[s
 def baked_program(function: Callable, constants: tuple, **statics: Any) -> Callable:
     """:func:`jit` of ``lambda *args: function(*constants, *args, **statics)``: the ``constants`` (pytrees of
     arrays) are baked into the program, where XLA folds them (measured for the ``Tracker``'s step on 2 cores:
-    0.47-0.51 against 0.53-0.56 ms a step with them passed as arguments), and its traced program is kept on disk like
-    :func:`persistent_jit`'s, keyed by the constants' values too (``function`` must be a module's own, by name).
-    A later process loads it instead of tracing it."""
+    0.47-0.51 against 0.53-0.56 ms a step with them passed as arguments), and its traced program is kept on disk
+    like :func:`persistent_jit`'s, keyed by the constants' values too (each leaf's type, weak type, dtype, shape
+    and bytes; ``function`` must be a module's own, by name). A later process loads it instead of tracing it."""
     import jax
-    import numpy as np
 
     def closed(*args):
         return function(*constants, *args, **statics)
 
-    @functools.wraps(function)
-    def traced(*args):
+    def baked(*args):
+        leaves, tree = jax.tree_util.tree_flatten(args)
+
         def flat(*leaves):
             return closed(*jax.tree_util.tree_unflatten(tree, leaves))
 
-        leaves, tree = jax.tree_util.tree_flatten(args)
-        constant_leaves, constant_tree = jax.tree_util.tree_flatten(constants)
-        keyed = {"statics": statics, "constants": _canonical_tree(constant_tree),
-                 "values": [_canonical(np.asarray(leaf)) for leaf in constant_leaves]}
-        return _kept_call(function, keyed, tree, leaves, flat, lambda: closed(*args))
+        return _kept_call(function, lambda: _constants_key(constants, statics), tree, leaves, flat,
+                          lambda: closed(*args))
 
-    return jit(traced)
+    return jit(baked)
 
 
-def _kept_call(function: Callable, statics: dict, tree: Any, leaves: list, flat: Callable, plain: Callable):
-    """``flat(*leaves)`` (in a trace) from the program kept on disk for ``function`` with ``statics``, the
-    argument structure ``tree`` and the leaves' shapes and dtypes: loaded, or exported there first; ``plain()``
-    where no program can be kept (the cache off, an unkeyable static, what ``jax.export`` cannot keep)."""
+def _constants_key(constants: tuple, statics: dict) -> dict:
+    """What a :func:`baked_program`'s trace depends on besides its arguments: the statics, the constants'
+    structure and every leaf's type, weak type, dtype, shape and bytes (``_Unkeyable`` where a leaf has no
+    faithful bytes: objects, or an array not all on this process)."""
+    import jax
+    import numpy as np
+
+    leaves, tree = jax.tree_util.tree_flatten(constants)
+    values = []
+    for leaf in leaves:
+        try:
+            array = np.asarray(leaf)
+        except Exception as error:  # (a typed key, an array spread over processes)
+            raise _Unkeyable(repr(type(leaf))) from error
+        if array.dtype.kind not in "biufc":
+            raise _Unkeyable(f"{array.dtype} constant")
+        weak = getattr(leaf, "weak_type", isinstance(leaf, (bool, int, float, complex)))
+        values.append(f"{type(leaf).__qualname__}:{'w' if weak else ''}{_canonical(array)}")
+    return {"statics": statics, "constants": _canonical_tree(tree), "values": values}
+
+
+def _kept_call(function: Callable, statics: dict | Callable[[], dict], tree: Any, leaves: list, flat: Callable,
+               plain: Callable):
+    """``flat(*leaves)`` (in a trace) from the program kept on disk for ``function`` with ``statics`` (or what a
+    callable gives, asked only where a program can be kept), the argument structure ``tree`` and the leaves'
+    shapes and dtypes: loaded, or exported there first; ``plain()`` where no program can be kept (the cache off,
+    several devices, an unkeyable static, what ``jax.export`` cannot keep)."""
     import jax
 
     folder = _programs_folder()
@@ -192,7 +212,7 @@ def _kept_call(function: Callable, statics: dict, tree: Any, leaves: list, flat:
         return plain()
     specs = [jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, weak_type=leaf.aval.weak_type) for leaf in leaves]
     try:
-        key = _key(function, statics, tree, specs)
+        key = _key(function, statics() if callable(statics) else statics, tree, specs)
     except _Unkeyable:
         return plain()
     path = folder / f"{key}.jaxexport"

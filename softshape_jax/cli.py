@@ -171,16 +171,16 @@ def _interactive() -> bool:
 
 
 def _report_extraction(extraction) -> None:
-    """What the images gave: frames extracted and markers found (camera by camera where there are several, from
-    the frames' reports), outlines found, and the (first camera's) frames whose extraction fell short."""
+    """What the images gave in this run: frames extracted and markers found (camera by camera where there are
+    several, from the frames' reports), outlines found, and the (first camera's) frames whose extraction fell
+    short."""
     dataset = extraction.dataset
     frame_ids = dataset.frame_ids
     filled = [(i, f) for i, f, taken in zip(frame_ids, extraction.frames, extraction.filled, strict=True) if taken]
     outlined = sum(f is not None and f.outline is not None for f in extraction.frames)
-    for camera in dataset.camera_ids or (None,):
-        reports = [frame.get("extraction") if camera is None else frame.get("views", {}).get(camera, {}).get(
-            "extraction") for frame in dataset.raw["frames"]]
-        reports = [report for report in reports if report]
+    for camera, extracted in zip(dataset.camera_ids or (None,), extraction.filled_views, strict=True):
+        frames = [frame for frame, done in zip(dataset.raw["frames"], extracted, strict=True) if done]
+        reports = [frame["extraction"] if camera is None else frame["views"][camera]["extraction"] for frame in frames]
         if reports:
             found, total = sum(report["markers_found"] for report in reports), len(reports) * dataset.num_markers
             source = "its image" if len(reports) == 1 else "their images"

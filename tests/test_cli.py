@@ -105,8 +105,9 @@ def test_write_results_refuses_ids_or_a_basis_that_are_not_the_result_s(simulate
         with pytest.raises(InputError, match=reason):
             write_results(result, tmp_path / "R.json", ids, name)
     assert not (tmp_path / "R.json").exists()
-    write_results(result, tmp_path / "R.json", dataset.frame_ids, "pwc2")
-    assert len(json.loads((tmp_path / "R.json").read_text())["frames"]) == 9
+    write_results(result, tmp_path / "R.json", dataset.frame_ids)  # (the basis: the result's own)
+    document = json.loads((tmp_path / "R.json").read_text())
+    assert len(document["frames"]) == 9 and document["basis"] == "pwc2"
 
 
 def test_reconstruct_prints_a_one_line_summary(pwc2_run):

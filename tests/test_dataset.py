@@ -574,3 +574,8 @@ def test_a_replaced_folder_is_whole_or_as_it_was(tmp_path, monkeypatch):
         (building / "d.txt").write_text("fourth")
     assert sorted(p.name for p in out.iterdir()) == ["b.txt"] and (out / "b.txt").read_text() == "second"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    monkeypatch.undo()
+    monkeypatch.chdir(out)  # (replacing the folder one stands in, by ".")
+    with replaced_folder(".") as building:
+        (building / "e.txt").write_text("fifth")
+    assert sorted(p.name for p in out.iterdir()) == ["e.txt"] and sorted(p.name for p in tmp_path.iterdir()) == ["out"]

@@ -188,6 +188,11 @@ def test_cli_extracts_and_reconstructs_frames_that_have_only_images(simulated_ri
     assert code == 0, err
     assert "extracted 9 frames" in out and "9 converged" in out
     assert len(list((tmp_path / "fitted").glob("*.png"))) == 9
+    # The extracted copy keeps its frames' reports: a later run that only finds outlines extracts no edges.
+    code, out, err = _main(["reconstruct", extracted, "--cost", "markers+contour", "--out", tmp_path / "again.json"],
+                           capsys)
+    assert code == 0, err
+    assert "extracted" not in out and "outlines of 9 frames" in out
 
 
 def test_importing_the_package_does_not_load_opencv():

@@ -126,14 +126,22 @@ def test_a_baked_program_is_loaded_not_traced_and_keyed_by_its_constants(store):
     assert float(baked_program(scaled_sum, (other,), power=2)(x)) == pytest.approx(1 + 8 + 36)
     assert float(baked_program(scaled_sum, (weights,), power=3)(x)) == pytest.approx(1 + 16 + 81)
     assert len(traces) == 3 and len(_kept(store)) == 3
+    assert float(baked_program(scaled_sum, (Weights(weights.scale, "b"),), power=2)(x)) == pytest.approx(36.0)
+    assert len(traces) == 4 and len(_kept(store)) == 4  # (a static field of a constant)
+    strong, weak = Weights(jnp.asarray(2.0, jnp.float64), "a"), Weights(jnp.asarray(2.0), "a")
+    single = x.astype(np.float32)
+    assert baked_program(scaled_sum, (strong,), power=1)(single).dtype == jnp.float64
+    jax.clear_caches()
+    assert baked_program(scaled_sum, (weak,), power=1)(single).dtype == jnp.float32  # (a weak constant's own)
+    assert len(traces) == 6 and len(_kept(store)) == 6
     with programs_kept(False):
         assert float(baked_program(scaled_sum, (weights,), power=1)(x)) == pytest.approx(14.0)
-    assert len(traces) == 4 and len(_kept(store)) == 3
+    assert len(traces) == 7 and len(_kept(store)) == 6
 
 
 def test_a_tracker_built_again_loads_its_step(rig, store):
-    """The tracker's step is a baked program: a tracker built after the process's programs are dropped loads
-    it (nothing is exported) and steps as the first did."""
+    """The tracker's step is a baked program: a tracker of the same rig built after the process's programs are
+    dropped loads it (nothing is exported), whatever the dataset's first frame, and steps as the first did."""
     from softshape_jax.reconstruction import Tracker
 
     pixels = np.where(np.asarray(rig.observed)[0][..., None], np.asarray(rig.observations)[0], np.nan)
@@ -144,8 +152,9 @@ def test_a_tracker_built_again_loads_its_step(rig, store):
     exported = []
     original = jax.export.export
     jax.export.export = lambda *a, **k: exported.append(1) or original(*a, **k)
-    try:
-        again = Tracker(rig, "pwc2", recover=False).step(pixels)
+    reordered = dataclasses.replace(rig, observations=rig.observations[::-1], observed=rig.observed[::-1])
+    try:  # (another first frame: the step does not depend on it)
+        again = Tracker(reordered, "pwc2", recover=False).step(pixels)
     finally:
         jax.export.export = original
     assert exported == [] and _kept(store) == kept

@@ -706,13 +706,15 @@ def test_more_steps_than_buy_anything_are_refused():
 
 @pytest.mark.parametrize("setting, value", [("max_iterations", 0), ("max_iterations", 2.5), ("lifts", 0),
                                             ("loss_scale", 0.0), ("max_rms_px", -1.0), ("strain_prior", -0.5),
-                                            ("contour_weight", float("nan"))])
+                                            ("contour_weight", float("nan")), ("loss_scale", "1"),
+                                            ("max_iterations", None)])
 def test_settings_the_command_line_refuses_are_refused_from_python_too(setting, value):
     from softshape_jax import InputError
 
     with pytest.raises(InputError, match=f"key '{setting}': must be a") as error:
         ReconstructConfig(**{setting: value})
     assert error.value.key == setting
+    assert ReconstructConfig(max_rms_px=float("inf")).max_rms_px == float("inf")  # (flag no frame's residual)
 
 
 def test_an_uncalibrated_dataset_is_refused_with_what_to_do(rig):

@@ -117,11 +117,13 @@ class Extraction(NamedTuple):
         frames: one :class:`FrameExtraction` per frame, None for frames not looked at (they came with edge lists
             and no outline was asked for, or have neither image nor mask).
         filled: ``(F,)`` bool, the frames whose edges now come from their image.
+        filled_views: ``filled`` of every camera in turn (one entry for a one-camera dataset).
     """
 
     dataset: Any
     frames: list[FrameExtraction | None]
     filled: np.ndarray
+    filled_views: tuple[np.ndarray, ...]
 
     @property
     def outlines(self) -> list[tuple[np.ndarray, np.ndarray] | None]:
@@ -176,7 +178,7 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
                                               **({"note": frame.note} if frame.note else {})}
     with_edges = dataclasses.replace(dataset, observations=observations, observed=observed,
                                      has_edges=np.ones(dataset.num_frames, dtype=bool), raw=raw)
-    return Extraction(with_edges, frames, filled)
+    return Extraction(with_edges, frames, filled, (filled,))
 
 
 def _extract_views(dataset: Any, config: ExtractConfig, **options: bool) -> Extraction:
@@ -189,7 +191,8 @@ def _extract_views(dataset: Any, config: ExtractConfig, **options: bool) -> Extr
         for frame, done in zip(raw["frames"], extraction.dataset.raw["frames"], strict=True):
             if "extraction" in done:
                 frame.setdefault("views", {}).setdefault(view.id, {})["extraction"] = done["extraction"]
-    return Extraction(dataclasses.replace(dataset, raw=raw), found[0].frames, found[0].filled)
+    return Extraction(dataclasses.replace(dataset, raw=raw), found[0].frames, found[0].filled,
+                      tuple(extraction.filled for extraction in found))
 
 
 def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtraction:

@@ -817,8 +817,8 @@ def replaced_folder(out: str | os.PathLike) -> Iterator[Path]:
     """An empty folder to build ``out`` in, in a hidden sibling of it: when the block ends, the folder is moved
     into place whole, replacing any earlier ``out``; when the block raises, it is removed and ``out`` is left as
     it was. (POSIX cannot swap two folders atomically: an earlier ``out`` is moved aside first, and put back if
-    the move in fails.)"""
-    out = Path(out)
+    the move in fails or is interrupted; should even that fail, it is kept in a sibling the error names.)"""
+    out = Path(out).resolve()  # (``.`` or ``x/..`` have no name to make a sibling of)
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent, ignore_cleanup_errors=True) as staging:
         built, previous = Path(staging) / "new", Path(staging) / "previous"
@@ -828,7 +828,18 @@ def replaced_folder(out: str | os.PathLike) -> Iterator[Path]:
             out.rename(previous)
         try:
             built.rename(out)
-        except OSError:
+        except BaseException:
             if previous.exists():
-                previous.rename(out)
+                _put_back(previous, out)
             raise
+
+
+def _put_back(previous: Path, out: Path) -> None:
+    """Move ``previous`` (an earlier ``out``, set aside) back to ``out``, or where that fails, out of the staging
+    folder that is about to be removed, to a sibling of ``out`` that the error names."""
+    try:
+        previous.rename(out)
+    except OSError:
+        kept = Path(tempfile.mkdtemp(prefix=f"{out.name}.previous.", dir=out.parent)) / out.name
+        previous.rename(kept)
+        raise OSError(f"could not put the earlier {out} back: it is kept at {kept}") from None

@@ -30,7 +30,7 @@ def _number(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def results_document(result: Result, frame_ids: Sequence[str], basis_name: str,
+def results_document(result: Result, frame_ids: Sequence[str], basis_name: str | None = None,
                      backbone_samples: int = BACKBONE_SAMPLES,
                      extraction: Sequence[dict | None] | None = None, prior: dict | None = None) -> dict:
     """The results file's content for ``result`` (frames in the order of ``frame_ids``); a frame whose edges were
@@ -39,11 +39,13 @@ def results_document(result: Result, frame_ids: Sequence[str], basis_name: str,
     leaves underdetermined and the prior determines gets ``"prior_determined": true``.
 
     Raises:
-        InputError: ``frame_ids`` is not one id per frame of ``result``, or ``basis_name`` is not its basis's.
+        InputError: ``frame_ids`` is not one id per frame of ``result``, or ``basis_name`` (default: the result's
+            basis's name) is not its basis's.
     """
     count = int(np.shape(result.coefficients)[0])
     if len(frame_ids) != count:
         raise InputError(f"{len(frame_ids)} frame ids for a result of {count} frames", key="frame_ids")
+    basis_name = result.model.basis.name if basis_name is None else basis_name
     if basis_name != result.model.basis.name:
         raise InputError(f"the result is of basis {result.model.basis.name!r}, not {basis_name!r}", key="basis_name")
     length = result.model.arm.length_mm
@@ -95,7 +97,7 @@ def write_json_atomically(document: dict, path: str | os.PathLike) -> Path:
     return path
 
 
-def write_results(result: Result, path: str | os.PathLike, frame_ids: Sequence[str], basis_name: str, *,
+def write_results(result: Result, path: str | os.PathLike, frame_ids: Sequence[str], basis_name: str | None = None, *,
                   extraction: Sequence[dict | None] | None = None, prior: dict | None = None) -> Path:
     """Write ``result`` as ``softshape-results/1`` to ``path``, atomically (``extraction``: per frame, its
     extraction report or None; ``prior``: what the actuation inputs' prior was; as :func:`results_document` takes

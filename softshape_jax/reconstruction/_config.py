@@ -228,7 +228,10 @@ class ReconstructConfig:
             if isinstance(value, jax.core.Tracer):  # (a traced setting: checked by whoever made it)
                 continue
             number = np.asarray(value)
-            if (number.shape != () or (whole and number.dtype.kind not in "iu") or not np.isfinite(number)
+            unbounded = name == "max_rms_px" and number.dtype.kind == "f" and number.shape == () and number == np.inf
+            if unbounded:  # (no frame is ever flagged for its residual)
+                continue
+            if (number.shape != () or number.dtype.kind not in ("iu" if whole else "iuf") or not np.isfinite(number)
                     or (number <= least if strict else number < least)):
                 kind = "a whole number" if whole else "a number"
                 raise InputError(f"must be {kind} {'above' if strict else 'at least'} {least}, got {value!r}",

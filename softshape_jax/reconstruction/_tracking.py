@@ -157,6 +157,9 @@ class Tracker:
         self._views = num_views(problem.model)
         self._shape = ((self._views,) if self._views > 1 else ()) + (frames.pixels.shape[1] // self._views, 2, 2)
         template = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), frames)
+        # (each step's pixels replace these: zeros keep the dataset's first frame out of the program's key)
+        template = template._replace(pixels=jnp.zeros_like(template.pixels),
+                                     observed=jnp.zeros_like(template.observed))
         self.coefficients = jnp.asarray(np.zeros(n) if initial is None else initial, problem.dtype)
         self._recover = recover
 
