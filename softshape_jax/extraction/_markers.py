@@ -58,9 +58,9 @@ def find_markers(grey: np.ndarray, region: Region, pixels: np.ndarray, loop: np.
     num = len(markers_s_mm)
     nothing = no_markers(num)
     # Everything below works within the arm's bounding box; ``corner`` is its top-left pixel.
-    (left, top), (height, width) = region.corner, region.mask.shape
+    height, width = region.mask.shape
     corner = region.corner.astype(np.float64)
-    crop = (slice(top, top + height), slice(left, left + width))
+    crop = region.window
     arm = region.mask > 0
     inside = grey[crop][arm]
     level, _ = cv2.threshold(inside.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)

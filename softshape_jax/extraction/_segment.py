@@ -35,11 +35,16 @@ class Region(NamedTuple):
     corner: np.ndarray
     shape: tuple[int, int]
 
+    @property
+    def window(self) -> tuple[slice, slice]:
+        """The box's rows and columns in the image: ``image[region.window]`` is the box's part of it."""
+        (left, top), (height, width) = self.corner, self.mask.shape
+        return slice(top, top + height), slice(left, left + width)
+
     def full(self) -> np.ndarray:
         """The region as an ``(H, W)`` uint8 image."""
         image = np.zeros(self.shape, np.uint8)
-        (left, top), (height, width) = self.corner, self.mask.shape
-        image[top: top + height, left: left + width] = self.mask
+        image[self.window] = self.mask
         return image
 
 
