@@ -150,7 +150,7 @@ def persistent_jit(function: Callable | None = None, *, static_argnames: tuple[s
             return function(**jax.tree_util.tree_unflatten(tree, leaves), **statics)
 
         leaves, tree = jax.tree_util.tree_flatten(arguments)
-        return _kept_call(function, statics, tree, leaves, flat, lambda: function(*args, **kwargs))
+        return _kept_call(function, lambda: statics, tree, leaves, flat, lambda: function(*args, **kwargs))
 
     return jit(traced, static_argnames=static_argnames)
 
@@ -199,10 +199,10 @@ def _constants_key(constants: tuple, statics: dict) -> dict:
     return {"statics": statics, "constants": _canonical_tree(tree), "values": values}
 
 
-def _kept_call(function: Callable, statics: dict | Callable[[], dict], tree: Any, leaves: list, flat: Callable,
+def _kept_call(function: Callable, statics: Callable[[], dict], tree: Any, leaves: list, flat: Callable,
                plain: Callable):
-    """``flat(*leaves)`` (in a trace) from the program kept on disk for ``function`` with ``statics`` (or what a
-    callable gives, asked only where a program can be kept), the argument structure ``tree`` and the leaves'
+    """``flat(*leaves)`` (in a trace) from the program kept on disk for ``function`` with the static values
+    ``statics()`` gives (asked only where a program can be kept), the argument structure ``tree`` and the leaves'
     shapes and dtypes: loaded, or exported there first; ``plain()`` where no program can be kept (the cache off,
     several devices, an unkeyable static, what ``jax.export`` cannot keep)."""
     import jax
@@ -212,7 +212,7 @@ def _kept_call(function: Callable, statics: dict | Callable[[], dict], tree: Any
         return plain()
     specs = [jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, weak_type=leaf.aval.weak_type) for leaf in leaves]
     try:
-        key = _key(function, statics() if callable(statics) else statics, tree, specs)
+        key = _key(function, statics(), tree, specs)
     except _Unkeyable:
         return plain()
     path = folder / f"{key}.jaxexport"

@@ -116,14 +116,18 @@ class Extraction(NamedTuple):
             which :func:`~softshape_jax.io.save_dataset` writes with it.
         frames: one :class:`FrameExtraction` per frame, None for frames not looked at (they came with edge lists
             and no outline was asked for, or have neither image nor mask).
-        filled: ``(F,)`` bool, the frames whose edges now come from their image.
-        filled_views: ``filled`` of every camera in turn (one entry for a one-camera dataset).
+        filled_views: ``(F,)`` bool per camera in turn (one for a one-camera dataset), the frames whose edges
+            now come from that camera's image.
     """
 
     dataset: Any
     frames: list[FrameExtraction | None]
-    filled: np.ndarray
     filled_views: tuple[np.ndarray, ...]
+
+    @property
+    def filled(self) -> np.ndarray:
+        """``(F,)`` bool, the frames whose edges now come from their (first camera's) image."""
+        return self.filled_views[0]
 
     @property
     def outlines(self) -> list[tuple[np.ndarray, np.ndarray] | None]:
@@ -178,7 +182,7 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
                                               **({"note": frame.note} if frame.note else {})}
     with_edges = dataclasses.replace(dataset, observations=observations, observed=observed,
                                      has_edges=np.ones(dataset.num_frames, dtype=bool), raw=raw)
-    return Extraction(with_edges, frames, filled, (filled,))
+    return Extraction(with_edges, frames, (filled,))
 
 
 def _extract_views(dataset: Any, config: ExtractConfig, **options: bool) -> Extraction:
@@ -191,7 +195,7 @@ def _extract_views(dataset: Any, config: ExtractConfig, **options: bool) -> Extr
         for frame, done in zip(raw["frames"], extraction.dataset.raw["frames"], strict=True):
             if "extraction" in done:
                 frame.setdefault("views", {}).setdefault(view.id, {})["extraction"] = done["extraction"]
-    return Extraction(dataclasses.replace(dataset, raw=raw), found[0].frames, found[0].filled,
+    return Extraction(dataclasses.replace(dataset, raw=raw), found[0].frames,
                       tuple(extraction.filled for extraction in found))
 
 

@@ -156,10 +156,11 @@ class BatchPolicy:
         return cls(chunk_frames=4096, slot_problems=4096, first_round_iterations=100)
 
 
-_NUMBERS = (("max_iterations", True, 1, False), ("lifts", True, 1, False), ("loss_scale", False, 0, True),
-            ("contour_weight", False, 0, False), ("max_rms_px", False, 0, True), ("strain_prior", False, 0, False))
+_NUMBERS = (("max_iterations", True, 1, False, False), ("lifts", True, 1, False, False),
+            ("loss_scale", False, 0, True, False), ("contour_weight", False, 0, False, False),
+            ("max_rms_px", False, 0, True, True), ("strain_prior", False, 0, False, False))
 """Numeric settings of :class:`ReconstructConfig` checked on construction: name, whole, least value, whether the
-least is excluded."""
+least is excluded, whether +inf is allowed (``max_rms_px``: no frame is ever flagged for its residual)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -223,15 +224,13 @@ class ReconstructConfig:
             raise InputError(f"must be a positive number of GB, got {self.memory_limit_gb}", key="memory_limit_gb")
         if self.cost not in COSTS:
             raise ValueError(f"unknown cost {self.cost!r}; choose one of {COSTS}")
-        for name, whole, least, strict in _NUMBERS:
+        for name, whole, least, strict, infinite in _NUMBERS:
             value = getattr(self, name)
             if isinstance(value, jax.core.Tracer):  # (a traced setting: checked by whoever made it)
                 continue
             number = np.asarray(value)
-            unbounded = name == "max_rms_px" and number.dtype.kind == "f" and number.shape == () and number == np.inf
-            if unbounded:  # (no frame is ever flagged for its residual)
-                continue
-            if (number.shape != () or number.dtype.kind not in ("iu" if whole else "iuf") or not np.isfinite(number)
+            if (number.shape != () or number.dtype.kind not in ("iu" if whole else "iuf")
+                    or not (np.isfinite(number) or (infinite and number == np.inf))
                     or (number <= least if strict else number < least)):
                 kind = "a whole number" if whole else "a number"
                 raise InputError(f"must be {kind} {'above' if strict else 'at least'} {least}, got {value!r}",
