@@ -50,12 +50,14 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     start = time.perf_counter()
     outlines = None
     overlaid = overlay is not None or (figures is not None and dataset.pictured.any())  # (they draw the outline)
-    extraction = needed_extraction(dataset, outlines=args.cost != "markers" or overlaid, progress=_interactive())
+    extraction = None if args.cost == "centreline" else needed_extraction(
+        dataset, outlines=args.cost != "markers" or overlaid, progress=_interactive())
     if extraction is not None:
         dataset = extraction.dataset
         _report_extraction(extraction)
         outlines = extraction.outlines
-    result = reconstruct(dataset, chosen, config, outlines=outlines if args.cost != "markers" else None,
+    result = reconstruct(dataset, chosen, config, outlines=outlines if args.cost not in ("markers", "centreline")
+                         else None,
                          prior=prior)
     result.coefficients.block_until_ready()
     elapsed = time.perf_counter() - start
@@ -210,7 +212,8 @@ def _write_overlays(dataset, folder: Path, frames, result=None) -> None:
     envelopes = None
     if result is not None:
         s_mm = np.linspace(0.0, dataset.arm.length_mm, 60)
-        envelopes = np.asarray(dataset.camera.project(silhouette(result.poses(s_mm), dataset.arm.radius_mm)))
+        envelopes = np.asarray(dataset.camera.project(
+            silhouette(result.poses(s_mm), dataset.arm.section_radii(s_mm))))
     pictured = np.flatnonzero(dataset.pictured)
     for index in tqdm(pictured, desc="overlay", unit="frame", disable=not _interactive()):
         frame = frames[index] if frames else None
@@ -508,7 +511,8 @@ def _parser() -> argparse.ArgumentParser:
         return commands.add_parser(name, help=help, description=help, formatter_class=_Help)
 
     def basis_option(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--basis", default="pwc2", help="pwcN, polyN, chebN, fourierN, linN or a basis JSON file")
+        p.add_argument("--basis", default="pwc2", help="pwcN, pwc:K1,K2,... (segment boundaries in mm), polyN, "
+                       "chebN, fourierN, linN or a basis JSON file")
 
     def solver_options(p: argparse.ArgumentParser) -> None:
         """The ReconstructConfig settings, the same for every command that reconstructs."""
@@ -526,8 +530,9 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--memory-limit", type=_positive_float, metavar="GB",
                        help="refuse a run whose working memory is estimated above this, before compiling (default: "
                             "75%% of the memory available)")
-        p.add_argument("--cost", default="markers", choices=["markers", "contour", "markers+contour"],
-                       help="fit the marker edges, the arm's whole outline in the images or masks, or both")
+        p.add_argument("--cost", default="markers", choices=["markers", "contour", "markers+contour", "centreline"],
+                       help="fit the marker edges, the arm's whole outline in the images or masks, or both; or "
+                            "every camera's mask by its centre line (thin robots, masks wider than the robot)")
         p.add_argument("--dtype", default="float64", choices=["float64", "float32"],
                        help="precision of the solve (float32: see the README's float32 section)")
 

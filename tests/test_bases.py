@@ -233,3 +233,55 @@ def test_lift_and_prior_are_differentiable_in_the_basis_weights():
         h = 1e-6
         numeric = float((function(weights + h * direction) - function(weights - h * direction)) / (2 * h))
         assert np.isfinite(analytic) and abs(analytic - numeric) <= 1e-6 * max(abs(numeric), 1e-8)
+
+
+# --- pwc with knots: segment boundaries in mm -----------------------------------------------------------------
+
+
+def test_pwc_knots_name_its_segments_and_normalise_the_name():
+    b = basis(" pwc: 75.0 , 130", ARM)
+    assert (b.family, b.num_functions, b.knots_mm, b.name) == ("pwc", 3, (75.0, 130.0), "pwc:75,130")
+    assert b.num_coefficients == 6 and b.piecewise_constant
+    assert basis(b.name, ARM).name == b.name  # the normal form reads back as itself
+    assert basis("pwc:0.1,12.5", ARM).knots_mm == (0.1, 12.5) and basis("pwc:0.1,12.5", ARM).name == "pwc:0.1,12.5"
+    assert basis("pwc:100", ARM).num_functions == 2
+
+
+@pytest.mark.parametrize("name", ["pwc:130,75", "pwc:75,75", "pwc:0,100", "pwc:-5,100", "pwc:75,287",
+                                  "pwc:75,300", "pwc:a,100", "pwc:", "pwc:75,,130", "pwc:nan", "pwc:inf"])
+def test_pwc_knots_that_are_not_increasing_numbers_inside_the_arm_are_refused(name):
+    with pytest.raises(InputError) as info:
+        basis(name, ARM)
+    assert info.value.key == "basis"
+
+
+def test_pwc_knot_functions_switch_at_the_knots_half_open():
+    phi = np.asarray(basis("pwc:75,130", ARM).functions(jnp.array([0.0, 74.999, 75.0, 129.999, 130.0, 287.0,
+                                                                     -1.0, 300.0])))
+    np.testing.assert_array_equal(np.argmax(phi, axis=1), [0, 0, 1, 1, 2, 2, 0, 2])
+    np.testing.assert_array_equal(phi.sum(axis=1), 1.0)
+    kappa = np.asarray(basis("pwc:75,130", ARM).strain(jnp.array([10.0, 100.0, 200.0]), jnp.arange(1.0, 7.0)))
+    np.testing.assert_array_equal(kappa, [[1, 2, 0], [3, 4, 0], [5, 6, 0]])
+
+
+@pytest.mark.parametrize("segments", [1, 2, 3, 5, 7])
+def test_pwc_n_is_pwc_with_equal_knots(segments):
+    # pwcN's knots are L j / N; a pwc:... basis at exactly those knots has the same functions, node for node.
+    knots = [287.0 * j / segments for j in range(1, segments)]
+    s = jnp.asarray(np.union1d(np.linspace(0.0, 287.0, 1001), [0.0, *knots, 287.0]))
+    equal = basis(f"pwc{segments}", ARM)
+    assert equal.knots_mm == tuple(knots)
+    if segments > 1:
+        named = basis("pwc:" + ",".join(repr(k) for k in knots), ARM)
+        np.testing.assert_array_equal(np.asarray(named.functions(s)), np.asarray(equal.functions(s)))
+    # and the nodes L j / N (however they were rounded) start segment j, as before
+    nodes = jnp.asarray([287.0 * j / segments for j in range(segments)] + [287.0])
+    np.testing.assert_array_equal(np.argmax(np.asarray(equal.functions(nodes)), axis=1),
+                                  [*range(segments), segments - 1])
+
+
+def test_split_basis_names_keeps_a_pwc_names_knots():
+    from softshape_jax.model._bases import split_basis_names
+
+    assert split_basis_names("pwc1, pwc:75,130 ,poly2,,pwc:1.5") == ["pwc1", "pwc:75,130", "poly2", "pwc:1.5"]
+    assert split_basis_names("pwc1,pwc2,poly1,poly2,poly3") == ["pwc1", "pwc2", "poly1", "poly2", "poly3"]

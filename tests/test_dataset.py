@@ -579,3 +579,55 @@ def test_a_replaced_folder_is_whole_or_as_it_was(tmp_path, monkeypatch):
     with replaced_folder(".") as building:
         (building / "e.txt").write_text("fifth")
     assert sorted(p.name for p in out.iterdir()) == ["e.txt"] and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+# --- radius profiles (arm.radius_mm as [s_mm, r_mm] knots) ---------------------------------------------------
+
+STEPPED = [[0, 6.0], [80.0, 6.0], [80.0, 4.0], [150.0, 3.0], [200.0, 3.0]]
+
+
+def test_reads_a_radius_profile_and_writes_it_back(tmp_path):
+    dataset = load_dataset(_write(tmp_path / "ds", _edited(("arm", "radius_mm"), STEPPED)))
+    arm = dataset.arm
+    assert arm.radius_mm == ((0.0, 6.0), (80.0, 6.0), (80.0, 4.0), (150.0, 3.0), (200.0, 3.0))
+    assert not arm.constant_radius and arm.max_radius_mm == 6.0
+    hash(arm)  # static: it keys compiled programs
+    np.testing.assert_allclose(arm.radius_at(np.array([0.0, 40.0, 79.0, 81.0, 115.0, 150.0, 200.0])),
+                               [6.0, 6.0, 6.0, 4.0 - 1.0 / 70.0, 3.5, 3.0, 3.0], rtol=0, atol=1e-12)
+    assert arm.as_json()["radius_mm"] == [[0.0, 6.0], [80.0, 6.0], [80.0, 4.0], [150.0, 3.0], [200.0, 3.0]]
+    out = save_dataset(dataset, tmp_path / "copy")
+    assert json.loads((out / "dataset.json").read_text())["arm"]["radius_mm"] == STEPPED
+    assert load_dataset(out).arm == arm
+
+
+def test_a_constant_radius_stays_a_number(tmp_path):
+    arm = load_dataset(_write(tmp_path / "ds", _document())).arm
+    assert arm.radius_mm == 10.0 and isinstance(arm.radius_mm, float) and arm.constant_radius
+    assert arm.max_radius_mm == 10.0 and arm.as_json()["radius_mm"] == 10.0
+    np.testing.assert_array_equal(arm.radius_at(np.zeros((2, 3))), np.full((2, 3), 10.0))
+
+
+@pytest.mark.parametrize("value, words", [
+    ([[0.0, 6.0], [120.0, 5.0], [100.0, 4.0], [200.0, 3.0]], "must not decrease"),
+    ([[5.0, 6.0], [200.0, 3.0]], "from s = 0"),
+    ([[0.0, 6.0], [190.0, 3.0]], "to s = length_mm"),
+    ([[0.0, 6.0], [200.0, 0.0]], "positive"),
+    ([[0.0, 6.0], [100.0, -1.0], [200.0, 3.0]], "positive"),
+    ([[0.0, 6.0, 1.0], [200.0, 3.0, 1.0]], "[s_mm, r_mm]"),
+    ([[0.0, 6.0]], "two or more"),
+    ([6.0, 3.0], "[s_mm, r_mm]"),
+    ([[0.0, "6"], [200.0, 3.0]], "[s_mm, r_mm]"),
+    ("6 mm", "a number or a radius profile"),
+    ({"0": 6.0}, "a number or a radius profile"),
+], ids=["decreasing", "not_from_0", "not_to_length", "zero_radius", "negative_radius", "three_numbers",
+        "one_knot", "flat_list", "string_radius", "string", "object"])
+def test_refuses_a_malformed_radius_profile_naming_the_file_and_key(tmp_path, value, words):
+    error = _refusal(tmp_path, _edited(("arm", "radius_mm"), value))
+    _assert_names(error, tmp_path, frame=None, key="arm.radius_mm")
+    assert words in str(error)
+
+
+def test_refuses_a_non_finite_radius_knot(tmp_path):
+    text = json.dumps(_edited(("arm", "radius_mm"), [[0.0, 6.0], [200.0, 3.0]])).replace("3.0]]", "NaN]]")
+    error = _refusal(tmp_path, text)
+    assert error.file == str(tmp_path / "ds" / "dataset.json") and error.key.startswith("arm.radius_mm")

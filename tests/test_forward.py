@@ -141,3 +141,140 @@ def test_forward_names_the_expected_shapes():
         forward(model, [0.0, 0.01], np.eye(4))
     with pytest.raises(ValueError, match=r"base_pose must have shape \(\.\.\., 4, 4\)"):
         forward(model, np.zeros(6), np.eye(3))
+
+
+# --- pwc with knots: exact integration over unequal pieces ----------------------------------------------------
+
+
+def _twist_matrix(kappa):
+    """``[[hat(kappa), e1], [0, 0]]`` (4, 4): the body twist of the spec's ``dX/ds``."""
+    k = np.asarray(kappa, np.float64)
+    out = np.zeros((4, 4))
+    out[:3, :3] = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]]
+    out[0, 3] = 1.0
+    return out
+
+
+def test_pwc_knots_integrate_exactly_over_unequal_pieces():
+    from scipy.linalg import expm
+
+    from softshape_jax.geometry import PieceGrid
+    from softshape_jax.model import poses_single
+
+    arm = Arm(287.0, 12.0, ("twist", "bend_y", "bend_z"))
+    chosen = basis("pwc:75,130", arm)
+    kappas = np.array([[0.004, 0.011, -0.003], [-0.006, -0.008, 0.012], [0.009, 0.005, 0.007]])  # per segment
+    query = np.array([40.0, 75.0, 100.0, 130.0, 200.0, 287.0])
+    model = make_model(arm, chosen, _cameras()["pinhole"], query)
+    assert isinstance(model.grid, PieceGrid)
+    np.testing.assert_array_equal(np.asarray(model.grid.knots), [0.0, 75.0, 130.0, 287.0])
+    poses = np.asarray(poses_single(model, jnp.asarray(kappas.reshape(-1)), jnp.asarray(BASE)))
+
+    bounds = [0.0, 75.0, 130.0, 287.0]
+    for pose, s in zip(poses, query, strict=True):
+        expected = BASE.copy()
+        for j, kappa in enumerate(kappas):
+            length = min(s, bounds[j + 1]) - bounds[j]
+            if length > 0:
+                expected = expected @ expm(length * _twist_matrix(kappa))
+        np.testing.assert_allclose(pose, expected, rtol=0, atol=1e-10)
+
+
+# --- radius profiles: each cross-section's silhouette has the radius at its own arc length --------------------
+
+STEPPED = Arm(200.0, [[0.0, 6.0], [100.0, 6.0], [100.0, 3.0], [200.0, 3.0]], ("bend_y",))
+DEPTH = 300.0
+STRAIGHT_BASE = np.array([[1.0, 0.0, 0.0, -100.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, DEPTH],
+                          [0.0, 0.0, 0.0, 1.0]])  # the tube along the camera's x, DEPTH mm in front of it
+FOCAL = 800.0
+
+
+def _straight_camera():
+    return pinhole_from_opencv([[FOCAL, 0.0, 640.0], [0.0, FOCAL, 480.0], [0.0, 0.0, 1.0]], [], 1280, 960)
+
+
+def _straight_edges(s_mm, radius_mm):
+    """Closed-form left/right pixels ``(S, 2, 2)`` of the straight tube of ``STRAIGHT_BASE`` (no distortion): at
+    ``s`` its centre is ``p = (s - 100, 0, D)``, ``t = e1``, so ``u = e3``, ``d = D``, ``u x t = e2`` and the spec's
+    points are ``p + r (-(r / D) e3 -+ sqrt(1 - r^2 / D^2) e2)``, projected by ``fx x / z + cx``, ``fy y / z + cy``."""
+    s, r = np.asarray(s_mm, np.float64), np.asarray(radius_mm, np.float64)
+    x, z = s - 100.0, DEPTH - r * r / DEPTH
+    half = r * np.sqrt(1.0 - (r / DEPTH) ** 2)
+    sides = [np.stack([FOCAL * x / z + 640.0, FOCAL * sign * half / z + 480.0], -1) for sign in (-1.0, 1.0)]
+    return np.stack(sides, axis=-2)
+
+
+def test_silhouette_width_follows_a_stepped_radius_profile():
+    from softshape_jax.model import edge_pixels, poses_single
+
+    s = np.array([20.0, 60.0, 99.0, 101.0, 140.0, 190.0])
+    radius = np.where(s < 100.0, 6.0, 3.0)
+    model = make_model(STEPPED, basis("pwc1", STEPPED), _straight_camera(), s)
+    zero = jnp.zeros(1)
+    pixels = np.asarray(pixels_single(model, zero, jnp.asarray(STRAIGHT_BASE)))
+    np.testing.assert_allclose(pixels, _straight_edges(s, radius), rtol=0, atol=1e-9)
+    # the separation is the tangent rays' 2 f r / sqrt(D^2 - r^2): 6 mm before the step, 3 mm after it
+    width = pixels[:, 1, 1] - pixels[:, 0, 1]
+    np.testing.assert_allclose(width, 2 * FOCAL * radius / np.sqrt(DEPTH**2 - radius**2), rtol=1e-12)
+    assert width[2] > 1.9 * width[3]
+    projection = forward(model, zero, jnp.asarray(STRAIGHT_BASE))
+    np.testing.assert_array_equal(np.asarray(projection.pixels), pixels)
+    poses = poses_single(model, zero, jnp.asarray(STRAIGHT_BASE))
+    np.testing.assert_array_equal(np.asarray(edge_pixels(model, poses[:3], model.s_mm[:3])), pixels[:3])
+    with pytest.raises(ValueError, match="s_mm"):
+        edge_pixels(model, poses)  # a profile needs the cross-sections' arc lengths
+
+
+def test_contour_sides_and_tip_cap_follow_the_radius_profile():
+    from softshape_jax.model import CAP_SAMPLES, contour_pixels, contour_s, poses_single
+
+    markers = np.array([0.0, 50.0, 150.0])
+    sides_s = contour_s(STEPPED.length_mm)
+    query = np.concatenate([markers, sides_s, [STEPPED.length_mm]])
+    model = make_model(STEPPED, basis("pwc1", STEPPED), _straight_camera(), query)
+    poses = poses_single(model, jnp.zeros(1), jnp.asarray(STRAIGHT_BASE))
+    pixels, visible = (np.asarray(x) for x in contour_pixels(model, poses, markers.size))
+    assert visible.all()
+    sides, cap = pixels[:-CAP_SAMPLES].reshape(-1, 2, 2), pixels[-CAP_SAMPLES:]
+    off_step = sides_s != 100.0  # (at the step's own s either radius may be taken)
+    expected = _straight_edges(sides_s, np.where(sides_s < 100.0, 6.0, 3.0))
+    np.testing.assert_allclose(sides[off_step], expected[off_step], rtol=0, atol=1e-9)
+    # the cap's arc runs from one of the tip's silhouette points (radius 3) to the other
+    tip = _straight_edges([200.0], [3.0])[0]
+    ends = cap[[0, -1]][np.argsort(cap[[0, -1], 1])]
+    np.testing.assert_allclose(ends, tip, rtol=0, atol=1e-9)
+
+
+def test_a_constant_radius_gives_the_scalar_silhouette_bitwise():
+    from softshape_jax.model import contour_pixels, contour_s, edge_points
+
+    arm = Arm(287.0, 12.0, ("twist", "bend_y"))
+    assert arm.radius_mm == 12.0 and arm.section_radii(np.arange(3.0)) == 12.0
+    camera = _cameras()["pinhole"]
+    query = np.concatenate([MARKERS, contour_s(arm.length_mm), [arm.length_mm]])
+    model = make_model(arm, basis("poly2", arm), camera, query)
+    a = jnp.asarray([0.002, 0.004, -0.001, 0.003, 0.0005, -0.002])
+    projection = forward(model, a, jnp.asarray(BASE))
+    poses = projection.poses
+    np.testing.assert_array_equal(np.asarray(projection.pixels), np.asarray(camera.project(silhouette(poses, 12.0))))
+    np.testing.assert_array_equal(np.asarray(edge_points(model, poses)), np.asarray(silhouette(poses, 12.0)))
+    # a flat profile is the same tube, by the profile's path
+    flat = Arm(287.0, [[0.0, 12.0], [287.0, 12.0]], ("twist", "bend_y"))
+    flat_model = make_model(flat, basis("poly2", flat), camera, query)
+    np.testing.assert_allclose(np.asarray(forward(flat_model, a, jnp.asarray(BASE)).pixels),
+                               np.asarray(projection.pixels), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(contour_pixels(flat_model, poses, MARKERS.size)[0]),
+                               np.asarray(contour_pixels(model, poses, MARKERS.size)[0]), rtol=0, atol=1e-9)
+
+
+def test_radius_at_works_on_numpy_and_traced_jax_arrays():
+    s = np.array([[0.0, 50.0], [100.0 + 1e-9, 200.0]])
+    expected = [[6.0, 6.0], [3.0, 3.0]]
+    np.testing.assert_allclose(STEPPED.radius_at(s), expected)
+    assert isinstance(STEPPED.radius_at(s), np.ndarray)
+    traced = jax.jit(STEPPED.radius_at)(jnp.asarray(s))
+    assert isinstance(traced, jax.Array) and traced.shape == (2, 2)
+    np.testing.assert_allclose(np.asarray(traced), expected)
+    assert STEPPED.radius_at(jnp.asarray(s, jnp.float32)).dtype == jnp.float32
+    assert STEPPED.radius_at(100.0) in (3.0, 6.0) and STEPPED.max_radius_mm == 6.0
+    np.testing.assert_array_equal(Arm(200.0, 4.0).radius_at(jnp.zeros((3,))), jnp.full(3, 4.0))

@@ -35,7 +35,7 @@ class NumpyModel:
         phi: ``(K, R, 3, n)`` the basis at each piece's or step's ``R`` sample points (``R = 2`` for
             ``magnus4``, else 1).
         query_s: ``(Q,)`` reported arc lengths; ``query_piece`` ``(Q,)`` their piece (``"pieces"``) or node index.
-        radius_mm: the tube's radius.
+        radius_mm: the tube's radius: a number, or ``(Q,)`` one per query point for a radius profile.
         ss, center, affine, lut_theta, lut_r: the OCamCalib camera's parameters and radius table.
         prior: ``(n, n)`` the strain prior's residual factor.
     """
@@ -45,7 +45,7 @@ class NumpyModel:
     phi: np.ndarray
     query_s: np.ndarray
     query_piece: np.ndarray
-    radius_mm: float
+    radius_mm: float | np.ndarray
     ss: np.ndarray
     center: np.ndarray
     affine: np.ndarray
@@ -70,7 +70,8 @@ def numpy_model(problem: Problem) -> NumpyModel:
         offsets = {"poe": [0.0], "magnus2": [0.5], "magnus4": [0.5 - np.sqrt(3) / 6, 0.5 + np.sqrt(3) / 6]}[rule]
         samples = left[:, None] + np.asarray(offsets)[None] * h[:, None]
     phi = np.asarray(model.basis.matrix(samples))
-    return NumpyModel(rule, knots, phi, np.asarray(grid.query_s), query, float(model.arm.radius_mm),
+    query_s = np.asarray(grid.query_s)
+    return NumpyModel(rule, knots, phi, query_s, query, model.arm.section_radii(query_s),
                       *(np.asarray(x) for x in (camera.ss, camera.center, camera.affine, camera.lut_theta,
                                                 camera.lut_r, problem.prior)))
 
@@ -130,9 +131,11 @@ def poses(model: NumpyModel, coefficients: np.ndarray, base_pose: np.ndarray) ->
     return running[piece] @ se3_exp(offset * rates[piece, 0])
 
 
-def silhouette(section_poses: np.ndarray, radius_mm: float) -> np.ndarray:
-    """Left and right edge points ``(Q, 2, 3)`` of cross-sections ``(Q, 4, 4)``: the tangent-ray formula (from inside
-    the tube, where there is no silhouette, the two sides meet, as the package's do)."""
+def silhouette(section_poses: np.ndarray, radius_mm: float | np.ndarray) -> np.ndarray:
+    """Left and right edge points ``(Q, 2, 3)`` of cross-sections ``(Q, 4, 4)`` of radius ``radius_mm`` (a number or
+    ``(Q,)``): the tangent-ray formula (from inside the tube, where there is no silhouette, the two sides meet, as
+    the package's do)."""
+    radius_mm = np.asarray(radius_mm, np.float64)[..., None]  # (Q, 1) or (1,)
     t, p = section_poses[:, :3, 0], section_poses[:, :3, 3]
     p_perp = p - np.sum(p * t, axis=-1, keepdims=True) * t
     d = np.maximum(np.linalg.norm(p_perp, axis=-1, keepdims=True), np.finfo(np.float64).tiny)

@@ -101,8 +101,9 @@ class Calibration:
         return doc
 
 
-def _ray_centres(camera, pixels: np.ndarray, radius_mm: float) -> np.ndarray:
-    """Approximate cross-section centres ``(..., 3)`` from left/right edge pixels ``(..., 2, 2)``.
+def _ray_centres(camera, pixels: np.ndarray, radius_mm: float | np.ndarray) -> np.ndarray:
+    """Approximate cross-section centres ``(..., 3)`` from left/right edge pixels ``(..., 2, 2)`` of cross-sections
+    of radius ``radius_mm`` (a number or one per cross-section, broadcast against ``(...,)``).
 
     The two grazing rays of a circle of radius ``r`` at distance ``d`` meet at an angle ``~ 2 asin(r / d)``.
     """
@@ -133,7 +134,8 @@ def initial_base_pose(dataset: Any) -> np.ndarray:
     if not observed[:, 0].any() or not observed[:, -1].any():
         raise InputError("calibrating the base pose needs frames where both edges of the base marker and of the "
                          "last marker are seen", file=str(dataset.file), key="left_px")
-    centres = _ray_centres(dataset.camera, dataset.observations, dataset.arm.radius_mm)  # (F, M, 3)
+    centres = _ray_centres(dataset.camera, dataset.observations,
+                           dataset.arm.section_radii(dataset.markers_s_mm))  # (F, M, 3), each marker's radius
     base = np.median(centres[observed[:, 0], 0], axis=0)
     reach = np.where(observed[:, -1], np.linalg.norm(centres[:, -1] - base, axis=1), -np.inf)
     straightest = reach >= np.quantile(reach[observed[:, -1]], 0.9)
@@ -155,7 +157,7 @@ def _base_only_fit(dataset: Any, start: np.ndarray) -> np.ndarray:
     pin the position well but leave the tangent's tilt nearly free (it drifted 7 -> 15 degrees in a test)."""
     observed = jnp.asarray(dataset.observed[:, 0])  # (F, 2)
     target = jnp.asarray(dataset.observations[:, 0])  # (F, 2, 2)
-    camera, radius = dataset.camera, dataset.arm.radius_mm
+    camera, radius = dataset.camera, dataset.arm.section_radii(dataset.markers_s_mm[0])  # the base marker's
 
     def moved(shift):
         return jnp.asarray(start).at[:3, 3].add(shift)
@@ -309,7 +311,7 @@ def _place_camera(view: Any, shapes: np.ndarray, usable: np.ndarray) -> np.ndarr
     start = _base_only_fit(view, initial_base_pose(view))
     observed = jnp.asarray(view.observed[usable])  # (U, M, 2)
     target = jnp.asarray(view.observations[usable])  # (U, M, 2, 2)
-    camera, radius, markers = view.camera, view.arm.radius_mm, jnp.asarray(shapes)
+    camera, radius, markers = view.camera, view.arm.section_radii(view.markers_s_mm), jnp.asarray(shapes)
 
     def residual(xi, pose):
         predicted = camera.project(silhouette(_perturbed(pose, xi) @ markers, radius))  # (U, M, 2, 2)
@@ -417,7 +419,7 @@ def _tracker_transforms(dataset: Any, base_pose: np.ndarray, result: Result, con
     readings = tracker_poses(dataset)[usable]
     mag_start, sen_start = _initial_tracker_transforms(readings, np.asarray(result.tip_poses)[usable])
 
-    camera, radius = dataset.camera, dataset.arm.radius_mm
+    camera, radius = dataset.camera, dataset.arm.section_radii(dataset.markers_s_mm[-1])  # the tip marker's
     observed = jnp.asarray(dataset.observed[usable, -1])  # (U, 2)
     target = jnp.asarray(dataset.observations[usable, -1])  # (U, 2, 2)
     readings_j = jnp.asarray(readings)

@@ -203,8 +203,10 @@ def _write_outputs(dataset: Any, calibration: Calibration, evaluation: Evaluatio
                   folder / f"error_map_{name}.png", limits=shared)
     best = min(evaluation.rows, key=lambda row: row["all"]["E1_mean"])["basis"]
     result = evaluation.results[best]
-    dense = np.asarray(result.poses(np.linspace(0.0, length, 60)))
+    dense_s = np.linspace(0.0, length, 60)
+    dense = np.asarray(result.poses(dense_s))
+    radius = dataset.arm.section_radii(dense_s)
     for k in (k for k in shown if dataset.images[k] is not None):  # the same spread of bending as above
-        overlay(dataset.images[k], dataset.camera, dense[k], dataset.arm.radius_mm, dataset.observations[k],
+        overlay(dataset.images[k], dataset.camera, dense[k], radius, dataset.observations[k],
                 np.asarray(dataset.observed[k]), tracked[k, :3, 3], folder / f"overlay_{dataset.frame_ids[k]}.png",
                 title=f"frame {dataset.frame_ids[k]}, basis {best}")

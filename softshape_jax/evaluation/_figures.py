@@ -51,10 +51,11 @@ def _save(figure, path: Path) -> Path:
     return path
 
 
-def overlay(image_path: Path, camera, poses: np.ndarray, radius_mm: float, observed_px: np.ndarray,
+def overlay(image_path: Path, camera, poses: np.ndarray, radius_mm: float | np.ndarray, observed_px: np.ndarray,
             observed: np.ndarray, tracker_tip: np.ndarray | None, out: Path, title: str = "") -> Path:
-    """Draw estimated edges (poses ``(S, 4, 4)`` densely along the arm) and observed edges ``(M, 2, 2)`` (where
-    ``observed`` ``(M, 2)`` is True) over the image, in pixels, titled ``title``."""
+    """Draw estimated edges (poses ``(S, 4, 4)`` densely along the arm, of radius ``radius_mm``: a number or ``(S,)``
+    one per pose, for a radius profile) and observed edges ``(M, 2, 2)`` (where ``observed`` ``(M, 2)`` is True)
+    over the image, in pixels, titled ``title``."""
     import cv2  # imported where images are touched: `import softshape_jax` does not load OpenCV
 
     image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)

@@ -102,7 +102,7 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
     if grey is None:
         return FrameExtraction(*none, loop, border, "ok", "a mask alone shows no markers")
     markers = find_markers(grey, region, pixels, loop, np.asarray(markers_s_mm, np.float64), arm.length_mm,
-                           arm.radius_mm, config.band_mm, base_px, config.min_band_px)
+                           arm.radius_at, config.band_mm, base_px, config.min_band_px)
     return FrameExtraction(markers.edges, markers.found, loop, border, "ok", markers.note)
 
 

@@ -14,6 +14,7 @@ nothing is guessed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import cv2
@@ -51,10 +52,11 @@ def no_markers(num: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def find_markers(grey: np.ndarray, region: Region, pixels: np.ndarray, loop: np.ndarray,
-                 markers_s_mm: np.ndarray, length_mm: float, radius_mm: float, band_mm: float,
+                 markers_s_mm: np.ndarray, length_mm: float, radius_at: Callable[[float], float], band_mm: float,
                  base_px: np.ndarray | None, min_band_px: int) -> Markers:
     """The left/right edge points of the markers in ``grey`` ``(H, W)`` within the arm's :class:`Region`, whose outline
-    is ``pixels`` ``(K, 2)`` (its boundary pixels, in order) and ``loop`` (the same, sub-pixel)."""
+    is ``pixels`` ``(K, 2)`` (its boundary pixels, in order) and ``loop`` (the same, sub-pixel); ``radius_at`` gives
+    the arm's radius at an arc length (``Arm.radius_at``: a profile's varies along the arm)."""
     num = len(markers_s_mm)
     nothing = no_markers(num)
     # Everything below works within the arm's bounding box; ``corner`` is its top-left pixel.
@@ -109,7 +111,9 @@ def find_markers(grey: np.ndarray, region: Region, pixels: np.ndarray, loop: np.
                            min(s_m + band_mm / 2, length_mm), at_base=at_base, at_tip=at_tip)
         if at_base or at_tip:
             beyond = (length_mm - s_m if at_tip else s_m) + band_mm / 2  # mm of band beyond its inner boundary
-            sides = _end_corners(closed, arc, ends, face=at_tip, reach=beyond / (2 * radius_mm))
+            inner = max(s_m - band_mm / 2, 0.0) if at_tip else min(s_m + band_mm / 2, length_mm)
+            radius = float(radius_at(inner))  # where the side lines' width is measured
+            sides = _end_corners(closed, arc, ends, face=at_tip, reach=beyond / (2 * radius))
         else:
             sides = [_on_outline(closed, arc, _between(s_m, ends[side], arc[-1])) for side in range(2)]
         for side, located in enumerate(sides):

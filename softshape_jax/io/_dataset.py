@@ -68,7 +68,7 @@ class Dataset:
 
     Attributes:
         path: the dataset folder (absolute).
-        arm: the arm's geometry.
+        arm: the arm's geometry (its ``radius_mm`` a number or a radius profile).
         camera: the camera model, as built by ``load_camera``.
         camera_spec: the ``camera`` object of dataset.json as written, kept to write it back.
         markers_s_mm: ``(M,)`` strictly increasing arc lengths of the markers, in ``[0, arm.length_mm]``.
@@ -468,7 +468,7 @@ def _non_finite_numbers(value: Any) -> Iterator[tuple[str, float]]:
 def _parse_arm(value: Any, where: _Where) -> Arm:
     arm = _object(value, where, "arm")
     length_mm = _number(_required(arm, "length_mm", where, "arm."), where, "arm.length_mm")
-    radius_mm = _number(_required(arm, "radius_mm", where, "arm."), where, "arm.radius_mm")
+    radius_mm = _parse_radius(_required(arm, "radius_mm", where, "arm."), where)
     strains = _required(arm, "strains", where, "arm.")
     if not isinstance(strains, list) or not all(isinstance(name, str) for name in strains):
         raise where.refuse("arm.strains", f"expected a list of strain names, got {_describe(strains)}")
@@ -476,6 +476,18 @@ def _parse_arm(value: Any, where: _Where) -> Arm:
         return Arm(length_mm, radius_mm, tuple(strains))
     except InputError as err:
         raise where.refuse(err.key, err.reason) from None
+
+
+def _parse_radius(value: Any, where: _Where) -> float | list[list[float]]:
+    """``arm.radius_mm``: a number, or a radius profile, a list of ``[s_mm, r_mm]`` knots (the :class:`Arm` checks
+    that they run from 0 to ``length_mm`` without decreasing and that the radii are positive)."""
+    if _is_number(value):
+        return float(value)
+    profile = "a number or a radius profile, a list of two or more [s_mm, r_mm] knots"
+    if not (isinstance(value, list) and len(value) >= 2 and all(
+            isinstance(knot, list) and len(knot) == 2 and all(_is_number(x) for x in knot) for knot in value)):
+        raise where.refuse("arm.radius_mm", f"expected {profile}, got {_describe(value)}")
+    return [[float(s), float(r)] for s, r in value]
 
 
 def _load_camera(spec: dict, folder: Path, where: _Where, prefix: str = "camera") -> Any:

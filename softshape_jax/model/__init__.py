@@ -27,6 +27,18 @@ from ._contour import (
     contour_s,
     outline_from_points,
 )
+from ._curves import (
+    CURVE_WEIGHT,
+    TIP_WEIGHT,
+    Curve,
+    CurveMisfit,
+    centre_line_pixels,
+    curve_from_points,
+    curve_misfit,
+    curve_residuals,
+    nearest_offsets,
+    open_segments,
+)
 from ._forward import (
     DEFAULT_STEPS,
     Projection,
@@ -52,11 +64,12 @@ from ._markers import (
 )
 from ._silhouette import silhouette
 
-__all__ = ["BASIS_FORMAT", "BR2", "CAP_SAMPLES", "CONTOUR_SAMPLES", "DEFAULT_STEPS", "DICTIONARIES", "FAMILIES",
-           "CONTOUR_POINTS", "MAX_OUTLINE_POINTS", "STRAIN_NAMES", "Arm", "Basis", "CoefficientPrior",
-           "FrameData", "Outline", "Projection", "ShapeModel", "basis", "compared", "contour_pixels",
-           "contour_residuals", "contour_s", "default_weights", "dictionary_functions",
-           "dictionary_weights", "edge_pixels", "edge_points", "edge_residuals",
-           "edge_residuals_from_poses", "edge_visible", "forward", "load_basis", "make_model", "num_views",
-           "observation_counts", "observation_residuals", "outline_from_points", "pixels_single",
-           "poses_single", "prior_residuals", "save_basis", "silhouette", "trainable_basis"]
+__all__ = ["BASIS_FORMAT", "BR2", "CAP_SAMPLES", "CONTOUR_POINTS", "CONTOUR_SAMPLES", "CURVE_WEIGHT", "DEFAULT_STEPS",
+           "DICTIONARIES", "FAMILIES", "MAX_OUTLINE_POINTS", "STRAIN_NAMES", "TIP_WEIGHT", "Arm", "Basis",
+           "CoefficientPrior", "Curve", "CurveMisfit", "FrameData", "Outline", "Projection", "ShapeModel", "basis",
+           "centre_line_pixels", "compared", "contour_pixels", "contour_residuals", "contour_s", "curve_from_points",
+           "curve_misfit", "curve_residuals", "default_weights", "dictionary_functions", "dictionary_weights",
+           "edge_pixels", "edge_points", "edge_residuals", "edge_residuals_from_poses", "edge_visible", "forward",
+           "load_basis", "make_model", "nearest_offsets", "num_views", "observation_counts", "observation_residuals",
+           "open_segments", "outline_from_points", "pixels_single", "poses_single", "prior_residuals", "save_basis",
+           "silhouette", "trainable_basis"]

@@ -5,17 +5,22 @@ A *family* of scalar functions ``phi_i(s)`` on ``[0, L]`` is applied to every ac
 ordered function-major: ``a[i * C + c]`` multiplies ``phi_i`` in active strain ``c`` (e.g. for ``pwc2`` and
 ``["twist", "bend_y"]``: twist and bend of segment 1, then twist and bend of segment 2).
 
-Names (``N`` a positive integer):
+Names (``N`` a positive integer; ``K1 < ... < Kk`` arc lengths in mm strictly inside ``(0, L)``):
 
-============  =========================================================  ===================
-name          functions                                                  count per strain
-============  =========================================================  ===================
-``pwcN``      indicators of ``N`` equal segments (``pwc1`` = constant)   ``N``
-``polyN``     Legendre polynomials ``P_0..P_N`` of ``2 s / L - 1``       ``N + 1``
-``chebN``     Chebyshev polynomials ``T_0..T_N`` of ``2 s / L - 1``      ``N + 1``
-``fourierN``  ``1, cos(2 pi k s / L), sin(2 pi k s / L)``, ``k <= N``    ``2 N + 1``
-``linN``      ``N >= 2`` piecewise-linear hats on equally spaced nodes   ``N``
-============  =========================================================  ===================
+==================  =========================================================  ===================
+name                functions                                                  count per strain
+==================  =========================================================  ===================
+``pwcN``            indicators of ``N`` equal segments (``pwc1`` = constant)   ``N``
+``pwc:K1,K2,...``   indicators of ``[0, K1), [K1, K2), ..., [Kk, L]``          ``k + 1``
+``polyN``           Legendre polynomials ``P_0..P_N`` of ``2 s / L - 1``       ``N + 1``
+``chebN``           Chebyshev polynomials ``T_0..T_N`` of ``2 s / L - 1``      ``N + 1``
+``fourierN``        ``1, cos(2 pi k s / L), sin(2 pi k s / L)``, ``k <= N``    ``2 N + 1``
+``linN``            ``N >= 2`` piecewise-linear hats on equally spaced nodes   ``N``
+==================  =========================================================  ===================
+
+``pwc:K1,K2,...`` places the segments' boundaries at known arc lengths (mm; the last segment ends at the tip), as
+where a concentric-tube robot's curvature changes at a tube's end: ``pwc:75,130`` has 3 segments. ``pwcN`` is its
+case of equal segments (knots ``L j / N``); both are integrated exactly, one exponential per segment.
 
 A *trainable* basis (:func:`trainable_basis`, family ``"dictionary"``) is ``k`` vector functions given as weights
 ``W (k, C, D)`` over a fixed smooth dictionary of ``D`` scalar functions on ``[0, L]``:
@@ -55,6 +60,10 @@ FAMILIES = ("pwc", "poly", "cheb", "fourier", "lin")
 DICTIONARIES = ("bspline3", "hat")
 BASIS_FORMAT = "softshape-basis/1"
 _NAME = re.compile(r"^(pwc|poly|cheb|fourier|lin)(\d+)$")
+_KNOTS_NAME = re.compile(r"^\s*pwc\s*:(.*)$")
+_PWC_SLACK = 1e-9
+"""A ``pwc`` segment starts this share of a mean segment's length early, so that a node computed as ``L j / N``
+lands in segment ``j`` whatever its rounding."""
 
 
 @jax.tree_util.register_dataclass
@@ -63,13 +72,14 @@ class Basis:
     """A strain basis for one arm. A pytree: the custom samples are traced, everything else is static.
 
     Attributes:
-        name: ``"pwc2"``, ``"poly3"``, ... or the custom basis's name.
+        name: ``"pwc2"``, ``"pwc:75,130"``, ``"poly3"``, ... or the custom basis's name.
         family: one of ``FAMILIES`` or ``"custom"``.
-        order: ``N`` in the name (0 for custom).
+        order: ``N`` in the name (a ``pwc:K1,...`` basis: its number of segments; 0 for custom).
         length_mm: arm length ``L``.
         strain_indices: indices into ``kappa`` of the active strains.
         num_functions: functions per strain (families) or vector functions (custom).
-        knots_mm: interior arc lengths where ``Phi`` is not smooth; integration grids must contain them.
+        knots_mm: interior arc lengths where ``Phi`` is not smooth, increasing; integration grids must contain
+            them (for ``pwc``, the segments' boundaries).
         samples_s_mm: custom only, ``(S,)`` sample arc lengths.
         samples: custom only, ``(n, S, C)`` function values at the samples, ``C`` active strains.
         dictionary: trainable only, the dictionary's kind (``DICTIONARIES``).
@@ -104,8 +114,9 @@ class Basis:
         """Scalar basis functions ``phi_i(s)`` of a family basis; ``(...,) -> (..., num_functions)``."""
         length, n = self.length_mm, self.num_functions
         if self.family == "pwc":
-            # The tiny slack puts a node computed as ``L * j / N`` in segment j whatever its rounding.
-            segment = jnp.clip(jnp.floor(s * (n / length) + 1e-9), 0, n - 1)
+            # Segment j = how many knots lie at or before s (with the slack); below 0 is the first, beyond L the last.
+            knots = jnp.asarray(self.knots_mm, s.dtype)
+            segment = jnp.sum(s[..., None] + _PWC_SLACK * (length / n) >= knots, axis=-1)
             return (segment[..., None] == jnp.arange(n)).astype(s.dtype)
         if self.family == "lin":
             spacing = length / (n - 1)
@@ -230,13 +241,64 @@ def basis(name: str | Path, arm: Arm) -> Basis:
     match = _NAME.match(text)
     if match:
         return _family_basis(match.group(1), int(match.group(2)), arm)
+    knots = _KNOTS_NAME.match(text)
+    if knots and not text.endswith(".json"):
+        return _knots_basis(knots.group(1), arm)
     if text.endswith(".json") or Path(text).is_file():
         return load_basis(text, arm)
     raise InputError(
-        f"unknown basis {text!r}: use pwcN, polyN, chebN, fourierN, linN (N a whole number) "
-        "or the path of a softshape-basis/1 JSON file",
+        f"unknown basis {text!r}: use pwcN, pwc:K1,K2,... (segment boundaries in mm), polyN, chebN, fourierN, "
+        "linN (N a whole number) or the path of a softshape-basis/1 JSON file",
         key="basis",
     )
+
+
+def _knots_basis(text: str, arm: Arm) -> Basis:
+    """The ``pwc`` basis of ``pwc:K1,K2,...`` (``text`` the part after the colon): segments ``[0, K1), [K1, K2),
+    ..., [Kk, L]``, named in a normal form (``pwc:75,130``)."""
+    parts = [part.strip() for part in text.split(",")]
+    try:
+        knots = tuple(float(part) for part in parts)
+    except ValueError:
+        raise InputError(f"pwc knots must be arc lengths in mm separated by commas, got {text.strip()!r}",
+                         key="basis") from None
+    length = arm.length_mm
+    if not all(math.isfinite(k) and 0.0 < k < length for k in knots):
+        raise InputError(f"pwc knots must lie strictly inside (0, {length:g}) mm, the arm's length, got "
+                         f"{text.strip()!r}", key="basis")
+    if any(b <= a for a, b in zip(knots[:-1], knots[1:], strict=True)):
+        raise InputError(f"pwc knots must increase strictly, got {text.strip()!r}", key="basis")
+    return Basis("pwc:" + ",".join(_knot_text(k) for k in knots), "pwc", len(knots) + 1, length, arm.strain_indices,
+                 len(knots) + 1, knots)
+
+
+def _knot_text(knot: float) -> str:
+    """The shortest decimal that reads back as ``knot``, without a trailing ``.0``."""
+    text = f"{knot:g}"
+    return text if float(text) == knot else repr(knot)
+
+
+def split_basis_names(text: str) -> list[str]:
+    """Basis names from a comma-separated list, a ``pwc:K1,K2,...`` name keeping its knots (a part that is a
+    number continues the ``pwc:`` name before it): ``"pwc1,pwc:75,130,poly2"`` -> ``["pwc1", "pwc:75,130",
+    "poly2"]``. Empty parts are dropped."""
+    names: list[str] = []
+    for part in (part.strip() for part in text.split(",")):
+        if not part:
+            continue
+        if names and _KNOTS_NAME.match(names[-1]) and _is_number_text(part):
+            names[-1] += "," + part
+        else:
+            names.append(part)
+    return names
+
+
+def _is_number_text(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def load_basis(path: str | Path, arm: Arm) -> Basis:

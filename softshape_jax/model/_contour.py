@@ -79,9 +79,13 @@ def outline_from_points(points: np.ndarray | None, on_border: np.ndarray | None,
 
 def contour_pixels(model: ShapeModel, poses: jax.Array, markers: int) -> tuple[jax.Array, jax.Array]:
     """The model's contour points ``(2 N + CAP_SAMPLES, 2)`` and whether each is visible, from the model's poses
-    ``(Q, 4, 4)``: markers first (``markers`` of them), then the ``N`` contour arc lengths, the tip last."""
-    sides = edge_points(model, poses[markers:-1]).reshape(-1, 3)  # (2N, 3)
-    points = jnp.concatenate([sides, _cap_points(poses[-1], model.arm.radius_mm, model.camera)])
+    ``(Q, 4, 4)`` at its query points ``model.s_mm``: markers first (``markers`` of them), then the ``N`` contour
+    arc lengths, the tip last. Each cross-section has the radius at its own arc length, the cap the tip's."""
+    s_mm = model.s_mm
+    sides = edge_points(model, poses[markers:-1], s_mm[markers:-1]).reshape(-1, 3)  # (2N, 3)
+    arm = model.arm
+    tip_radius = arm.radius_mm if arm.constant_radius else arm.radius_at(jnp.asarray(s_mm[-1], poses.dtype))
+    points = jnp.concatenate([sides, _cap_points(poses[-1], tip_radius, model.camera)])
     return model.camera.project(points), model.camera.visible(points)
 
 

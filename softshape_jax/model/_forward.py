@@ -84,9 +84,25 @@ def poses_single(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Arra
     return integrate(lambda s: model.basis.strain(s, coefficients), base_pose, model.grid, model.integrator)
 
 
-def edge_points(model: ShapeModel, poses: jax.Array) -> jax.Array:
-    """Camera-frame silhouette points ``(..., 2, 3)`` (left, right) of cross-sections ``(..., 4, 4)``."""
-    return silhouette(poses, model.arm.radius_mm)
+def edge_points(model: ShapeModel, poses: jax.Array, s_mm: jax.Array | None = None) -> jax.Array:
+    """Camera-frame silhouette points ``(..., 2, 3)`` (left, right) of cross-sections ``(..., 4, 4)`` at arc
+    lengths ``s_mm`` (broadcast against ``poses``' leading shape), each with the radius at its own arc length.
+
+    ``s_mm`` may be left out for an arm of constant radius only (the radius is then the same everywhere); the
+    model's cross-sections are its query points ``model.s_mm``, so a slice of its poses takes the same slice of
+    ``model.s_mm`` (e.g. the markers: ``poses[:M]``, ``model.s_mm[:M]``).
+    """
+    return silhouette(poses, _section_radii(model.arm, s_mm, poses.dtype))
+
+
+def _section_radii(arm: Arm, s_mm: jax.Array | None, dtype) -> float | jax.Array:
+    """The radius :func:`silhouette` takes for cross-sections at ``s_mm``: ``arm.radius_mm`` itself when constant
+    (the results bitwise those of a scalar radius), else the profile at ``s_mm``, in the poses' ``dtype``."""
+    if arm.constant_radius:
+        return arm.radius_mm
+    if s_mm is None:
+        raise ValueError("the arm has a radius profile: give the cross-sections' arc lengths s_mm")
+    return arm.radius_at(jnp.asarray(s_mm, dtype))
 
 
 def num_views(model: ShapeModel) -> int:
@@ -94,30 +110,32 @@ def num_views(model: ShapeModel) -> int:
     return model.camera.num_views if isinstance(model.camera, Rig) else 1
 
 
-def _view_edges(model: ShapeModel, poses: jax.Array) -> list[tuple[Any, jax.Array]]:
+def _view_edges(model: ShapeModel, poses: jax.Array, s_mm: jax.Array | None) -> list[tuple[Any, jax.Array]]:
     """Each camera with the silhouette points ``(..., 2, 3)`` of cross-sections ``(..., 4, 4)`` (first camera's
-    frame) in its own frame, seen from its own centre."""
+    frame) at arc lengths ``s_mm`` in its own frame, seen from its own centre."""
+    radius = _section_radii(model.arm, s_mm, poses.dtype)  # once for every camera
     if not isinstance(model.camera, Rig):
-        return [(model.camera, edge_points(model, poses))]
-    return [(camera, edge_points(model, transform @ poses))
+        return [(model.camera, silhouette(poses, radius))]
+    return [(camera, silhouette(transform @ poses, radius))
             for camera, transform in zip(model.camera.cameras, model.camera.from_first, strict=True)]
 
 
-def edge_pixels(model: ShapeModel, poses: jax.Array) -> jax.Array:
-    """Left/right edge pixels of cross-sections ``(Q, 4, 4)`` through every camera: ``(V Q, 2, 2)`` (each
-    camera's silhouette from its own centre, the spec's formula; view-major)."""
-    return jnp.concatenate([camera.project(points) for camera, points in _view_edges(model, poses)])
+def edge_pixels(model: ShapeModel, poses: jax.Array, s_mm: jax.Array | None = None) -> jax.Array:
+    """Left/right edge pixels of cross-sections ``(Q, 4, 4)`` at arc lengths ``s_mm`` ``(Q,)`` through every
+    camera: ``(V Q, 2, 2)`` (each camera's silhouette from its own centre, the spec's formula; view-major).
+    ``s_mm`` as for :func:`edge_points` (needed for a radius profile)."""
+    return jnp.concatenate([camera.project(points) for camera, points in _view_edges(model, poses, s_mm)])
 
 
-def edge_visible(model: ShapeModel, poses: jax.Array) -> jax.Array:
+def edge_visible(model: ShapeModel, poses: jax.Array, s_mm: jax.Array | None = None) -> jax.Array:
     """Whether each of :func:`edge_pixels`'s points lies in its camera's view and image: ``(V Q, 2)``."""
-    return jnp.concatenate([camera.visible(points) for camera, points in _view_edges(model, poses)])
+    return jnp.concatenate([camera.visible(points) for camera, points in _view_edges(model, poses, s_mm)])
 
 
 def pixels_single(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) -> jax.Array:
     """Left/right edge pixels ``(V Q, 2, 2)`` (``[marker, side, uv]``, side 0 left; ``V = 1`` for one camera)
     for one frame."""
-    return edge_pixels(model, poses_single(model, coefficients, base_pose))
+    return edge_pixels(model, poses_single(model, coefficients, base_pose), model.s_mm)
 
 
 class Projection(NamedTuple):
@@ -139,7 +157,7 @@ def forward(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) ->
 
     def single(a, x0):
         poses = poses_single(model, a, x0)
-        views = _view_edges(model, poses)  # one silhouette per camera for both pixels and visibility
+        views = _view_edges(model, poses, model.s_mm)  # one silhouette per camera for pixels and visibility
         return (poses, jnp.concatenate([camera.project(points) for camera, points in views]),
                 jnp.concatenate([camera.visible(points) for camera, points in views]))
 

@@ -21,7 +21,8 @@ def silhouette(poses: jax.Array, radius_mm: float | jax.Array) -> jax.Array:
 
     Args:
         poses: ``(..., 4, 4)`` camera-from-body transforms of the cross-sections.
-        radius_mm: tube radius ``r``.
+        radius_mm: tube radius ``r``: a number, or an array broadcast against ``poses``' leading shape ``(...,)``,
+            one radius per cross-section (an arm with a radius profile: ``Arm.radius_at`` of their arc lengths).
 
     Returns:
         ``(..., 2, 3)`` camera-frame points, ``[..., 0]`` left and ``[..., 1]`` right.

@@ -31,6 +31,7 @@ from ._config import (
 )
 from ._device import reconstruct_on_device
 from ._fit_prior import fit_prior
+from ._masks import MaskFrames, ViewCurve, reconstruct_from_masks, transported_strains, triangulated, view_curves
 from ._memory import available_memory, check_memory, memory_estimate
 from ._prior import (
     KERNELS,
@@ -70,14 +71,14 @@ from ._seeding import (
 from ._summary import FrameSummary, summarise, summarise_batch
 from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
-__all__ = ["BatchPolicy", "COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX",
-           "DEFAULT_STRAIN_PRIOR", "Estimate", "FrameSummary", "InputPrior", "KERNELS", "MAX_STEPS", "MEMORY_FRACTION",
-           "PRIOR_FORMAT", "Problem", "ReconstructConfig", "Result", "Tracker", "available_memory",
-           "check_contour_cost", "check_memory", "check_prior", "configured", "constant_strain_grid", "fetched",
-           "final_solve", "fit_input_prior", "fit_prior", "frame_inputs", "frame_priors", "grid_minima", "grid_pixels",
-           "grid_search", "join_processes", "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate",
-           "needed_extraction",
-           "objective_and_tip", "objective_residual", "placed", "predict", "predict_frames", "reconstruct",
-           "reconstruct_on_device", "reconstruct_sequence", "rig_grid_pixels", "save_prior", "screen", "seeds",
-           "solve_batch", "solve_frames", "solve_in_slots", "solved_minima", "solves_in_span", "strain_prior_factor",
-           "summarise", "summarise_batch", "track_step", "with_extraction"]
+__all__ = ["COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX", "DEFAULT_STRAIN_PRIOR",
+           "KERNELS", "MAX_STEPS", "MEMORY_FRACTION", "PRIOR_FORMAT", "BatchPolicy", "Estimate", "FrameSummary",
+           "InputPrior", "MaskFrames", "Problem", "ReconstructConfig", "Result", "Tracker", "ViewCurve",
+           "available_memory", "check_contour_cost", "check_memory", "check_prior", "configured",
+           "constant_strain_grid", "fetched", "final_solve", "fit_input_prior", "fit_prior", "frame_inputs",
+           "frame_priors", "grid_minima", "grid_pixels", "grid_search", "join_processes", "lift_matrix", "load_prior",
+           "make_problem", "masked", "memory_estimate", "needed_extraction", "objective_and_tip", "objective_residual",
+           "placed", "predict", "predict_frames", "reconstruct", "reconstruct_from_masks", "reconstruct_on_device",
+           "reconstruct_sequence", "rig_grid_pixels", "save_prior", "screen", "seeds", "solve_batch", "solve_frames",
+           "solve_in_slots", "solved_minima", "solves_in_span", "strain_prior_factor", "summarise", "summarise_batch",
+           "track_step", "transported_strains", "triangulated", "view_curves", "with_extraction"]

@@ -19,8 +19,9 @@ DEFAULT_STRAIN_PRIOR = 1.0
 tip by hundredths of a millimetre), but it pins directions the image cannot see (the twist of a straight arm),
 which otherwise drift and take the solver a hundred iterations (measured: max 100 -> 25 iterations, warm
 100-frame batch 625 -> 385 ms, against 0.01)."""
-COSTS = ("markers", "contour", "markers+contour")
-"""What a frame's objective measures: the marker edges, the whole outline, or both."""
+COSTS = ("markers", "contour", "markers+contour", "centreline")
+"""What a frame's objective measures: the marker edges, the whole outline, both, or the masks' centre lines (in
+every camera, both ways: ``softshape_jax.reconstruction`` ``reconstruct_from_masks``)."""
 DEFAULT_CONTOUR_WEIGHT = 1.0
 """A contour point's weight against a marker edge of weight 1 (``w_m`` runs from 0.1 at the base to 1.1)."""
 DEFAULT_LOSS_SCALE_PX = 1.0
@@ -177,7 +178,8 @@ class ReconstructConfig:
             others with 48 steps.
         loss: ``"linear"``, ``"huber"`` or ``"cauchy"`` on pixel residuals.
         loss_scale: pixels where a robust loss bends.
-        cost: ``"markers"``, ``"contour"`` or ``"markers+contour"`` (``COSTS``): what the objective measures.
+        cost: ``"markers"``, ``"contour"``, ``"markers+contour"`` or ``"centreline"`` (``COSTS``): what the
+            objective measures.
         contour_weight: a contour point's weight against a marker edge's.
         max_iterations: cap per solve.
         lifts: how many of each frame's best constant-strain grid minima are solved and seed the final basis.
@@ -223,7 +225,7 @@ class ReconstructConfig:
         if self.memory_limit_gb is not None and not self.memory_limit_gb > 0:
             raise InputError(f"must be a positive number of GB, got {self.memory_limit_gb}", key="memory_limit_gb")
         if self.cost not in COSTS:
-            raise ValueError(f"unknown cost {self.cost!r}; choose one of {COSTS}")
+            raise InputError(f"unknown cost {self.cost!r}; choose one of {COSTS}", key="cost")
         for name, whole, least, strict, infinite in _NUMBERS:
             value = getattr(self, name)
             if isinstance(value, jax.core.Tracer):  # (a traced setting: checked by whoever made it)

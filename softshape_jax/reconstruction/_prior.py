@@ -259,7 +259,19 @@ def check_prior(prior: InputPrior, basis_: Basis, arm: Arm, *, file: str | os.Pa
 
 
 def _arm_words(arm: Arm) -> str:
-    return f"{arm.length_mm:g} mm long, radius {arm.radius_mm:g} mm, strains {list(arm.strains)}"
+    radius = (f"radius {arm.radius_mm:g} mm" if arm.constant_radius else
+              "radius profile " + ", ".join(f"[{s:g}, {r:g}]" for s, r in arm.radius_mm) + " mm")
+    return f"{arm.length_mm:g} mm long, {radius}, strains {list(arm.strains)}"
+
+
+def _radius_entry(value: Any) -> float | list:
+    """A prior file's ``arm.radius_mm`` for :class:`Arm`: a number as a float, a profile (a list of ``[s_mm, r_mm]``)
+    as it is (the arm checks it); anything else a ``TypeError``."""
+    if isinstance(value, list):
+        return value
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise TypeError(f"radius_mm must be a number or a list of [s_mm, r_mm] knots, got {value!r}")
+    return float(value)
 
 
 def frame_inputs(prior: InputPrior, inputs: Mapping[str, Any], frame_ids: Sequence[str], *,
@@ -288,7 +300,7 @@ def prior_document(prior: InputPrior, *, frame_ids: Sequence[str] | None = None,
         **({"degree": prior.degree} if prior.kernel == "poly" else {}),
         "basis": {"name": prior.basis_name, "num_coefficients": prior.num_coefficients,
                   "signature_s_mm": array(prior.signature_s_mm), "signature": array(prior.basis_signature)},
-        "arm": {"length_mm": arm.length_mm, "radius_mm": arm.radius_mm, "strains": list(arm.strains)},
+        "arm": arm.as_json(),
         "input_names": list(prior.input_names),
         "input_mean": array(prior.input_mean),
         "input_scale": array(prior.input_scale),
@@ -357,7 +369,7 @@ def load_prior(path: str | os.PathLike) -> InputPrior:
         raise refuse("basis", "expected a name and a positive number of coefficients")
     try:
         arm = Arm(float(entry(arm_entry, "length_mm", "arm.length_mm")),
-                  float(entry(arm_entry, "radius_mm", "arm.radius_mm")),
+                  _radius_entry(entry(arm_entry, "radius_mm", "arm.radius_mm")),
                   tuple(entry(arm_entry, "strains", "arm.strains")))
     except InputError as error:
         raise refuse(error.key, error.reason) from None

@@ -15,6 +15,7 @@ from ._ahead import Ahead, compile_ahead
 from ._batching import fetched, final_solve, padded, placed, rows, with_rows
 from ._config import BatchPolicy, ReconstructConfig, configured
 from ._device import reconstruct_on_device, runs_on_device
+from ._masks import reconstruct_from_masks
 from ._memory import check_memory
 from ._problem import Problem, make_problem
 from ._result import Result
@@ -101,12 +102,13 @@ def _solved_on_device(problem: Problem, frames: FrameData, *, max_iterations: in
 
 
 def check_contour_cost(dataset: Any, cost: str) -> None:
-    """Refuse (``InputError``) a cost that fits the arm's outline on a dataset none of whose frames has an image
-    or a mask: there is no outline to fit. Plain arrays and the markers cost pass."""
+    """Refuse (``InputError``) a cost that fits the arm's outline or centre line on a dataset none of whose frames
+    has an image or a mask: there is nothing to fit. Plain arrays and the markers cost pass."""
     if cost == "markers" or not hasattr(dataset, "images"):
         return
     if not dataset.pictured.any():
-        raise InputError(f"cost {cost} fits the arm's outline, and no frame has an image or a mask",
+        raise InputError(f"cost {cost} fits the arm's {'centre line' if cost == 'centreline' else 'outline'}, and "
+                         f"no frame has an image or a mask",
                          file=str(dataset.file))
 
 
@@ -167,12 +169,25 @@ def reconstruct(
         inputs: with ``prior``, input name -> ``(F,)`` values (default: the dataset's).
         **settings: fields of :class:`ReconstructConfig` to override (``loss="huber"``, ``steps=50``, ...).
 
+    ``cost="centreline"`` fits every camera's mask (or segmented image) by its centre line, both ways, seeded by
+    triangulation across views (:func:`reconstruct_from_masks`); the dataset is then taken as it is.
+
     Raises:
         InputError: more than ``MAX_STEPS`` steps, or a working memory estimated above the configuration's
             ``memory_limit_gb`` (:func:`check_memory`), before anything is compiled; a prior for another basis
             or arm, a malformed prior file, or a frame without an input the prior needs.
     """
     config = configured(config, settings)
+    if config.cost == "centreline":
+        check_contour_cost(dataset, config.cost)
+        overridden = [name for name, value in (("arm", arm), ("camera", camera), ("markers_s_mm", markers_s_mm),
+                                               ("base_pose", base_pose), ("weights", weights),
+                                               ("outlines", outlines), ("prior", prior)) if value is not None]
+        if overridden or not hasattr(dataset, "views"):
+            raise InputError("cost 'centreline' fits a dataset's masks (or images) as they are: "
+                             + (f"{', '.join(overridden)} cannot be given with it" if overridden
+                                else "pass a dataset, not plain arrays"), key="cost")
+        return reconstruct_from_masks(dataset, basis, config)
     if outlines is None:
         check_contour_cost(dataset, config.cost)
     dataset, found = with_extraction(dataset, contour=config.cost != "markers" and outlines is None,

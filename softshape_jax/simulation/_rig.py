@@ -245,7 +245,7 @@ def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
     def shape(bend, twist, direction, transform):
         poses = transform @ integrate(lambda s: strain(s, bend, twist, direction), jnp.asarray(base_pose), grid,
                                       "magnus4")
-        edges = silhouette(poses[: markers.size], arm.radius_mm)
+        edges = silhouette(poses[: markers.size], arm.section_radii(markers))
         return poses, camera.project(edges), camera.visible(edges)
 
     frames, truth_frames = [], []
@@ -263,7 +263,7 @@ def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
                     for k, side in enumerate(("left_px", "right_px"))}
             if config.images:
                 image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
-                                     arm.radius_mm, config.band_mm, image_rng, config.image_noise)
+                                     arm.section_radii(render_s), config.band_mm, image_rng, config.image_noise)
                 view["image"] = _image_name(frame_id, camera_id)
                 (folder / view["image"]).parent.mkdir(parents=True, exist_ok=True)
                 _write_jpeg(str(folder / view["image"]), image, config.jpeg_quality)
@@ -289,7 +289,7 @@ def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
 
     dataset = {
         "format": "softshape-dataset/1",
-        "arm": {"length_mm": arm.length_mm, "radius_mm": arm.radius_mm, "strains": list(arm.strains)},
+        "arm": arm.as_json(),
         "markers_s_mm": markers.tolist(),
         "frames": frames,
     }
@@ -337,15 +337,17 @@ def _image_name(frame_id: str, camera_id: str | None = None) -> str:
     return f"images/{frame_id}.jpg" if camera_id is None else f"images/{camera_id}/{frame_id}.jpg"
 
 
-def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.ndarray, radius_mm: float,
-                 band_mm: float, rng: np.random.Generator, noise: float = 3.0) -> np.ndarray:
+def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.ndarray,
+                 radius_mm: float | np.ndarray, band_mm: float, rng: np.random.Generator, noise: float = 3.0
+                 ) -> np.ndarray:
     """A BGR image of the tube (grey) with white marker bands on a dark noisy background.
 
     The tube is drawn as quadrilaterals between consecutive cross-sections' silhouette points (poses
-    ``(S, 4, 4)`` at ``s_mm``) and the tip's end face as a disc, farthest first so nearer parts cover farther ones,
-    at ``RENDER_SUPERSAMPLING`` times the resolution and averaged down: each pixel's shade is the area it has of
-    each polygon, so edges lie where the projection puts them (OpenCV's anti-aliased fill spreads
-    them ~0.7 px outwards).
+    ``(S, 4, 4)`` at ``s_mm``, of radius ``radius_mm``: a number, or ``(S,)`` one per cross-section for a radius
+    profile) and the tip's end face as a disc (of the last cross-section's radius), farthest first so nearer parts
+    cover farther ones, at ``RENDER_SUPERSAMPLING`` times the resolution and averaged down: each pixel's shade is
+    the area it has of each polygon, so edges lie where the projection puts them (OpenCV's anti-aliased fill
+    spreads them ~0.7 px outwards).
     ``noise`` is the grey-level standard deviation of the sensor noise added last.
     """
     import cv2  # imported where images are touched: `import softshape_jax` does not load OpenCV
@@ -366,7 +368,7 @@ def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.n
     pieces = [(0.5 * (depth[k] + depth[k + 1]), np.array([pixels[k, 0], pixels[k, 1], pixels[k + 1, 1],
                                                           pixels[k + 1, 0]]), band if on_band[k] else tube)
               for k in np.flatnonzero(drawn)]
-    rim = _end_face(poses[-1], radius_mm)
+    rim = _end_face(poses[-1], radius_mm if np.ndim(radius_mm) == 0 else float(np.asarray(radius_mm)[-1]))
     if drawn.size and drawn[-1] and np.asarray(camera.visible(jnp.asarray(rim))).all():
         facing = float(np.dot(-poses[-1][:3, 3], poses[-1][:3, 0])) > 0
         key = 0.5 * (depth[-2] + depth[-1]) + (-1e-6 if facing else 1e-6)

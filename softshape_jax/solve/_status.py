@@ -13,7 +13,7 @@ class Status(enum.IntEnum):
     says.
 
     ``GTOL``, ``FTOL`` and ``XTOL`` are the convergence tests (scipy's); the solver sets the first six codes,
-    reconstruction's summary the last two after judging a converged solution.
+    reconstruction's summary the last three after judging a converged solution.
     """
 
     RUNNING = 0
@@ -24,6 +24,7 @@ class Status(enum.IntEnum):
     NON_FINITE = 5
     UNDERDETERMINED = 6
     HIGH_RESIDUAL = 7
+    OUTLINE_UNEXPLAINED = 8
 
     @property
     def message(self) -> str:
@@ -50,6 +51,9 @@ _MESSAGES = {
     Status.NON_FINITE: "the residual or its Jacobian became non-finite",
     Status.UNDERDETERMINED: "too few observations, or a direction the data do not determine moves the tip",
     Status.HIGH_RESIDUAL: "converged numerically, but the reprojection RMS is above the acceptable fit",
+    Status.OUTLINE_UNEXPLAINED: "converged numerically, but the fitted shape leaves part of the mask's centre line "
+                                "or outline unexplained (more than 5 % of its points farther than 3 px, or of the "
+                                "shape's from it, in some view)",
 }
 
 

@@ -1,0 +1,440 @@
+"""Marker-free reconstruction from masks (``cost="centreline"``), in one view or several.
+
+Per frame and camera the mask (or, without one, the arm segmented from the image) gives an ordered centre line
+(:func:`~softshape_jax.extraction.centre_line`); the solver fits the projected backbone to every view's centre
+line, both ways (:mod:`softshape_jax.model` ``curve_residuals``).
+
+Seeds (solved to convergence, the cheapest kept):
+
+- *triangulated* (two views or more): the first two views' centre lines are matched point to point by a monotonic
+  dynamic programme on the distance between their viewing rays, the pairs triangulated (the midpoint of the rays'
+  closest approach), the 3-D curve's strains read off by parallel transport (the rotation between successive
+  tangents over their spacing, in the body frame), projected onto the basis, and fitted to the 3-D points
+  (measured on the independent tube renderer's 30 frames: adding the constant-strain seeds to it changed no
+  frame's outcome and took 6x as long);
+- *constant strains* (one view): the best ``GRID_SEEDS`` constant strains of the reconstruction's search grid
+  (``constant_strain_grid``) by the same two-sided cost, lifted into the basis (coarse to fine).
+
+A frame is judged by both directions' unweighted distances: where more than ``UNEXPLAINED_SHARE`` of a view's
+detected points lie farther than ``UNEXPLAINED_PX`` from the fitted shape, or as large a share of the shape's
+visible points from the detected curve (``UNEXPLAINED_WIDTH`` of the band's width where that is more), the frame
+is ``OUTLINE_UNEXPLAINED``, never converged.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from .._cache import jit
+from .._errors import InputError
+from ..camera import Rig
+from ..extraction import centre_line, largest_or_nearest_region, read_image, segment_arm
+from ..model import (
+    Basis,
+    Curve,
+    basis,
+    centre_line_pixels,
+    curve_from_points,
+    curve_misfit,
+    curve_residuals,
+    make_model,
+    poses_single,
+)
+from ..solve import SolverOptions, Status, converged, levenberg_marquardt_batch
+from ._config import ReconstructConfig
+from ._problem import constant_strain_grid, dataset_rig, lift_matrix, strain_prior_factor
+from ._result import Result
+from ._summary import FrameSummary
+
+MASK_SAMPLES = 48
+"""Arc lengths (evenly over ``[0, L]``) at which the backbone is projected and compared with the centre lines."""
+CURVE_POINTS = 100
+"""Points of each view's centre line."""
+GRID_SEEDS = 3
+"""Constant-strain seeds per frame (the grid's cheapest by the two-sided cost)."""
+GRID_CURVE_POINTS = 40
+"""Centre-line points the grid search's cost uses (every fifth)."""
+GRID_SAMPLES = 16
+"""Backbone points the grid search's cost projects."""
+UNEXPLAINED_PX = 3.0
+"""A detected point (or a visible model point) farther than this from the other curve, and farther than
+``UNEXPLAINED_WIDTH`` of the mask's width, is unexplained."""
+UNEXPLAINED_WIDTH = 0.25
+"""The share of the mask's mean width within which a point is explained: where the projected backbone turns more
+tightly than the band's half-width, the band's skeleton cuts the corner (measured on 40 px strokes of the
+independent tube renderer: by 4-5 px on 4 frames of 30 whose fits were within 0.3 mm of the truth)."""
+UNEXPLAINED_SHARE = 0.05
+"""A view with more than this share of unexplained points (either way) leaves its frame unexplained."""
+MIN_REGION_PX = 200
+"""The smallest region (pixels) taken for the arm."""
+
+
+class MaskFrames(NamedTuple):
+    """A batch of frames as the centre-line residual sees it (traced).
+
+    Attributes:
+        curves: :class:`~softshape_jax.model.Curve` with leaves ``(F, V, ...)``.
+        base_pose: ``(F, 4, 4)`` camera-from-base (the first camera's).
+    """
+
+    curves: Curve
+    base_pose: jax.Array
+
+
+class ViewCurve(NamedTuple):
+    """What one view of one frame gave (numpy): its centre line or None, and a note where it says something."""
+
+    points: np.ndarray | None
+    tip_on_border: bool
+    note: str
+    width_px: float = 0.0
+
+
+def _residual(a: jax.Array, data) -> tuple[jax.Array, jax.Array]:
+    """Every view's two-sided residuals and the strain prior's ``(V R + n,)``, and the tip position ``(3,)``."""
+    model, prior, curves, base_pose = data
+    poses = poses_single(model, a, base_pose)
+    pixels, visible = centre_line_pixels(model.camera, poses)
+    rows = jax.vmap(curve_residuals)(pixels, visible, curves).reshape(-1)
+    return jnp.concatenate([rows, prior @ a]), poses[-1, :3, 3]
+
+
+def _points_residual(a: jax.Array, data) -> jax.Array:
+    """The backbone's offsets from 3-D points at the model's arc lengths ``(3 Q,)`` (0 where there is none), and
+    the strain prior's rows."""
+    model, prior, points, known, base_pose = data
+    poses = poses_single(model, a, base_pose)
+    return jnp.concatenate([jnp.where(known[:, None], poses[:, :3, 3] - points, 0.0).reshape(-1), prior @ a])
+
+
+@jax.jit
+def _solve(model, prior, curves: Curve, base_pose, x0, options, max_iterations):
+    return levenberg_marquardt_batch(_residual, x0, (model, prior, curves, base_pose), options,
+                                     data_axes=(None, None, 0, 0), max_iterations=max_iterations,
+                                     with_outputs=True)
+
+
+@jax.jit
+def _solve_points(model, prior, points, known, base_pose, x0, options, max_iterations):
+    return levenberg_marquardt_batch(_points_residual, x0, (model, prior, points, known, base_pose), options,
+                                     data_axes=(None, None, 0, 0, 0), max_iterations=max_iterations)
+
+
+@jit
+def _grid_costs(model, grid, curves: Curve, base_pose) -> jax.Array:
+    """Two-sided costs ``(F, G)`` of the constant strains ``grid (G, C)`` (``model`` constant-strain), for every
+    frame's coarse curves ``(F, V, ...)``."""
+    def cost(a, frame_curves, pose):
+        pixels, visible = centre_line_pixels(model.camera, poses_single(model, a, pose))
+        return jnp.sum(jax.vmap(curve_residuals)(pixels, visible, frame_curves) ** 2)
+
+    return jax.vmap(lambda c, p: jax.vmap(lambda a: cost(a, c, p))(grid))(curves, base_pose)
+
+
+@jit
+def _misfits(model, curves: Curve, base_pose, coefficients):
+    """Per frame and view, the unexplained shares of both directions ``(F, V)`` twice, and the RMS distance
+    ``(F,)`` over both."""
+    def one(a, frame_curves, pose):
+        pixels, visible = centre_line_pixels(model.camera, poses_single(model, a, pose))
+        misfit = jax.vmap(curve_misfit)(pixels, visible, frame_curves)
+        to_data = jnp.linalg.norm(misfit.model_to_data, axis=-1)
+        to_model = jnp.linalg.norm(misfit.data_to_model, axis=-1)
+
+        tolerance = jnp.maximum(UNEXPLAINED_PX, UNEXPLAINED_WIDTH * frame_curves.width_px)[:, None]
+
+        def share(distance, counted):
+            return jnp.sum(counted & (distance > tolerance), axis=-1) / jnp.maximum(jnp.sum(counted, -1), 1)
+
+        squares = jnp.sum(jnp.where(misfit.model_counted, to_data**2, 0.0)) + jnp.sum(
+            jnp.where(misfit.data_counted, to_model**2, 0.0))
+        count = jnp.sum(misfit.model_counted) + jnp.sum(misfit.data_counted)
+        return (share(to_data, misfit.model_counted), share(to_model, misfit.data_counted),
+                jnp.sqrt(squares / jnp.maximum(count, 1)), count)
+
+    return jax.vmap(one)(coefficients, curves, base_pose)
+
+
+def view_curves(dataset: Any, *, progress: bool = False) -> list[list[ViewCurve]]:
+    """Per frame, per camera, the centre line of its mask (else of the arm segmented from its image).
+
+    A mask or image whose size is not its camera's is refused (``InputError`` naming the file, the frame and the
+    key) before anything is solved; an unreadable file, an empty mask or an arm not found leaves that view
+    without a curve, with a note, and the other views and frames go on.
+    """
+    found = []
+    for frame in tqdm(range(dataset.num_frames), desc="centre lines", unit="frame", disable=not progress):
+        found.append([_view_curve(dataset, view, frame) for view in dataset.views])
+    return found
+
+
+def _view_curve(dataset: Any, view, frame: int) -> ViewCurve:
+    """One view's :class:`ViewCurve` in one frame."""
+    mask_path, image_path = view.masks[frame], view.images[frame]
+    path = mask_path if mask_path is not None else image_path
+    if path is None:
+        return ViewCurve(None, False, "")
+    picture = read_image(path, grey=True)
+    if picture is None:
+        return ViewCurve(None, False, f"cannot read {path}")
+    if picture.shape != (view.camera.height, view.camera.width):
+        raise InputError(f"{path.name} is {picture.shape[1]} x {picture.shape[0]}, the camera "
+                         f"{view.id!r} is {view.camera.width} x {view.camera.height}", file=str(path),
+                         frame=dataset.frame_ids[frame], key="mask" if path == mask_path else "image")
+    base_px = None
+    if view.base_pose is not None:
+        base_px = np.asarray(view.camera.project(np.asarray(view.base_pose)[:3, 3]), np.float64)
+    if mask_path is not None:
+        region = largest_or_nearest_region((picture > 0).astype(np.uint8), base_px, MIN_REGION_PX)
+    else:
+        region = segment_arm(picture, base_px, MIN_REGION_PX)
+    if region is None:
+        return ViewCurve(None, False, "the mask is empty" if mask_path is not None else "arm not found")
+    line = centre_line(region, base_px, CURVE_POINTS)
+    if line is None:
+        return ViewCurve(None, False, "no centre line")
+    notes = []
+    if line.on_border[1]:
+        notes.append("the arm leaves the image: the part in view is fitted")
+    if line.end_points > 2:
+        notes.append(f"the centre line branches ({line.end_points} ends): its longest path is fitted")
+    return ViewCurve(line.points, bool(line.on_border[1]), "; ".join(notes), line.width_px)
+
+
+def _view_rays(camera, view: int, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera ``view`` of ``camera`` (a Rig, or one camera for view 0): pixels ``(K, 2)`` -> the rays' origin
+    ``(3,)`` and unit directions ``(K, 3)`` in the first camera's frame."""
+    if isinstance(camera, Rig):
+        one, transform = camera.cameras[view], np.asarray(camera.from_first[view])
+    else:
+        one, transform = camera, np.eye(4)
+    rotation = transform[:3, :3]
+    return -rotation.T @ transform[:3, 3], np.asarray(one.unproject(jnp.asarray(pixels))) @ rotation
+
+
+def triangulated(camera: Rig, first: np.ndarray, second: np.ndarray, views: tuple[int, int] = (0, 1)
+                 ) -> np.ndarray:
+    """A 3-D curve ``(P, 3)`` (first camera's frame), base end first, from two views' ordered centre lines
+    ``(K1, 2)`` and ``(K2, 2)``: matched by a monotonic path through their rays' distances (dynamic
+    programming), each pair triangulated at the midpoint of the rays' closest approach."""
+    o1, d1 = _view_rays(camera, views[0], first)
+    o2, d2 = _view_rays(camera, views[1], second)
+    normal = np.cross(d1[:, None], d2[None])  # (K1, K2, 3)
+    gap = np.abs(normal @ (o2 - o1)) / np.maximum(np.linalg.norm(normal, axis=-1), 1e-12)
+    path = _monotonic_path(gap)
+    d1, d2 = d1[path[:, 0]], d2[path[:, 1]]
+    # Closest points o1 + t1 d1 and o2 + t2 d2 (unit directions): t1 - c t2 = d1.w, c t1 - t2 = d2.w.
+    w, c = o2 - o1, np.einsum("kc,kc->k", d1, d2)
+    det = np.where(np.abs(c**2 - 1.0) > 1e-12, c**2 - 1.0, -1e-12)
+    t1 = (c * (d2 @ w) - d1 @ w) / det
+    t2 = ((d2 @ w) - c * (d1 @ w)) / det
+    return 0.5 * ((o1 + t1[:, None] * d1) + (o2 + t2[:, None] * d2))
+
+
+def _monotonic_path(cost: np.ndarray) -> np.ndarray:
+    """The cheapest path ``(P, 2)`` of index pairs from ``(0, 0)`` to ``(K1 - 1, K2 - 1)`` through ``cost
+    (K1, K2)``, each step advancing one index or both; a step advancing both counts its cell twice (symmetric
+    dynamic time warping), so that every path weighs ``K1 + K2`` cells and a shortcut is not cheaper for being
+    short."""
+    rows, cols = cost.shape
+    total = np.full((rows + 1, cols + 1), np.inf)
+    total[0, 0] = 0.0
+    move = np.zeros((rows, cols), dtype=np.int8)  # 0: both, 1: the first index, 2: the second
+    for r in range(rows):
+        up, here = total[r], total[r + 1]
+        diagonal = up[:-1] + 2.0 * cost[r] if r else np.r_[2.0 * cost[0, 0], np.full(cols - 1, np.inf)]
+        vertical = up[1:] + cost[r]
+        best = np.minimum(diagonal, vertical)
+        choice = np.where(diagonal <= vertical, 0, 1)
+        for c in range(cols):  # (the second index's moves run along the row)
+            left = here[c] + cost[r, c] if c else np.inf
+            if left < best[c]:
+                best[c], choice[c] = left, 2
+            here[c + 1] = best[c]
+        move[r] = choice
+    path, r, c = [], rows - 1, cols - 1
+    while True:
+        path.append((r, c))
+        if r == 0 and c == 0:
+            break
+        step = move[r, c]
+        r, c = (r - 1, c - 1) if step == 0 else (r - 1, c) if step == 1 else (r, c - 1)
+    return np.array(path[::-1])
+
+
+def transported_strains(points: np.ndarray, base_pose: np.ndarray, length_mm: float, samples: int
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The strains of a 3-D curve ``points (P, 3)`` (first camera's frame, base end first) by parallel transport
+    from the base's frame: the curve (its base moved onto the base pose's origin) resampled at ``samples`` arc
+    lengths ``h`` apart, and at each joint the rotation between successive tangents over ``h``, in the body frame
+    carried along (no twist). Returns the arc lengths ``(S,)``, strains ``(S, 3)`` (1/mm) and the resampled
+    points ``(S, 3)`` (NaN beyond the curve's length)."""
+    rotation, origin = base_pose[:3, :3], base_pose[:3, 3]
+    local = (points - origin) @ rotation
+    if np.linalg.norm(local[0]) > 1e-9:
+        local = np.vstack([np.zeros(3), local])
+    steps = np.linalg.norm(np.diff(local, axis=0), axis=1)
+    local = local[np.concatenate([[True], steps > 1e-9])]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(local, axis=0), axis=1))])
+    s = np.linspace(0.0, length_mm, samples)
+    reached = s <= arc[-1]
+    resampled = np.stack([np.interp(s, arc, local[:, k]) for k in range(3)], axis=1)
+    spacing = s[1] - s[0]
+    strains = np.zeros((samples, 3))
+    frame, tangent = np.eye(3), np.array([1.0, 0.0, 0.0])
+    for k in range(1, samples):
+        if not reached[k]:
+            break
+        step = resampled[k] - resampled[k - 1]
+        if np.linalg.norm(step) < 1e-12:
+            continue
+        following = step / np.linalg.norm(step)
+        axis = np.cross(tangent, following)
+        angle = np.arctan2(np.linalg.norm(axis), np.dot(tangent, following))
+        if np.linalg.norm(axis) > 1e-12:
+            world = axis / np.linalg.norm(axis) * angle
+            # (the first chord's direction is the tangent half a spacing in, not one spacing)
+            strains[k - 1] = frame.T @ world / (spacing if k > 1 else 0.5 * spacing)
+            frame = _rotation(world) @ frame
+        tangent = following
+    points_out = np.where(reached[:, None], resampled @ rotation.T + origin, np.nan)
+    return s, strains, points_out
+
+
+def _rotation(vector: np.ndarray) -> np.ndarray:
+    """The rotation matrix of a rotation vector (Rodrigues)."""
+    angle = np.linalg.norm(vector)
+    if angle < 1e-15:
+        return np.eye(3)
+    k = vector / angle
+    hat = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * hat + (1.0 - np.cos(angle)) * hat @ hat
+
+
+def projected_coefficients(target: Basis, s: np.ndarray, strains: np.ndarray) -> np.ndarray:
+    """Least-squares coefficients ``(n,)`` of ``target`` for strains ``(S, 3)`` at arc lengths ``s (S,)`` over
+    the piece each sample starts (a strain of ``transported_strains`` holds from its joint to the next)."""
+    middle = np.minimum(s + 0.5 * (s[1] - s[0]), target.length_mm)
+    phi = np.asarray(target.matrix(jnp.asarray(middle)))  # (S, 3, n)
+    design, values = phi.reshape(-1, phi.shape[-1]), strains.reshape(-1)
+    ridge = 1e-9 * np.trace(design.T @ design) / design.shape[1]
+    return np.linalg.solve(design.T @ design + ridge * np.eye(design.shape[1]), design.T @ values)
+
+
+def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: ReconstructConfig,
+                           curves: list[list[ViewCurve]] | None = None) -> Result:
+    """Reconstruct every frame of ``dataset`` from its masks' centre lines (see the module docstring).
+
+    Args:
+        dataset: a :class:`~softshape_jax.io.Dataset` with masks (or images) in one camera or several.
+        basis_: a basis name or :class:`Basis`.
+        config: the settings (``loss``, ``strain_prior``, ``max_iterations``, solver tolerances).
+        curves: every frame's :func:`view_curves` (default: found here).
+    """
+    several = dataset.camera_id is not None
+    camera = dataset_rig(dataset) if several else dataset.camera
+    if dataset.base_pose is None:
+        raise InputError("the centre-line cost needs the base pose (calibrate it first: softshape calibrate)",
+                         file=str(dataset.file), key="base_pose")
+    curves = view_curves(dataset, progress=config.progress) if curves is None else curves
+    arm = dataset.arm
+    target = basis_ if isinstance(basis_, Basis) else basis(basis_, arm)
+    s = np.linspace(0.0, arm.length_mm, MASK_SAMPLES)
+    model = make_model(arm, target, camera, s, integrator=config.integrator, steps=config.steps)
+    prior = np.sqrt(config.strain_prior) * np.asarray(strain_prior_factor(target))
+    count, views = dataset.num_frames, len(dataset.views)
+    base_poses = np.broadcast_to(np.asarray(dataset.base_pose, np.float64), (count, 4, 4))
+    frames = _stacked([[curve_from_points(c.points, c.tip_on_border, CURVE_POINTS, c.width_px) for c in row]
+                       for row in curves])
+    options = config.solver_options()
+
+    if views >= 2:
+        x0 = _triangulated_seeds(camera, curves, model, prior, base_poses, options)[:, None]
+    else:
+        x0 = _grid_seeds(arm, target, camera, curves, base_poses)
+    starts = x0.shape[1]
+    repeat = lambda tree: jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), starts, axis=0), tree)  # noqa: E731
+    solution = _solve(model, jnp.asarray(prior), repeat(frames), repeat(base_poses), jnp.asarray(
+        x0.reshape(-1, x0.shape[-1])), options, jnp.asarray(config.max_iterations))
+    cost = np.asarray(solution.cost).reshape(count, starts)
+    cost = np.where(np.isfinite(cost), cost, np.inf)
+    chosen = np.argmin(cost, axis=1)
+    pick = np.arange(count) * starts + chosen
+    best_solution = jax.tree_util.tree_map(lambda x: np.asarray(x)[pick], solution)
+    summary = _summary(model, best_solution, frames, base_poses, views, config)
+    return Result.from_summary(summary, base_poses, model)
+
+
+def _stacked(rows: list[list[Curve]]) -> Curve:
+    """Per frame per view curves -> one :class:`Curve` with ``(F, V, ...)`` leaves."""
+    per_frame = [jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *row) for row in rows]
+    return jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *per_frame)
+
+
+def _grid_seeds(arm, target: Basis, camera, curves: list[list[ViewCurve]], base_poses: np.ndarray) -> np.ndarray:
+    """Per frame, the ``GRID_SEEDS`` constant strains of the search grid (``constant_strain_grid``) cheapest by
+    the two-sided cost on coarse curves, lifted into ``target``: ``(F, GRID_SEEDS, n)``."""
+    coarse = _stacked([[curve_from_points(None if c.points is None else c.points[::CURVE_POINTS // GRID_CURVE_POINTS],
+                                          c.tip_on_border, GRID_CURVE_POINTS) for c in row] for row in curves])
+    constant = basis("pwc1", arm)
+    model = make_model(arm, constant, camera, np.linspace(0.0, arm.length_mm, GRID_SAMPLES))
+    grid = constant_strain_grid(arm)
+    costs = np.asarray(_grid_costs(model, jnp.asarray(grid), coarse, jnp.asarray(base_poses)))
+    best = np.argsort(costs, axis=1)[:, :GRID_SEEDS]
+    return grid[best] @ np.asarray(lift_matrix(constant, target)).T
+
+
+def _triangulated_seeds(camera: Rig, curves: list[list[ViewCurve]], model, prior: np.ndarray,
+                        base_poses: np.ndarray, options: SolverOptions) -> np.ndarray:
+    """Per frame, coefficients ``(F, n)`` fitted to its first two views' triangulated centre line (zeros where a
+    view has none)."""
+    count, n = len(curves), model.basis.num_coefficients
+    points = np.zeros((count, MASK_SAMPLES, 3))
+    known = np.zeros((count, MASK_SAMPLES), dtype=bool)
+    start = np.zeros((count, n))
+    for frame, row in enumerate(curves):
+        if row[0].points is None or row[1].points is None:
+            continue
+        curve = triangulated(camera, row[0].points, row[1].points)
+        s, strains, resampled = transported_strains(curve, base_poses[frame], model.arm.length_mm, MASK_SAMPLES)
+        start[frame] = projected_coefficients(model.basis, s, strains)
+        known[frame] = np.isfinite(resampled[:, 0])
+        points[frame] = np.nan_to_num(resampled)
+    fitted = _solve_points(model, jnp.asarray(prior), points, known, base_poses, jnp.asarray(start), options,
+                           jnp.asarray(50))
+    return np.where(known.any(axis=1)[:, None], np.asarray(fitted.x), 0.0)
+
+
+def _summary(model, solution, frames: Curve, base_poses: np.ndarray, views: int, config: ReconstructConfig
+             ) -> FrameSummary:
+    """Per frame: tip pose, RMS over both directions, the Gauss-Newton tip covariance, and the status (with the
+    unexplained-curve rule)."""
+    a = np.asarray(solution.x)
+    to_data, to_model, rms, count = map(np.asarray, _misfits(model, frames, jnp.asarray(base_poses),
+                                                             jnp.asarray(a)))
+    tip_poses = np.asarray(jax.vmap(lambda x, p: poses_single(model, x, p)[-1])(jnp.asarray(a),
+                                                                               jnp.asarray(base_poses)))
+    jac, tip_jac = np.asarray(solution.jacobian), np.asarray(solution.outputs_jacobian)
+    residuals = np.asarray(solution.residuals)
+    n = a.shape[1]
+    gauss_newton = np.einsum("fmi,fmj->fij", jac, jac)
+    # Equal weights within a direction: the sandwich is sigma_w^2 A^+, sigma_w^2 from the weighted residuals.
+    sigma_sq = np.sum(residuals**2, axis=1) / np.maximum(2 * count - n, 1)
+    inverse = np.linalg.pinv(gauss_newton)
+    tip_cov = sigma_sq[:, None, None] * np.einsum("fai,fij,fbj->fab", tip_jac, inverse, tip_jac)
+    status = np.asarray(solution.status).copy()
+    unexplained = np.any((to_data > UNEXPLAINED_SHARE) | (to_model > UNEXPLAINED_SHARE), axis=1)
+    none_seen = count < n
+    status = np.where(none_seen, Status.UNDERDETERMINED, status)
+    status = np.where(converged(status) & unexplained, Status.OUTLINE_UNEXPLAINED, status)
+    status = np.where(converged(status) & (rms > config.max_rms_px), Status.HIGH_RESIDUAL, status)
+    nan = lambda x: np.where(none_seen.reshape((-1,) + (1,) * (x.ndim - 1)), np.nan, x)  # noqa: E731
+    return FrameSummary(coefficients=nan(a), tip_pose=nan(tip_poses), cost=2.0 * np.asarray(solution.cost),
+                        rms_px=nan(rms), iterations=np.asarray(solution.iterations), status=status,
+                        tip_covariance=nan(tip_cov), prior_determined=np.zeros(a.shape[0], dtype=bool))
+

@@ -1,0 +1,160 @@
+"""Marker-free reconstruction from masks (``cost="centreline"``), checked against an independent renderer
+(``tests/tube_rig.py``: closed-form arcs, OpenCV's projection, its own rasterisers), closed forms and OpenCV."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import tube_rig
+
+import softshape_jax as ss
+from softshape_jax.camera import pinhole_from_opencv, rig_from_base_poses
+from softshape_jax.extraction import centre_line, largest_or_nearest_region
+from softshape_jax.reconstruction import transported_strains, triangulated
+from softshape_jax.solve import Status
+
+KNOTS = "pwc:75,130"
+
+
+@pytest.fixture(scope="module")
+def line_set(tmp_path_factory):
+    """Six two-view frames of the independent renderer's thin tube, drawn as 40 px strokes."""
+    return tube_rig.write_tube_dataset(tmp_path_factory.mktemp("line"), 6, kind="centreline", seed=3)
+
+
+@pytest.fixture(scope="module")
+def silhouette_set(tmp_path_factory):
+    """Four two-view frames of the same tube as ray-cast silhouettes (flat tip)."""
+    return tube_rig.write_tube_dataset(tmp_path_factory.mktemp("silhouette"), 4, kind="silhouette", seed=5,
+                                       cap="flat")
+
+
+def backbone_errors(result, folder) -> np.ndarray:
+    """Per frame, the backbone's distance from the truth at the truth's arc lengths ``(F, S)`` (mm)."""
+    frames = json.loads((folder / "truth.json").read_text())["frames"]
+    s = np.asarray(frames[0]["backbone_s_mm"])
+    fitted = np.asarray(result.poses(s))[..., :3, 3]
+    return np.linalg.norm(fitted - np.asarray([f["backbone_mm"] for f in frames]), axis=-1)
+
+
+def test_centre_line_of_a_stroke_lies_on_it_from_the_base():
+    """A 40 px stroke along a circle's arc: the centre line stays within 2 px of the circle (mean under 1 px),
+    runs from the end nearer the base's pixel, and reaches both ends to within a few pixels."""
+    angle = np.linspace(0.0, 1.5 * np.pi, 400)
+    arc = np.stack([1250 + 800 * np.cos(angle), 1250 + 800 * np.sin(angle)], axis=1)
+    mask = np.zeros((2500, 2500), np.uint8)
+    cv2.polylines(mask, [np.round(arc * 16).astype(np.int32)], False, 255, 40, cv2.LINE_8, 4)
+    for base, tip in ((arc[0], arc[-1]), (arc[-1], arc[0])):
+        line = centre_line(largest_or_nearest_region(mask, base, 200), base)
+        off = np.abs(np.linalg.norm(line.points - 1250, axis=1) - 800)
+        assert off.mean() < 1.0 and off.max() < 2.0
+        assert np.linalg.norm(line.points[0] - base) < 5.0
+        assert np.linalg.norm(line.points[-1] - tip) < 5.0
+        assert line.end_points == 2 and not line.on_border.any()
+        assert 37.0 < line.width_px < 42.0
+
+
+def test_triangulation_recovers_points_seen_by_two_opencv_cameras():
+    """Pixels from ``cv2.projectPoints`` in two distorted pinhole cameras triangulate back to the 3-D points."""
+    cameras = tube_rig.two_cameras()
+    points = tube_rig.backbone(np.array([[0, 0.01, 0], [0, -0.02, 0.005], [0, 0.03, 0.01]]),
+                               np.linspace(0.0, 190.0, 60))[:, :3, 3]
+    pixels, models = [], []
+    for camera in cameras:
+        in_camera = points @ camera.base_pose[:3, :3].T + camera.base_pose[:3, 3]
+        pixels.append(tube_rig.project(in_camera, camera.K, camera.dist))
+        models.append(pinhole_from_opencv(camera.K, camera.dist, *camera.size))
+    rig = rig_from_base_poses(models, [c.base_pose for c in cameras])
+    found = triangulated(rig, pixels[0], pixels[1])
+    first = points @ cameras[0].base_pose[:3, :3].T + cameras[0].base_pose[:3, 3]
+    assert np.abs(found - first).max() < 1e-6
+
+
+def test_transported_strains_of_an_arc_are_its_curvature():
+    """A constant-curvature arc (closed form) read back by parallel transport: its curvature, in the body frame."""
+    kappa = np.array([0.0, 0.012, -0.007])
+    base = np.eye(4)
+    base[:3, 3] = [5.0, -3.0, 200.0]
+    points = tube_rig.backbone(np.tile(kappa, (3, 1)), np.linspace(0.0, 190.0, 400), base)[:, :3, 3]
+    _, strains, resampled = transported_strains(points, base, 190.0, 96)
+    assert np.allclose(strains[:-2], kappa, rtol=1.5e-2, atol=1e-6)  # (the chords fall short of L)
+    assert np.isfinite(resampled[:-1]).all()
+
+
+def test_two_views_of_independent_strokes_within_half_a_millimetre(line_set):
+    """Thick strokes (the mask's width is not the tube's): every frame reported converged is within 0.5 mm mean
+    and 1 mm max of the truth along the whole backbone, and most frames are reported."""
+    result = ss.reconstruct(ss.load_dataset(line_set), KNOTS, cost="centreline")
+    errors = backbone_errors(result, line_set)
+    good = result.converged
+    assert good.sum() >= 5
+    assert errors[good].mean() <= 0.5 and errors[good].max() <= 1.0
+
+
+def test_two_views_of_independent_silhouettes_within_half_a_millimetre(silhouette_set):
+    """Ray-cast silhouettes with the radius profile and a flat tip, fitted by their centre lines."""
+    result = ss.reconstruct(ss.load_dataset(silhouette_set), KNOTS, cost="centreline")
+    errors = backbone_errors(result, silhouette_set)
+    assert result.converged.sum() >= 3
+    assert errors[result.converged].mean() <= 0.5 and errors[result.converged].max() <= 1.0
+
+
+def test_views_of_different_frames_are_unexplained(line_set, tmp_path):
+    """The second camera's masks of two frames swapped: no shape explains both views, and neither frame says
+    converged."""
+    folder = tmp_path / "swapped"
+    shutil.copytree(line_set, folder)
+    doc = json.loads((folder / "dataset.json").read_text())
+    first, second = doc["frames"][0]["views"]["cam1"], doc["frames"][1]["views"]["cam1"]
+    doc["frames"][0]["views"]["cam1"], doc["frames"][1]["views"]["cam1"] = second, first
+    (folder / "dataset.json").write_text(json.dumps(doc))
+    result = ss.reconstruct(ss.load_dataset(folder), KNOTS, cost="centreline")
+    assert [Status(int(code)) for code in np.asarray(result.status)[:2]] == [Status.OUTLINE_UNEXPLAINED] * 2
+    assert not result.converged[:2].any()
+
+
+def test_an_empty_mask_is_its_frame_alone(line_set, tmp_path):
+    """A frame whose masks are empty is not solved (underdetermined); the others are as before."""
+    folder = tmp_path / "empty"
+    shutil.copytree(line_set, folder)
+    for camera in ("cam0", "cam1"):
+        cv2.imwrite(str(folder / "masks" / f"f002_{camera}.png"), np.zeros((2500, 2500), np.uint8))
+    result = ss.reconstruct(ss.load_dataset(folder), KNOTS, cost="centreline")
+    assert Status(int(result.status[2])) == Status.UNDERDETERMINED
+    assert np.isnan(np.asarray(result.tip_poses[2])).all()
+    assert result.converged[[0, 1, 3]].all()
+
+
+def test_a_mask_of_the_wrong_size_is_refused_before_solving(line_set, tmp_path):
+    folder = tmp_path / "small"
+    shutil.copytree(line_set, folder)
+    cv2.imwrite(str(folder / "masks" / "f001_cam1.png"), np.zeros((360, 640), np.uint8))
+    with pytest.raises(ss.InputError, match=r"640 x 360.*'cam1' is 2500 x 2500") as refused:
+        ss.reconstruct(ss.load_dataset(folder), KNOTS, cost="centreline")
+    assert "f001" in str(refused.value)
+
+
+def test_the_command_line_writes_every_frame(line_set, tmp_path):
+    out = tmp_path / "results.json"
+    run = subprocess.run([sys.executable, "-m", "softshape_jax.cli", "reconstruct", str(line_set), "--basis", KNOTS,
+                          "--cost", "centreline", "--out", str(out)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    doc = json.loads(out.read_text())
+    assert doc["basis"] == KNOTS and len(doc["frames"]) == 6
+    assert sum(frame["status"] == "converged" for frame in doc["frames"]) >= 5
+    tip = np.asarray(doc["frames"][0]["tip_pose"])[:3, 3]
+    truth = json.loads((line_set / "truth.json").read_text())["frames"][0]["tip_mm"]
+    assert np.linalg.norm(tip - truth) < 1.0
+
+
+def test_centreline_needs_a_dataset():
+    with pytest.raises(ss.InputError, match="centreline"):
+        ss.reconstruct(np.zeros((1, 1, 2, 2)), "pwc1", cost="centreline", arm=ss.model.BR2,
+                       camera=None, markers_s_mm=[287.0], base_pose=jnp.eye(4))
