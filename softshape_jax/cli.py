@@ -362,8 +362,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
 
 def _cmd_evaluate(args: argparse.Namespace) -> None:
     from .evaluation import evaluate_to_folder
+    from .model import split_basis_names
 
-    bases = list(dict.fromkeys(name.strip() for name in args.bases.split(",") if name.strip()))  # once each
+    bases = list(dict.fromkeys(split_basis_names(args.bases)))  # once each; pwc:K1,K2 keeps its knots
     _check_output_folder(Path(args.out), [Path(args.dataset) if Path(args.dataset).is_dir() else
                                           Path(args.dataset).parent])
     evaluation, out = evaluate_to_folder(args.dataset, bases, args.out, truth_path=args.truth,
@@ -520,7 +521,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="backbone integrator: product of exponentials, 2nd- or 4th-order Magnus")
         p.add_argument("--steps", type=_positive_int,
                        help="integration steps, at most 10000 (magnus4's tip error reaches float64's floor, 5e-12 "
-                            "mm, by 3072) (default: exact for pwcN, 48 otherwise)")
+                            "mm, by 3072) (default: exact for pwc bases, 48 otherwise)")
         p.add_argument("--loss", default="linear", choices=["linear", "huber", "cauchy"],
                        help="loss on the pixel residuals (huber and cauchy resist outlier edges)")
         p.add_argument("--loss-scale", type=_positive_float,

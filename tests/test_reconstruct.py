@@ -18,6 +18,7 @@ from scipy.optimize import least_squares
 
 from softshape_jax import Arm, forward, make_model, reconstruction
 from softshape_jax import basis as make_basis
+from softshape_jax.camera import pinhole_from_opencv
 from softshape_jax.io import load_dataset
 from softshape_jax.model import FrameData, default_weights, edge_residuals
 from softshape_jax.reconstruction import (
@@ -775,3 +776,21 @@ def test_a_run_above_the_memory_limit_is_refused_before_compiling(rig, monkeypat
     monkeypatch.setattr(_reconstruct, "solve_frames", compiled)
     with pytest.raises(InputError, match=r"needs about 0\.\d+ GB .* limit of 0\.001 GB .*memory_limit_gb"):
         reconstruct(rig["dataset"], "poly2", steps=10_000, memory_limit_gb=0.001)
+
+
+def test_a_radius_profile_is_reconstructed_from_its_marker_edges():
+    """An arm of three tubes (radius steps at 75 and 130 mm): edges projected through the profile are fitted back
+    to the coefficients that made them, with the knots basis of the same transitions."""
+    arm = Arm(190.0, [[0, 1.5], [75, 1.5], [75, 1.0], [130, 1.0], [130, 0.6], [190, 0.6]],
+                       ("bend_y", "bend_z"))
+    camera = pinhole_from_opencv(np.array([[2600.0, 0, 1250], [0, 2600, 1250], [0, 0, 1]]),
+                                           [-0.05, 0.01, 0, 0, 0], 2500, 2500)
+    base = np.array([[0, 0, 1, -60.0], [1, 0, 0, -20], [0, 1, 0, 280], [0, 0, 0, 1]])
+    markers = np.linspace(20.0, 190.0, 10)
+    knots = make_basis("pwc:75,130", arm)
+    truth = np.array([0.004, -0.002, -0.01, 0.006, 0.02, 0.012])
+    pixels = forward(make_model(arm, knots, camera, markers), truth, base).pixels
+    result = reconstruction.reconstruct(np.asarray(pixels)[None], knots, arm=arm, camera=camera, markers_s_mm=markers,
+                                          base_pose=base, strain_prior=0.0)  # (noise-free: the prior only biases)
+    assert result.converged.all()
+    assert np.allclose(np.asarray(result.coefficients[0]), truth, atol=1e-6)

@@ -13,6 +13,7 @@ from ._bases import (
     dictionary_weights,
     load_basis,
     save_basis,
+    split_basis_names,
     trainable_basis,
 )
 from ._contour import (
@@ -72,4 +73,4 @@ __all__ = ["BASIS_FORMAT", "BR2", "CAP_SAMPLES", "CONTOUR_POINTS", "CONTOUR_SAMP
            "edge_pixels", "edge_points", "edge_residuals", "edge_residuals_from_poses", "edge_visible", "forward",
            "load_basis", "make_model", "nearest_offsets", "num_views", "observation_counts", "observation_residuals",
            "open_segments", "outline_from_points", "pixels_single", "poses_single", "prior_residuals", "save_basis",
-           "silhouette", "trainable_basis"]
+           "silhouette", "split_basis_names", "trainable_basis"]

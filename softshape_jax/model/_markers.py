@@ -95,6 +95,7 @@ def observation_counts(model: ShapeModel, poses: jax.Array, frame: FrameData) ->
 
 def edge_residuals_from_poses(model: ShapeModel, poses: jax.Array, frame: FrameData) -> jax.Array:
     """:func:`edge_residuals` from the model's poses ``(Q, 4, 4)``, markers first: ``(4 V M,)``."""
-    predicted = edge_pixels(model, poses[:frame.pixels.shape[0] // num_views(model)])
+    markers = frame.pixels.shape[0] // num_views(model)
+    predicted = edge_pixels(model, poses[:markers], model.s_mm[:markers])
     difference = jnp.where(frame.observed[..., None], predicted - frame.pixels, 0.0)
     return (frame.sqrt_weights[:, None, None] * difference).reshape(-1)

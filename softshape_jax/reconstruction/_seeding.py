@@ -64,7 +64,8 @@ def grid_pixels(model: ShapeModel, grid: jax.Array, base_pose: jax.Array, *, mar
     """The edge pixels ``(G, V M, 2, 2)`` of the constant strains ``grid (G, C)`` (``Problem.constant_grid``)
     through the constant-strain ``model`` at its first ``markers`` query points (every camera's, in turn), seen
     from ``base_pose (4, 4)``: one forward pass per grid point."""
-    return jax.vmap(lambda a: edge_pixels(model, poses_single(model, a, base_pose)[:markers]))(grid)
+    return jax.vmap(lambda a: edge_pixels(model, poses_single(model, a, base_pose)[:markers],
+                                          model.s_mm[:markers]))(grid)
 
 
 def rig_grid_pixels(problem: Problem, base_pose: np.ndarray, markers: int) -> np.ndarray:
