@@ -158,3 +158,19 @@ def test_centreline_needs_a_dataset():
     with pytest.raises(ss.InputError, match="centreline"):
         ss.reconstruct(np.zeros((1, 1, 2, 2)), "pwc1", cost="centreline", arm=ss.model.BR2,
                        camera=None, markers_s_mm=[287.0], base_pose=jnp.eye(4))
+
+
+def test_one_view_covariance_carries_the_depth_ambiguity(line_set):
+    """From one camera the depth of a thin tube is barely seen: on the converged frames the tip's error is within
+    three standard deviations of the covariance's largest axis (the measured rate on 105 such frames is 94 %),
+    and that axis is far longer than with both cameras."""
+    dataset = ss.load_dataset(line_set)
+    one = ss.reconstruct(dataset.view("cam0"), KNOTS, cost="centreline")
+    two = ss.reconstruct(dataset, KNOTS, cost="centreline")
+    frames = json.loads((line_set / "truth.json").read_text())["frames"]
+    error = np.linalg.norm(np.asarray(one.tip_poses)[:, :3, 3] - [f["tip_mm"] for f in frames], axis=1)
+    largest = np.sqrt(np.linalg.eigvalsh(np.asarray(one.tip_covariance))[:, -1])
+    good = one.converged
+    assert good.sum() >= 4 and np.mean(error[good] <= 3.0 * largest[good]) >= 0.75
+    both = np.sqrt(np.linalg.eigvalsh(np.asarray(two.tip_covariance))[:, -1])
+    assert np.median(largest) > 5.0 * np.median(both)

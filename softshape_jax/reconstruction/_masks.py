@@ -35,6 +35,7 @@ from .._errors import InputError
 from ..camera import Rig
 from ..extraction import centre_line, largest_or_nearest_region, read_image, segment_arm
 from ..model import (
+    CURVE_WEIGHT,
     Basis,
     Curve,
     basis,
@@ -70,6 +71,12 @@ tightly than the band's half-width, the band's skeleton cuts the corner (measure
 independent tube renderer: by 4-5 px on 4 frames of 30 whose fits were within 0.3 mm of the truth)."""
 UNEXPLAINED_SHARE = 0.05
 """A view with more than this share of unexplained points (either way) leaves its frame unexplained."""
+AMBIGUOUS_COST_RATIO = 2.0
+"""A seed's solution costing at most this times the chosen one's is a rival explanation of the masks, whose tip
+widens the reported covariance (:func:`_ambiguity`)."""
+SKELETON_SIGMA = 0.125
+"""How well a band's skeleton places its centre line, as a share of the band's width (one standard deviation):
+half the unexplained tolerance ``UNEXPLAINED_WIDTH``."""
 MIN_REGION_PX = 200
 """The smallest region (pixels) taken for the arm."""
 
@@ -367,7 +374,20 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
     pick = np.arange(count) * starts + chosen
     best_solution = jax.tree_util.tree_map(lambda x: np.asarray(x)[pick], solution)
     summary = _summary(model, best_solution, frames, base_poses, views, config)
+    spread = _ambiguity(np.asarray(solution.outputs).reshape(count, starts, 3), cost, chosen)
+    summary = summary._replace(tip_covariance=summary.tip_covariance + spread)
     return Result.from_summary(summary, base_poses, model)
+
+
+def _ambiguity(tips: np.ndarray, cost: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """The tip's spread ``(F, 3, 3)`` over the other seeds' solutions ``tips (F, S, 3)`` that fit nearly as well
+    (cost within ``AMBIGUOUS_COST_RATIO`` of the chosen one's): the mean of ``d d^T`` over their tips' offsets
+    ``d`` from the chosen tip. One view leaves discrete ambiguities (a shape and its mirror in depth) that no
+    local covariance sees; a frame whose seeds all agree gains nothing."""
+    best_cost = np.take_along_axis(cost, chosen[:, None], axis=1)
+    rival = (cost <= AMBIGUOUS_COST_RATIO * best_cost) & np.isfinite(cost)
+    offsets = np.where(rival[..., None], tips - np.take_along_axis(tips, chosen[:, None, None], axis=1), 0.0)
+    return np.einsum("fsa,fsb->fab", offsets, offsets) / np.maximum(rival.sum(axis=1), 1)[:, None, None]
 
 
 def _stacked(rows: list[list[Curve]]) -> Curve:
@@ -410,6 +430,30 @@ def _triangulated_seeds(camera: Rig, curves: list[list[ViewCurve]], model, prior
     return np.where(known.any(axis=1)[:, None], np.asarray(fitted.x), 0.0)
 
 
+def _curve_covariance(gauss_newton: np.ndarray, tip_jacobian: np.ndarray, frames: Curve, rms: np.ndarray
+                      ) -> np.ndarray:
+    """The tip's covariance ``(F, 3, 3)`` (mm^2) for a centre line known to ``sigma`` per independent stretch.
+
+    A centre line's points are not independent: a band's skeleton errs alike over about its width, so each view
+    counts ``length / width`` independent points (its polyline's length over the band's width), and each knows
+    its place to ``sigma = max(RMS, SKELETON_SIGMA x width)`` (the skeleton's bias where the band turns, which
+    the residuals of a good fit do not show). The Gauss-Newton matrix ``A`` of the weighted residuals carries
+    ``2 CURVE_WEIGHT`` per view, so ``Sigma_a = sigma^2 (2 V CURVE_WEIGHT / N_eff) A^+``.
+    """
+    points = np.asarray(frames.points)
+    valid = np.asarray(frames.valid)
+    steps = np.linalg.norm(np.diff(points, axis=2), axis=-1) * (valid[..., 1:] & valid[..., :-1])
+    width = np.maximum(np.asarray(frames.width_px), 1.0)
+    seen = valid.any(axis=-1)
+    independent = np.maximum(np.sum(np.where(seen, steps.sum(axis=-1) / width, 0.0), axis=1), 1.0)
+    weight = 2.0 * CURVE_WEIGHT * np.maximum(seen.sum(axis=1), 1)
+    mean_width = np.sum(np.where(seen, width, 0.0), axis=1) / np.maximum(seen.sum(axis=1), 1)
+    sigma_sq = np.maximum(np.nan_to_num(rms) ** 2, (SKELETON_SIGMA * mean_width) ** 2)
+    scale = sigma_sq * weight / independent
+    inverse = np.linalg.pinv(gauss_newton)
+    return scale[:, None, None] * np.einsum("fai,fij,fbj->fab", tip_jacobian, inverse, tip_jacobian)
+
+
 def _summary(model, solution, frames: Curve, base_poses: np.ndarray, views: int, config: ReconstructConfig
              ) -> FrameSummary:
     """Per frame: tip pose, RMS over both directions, the Gauss-Newton tip covariance, and the status (with the
@@ -420,13 +464,9 @@ def _summary(model, solution, frames: Curve, base_poses: np.ndarray, views: int,
     tip_poses = np.asarray(jax.vmap(lambda x, p: poses_single(model, x, p)[-1])(jnp.asarray(a),
                                                                                jnp.asarray(base_poses)))
     jac, tip_jac = np.asarray(solution.jacobian), np.asarray(solution.outputs_jacobian)
-    residuals = np.asarray(solution.residuals)
     n = a.shape[1]
     gauss_newton = np.einsum("fmi,fmj->fij", jac, jac)
-    # Equal weights within a direction: the sandwich is sigma_w^2 A^+, sigma_w^2 from the weighted residuals.
-    sigma_sq = np.sum(residuals**2, axis=1) / np.maximum(2 * count - n, 1)
-    inverse = np.linalg.pinv(gauss_newton)
-    tip_cov = sigma_sq[:, None, None] * np.einsum("fai,fij,fbj->fab", tip_jac, inverse, tip_jac)
+    tip_cov = _curve_covariance(gauss_newton, tip_jac, frames, rms)
     status = np.asarray(solution.status).copy()
     unexplained = np.any((to_data > UNEXPLAINED_SHARE) | (to_model > UNEXPLAINED_SHARE), axis=1)
     none_seen = count < n
