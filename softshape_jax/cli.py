@@ -22,6 +22,27 @@ from pathlib import Path
 
 from ._errors import InputError
 
+NOTES_SHOWN = 5
+"""Frames whose masks' notes `reconstruct --cost centreline` prints (the results file has every one)."""
+
+
+def _fit_centre_lines(dataset, chosen, config, prior):
+    """``--cost centreline``: every view's centre line found (its notes printed, a few frames' worth), then
+    fitted; returns the result and each frame's report for the results file."""
+    from .reconstruction import curve_reports, reconstruct_from_masks, view_curves
+
+    if prior is not None:
+        raise InputError("--prior is not used with --cost centreline", key="prior")
+    curves = view_curves(dataset, progress=_interactive())
+    reports = curve_reports(dataset, curves)
+    noted = [(frame_id, report["note"]) for frame_id, report in zip(dataset.frame_ids, reports, strict=True)
+             if report]
+    for frame_id, note in noted[:NOTES_SHOWN]:
+        print(f"  {frame_id}: {note}")
+    if len(noted) > NOTES_SHOWN:
+        print(f"  and {_counted(len(noted) - NOTES_SHOWN, 'more frame')} with notes (the results' extraction)")
+    return reconstruct_from_masks(dataset, chosen, config, curves), reports
+
 
 def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> None:
     import numpy as np
@@ -56,9 +77,12 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         dataset = extraction.dataset
         _report_extraction(extraction)
         outlines = extraction.outlines
-    result = reconstruct(dataset, chosen, config, outlines=outlines if args.cost not in ("markers", "centreline")
-                         else None,
-                         prior=prior)
+    reports = [frame.get("extraction") for frame in dataset.raw["frames"]]
+    if args.cost == "centreline":
+        result, reports = _fit_centre_lines(dataset, chosen, config, prior)
+    else:
+        result = reconstruct(dataset, chosen, config, outlines=outlines if args.cost != "markers" else None,
+                             prior=prior)
     result.coefficients.block_until_ready()
     elapsed = time.perf_counter() - start
     import jax
@@ -68,7 +92,7 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     about_prior = None if prior is None else {"file": str(Path(args.prior).resolve()), "kernel": prior.kernel,
                                               "inputs": list(prior.input_names)}
     write_results(result, out, dataset.frame_ids, chosen.name,
-                  extraction=[frame.get("extraction") for frame in dataset.raw["frames"]], prior=about_prior)
+                  extraction=reports, prior=about_prior)
     converged = result.converged
     rms = np.asarray(result.rms_px)
     quality = f"median RMS {float(np.nanmedian(rms[converged])):.3f} px" if converged.any() else "no RMS"

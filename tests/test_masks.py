@@ -174,3 +174,24 @@ def test_one_view_covariance_carries_the_depth_ambiguity(line_set):
     assert good.sum() >= 4 and np.mean(error[good] <= 3.0 * largest[good]) >= 0.75
     both = np.sqrt(np.linalg.eigvalsh(np.asarray(two.tip_covariance))[:, -1])
     assert np.median(largest) > 5.0 * np.median(both)
+
+
+def test_a_distractor_is_left_out_and_said(line_set, tmp_path):
+    """A disc and a cable-like stroke beside the arm in one view: the region nearest the base is fitted, the frame
+    is as accurate as without them, and the results file's report says so."""
+    folder = tmp_path / "distractor"
+    shutil.copytree(line_set, folder)
+    path = folder / "masks" / "f002_cam1.png"
+    mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    cv2.circle(mask, (150, 150), 80, 255, -1)
+    cv2.line(mask, (100, 2400), (600, 2400), 255, 30)
+    cv2.imwrite(str(path), mask)
+    out = tmp_path / "results.json"
+    run = subprocess.run([sys.executable, "-m", "softshape_jax.cli", "reconstruct", str(folder), "--basis", KNOTS,
+                          "--cost", "centreline", "--out", str(out)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "f002: cam1: 3 regions in the mask: the one nearest the base is fitted" in run.stdout
+    frame = json.loads(out.read_text())["frames"][2]
+    assert frame["status"] == "converged" and "3 regions" in frame["extraction"]["note"]
+    truth = json.loads((line_set / "truth.json").read_text())["frames"][2]["tip_mm"]
+    assert np.linalg.norm(np.asarray(frame["tip_pose"])[:3, 3] - truth) < 1.0

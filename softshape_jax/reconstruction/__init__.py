@@ -31,7 +31,15 @@ from ._config import (
 )
 from ._device import reconstruct_on_device
 from ._fit_prior import fit_prior
-from ._masks import MaskFrames, ViewCurve, reconstruct_from_masks, transported_strains, triangulated, view_curves
+from ._masks import (
+    MaskFrames,
+    ViewCurve,
+    curve_reports,
+    reconstruct_from_masks,
+    transported_strains,
+    triangulated,
+    view_curves,
+)
 from ._memory import available_memory, check_memory, memory_estimate
 from ._prior import (
     KERNELS,
@@ -75,10 +83,11 @@ __all__ = ["COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_
            "KERNELS", "MAX_STEPS", "MEMORY_FRACTION", "PRIOR_FORMAT", "BatchPolicy", "Estimate", "FrameSummary",
            "InputPrior", "MaskFrames", "Problem", "ReconstructConfig", "Result", "Tracker", "ViewCurve",
            "available_memory", "check_contour_cost", "check_memory", "check_prior", "configured",
-           "constant_strain_grid", "fetched", "final_solve", "fit_input_prior", "fit_prior", "frame_inputs",
-           "frame_priors", "grid_minima", "grid_pixels", "grid_search", "join_processes", "lift_matrix", "load_prior",
-           "make_problem", "masked", "memory_estimate", "needed_extraction", "objective_and_tip", "objective_residual",
-           "placed", "predict", "predict_frames", "reconstruct", "reconstruct_from_masks", "reconstruct_on_device",
-           "reconstruct_sequence", "rig_grid_pixels", "save_prior", "screen", "seeds", "solve_batch", "solve_frames",
-           "solve_in_slots", "solved_minima", "solves_in_span", "strain_prior_factor", "summarise", "summarise_batch",
-           "track_step", "transported_strains", "triangulated", "view_curves", "with_extraction"]
+           "constant_strain_grid", "curve_reports", "fetched", "final_solve", "fit_input_prior", "fit_prior",
+           "frame_inputs", "frame_priors", "grid_minima", "grid_pixels", "grid_search", "join_processes",
+           "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate", "needed_extraction",
+           "objective_and_tip", "objective_residual", "placed", "predict", "predict_frames", "reconstruct",
+           "reconstruct_from_masks", "reconstruct_on_device", "reconstruct_sequence", "rig_grid_pixels", "save_prior",
+           "screen", "seeds", "solve_batch", "solve_frames", "solve_in_slots", "solved_minima", "solves_in_span",
+           "strain_prior_factor", "summarise", "summarise_batch", "track_step", "transported_strains", "triangulated",
+           "view_curves", "with_extraction"]

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -180,6 +181,16 @@ def view_curves(dataset: Any, *, progress: bool = False) -> list[list[ViewCurve]
     return found
 
 
+def curve_reports(dataset: Any, curves: list[list[ViewCurve]]) -> list[dict | None]:
+    """Per frame, what its views' masks said (the results file's ``extraction``): ``{"note": "cam0: ...; ..."}``
+    where some view has a note, else None."""
+    reports = []
+    for row in curves:
+        notes = [f"{view.id}: {curve.note}" for view, curve in zip(dataset.views, row, strict=True) if curve.note]
+        reports.append({"note": "; ".join(notes)} if notes else None)
+    return reports
+
+
 def _view_curve(dataset: Any, view, frame: int) -> ViewCurve:
     """One view's :class:`ViewCurve` in one frame."""
     mask_path, image_path = view.masks[frame], view.images[frame]
@@ -196,8 +207,12 @@ def _view_curve(dataset: Any, view, frame: int) -> ViewCurve:
     base_px = None
     if view.base_pose is not None:
         base_px = np.asarray(view.camera.project(np.asarray(view.base_pose)[:3, 3]), np.float64)
+    others = 0
     if mask_path is not None:
-        region = largest_or_nearest_region((picture > 0).astype(np.uint8), base_px, MIN_REGION_PX)
+        binary = (picture > 0).astype(np.uint8)
+        region = largest_or_nearest_region(binary, base_px, MIN_REGION_PX)
+        contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        others = sum(cv2.contourArea(c) >= MIN_REGION_PX for c in contours) - 1
     else:
         region = segment_arm(picture, base_px, MIN_REGION_PX)
     if region is None:
@@ -206,6 +221,9 @@ def _view_curve(dataset: Any, view, frame: int) -> ViewCurve:
     if line is None:
         return ViewCurve(None, False, "no centre line")
     notes = []
+    if others > 0:
+        chosen = "nearest the base" if base_px is not None else "largest"
+        notes.append(f"{others + 1} regions in the mask: the one {chosen} is fitted")
     if line.on_border[1]:
         notes.append("the arm leaves the image: the part in view is fitted")
     if line.end_points > 2:
