@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from .._cache import jit
+from .._cache import persistent_jit
 from .._errors import InputError
 from ..camera import Rig
 from ..extraction import centre_line, largest_or_nearest_region, read_image, segment_arm
@@ -120,20 +120,20 @@ def _points_residual(a: jax.Array, data) -> jax.Array:
     return jnp.concatenate([jnp.where(known[:, None], poses[:, :3, 3] - points, 0.0).reshape(-1), prior @ a])
 
 
-@jax.jit
+@persistent_jit
 def _solve(model, prior, curves: Curve, base_pose, x0, options, max_iterations):
     return levenberg_marquardt_batch(_residual, x0, (model, prior, curves, base_pose), options,
                                      data_axes=(None, None, 0, 0), max_iterations=max_iterations,
                                      with_outputs=True)
 
 
-@jax.jit
+@persistent_jit
 def _solve_points(model, prior, points, known, base_pose, x0, options, max_iterations):
     return levenberg_marquardt_batch(_points_residual, x0, (model, prior, points, known, base_pose), options,
                                      data_axes=(None, None, 0, 0, 0), max_iterations=max_iterations)
 
 
-@jit
+@persistent_jit
 def _grid_costs(model, grid, curves: Curve, base_pose) -> jax.Array:
     """Two-sided costs ``(F, G)`` of the constant strains ``grid (G, C)`` (``model`` constant-strain), for every
     frame's coarse curves ``(F, V, ...)``."""
@@ -144,12 +144,13 @@ def _grid_costs(model, grid, curves: Curve, base_pose) -> jax.Array:
     return jax.vmap(lambda c, p: jax.vmap(lambda a: cost(a, c, p))(grid))(curves, base_pose)
 
 
-@jit
+@persistent_jit
 def _misfits(model, curves: Curve, base_pose, coefficients):
-    """Per frame and view, the unexplained shares of both directions ``(F, V)`` twice, and the RMS distance
-    ``(F,)`` over both."""
+    """Per frame: the unexplained shares of both directions ``(F, V)`` twice, the RMS distance ``(F,)`` over
+    both, how many distances count ``(F,)``, and the tip pose ``(F, 4, 4)``."""
     def one(a, frame_curves, pose):
-        pixels, visible = centre_line_pixels(model.camera, poses_single(model, a, pose))
+        poses = poses_single(model, a, pose)
+        pixels, visible = centre_line_pixels(model.camera, poses)
         misfit = jax.vmap(curve_misfit)(pixels, visible, frame_curves)
         to_data = jnp.linalg.norm(misfit.model_to_data, axis=-1)
         to_model = jnp.linalg.norm(misfit.data_to_model, axis=-1)
@@ -163,7 +164,7 @@ def _misfits(model, curves: Curve, base_pose, coefficients):
             jnp.where(misfit.data_counted, to_model**2, 0.0))
         count = jnp.sum(misfit.model_counted) + jnp.sum(misfit.data_counted)
         return (share(to_data, misfit.model_counted), share(to_model, misfit.data_counted),
-                jnp.sqrt(squares / jnp.maximum(count, 1)), count)
+                jnp.sqrt(squares / jnp.maximum(count, 1)), count, poses[-1])
 
     return jax.vmap(one)(coefficients, curves, base_pose)
 
@@ -477,10 +478,8 @@ def _summary(model, solution, frames: Curve, base_poses: np.ndarray, views: int,
     """Per frame: tip pose, RMS over both directions, the Gauss-Newton tip covariance, and the status (with the
     unexplained-curve rule)."""
     a = np.asarray(solution.x)
-    to_data, to_model, rms, count = map(np.asarray, _misfits(model, frames, jnp.asarray(base_poses),
-                                                             jnp.asarray(a)))
-    tip_poses = np.asarray(jax.vmap(lambda x, p: poses_single(model, x, p)[-1])(jnp.asarray(a),
-                                                                               jnp.asarray(base_poses)))
+    to_data, to_model, rms, count, tip_poses = map(np.asarray, _misfits(model, frames, jnp.asarray(base_poses),
+                                                                        jnp.asarray(a)))
     jac, tip_jac = np.asarray(solution.jacobian), np.asarray(solution.outputs_jacobian)
     n = a.shape[1]
     gauss_newton = np.einsum("fmi,fmj->fij", jac, jac)
