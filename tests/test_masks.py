@@ -195,3 +195,20 @@ def test_a_distractor_is_left_out_and_said(line_set, tmp_path):
     assert frame["status"] == "converged" and "3 regions" in frame["extraction"]["note"]
     truth = json.loads((line_set / "truth.json").read_text())["frames"][2]["tip_mm"]
     assert np.linalg.norm(np.asarray(frame["tip_pose"])[:3, 3] - truth) < 1.0
+
+
+def test_a_frame_seen_by_one_camera_is_seeded_and_says_how_unsure(line_set, tmp_path):
+    """One frame's second mask is empty: that frame is seeded from the constant-strain grid, solved from its one
+    view, and its covariance grows to carry the error; the frames both cameras see keep their accuracy."""
+    folder = tmp_path / "one_view"
+    shutil.copytree(line_set, folder)
+    cv2.imwrite(str(folder / "masks" / "f004_cam1.png"), np.zeros((2500, 2500), np.uint8))
+    result = ss.reconstruct(ss.load_dataset(folder), KNOTS, cost="centreline")
+    truth = json.loads((folder / "truth.json").read_text())["frames"][4]["tip_mm"]
+    error = np.linalg.norm(np.asarray(result.tip_poses[4])[:3, 3] - truth)
+    largest = np.sqrt(np.linalg.eigvalsh(np.asarray(result.tip_covariance))[:, -1])
+    assert np.isfinite(error) and error <= 3.0 * largest[4]
+    assert largest[4] > 5.0 * np.median(np.delete(largest, 4))
+    errors = backbone_errors(result, folder)
+    both = np.delete(np.arange(6), 4)
+    assert errors[both][result.converged[both]].max() <= 1.0

@@ -12,8 +12,9 @@ Seeds (solved to convergence, the cheapest kept):
   tangents over their spacing, in the body frame), projected onto the basis, and fitted to the 3-D points
   (measured on the independent tube renderer's 30 frames: adding the constant-strain seeds to it changed no
   frame's outcome and took 6x as long);
-- *constant strains* (one view): the best ``GRID_SEEDS`` constant strains of the reconstruction's search grid
-  (``constant_strain_grid``) by the same two-sided cost, lifted into the basis (coarse to fine).
+- *constant strains* (one view, or a frame that fewer than two views see): the best ``GRID_SEEDS`` constant
+  strains of the reconstruction's search grid (``constant_strain_grid``) by the same two-sided cost, lifted into
+  the basis (coarse to fine).
 
 A frame is judged by both directions' unweighted distances: where more than ``UNEXPLAINED_SHARE`` of a view's
 detected points lie farther than ``UNEXPLAINED_PX`` from the fitted shape, or as large a share of the shape's
@@ -379,10 +380,14 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
                        for row in curves])
     options = config.solver_options()
 
-    if views >= 2:
+    pairs = np.array([row[0].points is not None and row[1].points is not None for row in curves]) if views >= 2 \
+        else np.zeros(count, dtype=bool)
+    if pairs.all():
         x0 = _triangulated_seeds(camera, curves, model, prior, base_poses, options)[:, None]
     else:
         x0 = _grid_seeds(arm, target, camera, curves, base_poses)
+        if pairs.any():  # (frames that two views see: their triangulated seed, in every start)
+            x0[pairs] = _triangulated_seeds(camera, curves, model, prior, base_poses, options)[pairs, None]
     starts = x0.shape[1]
     repeat = lambda tree: jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), starts, axis=0), tree)  # noqa: E731
     solution = _solve(model, jnp.asarray(prior), repeat(frames), repeat(base_poses), jnp.asarray(
