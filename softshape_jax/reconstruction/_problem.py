@@ -272,7 +272,7 @@ def make_problem(
     contour = config.cost != "markers"
     if contour and isinstance(camera, Rig):
         raise InputError(f"cost {config.cost!r} fits one camera's outline; with several cameras use the markers "
-                         f"cost", key="cameras")
+                         f"cost, or the centreline cost (every camera's mask by its centre line)", key="cameras")
     query = np.concatenate([markers, contour_s(arm.length_mm) if contour else [], [arm.length_mm]])
     model = make_model(arm, target, camera, query, integrator=config.integrator, steps=config.steps)
     constant_model = make_model(arm, constant, camera, query, integrator=config.integrator)
