@@ -29,10 +29,11 @@ NOTES_SHOWN = 5
 def _fit_centre_lines(dataset, chosen, config, prior):
     """``--cost centreline``: every view's centre line found (its notes printed, a few frames' worth), then
     fitted; returns the result and each frame's report for the results file."""
-    from .reconstruction import curve_reports, reconstruct_from_masks, view_curves
+    from .reconstruction import checked_for_masks, curve_reports, reconstruct_from_masks, view_curves
 
     if prior is not None:
         raise InputError("--prior is not used with --cost centreline", key="prior")
+    checked_for_masks(dataset, config)
     curves = view_curves(dataset, progress=_interactive())
     reports = curve_reports(dataset, curves)
     noted = [(frame_id, report["note"]) for frame_id, report in zip(dataset.frame_ids, reports, strict=True)

@@ -212,3 +212,21 @@ def test_a_frame_seen_by_one_camera_is_seeded_and_says_how_unsure(line_set, tmp_
     errors = backbone_errors(result, folder)
     both = np.delete(np.arange(6), 4)
     assert errors[both][result.converged[both]].max() <= 1.0
+
+
+@pytest.mark.parametrize("width", [6, 24, 40])
+def test_a_band_cut_by_the_border_says_so_at_that_end(width):
+    """A band running off the image's left edge: its centre line starts there, that end flagged as cut (the
+    skeleton stops about half a width short of the border), the other end not."""
+    mask = np.zeros((600, 800), np.uint8)
+    cv2.line(mask, (0, 300), (500, 320), 255, width)
+    line = centre_line(largest_or_nearest_region(mask, None, 50), np.array([0.0, 300.0]))
+    assert line.on_border.tolist() == [True, False]
+    assert np.linalg.norm(line.points[-1] - [500, 320]) < width
+
+
+def test_settings_it_does_not_solve_with_are_refused(line_set):
+    dataset = ss.load_dataset(line_set)
+    for setting in ({"loss": "huber"}, {"dtype": "float32"}):
+        with pytest.raises(ss.InputError, match="centreline"):
+            ss.reconstruct(dataset, KNOTS, cost="centreline", **setting)

@@ -25,7 +25,8 @@ SKELETON_WIDTH_PX = 10.0
 this wide: skeletonising costs in proportion to the pixels, and the skeleton of a band this wide is already
 within a pixel of its middle."""
 BORDER_PX = 2.0
-"""An end of the centre line within this many pixels of the image's border is where the image cuts the arm."""
+"""A band that reaches within this many pixels of the image's border beyond an end of its centre line is cut by
+the border there (that end is not the arm's)."""
 
 
 class CentreLine(NamedTuple):
@@ -84,8 +85,9 @@ def centre_line(region: Region, base_px: np.ndarray | None = None, points: int =
     while path[-1] != first:
         path.append(previous[path[-1]])
     line = _smoothed(uv[np.array(path[::-1])], max(1, int(round(width / (2 * factor)))))
-    height, width_img = region.shape
-    border = np.array([_on_border(line[0], width_img, height), _on_border(line[-1], width_img, height)])
+    if len(line) < 2 or np.linalg.norm(line[-1] - line[0]) < 1.0:
+        return None
+    border = np.array([_cut_by_border(line, region, width), _cut_by_border(line[::-1], region, width)])
     if base_px is not None:
         flip = np.linalg.norm(line[-1] - base_px) < np.linalg.norm(line[0] - base_px)
     else:
@@ -134,6 +136,21 @@ def _resampled(line: np.ndarray, count: int) -> np.ndarray:
     return np.stack([np.interp(at, arc, line[:, k]) for k in range(2)], axis=1)
 
 
-def _on_border(point: np.ndarray, width: int, height: int) -> bool:
-    u, v = point
-    return bool(min(u, v, width - 1 - u, height - 1 - v) <= BORDER_PX)
+def _cut_by_border(line: np.ndarray, region: Region, width: float) -> bool:
+    """Whether the image's border cuts the band at ``line``'s first end: walking on from that end along its
+    tangent, the band reaches the border (within ``BORDER_PX``) before it ends (its skeleton stops about half a
+    width short of where the border cuts it)."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    behind = line[min(np.searchsorted(arc, max(width, 2.0)), len(line) - 1)]
+    direction = line[0] - behind
+    direction /= max(np.linalg.norm(direction), 1e-12)
+    height, image_width = region.shape
+    (left, top), (rows, cols) = region.corner, region.mask.shape
+    for step in np.arange(0.0, 1.5 * width + 2.0 * BORDER_PX, 0.5):
+        u, v = line[0] + step * direction
+        if min(u, v, image_width - 1 - u, height - 1 - v) <= BORDER_PX:
+            return True
+        row, col = int(round(v)) - top, int(round(u)) - left
+        if not (0 <= row < rows and 0 <= col < cols) or region.mask[row, col] == 0:
+            return False
+    return False

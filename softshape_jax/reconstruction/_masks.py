@@ -61,7 +61,7 @@ CURVE_POINTS = 100
 GRID_SEEDS = 3
 """Constant-strain seeds per frame (the grid's cheapest by the two-sided cost)."""
 GRID_CURVE_POINTS = 40
-"""Centre-line points the grid search's cost uses (every fifth)."""
+"""Centre-line points the grid search's cost uses (resampled from ``CURVE_POINTS``)."""
 GRID_SAMPLES = 16
 """Backbone points the grid search's cost projects."""
 UNEXPLAINED_PX = 3.0
@@ -161,10 +161,12 @@ def _misfits(model, curves: Curve, base_pose, coefficients):
         def share(distance, counted):
             return jnp.sum(counted & (distance > tolerance), axis=-1) / jnp.maximum(jnp.sum(counted, -1), 1)
 
+        # A view whose curve no visible part of the shape reaches is wholly unexplained.
+        lost = jnp.any(frame_curves.valid, axis=-1) & ~jnp.any(misfit.data_counted, axis=-1)
         squares = jnp.sum(jnp.where(misfit.model_counted, to_data**2, 0.0)) + jnp.sum(
             jnp.where(misfit.data_counted, to_model**2, 0.0))
         count = jnp.sum(misfit.model_counted) + jnp.sum(misfit.data_counted)
-        return (share(to_data, misfit.model_counted), share(to_model, misfit.data_counted),
+        return (share(to_data, misfit.model_counted), jnp.where(lost, 1.0, share(to_model, misfit.data_counted)),
                 jnp.sqrt(squares / jnp.maximum(count, 1)), count, poses[-1])
 
     return jax.vmap(one)(coefficients, curves, base_pose)
@@ -253,14 +255,15 @@ def triangulated(camera: Rig, first: np.ndarray, second: np.ndarray, views: tupl
     o2, d2 = _view_rays(camera, views[1], second)
     normal = np.cross(d1[:, None], d2[None])  # (K1, K2, 3)
     gap = np.abs(normal @ (o2 - o1)) / np.maximum(np.linalg.norm(normal, axis=-1), 1e-12)
-    path = _monotonic_path(gap)
+    path = _monotonic_path(np.nan_to_num(gap, nan=1e9, posinf=1e9))
     d1, d2 = d1[path[:, 0]], d2[path[:, 1]]
     # Closest points o1 + t1 d1 and o2 + t2 d2 (unit directions): t1 - c t2 = d1.w, c t1 - t2 = d2.w.
     w, c = o2 - o1, np.einsum("kc,kc->k", d1, d2)
     det = np.where(np.abs(c**2 - 1.0) > 1e-12, c**2 - 1.0, -1e-12)
     t1 = (c * (d2 @ w) - d1 @ w) / det
     t2 = ((d2 @ w) - c * (d1 @ w)) / det
-    return 0.5 * ((o1 + t1[:, None] * d1) + (o2 + t2[:, None] * d2))
+    ahead = (t1 > 0.0) & (t2 > 0.0) & np.isfinite(t1) & np.isfinite(t2)  # (in front of both cameras)
+    return 0.5 * ((o1 + t1[ahead, None] * d1[ahead]) + (o2 + t2[ahead, None] * d2[ahead]))
 
 
 def _monotonic_path(cost: np.ndarray) -> np.ndarray:
@@ -296,11 +299,11 @@ def _monotonic_path(cost: np.ndarray) -> np.ndarray:
 
 def transported_strains(points: np.ndarray, base_pose: np.ndarray, length_mm: float, samples: int
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The strains of a 3-D curve ``points (P, 3)`` (first camera's frame, base end first) by parallel transport
-    from the base's frame: the curve (its base moved onto the base pose's origin) resampled at ``samples`` arc
+    """The strains of a 3-D curve ``points (P, 3)`` (first camera's frame, base end first) by parallel transport from
+    the base's frame: the curve (in the base's frame, the base's origin put first) resampled at ``samples`` arc
     lengths ``h`` apart, and at each joint the rotation between successive tangents over ``h``, in the body frame
-    carried along (no twist). Returns the arc lengths ``(S,)``, strains ``(S, 3)`` (1/mm) and the resampled
-    points ``(S, 3)`` (NaN beyond the curve's length)."""
+    carried along (no twist). Returns the arc lengths ``(S,)``, strains ``(S, 3)`` (1/mm) and the resampled points
+    ``(S, 3)`` (NaN beyond the curve's length)."""
     rotation, origin = base_pose[:3, :3], base_pose[:3, 3]
     local = (points - origin) @ rotation
     if np.linalg.norm(local[0]) > 1e-9:
@@ -353,6 +356,20 @@ def projected_coefficients(target: Basis, s: np.ndarray, strains: np.ndarray) ->
     return np.linalg.solve(design.T @ design + ridge * np.eye(design.shape[1]), design.T @ values)
 
 
+def checked_for_masks(dataset: Any, config: ReconstructConfig) -> Any:
+    """The camera (a :class:`Rig` for several) that :func:`reconstruct_from_masks` fits ``dataset`` through,
+    after refusing (``InputError``) what it cannot use, before any mask is read: an unknown base pose, and
+    settings it does not solve with (a robust loss, float32)."""
+    for name, default in (("loss", "linear"), ("dtype", "float64")):
+        if getattr(config, name) != default:
+            raise InputError(f"cost 'centreline' is solved with {name} {default!r}, not {getattr(config, name)!r}",
+                             key=name)
+    if dataset.base_pose is None:
+        raise InputError("the centre-line cost needs the base pose (calibrate it first: softshape calibrate)",
+                         file=str(dataset.file), key="base_pose")
+    return dataset_rig(dataset) if dataset.camera_id is not None else dataset.camera
+
+
 def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: ReconstructConfig,
                            curves: list[list[ViewCurve]] | None = None) -> Result:
     """Reconstruct every frame of ``dataset`` from its masks' centre lines (see the module docstring).
@@ -363,11 +380,7 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
         config: the settings (``loss``, ``strain_prior``, ``max_iterations``, solver tolerances).
         curves: every frame's :func:`view_curves` (default: found here).
     """
-    several = dataset.camera_id is not None
-    camera = dataset_rig(dataset) if several else dataset.camera
-    if dataset.base_pose is None:
-        raise InputError("the centre-line cost needs the base pose (calibrate it first: softshape calibrate)",
-                         file=str(dataset.file), key="base_pose")
+    camera = checked_for_masks(dataset, config)
     curves = view_curves(dataset, progress=config.progress) if curves is None else curves
     arm = dataset.arm
     target = basis_ if isinstance(basis_, Basis) else basis(basis_, arm)
@@ -380,14 +393,13 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
                        for row in curves])
     options = config.solver_options()
 
-    pairs = np.array([row[0].points is not None and row[1].points is not None for row in curves]) if views >= 2 \
-        else np.zeros(count, dtype=bool)
+    pairs = np.array([sum(c.points is not None for c in row) >= 2 for row in curves])
     if pairs.all():
         x0 = _triangulated_seeds(camera, curves, model, prior, base_poses, options)[:, None]
     else:
         x0 = _grid_seeds(arm, target, camera, curves, base_poses)
-        if pairs.any():  # (frames that two views see: their triangulated seed, in every start)
-            x0[pairs] = _triangulated_seeds(camera, curves, model, prior, base_poses, options)[pairs, None]
+        if pairs.any():  # (frames that two views see: their triangulated seed first, the grid's beside it)
+            x0[pairs, 0] = _triangulated_seeds(camera, curves, model, prior, base_poses, options)[pairs]
     starts = x0.shape[1]
     repeat = lambda tree: jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), starts, axis=0), tree)  # noqa: E731
     solution = _solve(model, jnp.asarray(prior), repeat(frames), repeat(base_poses), jnp.asarray(
@@ -405,9 +417,9 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
 
 def _ambiguity(tips: np.ndarray, cost: np.ndarray, chosen: np.ndarray) -> np.ndarray:
     """The tip's spread ``(F, 3, 3)`` over the other seeds' solutions ``tips (F, S, 3)`` that fit nearly as well
-    (cost within ``AMBIGUOUS_COST_RATIO`` of the chosen one's): the mean of ``d d^T`` over their tips' offsets
-    ``d`` from the chosen tip. One view leaves discrete ambiguities (a shape and its mirror in depth) that no
-    local covariance sees; a frame whose seeds all agree gains nothing."""
+    (cost within ``AMBIGUOUS_COST_RATIO`` of the chosen one's): the mean of ``d d^T`` over those solutions' tip
+    offsets ``d`` from the chosen tip, the chosen one (``d = 0``) included. One view leaves discrete ambiguities
+    (a shape and its mirror in depth) that no local covariance sees; a frame whose seeds all agree gains nothing."""
     best_cost = np.take_along_axis(cost, chosen[:, None], axis=1)
     rival = (cost <= AMBIGUOUS_COST_RATIO * best_cost) & np.isfinite(cost)
     offsets = np.where(rival[..., None], tips - np.take_along_axis(tips, chosen[:, None, None], axis=1), 0.0)
@@ -423,7 +435,7 @@ def _stacked(rows: list[list[Curve]]) -> Curve:
 def _grid_seeds(arm, target: Basis, camera, curves: list[list[ViewCurve]], base_poses: np.ndarray) -> np.ndarray:
     """Per frame, the ``GRID_SEEDS`` constant strains of the search grid (``constant_strain_grid``) cheapest by
     the two-sided cost on coarse curves, lifted into ``target``: ``(F, GRID_SEEDS, n)``."""
-    coarse = _stacked([[curve_from_points(None if c.points is None else c.points[::CURVE_POINTS // GRID_CURVE_POINTS],
+    coarse = _stacked([[curve_from_points(c.points,
                                           c.tip_on_border, GRID_CURVE_POINTS) for c in row] for row in curves])
     constant = basis("pwc1", arm)
     model = make_model(arm, constant, camera, np.linspace(0.0, arm.length_mm, GRID_SAMPLES))
@@ -435,16 +447,19 @@ def _grid_seeds(arm, target: Basis, camera, curves: list[list[ViewCurve]], base_
 
 def _triangulated_seeds(camera: Rig, curves: list[list[ViewCurve]], model, prior: np.ndarray,
                         base_poses: np.ndarray, options: SolverOptions) -> np.ndarray:
-    """Per frame, coefficients ``(F, n)`` fitted to its first two views' triangulated centre line (zeros where a
-    view has none)."""
+    """Per frame, coefficients ``(F, n)`` fitted to the triangulated centre line of the first two views that have
+    one (zeros where fewer do)."""
     count, n = len(curves), model.basis.num_coefficients
     points = np.zeros((count, MASK_SAMPLES, 3))
     known = np.zeros((count, MASK_SAMPLES), dtype=bool)
     start = np.zeros((count, n))
     for frame, row in enumerate(curves):
-        if row[0].points is None or row[1].points is None:
+        seen = [v for v, c in enumerate(row) if c.points is not None][:2]
+        if len(seen) < 2:
             continue
-        curve = triangulated(camera, row[0].points, row[1].points)
+        curve = triangulated(camera, row[seen[0]].points, row[seen[1]].points, tuple(seen))
+        if len(curve) < 3:
+            continue
         s, strains, resampled = transported_strains(curve, base_poses[frame], model.arm.length_mm, MASK_SAMPLES)
         start[frame] = projected_coefficients(model.basis, s, strains)
         known[frame] = np.isfinite(resampled[:, 0])

@@ -51,9 +51,9 @@ _MESSAGES = {
     Status.NON_FINITE: "the residual or its Jacobian became non-finite",
     Status.UNDERDETERMINED: "too few observations, or a direction the data do not determine moves the tip",
     Status.HIGH_RESIDUAL: "converged numerically, but the reprojection RMS is above the acceptable fit",
-    Status.OUTLINE_UNEXPLAINED: "converged numerically, but the fitted shape leaves part of the mask's centre line "
-                                "or outline unexplained (more than 5 % of its points farther than 3 px, or of the "
-                                "shape's from it, in some view)",
+    Status.OUTLINE_UNEXPLAINED: "converged numerically, but the fitted shape leaves part of a mask's centre line "
+                                "unexplained: in some view, too many of its points lie off the shape (or of the "
+                                "shape's off it) beyond the tolerance",
 }
 
 
