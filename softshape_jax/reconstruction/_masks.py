@@ -346,12 +346,17 @@ def _rotation(vector: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * hat + (1.0 - np.cos(angle)) * hat @ hat
 
 
-def projected_coefficients(target: Basis, s: np.ndarray, strains: np.ndarray) -> np.ndarray:
+def projected_coefficients(target: Basis, s: np.ndarray, strains: np.ndarray, known: np.ndarray) -> np.ndarray:
     """Least-squares coefficients ``(n,)`` of ``target`` for strains ``(S, 3)`` at arc lengths ``s (S,)`` over
-    the piece each sample starts (a strain of ``transported_strains`` holds from its joint to the next)."""
-    middle = np.minimum(s + 0.5 * (s[1] - s[0]), target.length_mm)
-    phi = np.asarray(target.matrix(jnp.asarray(middle)))  # (S, 3, n)
-    design, values = phi.reshape(-1, phi.shape[-1]), strains.reshape(-1)
+    the piece each sample starts (a strain of ``transported_strains`` holds from its joint to the next), on the
+    pieces whose both ends the curve reaches (``known (S,)`` the samples it reaches)."""
+    pieces = known & np.roll(known, -1)
+    pieces[-1] = False
+    if not pieces.any():
+        return np.zeros(target.num_coefficients)
+    middle = np.minimum(s + 0.5 * (s[1] - s[0]), target.length_mm)[pieces]
+    phi = np.asarray(target.matrix(jnp.asarray(middle)))  # (S', 3, n)
+    design, values = phi.reshape(-1, phi.shape[-1]), strains[pieces].reshape(-1)
     ridge = 1e-9 * np.trace(design.T @ design) / design.shape[1]
     return np.linalg.solve(design.T @ design + ridge * np.eye(design.shape[1]), design.T @ values)
 
@@ -461,8 +466,8 @@ def _triangulated_seeds(camera: Rig, curves: list[list[ViewCurve]], model, prior
         if len(curve) < 3:
             continue
         s, strains, resampled = transported_strains(curve, base_poses[frame], model.arm.length_mm, MASK_SAMPLES)
-        start[frame] = projected_coefficients(model.basis, s, strains)
         known[frame] = np.isfinite(resampled[:, 0])
+        start[frame] = projected_coefficients(model.basis, s, strains, known[frame])
         points[frame] = np.nan_to_num(resampled)
     fitted = _solve_points(model, jnp.asarray(prior), points, known, base_poses, jnp.asarray(start), options,
                            jnp.asarray(50))
