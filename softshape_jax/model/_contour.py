@@ -83,8 +83,7 @@ def contour_pixels(model: ShapeModel, poses: jax.Array, markers: int) -> tuple[j
     arc lengths, the tip last. Each cross-section has the radius at its own arc length, the cap the tip's."""
     s_mm = model.s_mm
     sides = edge_points(model, poses[markers:-1], s_mm[markers:-1]).reshape(-1, 3)  # (2N, 3)
-    arm = model.arm
-    tip_radius = arm.radius_mm if arm.constant_radius else arm.radius_at(jnp.asarray(s_mm[-1], poses.dtype))
+    tip_radius = model.arm.section_radii(jnp.asarray(s_mm[-1], poses.dtype))
     points = jnp.concatenate([sides, _cap_points(poses[-1], tip_radius, model.camera)])
     return model.camera.project(points), model.camera.visible(points)
 

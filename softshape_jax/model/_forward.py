@@ -96,13 +96,11 @@ def edge_points(model: ShapeModel, poses: jax.Array, s_mm: jax.Array | None = No
 
 
 def _section_radii(arm: Arm, s_mm: jax.Array | None, dtype) -> float | jax.Array:
-    """The radius :func:`silhouette` takes for cross-sections at ``s_mm``: ``arm.radius_mm`` itself when constant
-    (the results bitwise those of a scalar radius), else the profile at ``s_mm``, in the poses' ``dtype``."""
-    if arm.constant_radius:
-        return arm.radius_mm
-    if s_mm is None:
+    """:meth:`Arm.section_radii` of cross-sections at ``s_mm``, in the poses' ``dtype`` (``s_mm`` may be None
+    only for a constant radius)."""
+    if s_mm is None and not arm.constant_radius:
         raise ValueError("the arm has a radius profile: give the cross-sections' arc lengths s_mm")
-    return arm.radius_at(jnp.asarray(s_mm, dtype))
+    return arm.section_radii(None if s_mm is None else jnp.asarray(s_mm, dtype))
 
 
 def num_views(model: ShapeModel) -> int:

@@ -32,7 +32,6 @@ from ._config import (
 from ._device import reconstruct_on_device
 from ._fit_prior import fit_prior
 from ._masks import (
-    MaskFrames,
     ViewCurve,
     checked_for_masks,
     curve_reports,
@@ -82,7 +81,7 @@ from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
 
 __all__ = ["COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX", "DEFAULT_STRAIN_PRIOR",
            "KERNELS", "MAX_STEPS", "MEMORY_FRACTION", "PRIOR_FORMAT", "BatchPolicy", "Estimate", "FrameSummary",
-           "InputPrior", "MaskFrames", "Problem", "ReconstructConfig", "Result", "Tracker", "ViewCurve",
+           "InputPrior", "Problem", "ReconstructConfig", "Result", "Tracker", "ViewCurve",
            "available_memory", "check_contour_cost", "check_memory", "check_prior", "checked_for_masks", "configured",
            "constant_strain_grid", "curve_reports", "fetched", "final_solve", "fit_input_prior", "fit_prior",
            "frame_inputs", "frame_priors", "grid_minima", "grid_pixels", "grid_search", "join_processes",

@@ -83,18 +83,6 @@ MIN_REGION_PX = 200
 """The smallest region (pixels) taken for the arm."""
 
 
-class MaskFrames(NamedTuple):
-    """A batch of frames as the centre-line residual sees it (traced).
-
-    Attributes:
-        curves: :class:`~softshape_jax.model.Curve` with leaves ``(F, V, ...)``.
-        base_pose: ``(F, 4, 4)`` camera-from-base (the first camera's).
-    """
-
-    curves: Curve
-    base_pose: jax.Array
-
-
 class ViewCurve(NamedTuple):
     """What one view of one frame gave (numpy): its centre line or None, and a note where it says something."""
 
@@ -104,13 +92,18 @@ class ViewCurve(NamedTuple):
     width_px: float = 0.0
 
 
+def _view_residuals(model, poses: jax.Array, curves: Curve) -> jax.Array:
+    """Every view's two-sided residuals ``(V R,)`` of the backbone ``poses (Q, 4, 4)`` against ``curves``
+    (leaves ``(V, ...)``)."""
+    pixels, visible = centre_line_pixels(model.camera, poses)
+    return jax.vmap(curve_residuals)(pixels, visible, curves).reshape(-1)
+
+
 def _residual(a: jax.Array, data) -> tuple[jax.Array, jax.Array]:
     """Every view's two-sided residuals and the strain prior's ``(V R + n,)``, and the tip position ``(3,)``."""
     model, prior, curves, base_pose = data
     poses = poses_single(model, a, base_pose)
-    pixels, visible = centre_line_pixels(model.camera, poses)
-    rows = jax.vmap(curve_residuals)(pixels, visible, curves).reshape(-1)
-    return jnp.concatenate([rows, prior @ a]), poses[-1, :3, 3]
+    return jnp.concatenate([_view_residuals(model, poses, curves), prior @ a]), poses[-1, :3, 3]
 
 
 def _points_residual(a: jax.Array, data) -> jax.Array:
@@ -139,8 +132,7 @@ def _grid_costs(model, grid, curves: Curve, base_pose) -> jax.Array:
     """Two-sided costs ``(F, G)`` of the constant strains ``grid (G, C)`` (``model`` constant-strain), for every
     frame's coarse curves ``(F, V, ...)``."""
     def cost(a, frame_curves, pose):
-        pixels, visible = centre_line_pixels(model.camera, poses_single(model, a, pose))
-        return jnp.sum(jax.vmap(curve_residuals)(pixels, visible, frame_curves) ** 2)
+        return jnp.sum(_view_residuals(model, poses_single(model, a, pose), frame_curves) ** 2)
 
     return jax.vmap(lambda c, p: jax.vmap(lambda a: cost(a, c, p))(grid))(curves, base_pose)
 
@@ -392,7 +384,7 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
     s = np.linspace(0.0, arm.length_mm, MASK_SAMPLES)
     model = make_model(arm, target, camera, s, integrator=config.integrator, steps=config.steps)
     prior = np.sqrt(config.strain_prior) * np.asarray(strain_prior_factor(target))
-    count, views = dataset.num_frames, len(dataset.views)
+    count = dataset.num_frames
     base_poses = np.broadcast_to(np.asarray(dataset.base_pose, np.float64), (count, 4, 4))
     frames = _stacked([[curve_from_points(c.points, c.tip_on_border, CURVE_POINTS, c.width_px) for c in row]
                        for row in curves])
@@ -414,7 +406,7 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
     chosen = np.argmin(cost, axis=1)
     pick = np.arange(count) * starts + chosen
     best_solution = jax.tree_util.tree_map(lambda x: np.asarray(x)[pick], solution)
-    summary = _summary(model, best_solution, frames, base_poses, views, config)
+    summary = _summary(model, best_solution, frames, base_poses, config)
     spread = _ambiguity(np.asarray(solution.outputs).reshape(count, starts, 3), cost, chosen)
     summary = summary._replace(tip_covariance=summary.tip_covariance + spread)
     return Result.from_summary(summary, base_poses, model)
@@ -498,8 +490,7 @@ def _curve_covariance(gauss_newton: np.ndarray, tip_jacobian: np.ndarray, frames
     return scale[:, None, None] * np.einsum("fai,fij,fbj->fab", tip_jacobian, inverse, tip_jacobian)
 
 
-def _summary(model, solution, frames: Curve, base_poses: np.ndarray, views: int, config: ReconstructConfig
-             ) -> FrameSummary:
+def _summary(model, solution, frames: Curve, base_poses: np.ndarray, config: ReconstructConfig) -> FrameSummary:
     """Per frame: tip pose, RMS over both directions, the Gauss-Newton tip covariance, and the status (with the
     unexplained-curve rule)."""
     a = np.asarray(solution.x)
