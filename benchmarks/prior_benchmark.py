@@ -1,4 +1,4 @@
-"""Fusing the actuation inputs (issue 13): occluded frames recovered by the pressures' prior.
+"""Fusing the actuation inputs: occluded frames recovered by the pressures' prior.
 
 Simulates a ``--grid`` x ``--grid`` BR2 set (pressures on a grid) and splits its frames like a chessboard: frames
 ``(i, j)`` with ``i + j`` even fit the prior (the grid's four corners among them, so every test frame's pressures

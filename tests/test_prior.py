@@ -1,4 +1,4 @@
-"""The actuation inputs' prior (issue 13): the fit against closed forms, the residual's gradient, the Gaussian
+"""The actuation inputs' prior: the fit against closed forms, the residual's gradient, the Gaussian
 posterior it makes, occluded frames it recovers, its refusals, compile counts and the command line's round trip."""
 
 import json
