@@ -23,18 +23,19 @@ from pathlib import Path
 from ._errors import InputError
 
 NOTES_SHOWN = 5
-"""Frames whose masks' notes `reconstruct --cost centreline` prints (the results file has every one)."""
+"""Frames whose masks' notes `reconstruct` prints when it fits masks alone (the results file has every one)."""
 
 
-def _fit_centre_lines(dataset, chosen, config, prior):
-    """``--cost centreline``: every view's centre line found (its notes printed, a few frames' worth), then
-    fitted; returns the result and each frame's report for the results file."""
+def _fit_masks(dataset, chosen, config, prior):
+    """``--cost centreline`` (or ``contour`` in several cameras): every view's centre line (and outline) found,
+    its notes printed (a few frames' worth), then fitted; returns the result and each frame's report for the
+    results file."""
     from .reconstruction import checked_for_masks, curve_reports, reconstruct_from_masks, view_curves
 
     if prior is not None:
-        raise InputError("--prior is not used with --cost centreline", key="prior")
+        raise InputError(f"--prior is not used with --cost {config.cost} from masks", key="prior")
     checked_for_masks(dataset, config)
-    curves = view_curves(dataset, progress=_interactive())
+    curves = view_curves(dataset, outlines=config.cost == "contour", progress=_interactive())
     reports = curve_reports(dataset, curves)
     noted = [(frame_id, report["note"]) for frame_id, report in zip(dataset.frame_ids, reports, strict=True)
              if report]
@@ -50,7 +51,7 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
 
     from .io import write_results
     from .model import basis as make_basis
-    from .reconstruction import check_contour_cost, needed_extraction, reconstruct
+    from .reconstruction import check_contour_cost, fits_masks, needed_extraction, reconstruct
 
     _check_output_file(out, dataset.input_files)
     if dataset.base_pose is None:
@@ -72,15 +73,16 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
     start = time.perf_counter()
     outlines = None
     overlaid = overlay is not None or (figures is not None and dataset.pictured.any())  # (they draw the outline)
-    extraction = None if args.cost == "centreline" else needed_extraction(
+    from_masks = fits_masks(dataset, config.cost)
+    extraction = None if from_masks else needed_extraction(
         dataset, outlines=args.cost != "markers" or overlaid, progress=_interactive())
     if extraction is not None:
         dataset = extraction.dataset
         _report_extraction(extraction)
         outlines = extraction.outlines
     reports = [frame.get("extraction") for frame in dataset.raw["frames"]]
-    if args.cost == "centreline":
-        result, reports = _fit_centre_lines(dataset, chosen, config, prior)
+    if from_masks:
+        result, reports = _fit_masks(dataset, chosen, config, prior)
     else:
         result = reconstruct(dataset, chosen, config, outlines=outlines if args.cost != "markers" else None,
                              prior=prior)

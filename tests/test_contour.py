@@ -3,11 +3,14 @@
 
 import dataclasses
 import json
+import shutil
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tube_rig
 from shared_data import SHARED, absent
 
 from softshape_jax.extraction import extract
@@ -33,18 +36,32 @@ def _circle(count: int, radius: float = 50.0, centre=(300.0, 200.0)) -> np.ndarr
 
 
 def test_contour_residual_is_the_distance_to_the_outline():
-    """Against the closed form: distance to a circle (up to the polyline's chord error), none to border parts."""
+    """Against the closed form: the distance to a circle (up to the polyline's chord error); with the offset free,
+    the signed distance less its median (the outline's uniform offset: a grown circle leaves points on the true one
+    unmoved); none to border parts."""
     rng = np.random.default_rng(3)
-    points = np.array([300.0, 200.0]) + rng.uniform(-90, 90, size=(200, 2))
+    angle, distance = rng.uniform(0.0, 2.0 * np.pi, 200), rng.uniform(40.0, 60.0, 200)
+    points = np.array([300.0, 200.0]) + distance[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=1)
     every = np.ones(200, dtype=bool)  # (200 points to compare, not the model's CONTOUR_POINTS)
-    outline = outline_from_points(_circle(2000), np.zeros(2000, dtype=bool), 400, 1.0)._replace(kept=every)
-    offsets = np.asarray(contour_residuals(jnp.asarray(points), jnp.ones(200, bool), outline)).reshape(-1, 2)
+    fixed = outline_from_points(_circle(2000), np.zeros(2000, bool), 400, 1.0)._replace(kept=every)
+    offsets = np.asarray(contour_residuals(jnp.asarray(points), jnp.ones(200, bool), fixed)).reshape(-1, 2)
     exact = np.abs(np.linalg.norm(points - [300.0, 200.0], axis=1) - 50.0)
     np.testing.assert_allclose(np.linalg.norm(offsets, axis=1), exact, atol=0.02)  # chord sag 50(1-cos(pi/400))
+    for radius in (50.0, 52.0):
+        outline = outline_from_points(_circle(2000, radius), np.zeros(2000, bool), 400, 1.0, offset_free=True
+                                      )._replace(kept=every)
+        offsets = np.asarray(contour_residuals(jnp.asarray(points), jnp.ones(200, bool), outline)).reshape(-1, 2)
+        signed = np.linalg.norm(points - [300.0, 200.0], axis=1) - radius  # (outwards positive)
+        exact = np.abs(signed - np.median(signed))
+        np.testing.assert_allclose(np.linalg.norm(offsets, axis=1), exact, atol=0.02)
+        on_true = _circle(200, 50.0)  # (the circle before it grew)
+        moved = np.asarray(contour_residuals(jnp.asarray(on_true), jnp.ones(200, bool), outline))
+        assert np.abs(moved).max() < 0.02
     # The right half of the circle lies on the image border: points nearest it now go to the left half.
     border = _circle(2000)[:, 0] > 300.0
-    cut = outline_from_points(_circle(2000), border, 400, 1.0)._replace(kept=every[:1])
-    far = np.asarray(contour_residuals(jnp.asarray([[360.0, 200.0]]), jnp.ones(1, bool), cut)).reshape(-1, 2)
+    cut = outline_from_points(_circle(2000), border, 400, 1.0)._replace(kept=every[:41])
+    near_and_far = np.vstack([_circle(80)[20:60], [[360.0, 200.0]]])  # (the left half, and a point right)
+    far = np.asarray(contour_residuals(jnp.asarray(near_and_far), jnp.ones(41, bool), cut)).reshape(-1, 2)[-1]
     assert np.linalg.norm(far) > 50.0
     # Invisible points and frames without an outline cost nothing.
     assert not np.any(contour_residuals(jnp.asarray(points), jnp.zeros(200, bool), outline))
@@ -137,3 +154,38 @@ def test_the_real_frame_from_its_mask_alone():
     # Measured 4.66 mm, with a reported 1-sigma depth uncertainty of 2.7 mm: the silhouette's width is what sets
     # the arm's depth here (pwc2 7.4, pwc3 4.7, cheb2 5.4 mm: other minima of the same flat depth valley).
     assert np.linalg.norm(np.asarray(result.tip_poses)[0, :3, 3] - tip) < 5.0
+
+
+@pytest.fixture(scope="module")
+def thick_arm(tmp_path_factory):
+    """The independent renderer's arm as thick for its length as a soft arm (7 mm radius, 190 mm), one view, five
+    markers with 0.5 px of noise: ray-cast masks with a flat tip, the same grown by 2 px (a segmentation's bias),
+    and with a round tip."""
+    root = tmp_path_factory.mktemp("thick")
+    options = dict(views=1, radius=7.0, markers_s_mm=(38.0, 76.0, 114.0, 152.0, 190.0), edge_noise_px=0.5, seed=11)
+    flat = tube_rig.write_tube_dataset(root / "flat", 16, cap="flat", **options)
+    grown = root / "grown"
+    shutil.copytree(flat, grown)
+    for path in (grown / "masks").glob("*.png"):
+        mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(str(path), cv2.dilate(mask, np.ones((3, 3), np.uint8), iterations=2))
+    return {"flat": flat, "grown": grown, "round": tube_rig.write_tube_dataset(root / "round", 16, cap="round",
+                                                                              **options)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["flat", "grown", "round"])
+def test_the_outline_never_overrides_the_markers(thick_arm, variant):
+    """On masks this package did not render, whatever the tip's shape or a 2 px segmentation bias, adding the
+    outline to five markers does not worsen ``pwc8``'s tip (mean over the frames both report), and reports as
+    many frames within 5 mm of the truth."""
+    folder = thick_arm[variant]
+    dataset = load_dataset(folder)
+    truth = np.array([frame["tip_mm"] for frame in json.loads((folder / "truth.json").read_text())["frames"]])
+    results = {cost: reconstruct(dataset, "pwc8", cost=cost) for cost in ("markers", "markers+contour")}
+    errors = {cost: np.linalg.norm(np.asarray(r.tip_poses)[:, :3, 3] - truth, axis=1) for cost, r in results.items()}
+    both = results["markers"].converged & results["markers+contour"].converged
+    assert both.sum() >= 12
+    assert errors["markers+contour"][both].mean() <= errors["markers"][both].mean() + 0.05, errors
+    good = {cost: int(np.sum(results[cost].converged & (errors[cost] < 5.0))) for cost in results}
+    assert good["markers+contour"] >= good["markers"], good

@@ -1,5 +1,6 @@
-"""Marker-free reconstruction from masks (``cost="centreline"``), checked against an independent renderer
-(``tests/tube_rig.py``: closed-form arcs, OpenCV's projection, its own rasterisers), closed forms and OpenCV."""
+"""Marker-free reconstruction from masks (``cost="centreline"``, and ``"contour"`` in two views), checked against
+an independent renderer (``tests/tube_rig.py``: closed-form arcs, OpenCV's projection, its own rasterisers),
+closed forms and OpenCV."""
 
 from __future__ import annotations
 
@@ -104,6 +105,42 @@ def test_two_views_of_independent_silhouettes_within_half_a_millimetre(silhouett
     errors = backbone_errors(result, silhouette_set)
     assert result.converged.sum() >= 3
     assert errors[result.converged].mean() <= 0.5 and errors[result.converged].max() <= 1.0
+
+
+def test_two_views_of_silhouettes_by_their_outlines_within_a_few_tenths(silhouette_set, tmp_path):
+    """``contour`` in two cameras fits the projected outline (both edges, the tip's cap) to each mask's outline,
+    both ways: on the independent silhouettes, and on the same masks grown by 2 px (a segmentation's bias), every
+    frame is reported converged within 0.3 mm mean and 0.6 mm max of the truth."""
+    grown = tmp_path / "grown"
+    shutil.copytree(silhouette_set, grown)
+    for path in (grown / "masks").glob("*.png"):
+        mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(str(path), cv2.dilate(mask, np.ones((3, 3), np.uint8), iterations=2))
+    for folder in (silhouette_set, grown):
+        result = ss.reconstruct(ss.load_dataset(folder), KNOTS, cost="contour")
+        errors = backbone_errors(result, folder)
+        assert result.converged.all(), result.status_names
+        assert errors.mean() <= 0.3 and errors.max() <= 0.6
+
+
+def test_an_outline_is_matched_both_ways():
+    """A model outline that covers half of a detected outline leaves the other half's points unexplained (the
+    data-to-model direction), and segments beside the image's border are not the arm's edge."""
+    square = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 10.0], [0.0, 10.0]])
+    corners = zip(square, np.roll(square, -1, 0), strict=True)
+    loop = np.concatenate([np.linspace(a, b, 50, endpoint=False) for a, b in corners])
+    border = loop[:, 0] >= 100.0  # (the image's right edge cuts the arm)
+    curve = ss.model.outline_curve(loop, border, 300)
+    points, segments = np.asarray(curve.points)[:200], np.asarray(curve.segments)[:200]
+    assert curve.valid.sum() == 200 and not curve.valid[200:].any() and not curve.segments[200:].any()
+    assert not (segments & (points[:, 0] >= 99.0)).any() and segments[points[:, 0] < 96.0].all()
+    assert np.allclose(np.asarray(curve.points)[200:], loop[0])  # (segment 199 closes the loop)
+    half = loop[loop[:, 0] <= 50.0]
+    half = half[np.argsort(np.arctan2(half[:, 1] - 5.0, 50.0 - half[:, 0]))]  # (one polyline round the left)
+    misfit = ss.model.curve_misfit(jnp.asarray(half), jnp.ones(len(half), bool), curve, closed=True)
+    to_model = np.linalg.norm(np.asarray(misfit.data_to_model), axis=1)[np.asarray(misfit.data_counted)]
+    assert np.abs(np.asarray(misfit.model_to_data)[np.asarray(misfit.model_counted)]).max() < 0.2  # (corners)
+    assert np.mean(to_model > 3.0) > 0.4 and to_model.max() == pytest.approx(50.0, abs=3.0)
 
 
 def test_views_of_different_frames_are_unexplained(line_set, tmp_path):

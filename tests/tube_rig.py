@@ -128,10 +128,10 @@ def backbone(kappas: np.ndarray, s: np.ndarray, base: np.ndarray | None = None) 
     return out
 
 
-def radius_at(s: np.ndarray, side: str = "mean") -> np.ndarray:
-    """The profile radius (mm) at arc lengths ``s``; at a step, ``side="before"`` / ``"after"`` picks the proximal
-    / distal value."""
-    knots = np.asarray(RADIUS_PROFILE)
+def radius_at(s: np.ndarray, side: str = "mean", radius=RADIUS_PROFILE) -> np.ndarray:
+    """The radius (mm) at arc lengths ``s`` of a profile (``[s_mm, r_mm]`` knots) or a constant ``radius``; at a
+    step, ``side="before"`` / ``"after"`` picks the proximal / distal value."""
+    knots = np.array([[0.0, radius], [LENGTH_MM, radius]]) if np.isscalar(radius) else np.asarray(radius, float)
     eps = {"before": -1e-9, "after": 1e-9, "mean": 0.0}[side] * LENGTH_MM
     return np.interp(np.clip(np.asarray(s, np.float64) + eps, 0.0, LENGTH_MM), knots[:, 0], knots[:, 1])
 
@@ -192,7 +192,8 @@ def _draw_shape(kind: str, total_rad: float, rng: np.random.Generator) -> np.nda
     return np.stack([np.zeros(3), curvature * np.cos(phis), curvature * np.sin(phis)], axis=1)
 
 
-def tube_shapes(count: int, rng: np.random.Generator, accept=None, max_tries: int = 500) -> np.ndarray:
+def tube_shapes(count: int, rng: np.random.Generator, accept=None, max_tries: int = 500, radius=RADIUS_PROFILE
+                ) -> np.ndarray:
     """``count`` per-section curvatures ``(count, 3, 3)`` (1/mm; rows the sections, columns twist, bend_y,
     bend_z), twist always 0.
 
@@ -211,7 +212,7 @@ def tube_shapes(count: int, rng: np.random.Generator, accept=None, max_tries: in
         for _ in range(max_tries):
             total = rng.uniform(np.pi + 0.05, MAX_BEND_RAD) if high else rng.uniform(0.5, np.pi)
             kappas = _draw_shape(kind, total, rng)
-            if not _touches_itself(kappas) and (accept is None or accept(kappas)):
+            if not _touches_itself(kappas, radius=radius) and (accept is None or accept(kappas)):
                 break
         else:
             raise RuntimeError(f"no acceptable {kind} shape in {max_tries} draws (frame {i})")
@@ -224,12 +225,13 @@ def bend_angle(kappas: np.ndarray) -> np.ndarray:
     return (np.linalg.norm(np.asarray(kappas), axis=-1) * SECTION_LENGTHS_MM).sum(axis=-1)
 
 
-def _touches_itself(kappas: np.ndarray, clearance_mm: float = 1.0) -> bool:
-    """Whether two parts of the tube more than 10 mm apart along it come closer than their radii + clearance."""
+def _touches_itself(kappas: np.ndarray, clearance_mm: float = 1.0, radius=RADIUS_PROFILE) -> bool:
+    """Whether two parts of the tube more than 10 mm (or four radii) apart along it come closer than their radii
+    + clearance."""
     s = dense_s(TRUTH_STEP_MM)
     p = backbone(kappas, s)[:, :3, 3]
-    r = radius_at(s)
-    far_along = np.abs(s[:, None] - s[None, :]) > 10.0
+    r = radius_at(s, radius=radius)
+    far_along = np.abs(s[:, None] - s[None, :]) > max(10.0, 4.0 * r.max())
     gap = np.linalg.norm(p[:, None] - p[None, :], axis=-1) - r[:, None] - r[None, :] - clearance_mm
     return bool(np.any(far_along & (gap < 0.0)))
 
@@ -515,11 +517,11 @@ def centreline_mask(poses_cam: np.ndarray, K: np.ndarray, dist: np.ndarray, size
 
 
 def fits_in_image(poses_cam: np.ndarray, s_mm: np.ndarray, camera: Camera, half_width_px: float | None = None,
-                  border_px: float = BORDER_PX) -> bool:
+                  border_px: float = BORDER_PX, radius=RADIUS_PROFILE) -> bool:
     """Whether the arm lies in front of ``camera`` and at least ``border_px`` inside its image: its projected
     backbone, widened by its image half-width (or ``half_width_px``, e.g. half a centre-line stroke)."""
     p = poses_cam[:, :3, 3]
-    r = radius_at(s_mm)
+    r = radius_at(s_mm, radius=radius)
     if np.any(p[:, 2] <= 5.0 * r + 1.0):
         return False
     half = image_radius_px(poses_cam, r, camera.K) * 1.2 if half_width_px is None else half_width_px
@@ -530,12 +532,36 @@ def fits_in_image(poses_cam: np.ndarray, s_mm: np.ndarray, camera: Camera, half_
                        & (uv[:, 1] >= margin) & (uv[:, 1] <= height - 1 - margin)))
 
 
+def marker_edges(poses_cam: np.ndarray, radius_mm: np.ndarray, K: np.ndarray, dist: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right edge pixels ``(M, 2)`` of circular cross-sections ``(M, 4, 4)`` (camera frame) of radii
+    ``(M,)``: the rim points ``x = p + r m`` (``m`` a unit vector normal to the tangent ``t``) whose viewing ray
+    grazes the tube, ``x . m = 0``, i.e. ``(p . n1) cos f + (p . n2) sin f = -r`` for ``m = cos f n1 + sin f n2``
+    (solved for ``f`` in closed form), projected by ``cv2.projectPoints``. Left is the one on the side of
+    ``-(p_perp x t)`` (the contract's ``u x t`` with the sign the other way), ``p_perp`` the part of ``p`` normal
+    to ``t``."""
+    left, right = [], []
+    for pose, r in zip(poses_cam, np.broadcast_to(radius_mm, len(poses_cam)), strict=True):
+        t, p = pose[:3, 0], pose[:3, 3]
+        n1, n2 = pose[:3, 1], pose[:3, 2]
+        a, b = p @ n1, p @ n2
+        middle, half = np.arctan2(b, a), np.arccos(np.clip(-r / np.hypot(a, b), -1.0, 1.0))
+        points = [p + r * (np.cos(f) * n1 + np.sin(f) * n2) for f in (middle - half, middle + half)]
+        p_perp = p - (p @ t) * t
+        side = np.cross(p_perp, t)
+        first_left = (points[0] - p) @ side < 0.0
+        left.append(points[0] if first_left else points[1])
+        right.append(points[1] if first_left else points[0])
+    return project(np.array(left), K, dist), project(np.array(right), K, dist)
+
+
 # --- datasets ------------------------------------------------------------------------------------------------
 
 
 def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouette", seed: int = 0, cap: str = "round",
                        views: int = 2, cameras: Sequence[Camera] | None = None, thickness_px: int = 40,
-                       supersample: int = 1, markers_s_mm: Sequence[float] = (LENGTH_MM,)) -> Path:
+                       supersample: int = 1, markers_s_mm: Sequence[float] = (LENGTH_MM,), radius=RADIUS_PROFILE,
+                       edge_noise_px: float | None = None) -> Path:
     """Write a ``softshape-dataset/1`` folder of ``count`` mask-only frames and its ``truth.json``.
 
     Layout: ``dataset.json``, ``truth.json``, ``masks/f000_cam0.png``, ... With ``views=2`` the dataset has
@@ -543,7 +569,9 @@ def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouett
     {mask}, cam1: {mask}}``; with ``views=1`` it has ``camera`` and ``base_pose`` at the top level (the first
     camera) and each frame its ``mask``. The arm is ``length_mm`` 190, ``radius_mm`` the profile knots
     ``RADIUS_PROFILE`` (for ``kind="centreline"`` too: the physical tube), ``strains`` ``["bend_y", "bend_z"]``.
-    The frames have no edge lists, so ``markers_s_mm`` (the loader needs at least one marker) is only nominal.
+    Without ``edge_noise_px`` the frames have no edge lists, so ``markers_s_mm`` (the loader needs at least one
+    marker) is only nominal; with it, each view has the markers' ``left_px`` and ``right_px``
+    (:func:`marker_edges`) with Gaussian noise of that many pixels in each coordinate (seeded by ``seed``).
 
     ``truth.json``: ``base_pose`` (the first camera's), ``base_poses`` (per camera id), ``cap``, ``kind`` and per
     frame ``id``, ``shape`` (C/J/S/3D), ``bend_deg``, ``kappas`` (3 x 3, per section), ``section_ends_mm``,
@@ -560,7 +588,10 @@ def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouett
         views: 2, or 1 for the first camera alone.
         cameras: the cameras (default :func:`two_cameras` ``()``).
         thickness_px, supersample: passed to the mask renderers.
-        markers_s_mm: the dataset's nominal markers.
+        markers_s_mm: the dataset's markers.
+        radius: the tube's radius, a number or ``[s_mm, r_mm]`` knots (default ``RADIUS_PROFILE``; e.g. 7 mm
+            for an arm as thick for its length as a soft arm).
+        edge_noise_px: with a number, the frames have marker edges, that noisy.
 
     Returns:
         The folder, as a ``Path``.
@@ -577,10 +608,11 @@ def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouett
     half = None if kind == "silhouette" else thickness_px / 2.0 + 1.0
 
     def accept(kappas):
-        return all(fits_in_image(backbone(kappas, check_s, camera.base_pose), check_s, camera, half)
+        return all(fits_in_image(backbone(kappas, check_s, camera.base_pose), check_s, camera, half, radius=radius)
                    for camera in cameras)
 
-    shapes = tube_shapes(count, np.random.default_rng(seed), accept)
+    rng = np.random.default_rng(seed)
+    shapes = tube_shapes(count, rng, accept, radius=radius)
     truth_s = dense_s(TRUTH_STEP_MM)
     strain_s = np.linspace(0.0, LENGTH_MM, 57)
     markers = np.asarray(markers_s_mm, np.float64)
@@ -591,7 +623,7 @@ def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouett
         for camera in cameras:
             poses = backbone(kappas, render_s, camera.base_pose)
             if kind == "silhouette":
-                mask = silhouette_mask(poses, render_s, camera.K, camera.dist, camera.size, cap=cap,
+                mask = silhouette_mask(poses, render_s, camera.K, camera.dist, camera.size, radius=radius, cap=cap,
                                        supersample=supersample)
             else:
                 mask = centreline_mask(poses, camera.K, camera.dist, camera.size, thickness_px)
@@ -599,6 +631,11 @@ def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouett
             if not cv2.imwrite(str(folder / name), mask):
                 raise OSError(f"could not write {folder / name}")
             seen[camera.id] = {"mask": name}
+            if edge_noise_px is not None:
+                at_markers = backbone(kappas, markers, camera.base_pose)
+                edges = marker_edges(at_markers, radius_at(markers, radius=radius), camera.K, camera.dist)
+                for key, pixels in zip(("left_px", "right_px"), edges, strict=True):
+                    seen[camera.id][key] = (pixels + rng.normal(0.0, edge_noise_px, pixels.shape)).tolist()
         frames.append({"id": frame_id, "views": seen} if views == 2 else {"id": frame_id, **seen[cameras[0].id]})
         first = cameras[0].base_pose
         truth_poses = backbone(kappas, truth_s, first)
@@ -612,7 +649,7 @@ def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouett
             "marker_poses": backbone(kappas, markers, first).tolist(),
             "strain_s_mm": strain_s.tolist(), "strain": kappas[section].tolist(),
         })
-    arm = {"length_mm": LENGTH_MM, "radius_mm": RADIUS_PROFILE, "strains": ["bend_y", "bend_z"]}
+    arm = {"length_mm": LENGTH_MM, "radius_mm": radius, "strains": ["bend_y", "bend_z"]}
     dataset: dict = {"format": "softshape-dataset/1", "arm": arm, "markers_s_mm": markers.tolist()}
     if views == 2:
         dataset["cameras"] = [{"id": camera.id, **camera.spec(), "base_pose": camera.base_pose.tolist()}
@@ -682,13 +719,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--thickness", type=int, default=40, help="centre-line stroke width, px")
     parser.add_argument("--supersample", type=int, default=1)
+    parser.add_argument("--radius", type=float, help="a constant tube radius, mm (default: the three tubes' profile)")
+    parser.add_argument("--markers", help="markers' arc lengths, mm, comma-separated (with --edge-noise)")
+    parser.add_argument("--edge-noise", type=float, help="write the markers' edges with this much noise, px")
     parser.add_argument("--preview", help="also draw the first frames' masks and true backbones to this PNG")
     parser.add_argument("--preview-frames", type=int, default=4, help="how many frames --preview draws")
     args = parser.parse_args(argv)
     print(f"closed-form arcs vs expm: max difference {self_check():.2e}")
     start = time.perf_counter()
     out = write_tube_dataset(args.out, args.count, kind=args.kind, seed=args.seed, cap=args.cap, views=args.views,
-                             thickness_px=args.thickness, supersample=args.supersample)
+                             thickness_px=args.thickness, supersample=args.supersample,
+                             radius=RADIUS_PROFILE if args.radius is None else args.radius,
+                             markers_s_mm=[float(m) for m in args.markers.split(",")] if args.markers else (LENGTH_MM,),
+                             edge_noise_px=args.edge_noise)
     elapsed = time.perf_counter() - start
     print(f"wrote {out}: {args.count} frames x {args.views} views in {elapsed:.2f} s "
           f"({elapsed / args.count:.3f} s per frame)")

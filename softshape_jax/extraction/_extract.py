@@ -13,7 +13,15 @@ from tqdm.auto import tqdm
 
 from .._errors import check_fields
 from ._markers import find_markers, no_markers
-from ._segment import grey_image, largest_or_nearest_region, on_border, outline, segment_arm, subpixel_outline
+from ._segment import (
+    Region,
+    grey_image,
+    largest_or_nearest_region,
+    on_border,
+    outline,
+    segment_arm,
+    subpixel_outline,
+)
 
 FRAME_STATUSES = ("ok", "no image", "unreadable image", "unreadable mask", "arm not found")
 """A frame's extraction status: ``ok`` (the arm was found; its markers may still be partly missing), or why not."""
@@ -95,15 +103,23 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
     if region is None:
         return FrameExtraction(*none, None, None, "arm not found", "")
     pixels = outline(region)
-    border = on_border(pixels, region.shape)
     # Sub-pixel: where the intensity crosses half-way across the edge; a given mask is the authority on where the
     # arm ends (the image's own edge there may be a shadow or the background's), so its boundary is taken.
-    loop = subpixel_outline(region.full() if mask is not None or grey is None else grey, pixels)
+    loop, border = region_outline(region, None if mask is not None else grey, pixels)
     if grey is None:
         return FrameExtraction(*none, loop, border, "ok", "a mask alone shows no markers")
     markers = find_markers(grey, region, pixels, loop, np.asarray(markers_s_mm, np.float64), arm.length_mm,
                            arm.radius_at, config.band_mm, base_px, config.min_band_px)
     return FrameExtraction(markers.edges, markers.found, loop, border, "ok", markers.note)
+
+
+def region_outline(region: Region, grey: np.ndarray | None = None, pixels: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The arm's outline: a closed sub-pixel loop ``(K, 2)`` around ``region`` (where the intensity of ``grey``,
+    default the region itself, crosses half-way across the edge) and which of its points lie on the image's border
+    ``(K,)`` (where the image cuts the arm, not its edge). ``pixels``: the region's boundary pixels, if known."""
+    pixels = outline(region) if pixels is None else pixels
+    return subpixel_outline(region.full() if grey is None else grey, pixels), on_border(pixels, region.shape)
 
 
 class Extraction(NamedTuple):

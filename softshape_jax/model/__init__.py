@@ -39,6 +39,8 @@ from ._curves import (
     curve_residuals,
     nearest_offsets,
     open_segments,
+    outline_curve,
+    outline_pixels,
 )
 from ._forward import (
     DEFAULT_STEPS,
@@ -65,12 +67,12 @@ from ._markers import (
 )
 from ._silhouette import silhouette
 
-__all__ = ["BASIS_FORMAT", "BR2", "CAP_SAMPLES", "CONTOUR_POINTS", "CONTOUR_SAMPLES", "CURVE_WEIGHT", "DEFAULT_STEPS",
-           "DICTIONARIES", "FAMILIES", "MAX_OUTLINE_POINTS", "STRAIN_NAMES", "TIP_WEIGHT", "Arm", "Basis",
-           "CoefficientPrior", "Curve", "CurveMisfit", "FrameData", "Outline", "Projection", "ShapeModel", "basis",
+__all__ = ["Arm", "BASIS_FORMAT", "BR2", "Basis", "CAP_SAMPLES", "CONTOUR_POINTS", "CONTOUR_SAMPLES", "CURVE_WEIGHT",
+           "CoefficientPrior", "Curve", "CurveMisfit", "DEFAULT_STEPS", "DICTIONARIES", "FAMILIES", "FrameData",
+           "MAX_OUTLINE_POINTS", "Outline", "Projection", "STRAIN_NAMES", "ShapeModel", "TIP_WEIGHT", "basis",
            "centre_line_pixels", "compared", "contour_pixels", "contour_residuals", "contour_s", "curve_from_points",
            "curve_misfit", "curve_residuals", "default_weights", "dictionary_functions", "dictionary_weights",
            "edge_pixels", "edge_points", "edge_residuals", "edge_residuals_from_poses", "edge_visible", "forward",
            "load_basis", "make_model", "nearest_offsets", "num_views", "observation_counts", "observation_residuals",
-           "open_segments", "outline_from_points", "pixels_single", "poses_single", "prior_residuals", "save_basis",
-           "silhouette", "split_basis_names", "trainable_basis"]
+           "open_segments", "outline_curve", "outline_from_points", "outline_pixels", "pixels_single", "poses_single",
+           "prior_residuals", "save_basis", "silhouette", "split_basis_names", "trainable_basis"]

@@ -41,12 +41,16 @@ class Outline(NamedTuple):
         sqrt_weight: ``()`` square root of each contour point's weight against a marker edge's.
         kept: ``(P,)`` bool, which of the model's ``CONTOUR_POINTS`` contour points are compared with the
             outline (all, until a fit finds some of them hidden: the arm behind its mount, an occluder).
+        offset_free: ``()`` bool, whether the outline's uniform offset is left out of the residual (where markers
+            set the arm's depth: :func:`contour_residuals`; the tip's cap is then not ``kept`` either, since the
+            arm may end flat or round), or its width is fitted as the arm's (the outline alone).
     """
 
     points: jax.Array
     valid: jax.Array
     sqrt_weight: jax.Array
     kept: jax.Array
+    offset_free: jax.Array
 
 
 def contour_s(length_mm: float) -> np.ndarray:
@@ -55,26 +59,34 @@ def contour_s(length_mm: float) -> np.ndarray:
 
 
 def outline_from_points(points: np.ndarray | None, on_border: np.ndarray | None, size: int,
-                        sqrt_weight: float) -> Outline:
+                        sqrt_weight: float, offset_free: bool = False) -> Outline:
     """An :class:`Outline` of ``size`` points (numpy) from a detected closed outline ``(K, 2)`` and which of its
     points lie on the image border ``(K,)``; None gives an outline with no valid segment."""
+    resampled, valid = resampled_loop(points, on_border, size)
+    kept = np.ones(CONTOUR_POINTS, dtype=bool)
+    if offset_free:  # (the tip may end flat or round, which the model does not know; markers place it)
+        kept[-CAP_SAMPLES:] = False
+    return Outline(resampled, valid, np.float64(sqrt_weight), kept, np.asarray(offset_free))
+
+
+def resampled_loop(points: np.ndarray | None, on_border: np.ndarray | None, size: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """A closed outline ``(K, 2)`` resampled evenly along its length to ``min(K, size)`` points, padded to
+    ``size`` (numpy): the points ``(size, 2)`` and which segments (point ``k`` to ``k + 1``, cyclically) are the
+    arm's edge ``(size,)``: not beside a point on the image's border (``on_border (K,)``), nor padding. None (or
+    fewer than 3 points) gives no valid segment."""
+    out, valid = np.zeros((size, 2)), np.zeros(size, dtype=bool)
     if points is None or len(points) < 3:
-        return Outline(np.zeros((size, 2)), np.zeros(size, dtype=bool), np.float64(sqrt_weight),
-                       np.ones(CONTOUR_POINTS, dtype=bool))
+        return out, valid
     closed = np.vstack([points, points[:1]])
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
     count = min(size, len(points))
     at = np.linspace(0.0, arc[-1], count, endpoint=False)
-    resampled = np.stack([np.interp(at, arc, closed[:, k]) for k in range(2)], axis=1)
-    border = np.concatenate([on_border, on_border[:1]]).astype(float)
-    cut = np.interp(at, arc, border) > 0  # a resampled point beside a border point
-    valid = ~cut & ~np.roll(cut, -1)
-    out_points, out_valid = np.zeros((size, 2)), np.zeros(size, dtype=bool)
-    out_points[:count], out_valid[:count] = resampled, valid
-    out_points[count:] = resampled[-1]
-    if count < size:
-        out_valid[count - 1] = False  # the padding does not close the loop: its last real segment goes nowhere
-    return Outline(out_points, out_valid, np.float64(sqrt_weight), np.ones(CONTOUR_POINTS, dtype=bool))
+    out[:count] = np.stack([np.interp(at, arc, closed[:, k]) for k in range(2)], axis=1)
+    out[count:] = out[0]  # (the padding repeats the first point: the last real segment closes the loop)
+    cut = np.interp(at, arc, np.concatenate([on_border, on_border[:1]]).astype(float)) > 0  # beside a border point
+    valid[:count] = ~cut & ~np.roll(cut, -1)
+    return out, valid
 
 
 def contour_pixels(model: ShapeModel, poses: jax.Array, markers: int) -> tuple[jax.Array, jax.Array]:
@@ -84,15 +96,15 @@ def contour_pixels(model: ShapeModel, poses: jax.Array, markers: int) -> tuple[j
     s_mm = model.s_mm
     sides = edge_points(model, poses[markers:-1], s_mm[markers:-1]).reshape(-1, 3)  # (2N, 3)
     tip_radius = model.arm.section_radii(jnp.asarray(s_mm[-1], poses.dtype))
-    points = jnp.concatenate([sides, _cap_points(poses[-1], tip_radius, model.camera)])
+    points = jnp.concatenate([sides, cap_points(poses[-1], tip_radius, model.camera)])
     return model.camera.project(points), model.camera.visible(points)
 
 
-def _cap_points(tip: jax.Array, radius_mm, camera) -> jax.Array:
-    """``CAP_SAMPLES`` points ``(C, 3)`` of the tip's rim, on the arc from one silhouette point to the other that
-    bounds the image: with the spec's ``t``, ``u``, ``d``, the rim is ``p + r (cos f (-u) + sin f (u x t))``,
-    the silhouette points at ``f = +-acos(r / d)``; of the two arcs between them, the one whose middle projects
-    farther from the body just behind the tip."""
+def cap_points(tip: jax.Array, radius_mm, camera) -> jax.Array:
+    """``CAP_SAMPLES`` points ``(C, 3)`` of the rim of the tip ``(4, 4)`` (camera frame), from the left silhouette
+    point to the right one along the arc that bounds the image: with the spec's ``t``, ``u``, ``d``, the rim is
+    ``p + r (cos f (-u) + sin f (u x t))``, the silhouette points at ``f = +-acos(r / d)``; of the two arcs
+    between them, the one whose middle projects farther from the body just behind the tip."""
     rot, p = tip[:3, :3], tip[:3, 3]
     t = rot[:, 0]
     p_perp = p - jnp.dot(p, t) * t
@@ -104,7 +116,8 @@ def _cap_points(tip: jax.Array, radius_mm, camera) -> jax.Array:
     near_middle, far_middle = camera.project(p - radius_mm * u), camera.project(p + radius_mm * u)
     near = jnp.sum((near_middle - body) ** 2) >= jnp.sum((far_middle - body) ** 2)
     fraction = jnp.linspace(-1.0, 1.0, CAP_SAMPLES, dtype=tip.dtype)
-    angle = jnp.where(near, half * fraction, jnp.pi + (jnp.pi - half) * fraction)
+    # From the left silhouette point (f = -half) to the right one (f = +half), either way round.
+    angle = jnp.where(near, half * fraction, jnp.pi - (jnp.pi - half) * fraction)
     return p + radius_mm * (jnp.cos(angle)[:, None] * (-u) + jnp.sin(angle)[:, None] * side)
 
 
@@ -115,7 +128,17 @@ def compared(visible: jax.Array, outline: Outline) -> jax.Array:
 
 def contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Outline) -> jax.Array:
     """Weighted offsets ``(2 P,)`` of the model's contour points ``(P, 2)`` from the nearest valid outline
-    segment; 0 for points not visible or where the outline has no valid segment."""
+    segment, less the outline's uniform offset where it is ``offset_free``; 0 for points not visible or where the
+    outline has no valid segment.
+
+    The uniform offset is the median, over the compared points, of their signed distances along the outline's
+    outward normal (differentiable: the median point's own distance). A mask grown or shrunk by a pixel or two (a
+    segmentation's bias) moves every outline point alike, and read as the arm's width it moves the arm in depth:
+    by 3 % of its distance for 2 px of a 60 px wide arm. Beside markers, which set the depth, the outline then
+    sets where the arm lies in the image and how it turns, not how far it is (measured on the independent
+    renderer's thick arm, one view, five markers, masks grown by 2 px: ``pwc8``'s mean tip error 2.29 mm on the
+    markers, 8.14 mm with the outline's width fitted, 2.36 mm with its offset left free). Alone, the outline's
+    width is the only depth cue in one view, and is fitted."""
     a = outline.points
     b = jnp.roll(outline.points, -1, axis=0)
     edge = b - a
@@ -126,4 +149,12 @@ def contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Outline) -
     distance_sq = jnp.where(outline.valid[None], jnp.sum((pixels[:, None, :] - closest) ** 2, axis=-1), jnp.inf)
     nearest = jnp.argmin(distance_sq, axis=1)
     offset = pixels - jnp.take_along_axis(closest, nearest[:, None, None], axis=1)[:, 0]
-    return (outline.sqrt_weight * jnp.where(compared(visible, outline)[:, None], offset, 0.0)).reshape(-1)
+    # The outward normal of the nearest segment: the loop's turning sense from its signed area (shoelace).
+    area = jnp.sum(jnp.where(outline.valid, a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1], 0.0))
+    direction = edge[nearest] / jnp.sqrt(safe[nearest])[:, None]
+    normal = jnp.sign(jnp.where(area != 0.0, area, 1.0)) * jnp.stack([direction[:, 1], -direction[:, 0]], axis=1)
+    counted = compared(visible, outline)
+    signed = jnp.where(counted, jnp.sum(offset * normal, axis=1), jnp.nan)
+    uniform = jnp.where(outline.offset_free, jnp.nan_to_num(jnp.nanmedian(signed)), 0.0)
+    offset = offset - uniform * normal
+    return (outline.sqrt_weight * jnp.where(counted[:, None], offset, 0.0)).reshape(-1)

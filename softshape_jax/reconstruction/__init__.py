@@ -64,7 +64,14 @@ from ._problem import (
     objective_residual,
     strain_prior_factor,
 )
-from ._reconstruct import check_contour_cost, needed_extraction, reconstruct, solve_frames, with_extraction
+from ._reconstruct import (
+    check_contour_cost,
+    fits_masks,
+    needed_extraction,
+    reconstruct,
+    solve_frames,
+    with_extraction,
+)
 from ._result import Result
 from ._seeding import (
     grid_minima,
@@ -83,8 +90,8 @@ __all__ = ["COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_
            "KERNELS", "MAX_STEPS", "MEMORY_FRACTION", "PRIOR_FORMAT", "BatchPolicy", "Estimate", "FrameSummary",
            "InputPrior", "Problem", "ReconstructConfig", "Result", "Tracker", "ViewCurve",
            "available_memory", "check_contour_cost", "check_memory", "check_prior", "checked_for_masks", "configured",
-           "constant_strain_grid", "curve_reports", "fetched", "final_solve", "fit_input_prior", "fit_prior",
-           "frame_inputs", "frame_priors", "grid_minima", "grid_pixels", "grid_search", "join_processes",
+           "constant_strain_grid", "curve_reports", "fetched", "fits_masks", "final_solve", "fit_input_prior",
+           "fit_prior", "frame_inputs", "frame_priors", "grid_minima", "grid_pixels", "grid_search", "join_processes",
            "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate", "needed_extraction",
            "objective_and_tip", "objective_residual", "placed", "predict", "predict_frames", "reconstruct",
            "reconstruct_from_masks", "reconstruct_on_device", "reconstruct_sequence", "rig_grid_pixels", "save_prior",

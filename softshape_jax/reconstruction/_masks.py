@@ -1,8 +1,10 @@
-"""Marker-free reconstruction from masks (``cost="centreline"``), in one view or several.
+"""Marker-free reconstruction from masks, in one view or several: ``cost="centreline"``, and ``cost="contour"``
+in several views.
 
 Per frame and camera the mask (or, without one, the arm segmented from the image) gives an ordered centre line
-(:func:`~softshape_jax.extraction.centre_line`); the solver fits the projected backbone to every view's centre
-line, both ways (:mod:`softshape_jax.model` ``curve_residuals``).
+(:func:`~softshape_jax.extraction.centre_line`) and, for the contour, its outline; the solver fits the projected
+backbone to every view's centre line, or the projected outline (both silhouette edges, the tip's cap) to every
+view's outline, both ways (:mod:`softshape_jax.model` ``curve_residuals``). The centre line seeds both.
 
 Seeds (solved to convergence, the cheapest kept):
 
@@ -18,12 +20,14 @@ Seeds (solved to convergence, the cheapest kept):
 
 A frame is judged by both directions' unweighted distances: where more than ``UNEXPLAINED_SHARE`` of a view's
 detected points lie farther than ``UNEXPLAINED_PX`` from the fitted shape, or as large a share of the shape's
-visible points from the detected curve (``UNEXPLAINED_WIDTH`` of the band's width where that is more), the frame
-is ``OUTLINE_UNEXPLAINED``, never converged.
+visible points from the detected curve (for a centre line, ``UNEXPLAINED_WIDTH`` of the band's width where that
+is more; for an outline, ``UNEXPLAINED_PX`` beyond the view's median distance, up to twice it), the frame is
+``OUTLINE_UNEXPLAINED``, never converged.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import cv2
@@ -35,7 +39,7 @@ from tqdm.auto import tqdm
 from .._cache import persistent_jit
 from .._errors import InputError
 from ..camera import Rig
-from ..extraction import centre_line, largest_or_nearest_region, read_image, segment_arm
+from ..extraction import centre_line, largest_or_nearest_region, read_image, region_outline, segment_arm
 from ..model import (
     CURVE_WEIGHT,
     Basis,
@@ -46,6 +50,8 @@ from ..model import (
     curve_misfit,
     curve_residuals,
     make_model,
+    outline_curve,
+    outline_pixels,
     poses_single,
 )
 from ..solve import SolverOptions, Status, converged, levenberg_marquardt_batch
@@ -58,6 +64,8 @@ MASK_SAMPLES = 48
 """Arc lengths (evenly over ``[0, L]``) at which the backbone is projected and compared with the centre lines."""
 CURVE_POINTS = 100
 """Points of each view's centre line."""
+OUTLINE_POINTS = 400
+"""Points of each view's outline (both sides of the arm: twice the centre line's)."""
 GRID_SEEDS = 3
 """Constant-strain seeds per frame (the grid's cheapest by the two-sided cost)."""
 GRID_CURVE_POINTS = 40
@@ -66,7 +74,9 @@ GRID_SAMPLES = 16
 """Backbone points the grid search's cost projects."""
 UNEXPLAINED_PX = 3.0
 """A detected point (or a visible model point) farther than this from the other curve, and farther than
-``UNEXPLAINED_WIDTH`` of the mask's width, is unexplained."""
+``UNEXPLAINED_WIDTH`` of the mask's width, is unexplained; for an outline, farther than this beyond the view's
+median distance (up to as much again: a mask grown or shrunk by a pixel or two, as a segmentation network's bias,
+is explained)."""
 UNEXPLAINED_WIDTH = 0.25
 """The share of the mask's mean width within which a point is explained: where the projected backbone turns more
 tightly than the band's half-width, the band's skeleton cuts the corner (measured on 40 px strokes of the
@@ -79,31 +89,41 @@ widens the reported covariance (:func:`_ambiguity`)."""
 SKELETON_SIGMA = 0.125
 """How well a band's skeleton places its centre line, as a share of the band's width (one standard deviation):
 half the unexplained tolerance ``UNEXPLAINED_WIDTH``."""
+OUTLINE_SIGMA_PX = 0.5
+"""How well a mask's outline places the arm's edge (one standard deviation, pixels): a segmentation's bias of a
+pixel or two is the unexplained tolerance's half."""
 MIN_REGION_PX = 200
 """The smallest region (pixels) taken for the arm."""
 
 
 class ViewCurve(NamedTuple):
-    """What one view of one frame gave (numpy): its centre line or None, and a note where it says something."""
+    """What one view of one frame gave (numpy): its centre line or None, and a note where it says something;
+    asked for, its outline ``(K, 2)`` and which of its points lie on the image's border ``(K,)``."""
 
     points: np.ndarray | None
     tip_on_border: bool
     note: str
     width_px: float = 0.0
+    outline: tuple[np.ndarray, np.ndarray] | None = None
 
 
-def _view_residuals(model, poses: jax.Array, curves: Curve) -> jax.Array:
+def _projected(model, poses: jax.Array, closed: bool) -> tuple[jax.Array, jax.Array]:
+    """Every view's projected outline (``closed``) or centre line: pixels ``(V, P, 2)``, visible ``(V, P)``."""
+    return outline_pixels(model, poses) if closed else centre_line_pixels(model.camera, poses)
+
+
+def _view_residuals(model, poses: jax.Array, curves: Curve, closed: bool = False) -> jax.Array:
     """Every view's two-sided residuals ``(V R,)`` of the backbone ``poses (Q, 4, 4)`` against ``curves``
-    (leaves ``(V, ...)``)."""
-    pixels, visible = centre_line_pixels(model.camera, poses)
-    return jax.vmap(curve_residuals)(pixels, visible, curves).reshape(-1)
+    (leaves ``(V, ...)``): centre lines, or (``closed``) outlines."""
+    pixels, visible = _projected(model, poses, closed)
+    return jax.vmap(lambda p, v, c: curve_residuals(p, v, c, closed))(pixels, visible, curves).reshape(-1)
 
 
-def _residual(a: jax.Array, data) -> tuple[jax.Array, jax.Array]:
+def _residual(a: jax.Array, data, closed: bool = False) -> tuple[jax.Array, jax.Array]:
     """Every view's two-sided residuals and the strain prior's ``(V R + n,)``, and the tip position ``(3,)``."""
     model, prior, curves, base_pose = data
     poses = poses_single(model, a, base_pose)
-    return jnp.concatenate([_view_residuals(model, poses, curves), prior @ a]), poses[-1, :3, 3]
+    return jnp.concatenate([_view_residuals(model, poses, curves, closed), prior @ a]), poses[-1, :3, 3]
 
 
 def _points_residual(a: jax.Array, data) -> jax.Array:
@@ -114,9 +134,10 @@ def _points_residual(a: jax.Array, data) -> jax.Array:
     return jnp.concatenate([jnp.where(known[:, None], poses[:, :3, 3] - points, 0.0).reshape(-1), prior @ a])
 
 
-@persistent_jit
-def _solve(model, prior, curves: Curve, base_pose, x0, options, max_iterations):
-    return levenberg_marquardt_batch(_residual, x0, (model, prior, curves, base_pose), options,
+@persistent_jit(static_argnames=("closed",))
+def _solve(model, prior, curves: Curve, base_pose, x0, options, max_iterations, closed: bool):
+    return levenberg_marquardt_batch(functools.partial(_residual, closed=closed), x0,
+                                     (model, prior, curves, base_pose), options,
                                      data_axes=(None, None, 0, 0), max_iterations=max_iterations,
                                      with_outputs=True)
 
@@ -137,24 +158,30 @@ def _grid_costs(model, grid, curves: Curve, base_pose) -> jax.Array:
     return jax.vmap(lambda c, p: jax.vmap(lambda a: cost(a, c, p))(grid))(curves, base_pose)
 
 
-@persistent_jit
-def _misfits(model, curves: Curve, base_pose, coefficients):
+@persistent_jit(static_argnames=("closed",))
+def _misfits(model, curves: Curve, base_pose, coefficients, closed: bool):
     """Per frame: the unexplained shares of both directions ``(F, V)`` twice, the RMS distance ``(F,)`` over
     both, how many distances count ``(F,)``, and the tip pose ``(F, 4, 4)``."""
     def one(a, frame_curves, pose):
         poses = poses_single(model, a, pose)
-        pixels, visible = centre_line_pixels(model.camera, poses)
-        misfit = jax.vmap(curve_misfit)(pixels, visible, frame_curves)
+        pixels, visible = _projected(model, poses, closed)
+        misfit = jax.vmap(lambda p, v, c: curve_misfit(p, v, c, closed))(pixels, visible, frame_curves)
         to_data = jnp.linalg.norm(misfit.model_to_data, axis=-1)
         to_model = jnp.linalg.norm(misfit.data_to_model, axis=-1)
 
-        tolerance = jnp.maximum(UNEXPLAINED_PX, UNEXPLAINED_WIDTH * frame_curves.width_px)[:, None]
+        if closed:  # (an outline does not cut the corners a skeleton does; it may be grown or shrunk alike)
+            both = jnp.concatenate([jnp.where(misfit.model_counted, to_data, jnp.nan),
+                                    jnp.where(misfit.data_counted, to_model, jnp.nan)], axis=-1)
+            bias = jnp.nan_to_num(jnp.nanmedian(both, axis=-1))
+            tolerance = (UNEXPLAINED_PX + jnp.minimum(bias, UNEXPLAINED_PX))[:, None]
+        else:
+            tolerance = jnp.maximum(UNEXPLAINED_PX, UNEXPLAINED_WIDTH * frame_curves.width_px)[:, None]
 
         def share(distance, counted):
             return jnp.sum(counted & (distance > tolerance), axis=-1) / jnp.maximum(jnp.sum(counted, -1), 1)
 
         # A view whose curve no visible part of the shape reaches is wholly unexplained.
-        lost = jnp.any(frame_curves.valid, axis=-1) & ~jnp.any(misfit.data_counted, axis=-1)
+        lost = jnp.any(frame_curves.segments, axis=-1) & ~jnp.any(misfit.data_counted, axis=-1)
         squares = jnp.sum(jnp.where(misfit.model_counted, to_data**2, 0.0)) + jnp.sum(
             jnp.where(misfit.data_counted, to_model**2, 0.0))
         count = jnp.sum(misfit.model_counted) + jnp.sum(misfit.data_counted)
@@ -164,8 +191,9 @@ def _misfits(model, curves: Curve, base_pose, coefficients):
     return jax.vmap(one)(coefficients, curves, base_pose)
 
 
-def view_curves(dataset: Any, *, progress: bool = False) -> list[list[ViewCurve]]:
-    """Per frame, per camera, the centre line of its mask (else of the arm segmented from its image).
+def view_curves(dataset: Any, *, outlines: bool = False, progress: bool = False) -> list[list[ViewCurve]]:
+    """Per frame, per camera, the centre line of its mask (else of the arm segmented from its image), and with
+    ``outlines`` its outline.
 
     A mask or image whose size is not its camera's is refused (``InputError`` naming the file, the frame and the
     key) before anything is solved; an unreadable file, an empty mask or an arm not found leaves that view
@@ -173,7 +201,7 @@ def view_curves(dataset: Any, *, progress: bool = False) -> list[list[ViewCurve]
     """
     found = []
     for frame in tqdm(range(dataset.num_frames), desc="centre lines", unit="frame", disable=not progress):
-        found.append([_view_curve(dataset, view, frame) for view in dataset.views])
+        found.append([_view_curve(dataset, view, frame, outlines) for view in dataset.views])
     return found
 
 
@@ -187,7 +215,7 @@ def curve_reports(dataset: Any, curves: list[list[ViewCurve]]) -> list[dict | No
     return reports
 
 
-def _view_curve(dataset: Any, view, frame: int) -> ViewCurve:
+def _view_curve(dataset: Any, view, frame: int, outlines: bool) -> ViewCurve:
     """One view's :class:`ViewCurve` in one frame."""
     mask_path, image_path = view.masks[frame], view.images[frame]
     path = mask_path if mask_path is not None else image_path
@@ -224,7 +252,8 @@ def _view_curve(dataset: Any, view, frame: int) -> ViewCurve:
         notes.append("the arm leaves the image: the part in view is fitted")
     if line.end_points > 2:
         notes.append(f"the centre line branches ({line.end_points} ends): its longest path is fitted")
-    return ViewCurve(line.points, bool(line.on_border[1]), "; ".join(notes), line.width_px)
+    return ViewCurve(line.points, bool(line.on_border[1]), "; ".join(notes), line.width_px,
+                     region_outline(region) if outlines else None)
 
 
 def _view_rays(camera, view: int, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -359,26 +388,30 @@ def checked_for_masks(dataset: Any, config: ReconstructConfig) -> Any:
     settings it does not solve with (a robust loss, float32)."""
     for name, default in (("loss", "linear"), ("dtype", "float64")):
         if getattr(config, name) != default:
-            raise InputError(f"cost 'centreline' is solved with {name} {default!r}, not {getattr(config, name)!r}",
-                             key=name)
+            raise InputError(f"cost {config.cost!r} from masks is solved with {name} {default!r}, not "
+                             f"{getattr(config, name)!r}", key=name)
     if dataset.base_pose is None:
-        raise InputError("the centre-line cost needs the base pose (calibrate it first: softshape calibrate)",
+        raise InputError(f"cost {config.cost!r} from masks needs the base pose (calibrate it first: softshape "
+                         f"calibrate)",
                          file=str(dataset.file), key="base_pose")
     return dataset_rig(dataset) if dataset.camera_id is not None else dataset.camera
 
 
 def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: ReconstructConfig,
                            curves: list[list[ViewCurve]] | None = None) -> Result:
-    """Reconstruct every frame of ``dataset`` from its masks' centre lines (see the module docstring).
+    """Reconstruct every frame of ``dataset`` from its masks' centre lines, or (``config.cost == "contour"``)
+    their outlines (see the module docstring).
 
     Args:
         dataset: a :class:`~softshape_jax.io.Dataset` with masks (or images) in one camera or several.
         basis_: a basis name or :class:`Basis`.
-        config: the settings (``loss``, ``strain_prior``, ``max_iterations``, solver tolerances).
-        curves: every frame's :func:`view_curves` (default: found here).
+        config: the settings (``cost``, ``strain_prior``, ``max_iterations``, solver tolerances).
+        curves: every frame's :func:`view_curves` (default: found here; with outlines for the contour).
     """
     camera = checked_for_masks(dataset, config)
-    curves = view_curves(dataset, progress=config.progress) if curves is None else curves
+    closed = config.cost == "contour"
+    if curves is None:
+        curves = view_curves(dataset, outlines=closed, progress=config.progress)
     arm = dataset.arm
     target = basis_ if isinstance(basis_, Basis) else basis(basis_, arm)
     s = np.linspace(0.0, arm.length_mm, MASK_SAMPLES)
@@ -386,8 +419,12 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
     prior = np.sqrt(config.strain_prior) * np.asarray(strain_prior_factor(target))
     count = dataset.num_frames
     base_poses = np.broadcast_to(np.asarray(dataset.base_pose, np.float64), (count, 4, 4))
-    frames = _stacked([[curve_from_points(c.points, c.tip_on_border, CURVE_POINTS, c.width_px) for c in row]
-                       for row in curves])
+    if closed:
+        frames = _stacked([[outline_curve(*(c.outline or (None, None)), OUTLINE_POINTS, c.width_px) for c in row]
+                           for row in curves])
+    else:
+        frames = _stacked([[curve_from_points(c.points, c.tip_on_border, CURVE_POINTS, c.width_px) for c in row]
+                           for row in curves])
     options = config.solver_options()
 
     pairs = np.array([sum(c.points is not None for c in row) >= 2 for row in curves])
@@ -400,13 +437,13 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
     starts = x0.shape[1]
     repeat = lambda tree: jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), starts, axis=0), tree)  # noqa: E731
     solution = _solve(model, jnp.asarray(prior), repeat(frames), repeat(base_poses), jnp.asarray(
-        x0.reshape(-1, x0.shape[-1])), options, jnp.asarray(config.max_iterations))
+        x0.reshape(-1, x0.shape[-1])), options, jnp.asarray(config.max_iterations), closed=closed)
     cost = np.asarray(solution.cost).reshape(count, starts)
     cost = np.where(np.isfinite(cost), cost, np.inf)
     chosen = np.argmin(cost, axis=1)
     pick = np.arange(count) * starts + chosen
     best_solution = jax.tree_util.tree_map(lambda x: np.asarray(x)[pick], solution)
-    summary = _summary(model, best_solution, frames, base_poses, config)
+    summary = _summary(model, best_solution, frames, base_poses, config, closed)
     spread = _ambiguity(np.asarray(solution.outputs).reshape(count, starts, 3), cost, chosen)
     summary = summary._replace(tip_covariance=summary.tip_covariance + spread)
     return Result.from_summary(summary, base_poses, model)
@@ -466,40 +503,44 @@ def _triangulated_seeds(camera: Rig, curves: list[list[ViewCurve]], model, prior
     return np.where(known.any(axis=1)[:, None], np.asarray(fitted.x), 0.0)
 
 
-def _curve_covariance(gauss_newton: np.ndarray, tip_jacobian: np.ndarray, frames: Curve, rms: np.ndarray
-                      ) -> np.ndarray:
-    """The tip's covariance ``(F, 3, 3)`` (mm^2) for a centre line known to ``sigma`` per independent stretch.
+def _curve_covariance(gauss_newton: np.ndarray, tip_jacobian: np.ndarray, frames: Curve, rms: np.ndarray,
+                      closed: bool) -> np.ndarray:
+    """The tip's covariance ``(F, 3, 3)`` (mm^2) for a centre line (or ``closed`` outline) known to ``sigma`` per
+    independent stretch.
 
-    A centre line's points are not independent: a band's skeleton errs alike over about its width, so each view
-    counts ``length / width`` independent points (its polyline's length over the band's width), and each knows
-    its place to ``sigma = max(RMS, SKELETON_SIGMA x width)`` (the skeleton's bias where the band turns, which
-    the residuals of a good fit do not show). The Gauss-Newton matrix ``A`` of the weighted residuals carries
+    A detected curve's points are not independent: a band's skeleton (or a mask's edge) errs alike over about the
+    band's width, so each view counts ``length / width`` independent points (its polyline's length over the
+    band's width), and each knows its place to ``sigma = max(RMS, SKELETON_SIGMA x width)`` for a centre line (the
+    skeleton's bias where the band turns, which the residuals of a good fit do not show), ``max(RMS,
+    OUTLINE_SIGMA_PX)`` for an outline. The Gauss-Newton matrix ``A`` of the weighted residuals carries
     ``2 CURVE_WEIGHT`` per view, so ``Sigma_a = sigma^2 (2 V CURVE_WEIGHT / N_eff) A^+``.
     """
     points = np.asarray(frames.points)
-    valid = np.asarray(frames.valid)
-    steps = np.linalg.norm(np.diff(points, axis=2), axis=-1) * (valid[..., 1:] & valid[..., :-1])
+    segments = np.asarray(frames.segments)
+    steps = np.linalg.norm(np.roll(points, -1, axis=2) - points, axis=-1) * segments
     width = np.maximum(np.asarray(frames.width_px), 1.0)
-    seen = valid.any(axis=-1)
+    seen = segments.any(axis=-1)
     independent = np.maximum(np.sum(np.where(seen, steps.sum(axis=-1) / width, 0.0), axis=1), 1.0)
     weight = 2.0 * CURVE_WEIGHT * np.maximum(seen.sum(axis=1), 1)
     mean_width = np.sum(np.where(seen, width, 0.0), axis=1) / np.maximum(seen.sum(axis=1), 1)
-    sigma_sq = np.maximum(np.nan_to_num(rms) ** 2, (SKELETON_SIGMA * mean_width) ** 2)
+    floor = np.full_like(mean_width, OUTLINE_SIGMA_PX) if closed else SKELETON_SIGMA * mean_width
+    sigma_sq = np.maximum(np.nan_to_num(rms) ** 2, floor**2)
     scale = sigma_sq * weight / independent
     inverse = np.linalg.pinv(gauss_newton)
     return scale[:, None, None] * np.einsum("fai,fij,fbj->fab", tip_jacobian, inverse, tip_jacobian)
 
 
-def _summary(model, solution, frames: Curve, base_poses: np.ndarray, config: ReconstructConfig) -> FrameSummary:
+def _summary(model, solution, frames: Curve, base_poses: np.ndarray, config: ReconstructConfig, closed: bool
+             ) -> FrameSummary:
     """Per frame: tip pose, RMS over both directions, the Gauss-Newton tip covariance, and the status (with the
     unexplained-curve rule)."""
     a = np.asarray(solution.x)
     to_data, to_model, rms, count, tip_poses = map(np.asarray, _misfits(model, frames, jnp.asarray(base_poses),
-                                                                        jnp.asarray(a)))
+                                                                        jnp.asarray(a), closed=closed))
     jac, tip_jac = np.asarray(solution.jacobian), np.asarray(solution.outputs_jacobian)
     n = a.shape[1]
     gauss_newton = np.einsum("fmi,fmj->fij", jac, jac)
-    tip_cov = _curve_covariance(gauss_newton, tip_jac, frames, rms)
+    tip_cov = _curve_covariance(gauss_newton, tip_jac, frames, rms, closed)
     status = np.asarray(solution.status).copy()
     unexplained = np.any((to_data > UNEXPLAINED_SHARE) | (to_model > UNEXPLAINED_SHARE), axis=1)
     none_seen = count < n

@@ -271,8 +271,9 @@ def make_problem(
     constant = basis("pwc1", arm)
     contour = config.cost != "markers"
     if contour and isinstance(camera, Rig):
-        raise InputError(f"cost {config.cost!r} fits one camera's outline; with several cameras use the markers "
-                         f"cost, or the centreline cost (every camera's mask by its centre line)", key="cameras")
+        raise InputError(f"cost {config.cost!r} fits one camera's outline beside the markers; with several cameras "
+                         f"use the markers cost, or the contour or centreline cost (every camera's mask by its "
+                         f"outline or centre line)", key="cameras")
     query = np.concatenate([markers, contour_s(arm.length_mm) if contour else [], [arm.length_mm]])
     model = make_model(arm, target, camera, query, integrator=config.integrator, steps=config.steps)
     constant_model = make_model(arm, constant, camera, query, integrator=config.integrator)
@@ -292,8 +293,11 @@ def make_problem(
         if outlines is None or len(outlines) != count:
             raise ValueError(f"cost {config.cost!r} needs an outline (or None) for each of the {count} frames")
         size = min(MAX_OUTLINE_POINTS, max([len(o[0]) for o in outlines if o is not None] + [3]))
+        # Beside marker edges, which set the arm's depth, the outline's uniform offset is not read as its width.
+        marked = np.any(observed, axis=(1, 2)) & (config.cost == "markers+contour")
         per_frame = [outline_from_points(*(o if o is not None else (None, None)), size,
-                                         np.sqrt(config.contour_weight)) for o in outlines]
+                                         np.sqrt(config.contour_weight), bool(free))
+                     for o, free in zip(outlines, marked, strict=True)]
         outline = jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *per_frame)
         if config.cost == "contour":
             observed = np.zeros_like(observed)

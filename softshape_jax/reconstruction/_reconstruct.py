@@ -14,6 +14,7 @@ from ..model import Basis, FrameData
 from ._ahead import Ahead, compile_ahead
 from ._batching import fetched, final_solve, padded, placed, rows, with_rows
 from ._config import BatchPolicy, ReconstructConfig, configured
+from ._consistency import held_to_markers
 from ._device import reconstruct_on_device, runs_on_device
 from ._masks import reconstruct_from_masks
 from ._memory import check_memory
@@ -39,7 +40,8 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
     nearest-segment matching has local minima far from the solution: measured, seeding the combined cost directly
     ended two strongly bent frames of 16 in minima 3x costlier); frames without markers are seeded by their outline.
     A frame whose fit finds contour points hidden (the arm behind its mount: ``_trimming``) is solved once more
-    without them.
+    without them, and a frame whose combined fit leaves its markers' cost higher than their noise allows keeps its
+    markers-only fit (``_consistency``).
     """
     sharding = policy.sharding()
     settings = dict(max_iterations=max_iterations, slot=policy.sizes(frames.pixels.shape[0])[1], loss=loss,
@@ -80,6 +82,9 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
             again = np.flatnonzero(changed)
             resolved = final_solve(problem, rows(frames, again), best.x[again], policy=policy, **slotted)
             best = with_rows(best, again, resolved)
+    if on_markers is not frames:  # (the outline may add to the markers' evidence, not override it)
+        best, frames = held_to_markers(problem, frames, on_markers, marked, start, best,
+                                       lambda part, x0: final_solve(problem, part, x0, policy=policy, **slotted))
     ahead.summary()
     return summarise_batch(problem, *placed((best, frames), sharding), loss=loss)
 
@@ -99,6 +104,13 @@ def _solved_on_device(problem: Problem, frames: FrameData, *, max_iterations: in
         summary = found if summary is None else summary  # (every row is overwritten by its own group's)
         summary = with_rows(summary, members, rows(found, np.arange(members.size)))
     return summary
+
+
+def fits_masks(dataset: Any, cost: str) -> bool:
+    """Whether ``cost`` on ``dataset`` is fitted to its masks alone (:func:`reconstruct_from_masks`): the centre
+    line in any number of cameras, the outline in several."""
+    several = getattr(dataset, "camera_id", None) is not None
+    return cost == "centreline" or (cost == "contour" and several)
 
 
 def check_contour_cost(dataset: Any, cost: str) -> None:
@@ -170,7 +182,8 @@ def reconstruct(
         **settings: fields of :class:`ReconstructConfig` to override (``loss="huber"``, ``steps=50``, ...).
 
     ``cost="centreline"`` fits every camera's mask (or segmented image) by its centre line, both ways, seeded by
-    triangulation across views (:func:`reconstruct_from_masks`); the dataset is then taken as it is.
+    triangulation across views (:func:`reconstruct_from_masks`), and so does ``cost="contour"`` with several
+    cameras, by the outline; the dataset is then taken as it is.
 
     Raises:
         InputError: more than ``MAX_STEPS`` steps, or a working memory estimated above the configuration's
@@ -178,13 +191,13 @@ def reconstruct(
             or arm, a malformed prior file, or a frame without an input the prior needs.
     """
     config = configured(config, settings)
-    if config.cost == "centreline":
+    if fits_masks(dataset, config.cost):
         check_contour_cost(dataset, config.cost)
         overridden = [name for name, value in (("arm", arm), ("camera", camera), ("markers_s_mm", markers_s_mm),
                                                ("base_pose", base_pose), ("weights", weights),
                                                ("outlines", outlines), ("prior", prior)) if value is not None]
         if overridden or not hasattr(dataset, "views"):
-            raise InputError("cost 'centreline' fits a dataset's masks (or images) as they are: "
+            raise InputError(f"cost {config.cost!r} fits a dataset's masks (or images) as they are: "
                              + (f"{', '.join(overridden)} cannot be given with it" if overridden
                                 else "pass a dataset, not plain arrays"), key="cost")
         return reconstruct_from_masks(dataset, basis, config)

@@ -1,0 +1,65 @@
+"""The outline may add to the markers' evidence, never override it (``cost="markers+contour"``).
+
+The outline's nearest-segment matching has minima of its own: refined from a good markers-only fit, a frame can
+slide into one that the outline explains worse than the truth and the markers far worse (measured on the
+independent renderer's thick arm, one view, five markers at 0.5 px: a frame 0.24 mm off on its markers ended
+33.5 mm off with the outline). So a frame's combined fit ``a_c`` is held to its markers-only fit ``a_m``: the
+markers' cost may rise by no more than the noise allows a fit that is right,
+
+    C_m(a_c) - C_m(a_m) <= chi2_n(CONSISTENT_QUANTILE) sigma^2,     sigma^2 = C_m(a_m) / (N - n)
+
+(``n`` coefficients, ``N`` marker residual rows; ``sigma^2`` at least ``MIN_EDGE_SIGMA_PX^2`` times the mean marker
+weight). A frame beyond it keeps its markers-only fit, its outline not compared (measured there: a frame resolved
+with the outline's weight cut to 1/16 still ended 3.8 mm off, its outline 40 px RMS away). Directions the markers
+do not see (their cost is flat there) stay the outline's to set.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.stats import chi2
+
+from .._cache import jit
+from ..model import FrameData
+from ..solve import Solution
+from ._batching import rows, with_rows
+from ._problem import Problem, objective_residual
+
+CONSISTENT_QUANTILE = 0.99
+"""The chi-square quantile of the markers' cost rise that a combined fit may reach."""
+MIN_EDGE_SIGMA_PX = 0.1
+"""The least marker-edge noise assumed (pixels), for edges that a fit meets exactly."""
+
+
+@jit
+def marker_costs(problem: Problem, frames: FrameData, coefficients: jax.Array) -> jax.Array:
+    """Each frame's markers-only objective ``(B,)`` (weighted edges and the strain prior) at ``coefficients
+    (B, n)``; ``frames`` without outlines."""
+    return jax.vmap(lambda a, frame: jnp.sum(objective_residual(a, (problem.model, problem.prior, frame)) ** 2))(
+        coefficients, frames)
+
+
+def held_to_markers(problem: Problem, frames: FrameData, on_markers: FrameData, marked: np.ndarray,
+                    markers_fit: np.ndarray, best: Solution, solve: Callable[[FrameData, np.ndarray], Solution]
+                    ) -> tuple[Solution, FrameData]:
+    """``best`` (the combined fits of ``frames``, numpy) with every marked frame (``marked (B,)``) held to its
+    markers-only fit ``markers_fit (B, n)`` (module docstring); ``solve(frames, start)`` solves rows again.
+    Returns the solutions and the frames (those held with no contour point ``kept``)."""
+    n = markers_fit.shape[1]
+    base = np.asarray(marker_costs(problem, on_markers, markers_fit))
+    rows_seen = 2 * np.asarray(on_markers.observed).reshape(len(marked), -1).sum(axis=1)
+    weights = np.asarray(on_markers.sqrt_weights).astype(np.float64) ** 2
+    floor = MIN_EDGE_SIGMA_PX**2 * weights.mean(axis=1)
+    bound = chi2.ppf(CONSISTENT_QUANTILE, n) * np.maximum(base / np.maximum(rows_seen - n, 1), floor)
+    excess = np.asarray(marker_costs(problem, on_markers, np.asarray(best.x))) - base
+    held = np.flatnonzero(marked & ~(excess <= bound))
+    if held.size == 0:
+        return best, frames
+    kept = np.array(frames.outline.kept, copy=True)
+    kept[held] = False
+    frames = frames._replace(outline=frames.outline._replace(kept=kept))
+    return with_rows(best, held, solve(rows(frames, held), markers_fit[held])), frames
