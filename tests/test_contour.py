@@ -177,8 +177,9 @@ def thick_arm(tmp_path_factory):
 @pytest.mark.parametrize("variant", ["flat", "grown", "round"])
 def test_the_outline_never_overrides_the_markers(thick_arm, variant):
     """On masks this package did not render, whatever the tip's shape or a 2 px segmentation bias, adding the
-    outline to five markers does not worsen ``pwc8``'s tip (mean over the frames both report), and reports as
-    many frames within 5 mm of the truth."""
+    outline to five markers does not worsen ``pwc8``'s tip beyond noise (the mean change over the frames both
+    report within two standard errors of the frames' changes), reports as many frames within 5 mm of the truth, and
+    no more frames 10 mm off or more (wrong minima: the outline flags those of the markers it does not support)."""
     folder = thick_arm[variant]
     dataset = load_dataset(folder)
     truth = np.array([frame["tip_mm"] for frame in json.loads((folder / "truth.json").read_text())["frames"]])
@@ -186,6 +187,9 @@ def test_the_outline_never_overrides_the_markers(thick_arm, variant):
     errors = {cost: np.linalg.norm(np.asarray(r.tip_poses)[:, :3, 3] - truth, axis=1) for cost, r in results.items()}
     both = results["markers"].converged & results["markers+contour"].converged
     assert both.sum() >= 12
-    assert errors["markers+contour"][both].mean() <= errors["markers"][both].mean() + 0.05, errors
+    change = errors["markers+contour"][both] - errors["markers"][both]
+    assert change.mean() <= 2.0 * change.std(ddof=1) / np.sqrt(change.size), (change, errors)
     good = {cost: int(np.sum(results[cost].converged & (errors[cost] < 5.0))) for cost in results}
     assert good["markers+contour"] >= good["markers"], good
+    wrong = {cost: int(np.sum(results[cost].converged & (errors[cost] >= 10.0))) for cost in results}
+    assert wrong["markers+contour"] <= wrong["markers"], wrong

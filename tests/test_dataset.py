@@ -16,7 +16,8 @@ from softshape_jax.io import DATASET_FORMAT, load_dataset, replaced_folder, save
 
 CONFORMANCE = SHARED / "examples" / "conformance"
 MOSS = SHARED / "realdata" / "moss_sample"
-needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason=absent(SHARED))
+needs_conformance = pytest.mark.skipif(not CONFORMANCE.is_dir(), reason=absent(CONFORMANCE))
+needs_moss = pytest.mark.skipif(not MOSS.is_dir(), reason=absent(MOSS))
 
 PINHOLE = {
     "model": "pinhole",
@@ -102,7 +103,7 @@ def _assert_names(error: InputError, tmp_path: Path, *, frame: str | None, key: 
 # --- valid datasets -----------------------------------------------------------------------------------------
 
 
-@needs_shared
+@needs_conformance
 def test_conformance_example_loads():
     dataset = load_dataset(CONFORMANCE)
     raw = json.loads((CONFORMANCE / "dataset.json").read_text())
@@ -129,7 +130,7 @@ def test_conformance_example_loads():
                                   [frame["inputs"]["twist_psi"] for frame in raw["frames"]])
 
 
-@needs_shared
+@needs_moss
 def test_moss_sample_loads_with_its_image_and_unknown_keys():
     dataset = load_dataset(MOSS / "dataset.json")
     assert dataset.num_frames == 1 and dataset.num_markers == 8
@@ -475,7 +476,7 @@ def test_with_base_pose_returns_a_checked_copy(tmp_path):
         dataset.with_base_pose(np.full((4, 4), np.nan))
 
 
-@needs_shared
+@needs_conformance
 def test_save_copies_the_camera_file(tmp_path):
     dataset = load_dataset(CONFORMANCE)
     out = save_dataset(dataset, tmp_path / "copy")

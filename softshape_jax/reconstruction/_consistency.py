@@ -12,6 +12,11 @@ markers' cost may rise by no more than the noise allows a fit that is right,
 weight). A frame beyond it keeps its markers-only fit, its outline not compared (measured there: a frame resolved
 with the outline's weight cut to 1/16 still ended 3.8 mm off, its outline 40 px RMS away). Directions the markers
 do not see (their cost is flat there) stay the outline's to set.
+
+The outline still judges the fit it did not shape: a held frame whose outline lies farther than ``max_rms_px``
+(RMS over its compared contour points) from its markers-only fit is a wrong minimum of the markers, and is
+``HIGH_RESIDUAL`` rather than converged (measured on the same arm: three frames of 16 that markers alone report
+converged 24-37 mm off the true tip, their outlines 20-70 px away).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from ..model import FrameData
 from ..solve import Solution
 from ._batching import rows, with_rows
 from ._problem import Problem, objective_residual
+from ._trimming import contour_misfits
 
 CONSISTENT_QUANTILE = 0.99
 """The chi-square quantile of the markers' cost rise that a combined fit may reach."""
@@ -45,10 +51,11 @@ def marker_costs(problem: Problem, frames: FrameData, coefficients: jax.Array) -
 
 def held_to_markers(problem: Problem, frames: FrameData, on_markers: FrameData, marked: np.ndarray,
                     markers_fit: np.ndarray, best: Solution, solve: Callable[[FrameData, np.ndarray], Solution]
-                    ) -> tuple[Solution, FrameData]:
+                    ) -> tuple[Solution, FrameData, np.ndarray]:
     """``best`` (the combined fits of ``frames``, numpy) with every marked frame (``marked (B,)``) held to its
     markers-only fit ``markers_fit (B, n)`` (module docstring); ``solve(frames, start)`` solves rows again.
-    Returns the solutions and the frames (those held with no contour point ``kept``)."""
+    Returns the solutions, the frames (those held with no contour point ``kept``) and which frames ``(B,)`` were
+    held with their outline unexplained."""
     n = markers_fit.shape[1]
     base = np.asarray(marker_costs(problem, on_markers, markers_fit))
     rows_seen = 2 * np.asarray(on_markers.observed).reshape(len(marked), -1).sum(axis=1)
@@ -57,9 +64,14 @@ def held_to_markers(problem: Problem, frames: FrameData, on_markers: FrameData, 
     bound = chi2.ppf(CONSISTENT_QUANTILE, n) * np.maximum(base / np.maximum(rows_seen - n, 1), floor)
     excess = np.asarray(marker_costs(problem, on_markers, np.asarray(best.x))) - base
     held = np.flatnonzero(marked & ~(excess <= bound))
+    unexplained = np.zeros(len(marked), dtype=bool)
     if held.size == 0:
-        return best, frames
+        return best, frames, unexplained
+    misfits = np.asarray(contour_misfits(problem, markers_fit[held], rows(frames, held)))
+    compared = np.isfinite(misfits)
+    rms = np.sqrt(np.sum(np.where(compared, misfits, 0.0) ** 2, axis=1) / np.maximum(compared.sum(axis=1), 1))
+    unexplained[held] = rms > float(problem.max_rms_px)
     kept = np.array(frames.outline.kept, copy=True)
     kept[held] = False
     frames = frames._replace(outline=frames.outline._replace(kept=kept))
-    return with_rows(best, held, solve(rows(frames, held), markers_fit[held])), frames
+    return with_rows(best, held, solve(rows(frames, held), markers_fit[held])), frames, unexplained

@@ -11,6 +11,7 @@ from tqdm.auto import tqdm
 
 from .._errors import InputError
 from ..model import Basis, FrameData
+from ..solve import Status, converged
 from ._ahead import Ahead, compile_ahead
 from ._batching import fetched, final_solve, padded, placed, rows, with_rows
 from ._config import BatchPolicy, ReconstructConfig, configured
@@ -82,11 +83,17 @@ def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, lo
             again = np.flatnonzero(changed)
             resolved = final_solve(problem, rows(frames, again), best.x[again], policy=policy, **slotted)
             best = with_rows(best, again, resolved)
+    unexplained = None
     if on_markers is not frames:  # (the outline may add to the markers' evidence, not override it)
-        best, frames = held_to_markers(problem, frames, on_markers, marked, start, best,
-                                       lambda part, x0: final_solve(problem, part, x0, policy=policy, **slotted))
+        best, frames, unexplained = held_to_markers(
+            problem, frames, on_markers, marked, start, best,
+            lambda part, x0: final_solve(problem, part, x0, policy=policy, **slotted))
     ahead.summary()
-    return summarise_batch(problem, *placed((best, frames), sharding), loss=loss)
+    summary = summarise_batch(problem, *placed((best, frames), sharding), loss=loss)
+    if unexplained is None or not unexplained.any():
+        return summary
+    return summary._replace(status=np.where(converged(np.asarray(summary.status)) & unexplained,
+                                            Status.HIGH_RESIDUAL, np.asarray(summary.status)))
 
 
 def _solved_on_device(problem: Problem, frames: FrameData, *, max_iterations: int, slot: int, loss: str,
