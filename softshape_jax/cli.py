@@ -408,12 +408,30 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:
-    from .simulation import RigConfig, simulate
+    from .simulation import RigConfig, TubesConfig, simulate, simulate_tubes
 
     _check_output_folder(Path(args.out), flag="OUT")
-    config = RigConfig(grid=args.grid, markers=args.markers, pixel_noise=args.noise, dropout=args.dropout,
-                       seed=args.seed, profile=args.profile, images=args.images, image_noise=args.image_noise,
-                       cameras=args.cameras)
+    only = {"br2": ("grid", "markers", "noise", "dropout", "profile", "images", "image_noise"),
+            "tubes": ("frames", "masks", "line_width")}
+    for robot, names in only.items():
+        given = [name for name in names if getattr(args, name) is not None and getattr(args, name) is not False]
+        if args.robot != robot and given:
+            flag = "--" + given[0].replace("_", "-")
+            raise InputError(f"{flag} is an option of --robot {robot}, not of --robot {args.robot}")
+
+    def chosen(name, default):
+        return default if getattr(args, name) is None else getattr(args, name)
+
+    if args.robot == "tubes":
+        config = TubesConfig(frames=chosen("frames", 30), masks=chosen("masks", "silhouette"),
+                             line_width_px=chosen("line_width", 40), cameras=chosen("cameras", 2), seed=args.seed)
+        out = simulate_tubes(args.out, config, force=args.force, progress=_interactive())
+        print(f"wrote {config.frames} frames of {config.masks} masks in {config.cameras} camera"
+              f"{'s' if config.cameras > 1 else ''} to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
+        return
+    config = RigConfig(grid=chosen("grid", 10), markers=chosen("markers", 7), pixel_noise=chosen("noise", 1.0),
+                       dropout=chosen("dropout", 0.0), seed=args.seed, profile=chosen("profile", "rising"),
+                       images=args.images, image_noise=chosen("image_noise", 3.0), cameras=chosen("cameras", 1))
     out = simulate(args.out, config, force=args.force, progress=_interactive())
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
@@ -650,22 +668,33 @@ def _parser() -> argparse.ArgumentParser:
     learn.add_argument("--steps", type=_positive_int, default=None, help="integration steps (default: 48)")
     learn.set_defaults(run=_cmd_learn_basis)
 
-    sim = command("simulate", "write a simulated BR2 dataset")
+    sim = command("simulate", "write a simulated dataset with its truth: the BR2 arm's marker edges (and images), "
+                              "or a concentric-tube robot's masks")
     sim.add_argument("out", help="output folder")
-    sim.add_argument("--grid", type=_positive_int, default=10, help="pressures per actuator (grid x grid frames)")
-    sim.add_argument("--markers", type=_number(int, lambda v: v >= 2, "at least 2"), default=7,
-                     help="markers, evenly spaced from base to tip")
-    sim.add_argument("--noise", type=_non_negative_float, default=1.0, help="pixel noise (px)")
-    sim.add_argument("--dropout", type=_probability, default=0.0, help="probability an edge is occluded")
-    sim.add_argument("--seed", type=int, default=0, help="random seed (noise, base pose)")
-    sim.add_argument("--profile", default="rising", choices=["rising", "falling"],
-                     help="stiffness profile: bending grows towards the tip (the BR2-like arm) or towards the base")
-    sim.add_argument("--images", action="store_true", help="also render a JPEG image per frame")
-    sim.add_argument("--cameras", type=_positive_int, default=1,
-                     help="cameras around the base; more than 1 simulates an arm that bends in every direction, "
-                          "seen by all of them (the several-camera form)")
-    sim.add_argument("--image-noise", type=_non_negative_float, default=3.0,
-                     help="grey-level noise of the images (standard deviation)")
+    sim.add_argument("--robot", choices=["br2", "tubes"], default="br2",
+                     help="br2: the seed's soft arm, marker edges from a pressure grid (default); tubes: a 190 mm "
+                          "three-tube robot (radii 1.5 / 1.0 / 0.6 mm, transitions at 75 and 130 mm) in C, J, S and "
+                          "3-D shapes of up to 270 degrees, masks only, in 2500 x 2500 pinhole cameras")
+    sim.add_argument("--grid", type=_positive_int, help="br2: pressures per actuator (grid x grid frames; default 10)")
+    sim.add_argument("--markers", type=_number(int, lambda v: v >= 2, "at least 2"),
+                     help="br2: markers, evenly spaced from base to tip (default 7)")
+    sim.add_argument("--noise", type=_non_negative_float, help="br2: pixel noise (px; default 1)")
+    sim.add_argument("--dropout", type=_probability, help="br2: probability an edge is occluded (default 0)")
+    sim.add_argument("--seed", type=int, default=0, help="random seed (noise, base pose, shapes)")
+    sim.add_argument("--profile", choices=["rising", "falling"],
+                     help="br2: stiffness profile: bending grows towards the tip (the BR2-like arm, default) or "
+                          "towards the base")
+    sim.add_argument("--images", action="store_true", help="br2: also render a JPEG image per frame")
+    sim.add_argument("--cameras", type=_positive_int,
+                     help="cameras (br2: default 1, more around the base simulate an arm that bends in every "
+                          "direction, the several-camera form; tubes: default 2, 90 degrees apart)")
+    sim.add_argument("--image-noise", type=_non_negative_float,
+                     help="br2: grey-level noise of the images (standard deviation; default 3)")
+    sim.add_argument("--frames", type=_positive_int, help="tubes: number of frames (default 30)")
+    sim.add_argument("--masks", choices=["silhouette", "centreline"],
+                     help="tubes: the tube's filled outline (default), or its centre line drawn as a stroke whose "
+                          "width is not the tube's (--line-width), as a segmentation network may give")
+    sim.add_argument("--line-width", type=_positive_int, help="tubes: the centre line's stroke width (px; default 40)")
     sim.add_argument("--force", action="store_true",
                      help="write into a non-empty folder that is not an earlier simulation")
     sim.set_defaults(run=_cmd_simulate)

@@ -141,3 +141,22 @@ def test_bench_refuses_an_unreadable_baseline_before_any_work(tmp_path, capsys):
     assert cli.main(["bench", "--out", str(tmp_path / "out"), "--gate", str(bad)]) == 2
     assert "softshape-bench-baseline/1" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_the_mask_stages_measure_against_their_targets(tmp_path, monkeypatch):
+    """The full suite's mask stages, on fewer frames: a two-view mask frame of the tube robot and markers+contour
+    on rendered 1280 x 960 images, each with its target in ``bench.md``'s table."""
+    from softshape_jax.bench import _report, _suite
+    from softshape_jax.simulation import RigConfig, simulate
+
+    monkeypatch.setattr(_suite, "MASK_FRAMES", 2)
+    metrics = _suite._masks(tmp_path / "tubes", 1)
+    simulate(tmp_path / "images", RigConfig(grid=2, images=True, seed=21))
+    metrics.update(_suite._markers_contour(tmp_path / "images", "pwc2", 1))
+    for cost in ("contour", "centreline"):
+        assert metrics[f"masks_{cost}_converged"] >= 1 and metrics[f"masks_{cost}_backbone_mm"] < 1.0, metrics
+        assert 0 < metrics[f"masks_{cost}_frame_s"] < 60
+    assert metrics["markers_contour_ms_per_frame"] > metrics["markers_only_ms_per_frame"] > 0
+    for name in ("masks_contour_frame_s", "masks_centreline_frame_s", "markers_contour_ms_per_frame"):
+        assert _report._against_target(name, metrics[name]).endswith(("(met)", "(missed)"))

@@ -87,6 +87,20 @@ def test_simulate_writes_a_dataset_and_its_truth(simulated):
     assert [f["id"] for f in truth["frames"]] == list(dataset.frame_ids)
 
 
+def test_simulate_tubes_writes_masks_and_refuses_the_other_robot_s_options(tmp_path):
+    code, out, err = _main(["simulate", tmp_path / "tubes", "--robot", "tubes", "--frames", "2", "--masks",
+                            "centreline", "--cameras", "1"])
+    assert code == 0, err
+    assert out.startswith("wrote 2 frames of centreline masks in 1 camera to")
+    dataset = load_dataset(tmp_path / "tubes")
+    assert dataset.num_frames == 2 and dataset.camera_spec["model"] == "pinhole" and dataset.pictured.all()
+    for argv, flag in ((["--robot", "tubes", "--grid", "3"], "--grid"), (["--frames", "3"], "--frames"),
+                       (["--robot", "tubes", "--dropout", "0"], "--dropout")):
+        code, out, err = _main(["simulate", tmp_path / "refused", *argv])
+        assert code == 2 and err.count("\n") == 1 and f"{flag} is an option of --robot" in err, err
+        assert not (tmp_path / "refused").exists()
+
+
 def test_reconstruct_writes_every_key_of_the_results_format(simulated, pwc2_run):
     assert pwc2_run["code"] == 0, pwc2_run["err"]
     document = json.loads(pwc2_run["path"].read_text())

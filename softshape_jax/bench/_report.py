@@ -28,8 +28,11 @@ exact Jacobians, 11.3-30.6x over optimistix and 0.65-1.52x over the plain LM: a 
 and at 43 % of the committed baseline (the third quick run)."""
 TARGETS = {"batch_ms": ("<=", 15.0), "peer_plain_lm_speedup": (">=", 10.0), "peer_scipy_exact_speedup": (">=", 100.0),
            "peer_scipy_fd_speedup": (">=", 1000.0), "compile_cold_s": ("<=", 5.0), "compile_cached_s": ("<=", 1.0),
-           "size_flatness": ("<=", 0.2), "extract_and_fit_median_ms": ("<=", 10.0)}
-"""The issues' targets (2-core CPU, ``pwc2``, 100 frames; extraction and fit per 1280 x 960 frame)."""
+           "size_flatness": ("<=", 0.2), "extract_and_fit_median_ms": ("<=", 10.0),
+           "masks_contour_frame_s": ("<=", 1.0), "masks_centreline_frame_s": ("<=", 1.0),
+           "markers_contour_ms_per_frame": ("<=", 50.0)}
+"""The targets (2-core CPU, ``pwc2``, 100 frames; extraction and fit per 1280 x 960 frame; a two-view 2500 x 2500
+mask frame, extraction included; markers+contour per frame of a warm batch of 1280 x 960 frames)."""
 
 
 def _against_target(name: str, value: float, unit: str = "") -> str:
@@ -97,7 +100,10 @@ def markdown(run: BenchRun, command: str) -> str:
                 "float32_converged", "devices_4_batch_ms",
                 "devices_4_single_ms", "devices_4_speedup", "track_median_ms",
                 "track_p99_ms", "image_to_shape_median_ms", "image_to_shape_p99_ms", "extract_and_fit_median_ms",
-                "extract_and_fit_p99_ms", "size_flatness"]
+                "extract_and_fit_p99_ms", "markers_contour_ms_per_frame", "markers_only_ms_per_frame",
+                "masks_contour_frame_s", "masks_contour_batch_s_per_frame", "masks_contour_backbone_mm",
+                "masks_contour_converged", "masks_centreline_frame_s", "masks_centreline_batch_s_per_frame",
+                "masks_centreline_backbone_mm", "masks_centreline_converged", "size_flatness"]
     for name in (n for n in headline if n in m):
         lines.append(f"| `{name}` | {_number(m[name])} | {_against_target(name, m[name])} |")
     lines += ["", f"Peers on the same frames, starts and tolerances (package: {_number(m['per_frame_ms'])} ms per "

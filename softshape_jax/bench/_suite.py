@@ -19,6 +19,15 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
 - ``image_to_shape_median_ms``, ``image_to_shape_p99_ms`` (with images): decode a JPEG, extract its edges, one
   tracker step, per frame of a rendered 4 x 4 sequence; ``extract_and_fit_median_ms``, ``..._p99_ms``: the same
   without the decoding (a camera hands over raw frames).
+- ``masks_<cost>_frame_s`` and ``masks_<cost>_batch_s_per_frame`` (with masks; ``contour`` on silhouettes,
+  ``centreline`` on 40 px strokes): a warm ``reconstruct`` of one two-view 2500 x 2500 mask frame of the simulated
+  concentric-tube robot (:func:`~softshape_jax.simulation.simulate_tubes`, ``pwc:75,130``), reading the masks and
+  extracting their centre lines and outlines included, and per frame of a batch of ``MASK_FRAMES``;
+  ``masks_<cost>_backbone_mm`` (the batch's mean backbone error over its converged frames, every millimetre) and
+  ``masks_<cost>_converged``.
+- ``markers_contour_ms_per_frame``, ``markers_only_ms_per_frame`` (with images): the warm ``reconstruct`` of a
+  rendered 4 x 4 set of 1280 x 960 frames with marker edges, with ``cost="markers+contour"`` (the outlines
+  extracted from the images included) and with ``"markers"``, per frame.
 - ``peer_<name>_ms_per_frame``, ``peer_<name>_speedup`` (the peer's time per frame over the package's in its
   100-frame batch), ``peer_<name>_costlier_frames`` (frames where the package's final cost exceeds the peer's by
   more than ``COST_TOLERANCE`` relative), ``peer_<name>_worse_frames`` (the peer's exceeds the package's),
@@ -41,6 +50,7 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import platform
 import resource
@@ -69,7 +79,7 @@ from ..reconstruction import (
     seeds,
     summarise_batch,
 )
-from ..simulation import RigConfig, simulate, truth_tip_poses
+from ..simulation import RigConfig, TubesConfig, simulate, simulate_tubes, truth_tip_poses
 from . import _peers
 from ._compile import compile_seconds
 from ._devices import sharded_batch
@@ -86,6 +96,10 @@ STEPS = (10, 20, 50, 100, 200)
 SHARDED_DEVICES = 4
 DEVICE_PROGRAM_MAX_SIZE = 10_000
 """Largest batch of the scaling sweep also timed as one device program (``BatchPolicy(device_program=True)``)."""
+MASK_FRAMES = 8
+MASK_SEED = 5
+MASK_BASIS = "pwc:75,130"
+"""The masks stage's batch, shapes and basis (the tubes' transitions as knots)."""
 FLATNESS_ROUNDS = 3
 """Runs of each batch size from 10^3 frames on, in turns, whose median ``size_flatness`` compares (measured: a
 single run of 10^4 frames read 0.306 ms per frame in a sweep whose 10^3 and 10^5 read 0.208 and 0.247; the best
@@ -105,7 +119,8 @@ class BenchConfig:
         scipy_frames: frames the scipy peers solve (frame by frame they are slow); the JAX peers solve all.
         bases: bases of the basis sweep.
         integrators, steps: the integration sweep (``poly2``).
-        images: measure image to shape on rendered images.
+        images: measure image to shape on rendered images, and markers+contour on them.
+        masks: measure the reconstruction from two-view masks of the concentric-tube robot.
         sequence_laps: timed laps of the tracking sequence.
         peers: the peers to run (``_peers.PEERS``).
     """
@@ -119,6 +134,7 @@ class BenchConfig:
     integrators: tuple[str, ...] = INTEGRATORS
     steps: tuple[int, ...] = STEPS
     images: bool = True
+    masks: bool = True
     sequence_laps: int = 3
     peers: tuple[str, ...] = _peers.PEERS
 
@@ -130,8 +146,8 @@ class BenchConfig:
     @classmethod
     def quick(cls, **changes) -> BenchConfig:
         """The quick subset (about a minute on two cores once the programs are in the persistent cache)."""
-        return dataclasses.replace(cls(sizes=QUICK_SIZES, scipy_frames=20, bases=(), integrators=(),
-                                       steps=(), images=False, sequence_laps=1), **changes)
+        return dataclasses.replace(cls(sizes=QUICK_SIZES, scipy_frames=20, bases=(), integrators=(), steps=(),
+                                       images=False, masks=False, sequence_laps=1), **changes)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -242,6 +258,35 @@ def _image_to_shape(folder: Path, basis: str, laps: int) -> dict:
                 seconds.append(time.perf_counter() - began)
                 after_decode.append(time.perf_counter() - decoded)
     return {**_percentiles("image_to_shape", seconds), **_percentiles("extract_and_fit", after_decode)}
+
+
+def _markers_contour(folder: Path, basis: str, repeats: int) -> dict:
+    """``markers_contour_ms_per_frame`` and ``markers_only_ms_per_frame`` on the rendered set in ``folder``."""
+    dataset = load_dataset(folder)
+    per_frame = {cost: batch_ms(dataset, basis, repeats, cost=cost)[0] / dataset.num_frames
+                 for cost in ("markers+contour", "markers")}
+    return {"markers_contour_ms_per_frame": per_frame["markers+contour"],
+            "markers_only_ms_per_frame": per_frame["markers"]}
+
+
+def _masks(folder: Path, repeats: int) -> dict:
+    """The ``masks_*`` metrics (module docstring)."""
+    metrics = {}
+    for kind, cost in (("silhouette", "contour"), ("centreline", "centreline")):
+        sets = {count: load_dataset(simulate_tubes(folder / f"{kind}_{count}", TubesConfig(
+            frames=count, masks=kind, seed=MASK_SEED))) for count in (1, MASK_FRAMES)}
+        one, _ = batch_ms(sets[1], MASK_BASIS, repeats, cost=cost)
+        batch, result = batch_ms(sets[MASK_FRAMES], MASK_BASIS, repeats, cost=cost)
+        frames = json.loads((folder / f"{kind}_{MASK_FRAMES}" / "truth.json").read_text())["frames"]
+        s = np.asarray(frames[0]["backbone_s_mm"])
+        errors = np.linalg.norm(np.asarray(result.poses(s))[..., :3, 3]
+                                - np.array([frame["backbone_mm"] for frame in frames]), axis=-1)
+        converged = np.asarray(result.converged)
+        metrics.update({f"masks_{cost}_frame_s": one / 1e3,
+                        f"masks_{cost}_batch_s_per_frame": batch / 1e3 / MASK_FRAMES,
+                        f"masks_{cost}_backbone_mm": float(errors[converged].mean()) if converged.any() else np.nan,
+                        f"masks_{cost}_converged": int(converged.sum())})
+    return metrics
 
 
 def _peer_metrics(name: str, run: _peers.PeerRun, ours: np.ndarray, per_frame_ms: float) -> dict:
@@ -395,6 +440,11 @@ def run_suite(config: BenchConfig = BenchConfig(), *, progress=print) -> BenchRu
         if config.images:
             progress("image to shape on rendered images")
             metrics.update(_image_to_shape(scratch / "images", config.basis, config.sequence_laps))
+            progress("markers+contour on the rendered images")
+            metrics.update(_markers_contour(scratch / "images", config.basis, config.repeats))
+        if config.masks:
+            progress(f"two-view 2500 x 2500 masks of a concentric-tube robot (1 and {MASK_FRAMES} frames)")
+            metrics.update(_masks(scratch / "tubes", min(config.repeats, 2)))
 
         progress(f"peers (scipy on {min(config.scipy_frames, count)} frames, the JAX peers on {count})")
         peer_metrics, skipped = _peers_of(dataset, config.basis, start, np.asarray(result.cost),

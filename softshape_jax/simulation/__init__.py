@@ -1,4 +1,5 @@
-"""Stage: simulate. A BR2 rig with truth: strains outside every basis, edges with noise, tracker readings, images."""
+"""Stage: simulate. A BR2 rig with truth: strains outside every basis, edges with noise, tracker readings, images;
+and a concentric-tube robot's mask-only frames in pinhole cameras (``simulate_tubes``)."""
 
 from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
 from ._rig import (
@@ -10,7 +11,10 @@ from ._rig import (
                    true_strain,
                    truth_strains,
                    truth_tip_poses,
+                   tube_pieces,
 )
+from ._tubes import TubesConfig, simulate_tubes, tube_backbone, tube_cameras
 
-__all__ = ["RigConfig", "default_base_pose", "default_camera", "render_frame", "simulate", "true_strain",
-           "truth_strains", "truth_tip_poses"]
+__all__ = ["RigConfig", "TubesConfig", "default_base_pose", "default_camera", "render_frame", "simulate",
+           "simulate_tubes", "true_strain", "truth_strains", "truth_tip_poses", "tube_backbone", "tube_cameras",
+           "tube_pieces"]

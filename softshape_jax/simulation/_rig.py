@@ -354,45 +354,66 @@ def render_frame(camera, poses: np.ndarray, s_mm: np.ndarray, markers_s_mm: np.n
 
     height, width = camera.height, camera.width
     image = np.clip(45.0 + rng.normal(scale=6.0, size=(height, width, 1)), 0, 255).repeat(3, axis=2)
+    pieces = tube_pieces(camera, poses, radius_mm)
+    middle = 0.5 * (s_mm[1:] + s_mm[:-1])
+    on_band = np.min(np.abs(middle[:, None] - markers_s_mm[None, :]), axis=1) <= band_mm / 2
+    band, tube = (235, 235, 235), (95, 110, 120)
+    painted = _painted(pieces, [band if on_band[k] else tube for _, _, k in pieces], width, height,
+                       RENDER_SUPERSAMPLING)
+    if painted is not None:
+        (low, high), colour, cover = painted
+        window = image[low[1]:high[1], low[0]:high[0]]
+        image[low[1]:high[1], low[0]:high[0]] = window * (1.0 - cover[..., None]) + colour
+    image = cv2.GaussianBlur(image.astype(np.float32), (3, 3), 0.8)
+    return np.clip(image + rng.normal(scale=noise, size=image.shape), 0, 255).round().astype(np.uint8)
+
+
+def tube_pieces(camera, poses: np.ndarray, radius_mm: float | np.ndarray) -> list[tuple[float, np.ndarray, int]]:
+    """The tube's polygons in pixels, as ``(depth, polygon (K, 2), piece)``: the quadrilateral between
+    cross-sections ``piece`` and ``piece + 1`` of ``poses (S, 4, 4)`` (camera from body; ``radius_mm`` a number or
+    ``(S,)``) where the camera sees both, and the tip's end face (``piece`` ``S - 2``, the last quadrilateral's)
+    just in front of its last quadrilateral where the camera sees the face, just behind it where the tube hides
+    the face (the base's face is on the mount, not seen)."""
     points = silhouette(jnp.asarray(poses), radius_mm)
     pixels = np.asarray(camera.project(points))  # (S, 2, 2)
     visible = np.asarray(camera.visible(points)).all(axis=1)
     depth = np.linalg.norm(poses[:, :3, 3], axis=1)
-    middle = 0.5 * (s_mm[1:] + s_mm[:-1])
-    on_band = np.min(np.abs(middle[:, None] - markers_s_mm[None, :]), axis=1) <= band_mm / 2
     drawn = visible[1:] & visible[:-1]
-    band, tube = (235, 235, 235), (95, 110, 120)
-    # (depth, polygon, shade), drawn farthest first: the quadrilaterals, then the tip's end face just in front of
-    # its last quadrilateral where the camera sees the face, just behind it where the tube hides the face (the
-    # base's face is on the mount, not seen).
     pieces = [(0.5 * (depth[k] + depth[k + 1]), np.array([pixels[k, 0], pixels[k, 1], pixels[k + 1, 1],
-                                                          pixels[k + 1, 0]]), band if on_band[k] else tube)
+                                                          pixels[k + 1, 0]]), int(k))
               for k in np.flatnonzero(drawn)]
     rim = _end_face(poses[-1], radius_mm if np.ndim(radius_mm) == 0 else float(np.asarray(radius_mm)[-1]))
     if drawn.size and drawn[-1] and np.asarray(camera.visible(jnp.asarray(rim))).all():
         facing = float(np.dot(-poses[-1][:3, 3], poses[-1][:3, 0])) > 0
         key = 0.5 * (depth[-2] + depth[-1]) + (-1e-6 if facing else 1e-6)
-        pieces.append((key, np.asarray(camera.project(jnp.asarray(rim))), band if on_band[-1] else tube))
-    if pieces:
-        corners = np.concatenate([polygon for _, polygon, _ in pieces])
-        low = np.clip(np.floor(corners.min(axis=0)).astype(int) - 2, 0, [width - 1, height - 1])
-        high = np.clip(np.ceil(corners.max(axis=0)).astype(int) + 3, low + 1, [width, height])
-        scale = RENDER_SUPERSAMPLING
-        size = (high - low) * scale
-        colour = np.zeros((size[1], size[0], 3), np.float32)
-        cover = np.zeros((size[1], size[0]), np.float32)
-        for _, polygon, shade in sorted(pieces, key=lambda piece: -piece[0]):
-            # Pixel centres at integers: pixel j of the image spans [j - 0.5, j + 0.5], sub-pixels likewise.
-            fine = np.round(((polygon - low + 0.5) * scale - 0.5) * 16).astype(np.int32)
-            cv2.fillPoly(colour, [fine], shade, cv2.LINE_8, shift=4)
-            cv2.fillPoly(cover, [fine], 1.0, cv2.LINE_8, shift=4)
-        down = (high - low)[0], (high - low)[1]
-        colour = cv2.resize(colour, down, interpolation=cv2.INTER_AREA)
-        cover = cv2.resize(cover, down, interpolation=cv2.INTER_AREA)[..., None]
-        window = image[low[1]:high[1], low[0]:high[0]]
-        image[low[1]:high[1], low[0]:high[0]] = window * (1.0 - cover) + colour
-    image = cv2.GaussianBlur(image.astype(np.float32), (3, 3), 0.8)
-    return np.clip(image + rng.normal(scale=noise, size=image.shape), 0, 255).round().astype(np.uint8)
+        pieces.append((key, np.asarray(camera.project(jnp.asarray(rim))), drawn.size - 1))
+    return pieces
+
+
+def _painted(pieces, shades, width: int, height: int, scale: int):
+    """The pieces filled with their shades (BGR triples or grey numbers), farthest first, at ``scale`` times the
+    resolution and averaged down, over their bounding box in a ``width x height`` image: ``((low, high), colour
+    (h, w[, 3]), cover (h, w))`` with ``low``, ``high`` the box's corners (pixels, ``[u, v]``), or None without
+    a piece. ``cover`` is each pixel's area inside some polygon."""
+    import cv2
+
+    if not pieces:
+        return None
+    corners = np.concatenate([polygon for _, polygon, _ in pieces])
+    low = np.clip(np.floor(corners.min(axis=0)).astype(int) - 2, 0, [width - 1, height - 1])
+    high = np.clip(np.ceil(corners.max(axis=0)).astype(int) + 3, low + 1, [width, height])
+    size = (high - low) * scale
+    channels = np.size(shades[0])
+    colour = np.zeros((size[1], size[0], channels), np.float32)
+    cover = np.zeros((size[1], size[0]), np.float32)
+    for index in sorted(range(len(pieces)), key=lambda i: -pieces[i][0]):
+        # Pixel centres at integers: pixel j of the image spans [j - 0.5, j + 0.5], sub-pixels likewise.
+        fine = np.round(((pieces[index][1] - low + 0.5) * scale - 0.5) * 16).astype(np.int32)
+        cv2.fillPoly(colour, [fine], np.broadcast_to(shades[index], (channels,)).tolist(), cv2.LINE_8, shift=4)
+        cv2.fillPoly(cover, [fine], 1.0, cv2.LINE_8, shift=4)
+    down = (high - low)[0], (high - low)[1]
+    colour = cv2.resize(colour, down, interpolation=cv2.INTER_AREA).reshape(down[1], down[0], channels)
+    return (low, high), colour, cv2.resize(cover, down, interpolation=cv2.INTER_AREA)
 
 
 def _end_face(pose: np.ndarray, radius_mm: float, count: int = 64) -> np.ndarray:
