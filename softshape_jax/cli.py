@@ -580,7 +580,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="fit the marker edges, the arm's whole outline in the images or masks, or both; or "
                             "every camera's mask by its centre line (thin robots, masks wider than the robot)")
         p.add_argument("--dtype", default="float64", choices=["float64", "float32"],
-                       help="precision of the solve (float32: see the README's float32 section)")
+                       help="precision of the solve (float32: see the documentation's Performance page)")
 
     rec = command("reconstruct", "reconstruct every frame of a dataset")
     rec.add_argument("dataset", help="dataset folder (or its dataset.json)")

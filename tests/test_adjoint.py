@@ -207,12 +207,11 @@ def test_undetermined_twist_of_a_straight_arm_gives_a_finite_gradient(setting):
     assert np.all(np.isfinite(np.asarray(gradient))) and np.any(np.asarray(gradient) != 0.0)
 
 
-def test_the_readme_example_differentiates_a_held_out_tip_error():
-    """The README's example runs as written and its gradient is finite and not zero."""
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
-    section = readme[readme.index("## Differentiate through the solution"):]
+def test_the_guide_example_differentiates_a_held_out_tip_error():
+    """The guide's example runs as written and its gradient is finite and not zero."""
+    section = (Path(__file__).parents[1] / "docs" / "guide" / "differentiate.md").read_text()
     code = section[section.index("```python") + len("```python"):section.index("```", section.index("```python") + 9)]
     namespace: dict = {}
-    exec(compile(code, "README.md", "exec"), namespace)
+    exec(compile(code, "docs/guide/differentiate.md", "exec"), namespace)
     gradient = np.asarray(namespace["gradient"])
     assert gradient.shape == (4, 2, 8) and np.all(np.isfinite(gradient)) and np.any(gradient != 0.0)

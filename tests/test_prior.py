@@ -156,7 +156,8 @@ def test_occluded_frames_are_reported_with_the_prior(split):
     result = reconstruct(test, "pwc2", prior=split["prior"])
     assert result.converged.all() and np.asarray(result.prior_determined).all()
     errors = np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - split["tips"], axis=1)
-    assert errors.mean() < 10.0  # 8 training frames on a 4 x 4 grid; the benchmark's 9 x 9 grid: README
+    # 8 training frames on a 4 x 4 grid (the benchmark's 9 x 9 grid: docs/guide/actuation-prior.md)
+    assert errors.mean() < 10.0
     assert np.all(np.isfinite(np.asarray(result.tip_covariance)))
 
 

@@ -20,10 +20,10 @@ from ._suite import BenchRun
 BENCH_FORMAT = "softshape-bench/1"
 BASELINE_FORMAT = "softshape-bench-baseline/1"
 GATE_TOLERANCE = 0.7
-"""A speed-up ratio fails the gate below 30 % of its baseline. On this project's shared 2-core machine the same
-code's absolute times drift threefold between sessions (README), and a ratio timed within one run cancels only
-the drift both sides share: another process taking a core during one side's timing is left. Four runs in a row
-there (three quick, one full) gave the package 62-97x over scipy's finite differences, 10.5-18.9x over scipy with
+"""A speed-up ratio fails the gate below 30 % of its baseline. On a shared 2-core machine the same code's absolute
+times drift threefold from hour to hour (docs/performance.md), and a ratio timed within one run cancels only the
+drift both sides share: another process taking a core during one side's timing is left. Four runs in a row there
+(three quick, one full) gave the package 62-97x over scipy's finite differences, 10.5-18.9x over scipy with
 exact Jacobians, 11.3-30.6x over optimistix and 0.65-1.52x over the plain LM: a ratio's lowest at 37 % of its highest,
 and at 43 % of the committed baseline (the third quick run)."""
 TARGETS = {"batch_ms": ("<=", 15.0), "peer_plain_lm_speedup": (">=", 10.0), "peer_scipy_exact_speedup": (">=", 100.0),

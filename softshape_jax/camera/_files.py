@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .._errors import InputError, absolute_path
+from ._calibration_files import read_kalibr_yaml, read_opencv_yaml, read_ros_yaml
 from ._kannala_brandt import KannalaBrandt, kannala_brandt_from_opencv
 from ._ocamcalib import OCamCalib, read_ocamcalib
 from ._pinhole import Pinhole, pinhole_from_opencv
@@ -25,8 +26,10 @@ def load_camera(spec, base_dir: str | os.PathLike | None = None) -> Camera:
 
     Args:
         spec: a dict ``{"model": "ocamcalib", "file": ...}``, ``{"model": "pinhole", "K", "dist", "width",
-            "height"}`` or ``{"model": "kannala_brandt", "K", "D", "width", "height"}``; or a path to an
-            OCamCalib file; or a path to a ``.json`` file holding such a dict (or a dataset with ``camera``).
+            "height"}``, ``{"model": "kannala_brandt", "K", "D", "width", "height"}``, or a calibration tool's
+            file: ``{"model": "opencv_yaml", "file"}``, ``{"model": "ros_yaml", "file"}``, ``{"model":
+            "kalibr_yaml", "file", "camera": "cam0"}`` (``_calibration_files``); or a path to an OCamCalib
+            file; or a path to a ``.json`` file holding such a dict (or a dataset with ``camera``).
         base_dir: where a dict's ``file`` and a relative ``spec`` path are resolved (default: the working
             directory); a ``.json`` file's own folder for the dict it holds.
 
@@ -52,7 +55,8 @@ def load_camera(spec, base_dir: str | os.PathLike | None = None) -> Camera:
 
 
 _CAMERA_FIELDS = {"ocamcalib": ("file",), "pinhole": ("K", "dist", "width", "height"),
-                  "kannala_brandt": ("K", "D", "width", "height")}
+                  "kannala_brandt": ("K", "D", "width", "height"), "opencv_yaml": ("file",), "ros_yaml": ("file",),
+                  "kalibr_yaml": ("file", "camera")}
 """The required keys of each model's camera object."""
 
 
@@ -64,8 +68,8 @@ def _camera_from_object(spec, base: Path, file: str | None) -> Camera:
         model = spec.get("model")
         fields = _CAMERA_FIELDS.get(model)
         if fields is None:
-            raise InputError(f"unknown camera model {model!r}, expected one of 'ocamcalib', 'pinhole', "
-                             "'kannala_brandt'", key="camera.model")
+            raise InputError(f"unknown camera model {model!r}, expected one of "
+                             f"{', '.join(map(repr, _CAMERA_FIELDS))}", key="camera.model")
         for name in fields:
             if name not in spec:
                 hint = " (use [] for no distortion)" if name == "dist" else ""
@@ -79,6 +83,15 @@ def _camera_from_object(spec, base: Path, file: str | None) -> Camera:
             raise InputError(f"expected the camera file's name, got {name!r}", key="camera.file")
         if not (base / name).is_file():
             raise InputError(f"camera file {absolute_path(base / name)!r} does not exist", key="camera.file")
+        if model == "opencv_yaml":
+            return read_opencv_yaml(base / name)
+        if model == "ros_yaml":
+            return read_ros_yaml(base / name)
+        if model == "kalibr_yaml":
+            if not isinstance(spec["camera"], str):
+                raise InputError(f"expected the camchain's camera name (e.g. 'cam0'), got {spec['camera']!r}",
+                                 key="camera.camera")
+            return read_kalibr_yaml(base / name, spec["camera"])
         return read_ocamcalib(base / name)
     except InputError as error:
         raise InputError(error.reason, file=error.file or file, key=error.key) from None

@@ -5,7 +5,7 @@ target-basis solver (for a ``pwcN`` basis the seeds' constant-strain solve is it
 summary. XLA compiles without holding Python's lock, so :func:`compile_ahead` traces and compiles the solver in a worker
 thread, the stages' own tracing waiting for its trace (the longest chain), and the candidates and then the summary in
 another, the summary once the solver's trace has given the solution's shapes (measured on 2 cores, 100 ``pwc2`` frames,
-a cold process: see the README's Performance section). Each is compiled for exactly the call the stage makes (the same
+a cold process: see docs/performance.md). Each is compiled for exactly the call the stage makes (the same
 shapes, dtypes, shardings and static arguments), so that call finds it in JAX's cache; a stage first waits for its
 program (:meth:`Ahead.solver`, :meth:`Ahead.candidates`, :meth:`Ahead.summary`), so that nothing is compiled
 twice.
@@ -43,7 +43,7 @@ class Ahead:
 
     def solver_traced(self) -> None:
         """Wait until the first solver is traced: tracing holds Python's lock, and that solver is the cold
-        start's longest chain, so the stages' own tracing waits for it (measured: see the README)."""
+        start's longest chain, so the stages' own tracing waits for it (measured: see docs/performance.md)."""
         self._wait("traced")
 
     def solver(self, frames: FrameData) -> None:

@@ -115,7 +115,7 @@ class BatchPolicy:
     def host_threads(self) -> int:
         """How many threads dispatch a stage's calls at once: ``threads`` where set, else, on a CPU with one
         device, the cores this process may run on (measured on 2 cores, ``pwc2``, the warm 100-frame batch: see the
-        README's Performance section), and 1 on an accelerator or over several devices (their calls already run
+        docs/performance.md), and 1 on an accelerator or over several devices (their calls already run
         in parallel). A group of processes (``jax.distributed``) dispatches from one thread, so that every
         process calls its programs in the same order."""
         if jax.process_count() > 1:
@@ -195,7 +195,7 @@ class ReconstructConfig:
             with (the camera, the model, the frames and the solver's state; the results come back in it). In
             float32 the tolerances are at least ``FLOAT32_TOLERANCE``; the summary's rank test and covariance
             stay in float64, so that a direction the image barely sees (the twist of a near-straight arm) is
-            still resolved. The README's "float32" section has its measured cost and speed.
+            still resolved. docs/performance.md (float32) has its measured cost and speed.
     """
 
     integrator: str = "magnus4"

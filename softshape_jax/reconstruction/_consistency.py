@@ -15,8 +15,9 @@ do not see (their cost is flat there) stay the outline's to set.
 
 The outline still judges the fit it did not shape: a held frame whose outline lies farther than ``max_rms_px``
 (RMS over its compared contour points) from its markers-only fit is a wrong minimum of the markers, and is
-``HIGH_RESIDUAL`` rather than converged (measured on the same arm: three frames of 16 that markers alone report
-converged 24-37 mm off the true tip, their outlines 20-70 px away).
+``HIGH_RESIDUAL`` rather than converged (measured on the same arm: of three frames of 16 that markers alone report
+converged 24-37 mm off the true tip, the two held here, 24 and 37 mm off, are flagged; the third, 26 mm off, is not
+held, as its combined fit stays near its markers' wrong minimum).
 """
 
 from __future__ import annotations

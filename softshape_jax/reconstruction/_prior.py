@@ -19,9 +19,10 @@ hyperparameters, and ``poly``, ``s^2 phi(x)^T phi(x')`` over the monomials of th
 ``eta = 1``, which is Bayesian ridge regression (``lambda = 1 / s^2``, chosen by the same marginal likelihood).
 Inputs are standardised by the training frames' mean and deviation.
 
-Measured on a simulated 9 x 9 pressure grid split like a chessboard (README, ``benchmarks/prior_benchmark.py``),
-``rbf``'s mean alone puts held-out tips 3.1 mm (``pwc2``) and 4.0 mm (``poly3``) from the truth, ``poly`` of degree
-2 and 3 5.1-23.8 mm, with held-out coefficient errors within 10 % of each other: ``rbf`` is the default.
+Measured on a simulated 9 x 9 pressure grid split like a chessboard (``benchmarks/prior_benchmark.py``, tabled in
+docs/guide/actuation-prior.md), ``rbf``'s mean alone puts held-out tips 3.1 mm (``pwc2``) and 4.0 mm (``poly3``)
+from the truth, ``poly`` of degree 2 and 3 5.1-23.8 mm, with held-out coefficient errors within 10 % of each
+other: ``rbf`` is the default.
 """
 
 from __future__ import annotations
@@ -291,7 +292,7 @@ def frame_inputs(prior: InputPrior, inputs: Mapping[str, Any], frame_ids: Sequen
 
 
 def prior_document(prior: InputPrior, *, frame_ids: Sequence[str] | None = None, about: dict | None = None) -> dict:
-    """The ``softshape-prior/1`` JSON content of ``prior`` (README: the prior file)."""
+    """The ``softshape-prior/1`` JSON content of ``prior`` (docs/formats.md: the prior file)."""
     arm = prior.arm
     array = lambda value: np.asarray(value, np.float64).tolist()  # noqa: E731
     return {
