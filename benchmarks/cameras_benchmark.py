@@ -1,5 +1,4 @@
-"""Two cameras against one: an arm that bends in every direction, seen from opposite sides of its base (issue:
-several cameras and a pressure prior).
+"""Two cameras against one: an arm that bends in every direction, seen from opposite sides of its base.
 
 Simulates a ``--grid`` x ``--grid`` two-camera rig (``softshape simulate --cameras 2``: bending pressure x bending
 direction, 1 px edge noise), reconstructs every frame with each basis from both views together and from each view

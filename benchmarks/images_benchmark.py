@@ -1,5 +1,5 @@
 """From pixels to shape on rendered images: extraction accuracy, the outline's gain over markers, and the time an
-image takes (issue: extraction and whole-contour fitting).
+image takes.
 
 Simulates a ``--grid`` x ``--grid`` BR2 set with images over the full pressure range for each grey-level image
 noise in ``--noise``; extracts every frame's marker edges and outline from its image alone; scores the extracted

@@ -1,4 +1,4 @@
-"""Learned bases against hand-made ones, on held-out simulated frames (issue: learn-basis).
+"""Learned bases against hand-made ones, on held-out simulated frames.
 
 Simulates three 10 x 10 BR2 sets: training (seed 1), held-out (seed 2, pressures between the training grid's,
 new noise) and a second arm (stiffness falling towards the tip, seed 3, the held-out pressures). Learns a basis

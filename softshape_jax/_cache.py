@@ -35,8 +35,8 @@ _programs_kept = contextvars.ContextVar("programs_kept", default=True)
 
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 """XLA options of the package's compiled programs (:func:`jit`). XLA:CPU's MLIR fusion emitters, its default,
-took about twice the processor time to compile the reconstruction and ran its Jacobians slower (measured on 2
-cores, ``pwc2``, 100 frames, old against new: the bench's cold compile 12.7-13.0 s against 9.1-9.5 s, the warm
+take about twice the processor time to compile the reconstruction and run its Jacobians slower (measured on 2
+cores, ``pwc2``, 100 frames, emitters on against off: the bench's cold compile 12.7-13.0 s against 9.1-9.5 s, the warm
 batch 29.9-30.6 ms against 26.0-28.5 ms, final costs equal to 2e-14; ``poly2`` warm within 5 %). Other backends
 ignore a CPU option."""
 
@@ -106,7 +106,7 @@ def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
 
     jax.config.update("jax_compilation_cache_dir", str(path))
     # Every program, not only those that took JAX's default second to compile: otherwise a warm 100-frame
-    # reconstruct recompiled some 190 small ones (11 s of compiling on a loaded 2-core machine, 2 s to load them).
+    # reconstruct recompiles some 190 small ones (11 s of compiling on a loaded 2-core machine, 2 s to load them).
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return Path(path)
 

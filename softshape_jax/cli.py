@@ -436,6 +436,23 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
 
 
+def _cmd_camera_import(args: argparse.Namespace) -> None:
+    from .camera import camera_to_dict, load_camera
+    from .io import write_json_atomically
+
+    source, out = Path(args.file), Path(args.out)
+    if not source.is_file():
+        raise InputError("no such calibration file", file=source)
+    _check_output_file(out, inputs=[source])
+    if (args.format == "kalibr") != (args.camera is not None):
+        raise InputError("--camera names the camchain's entry (e.g. cam0): it goes with --format kalibr, and only "
+                         "with it")
+    spec = {"model": f"{args.format}_yaml", "file": str(source.resolve())}
+    camera = load_camera({**spec, "camera": args.camera} if args.camera else spec)
+    write_json_atomically(camera_to_dict(camera), out)
+    print(f"wrote the {camera.model} camera ({camera.width} x {camera.height}) of {source} to {out}")
+
+
 def _cmd_learn_basis(args: argparse.Namespace) -> None:
     from .evaluation import basis_functions, learning_curve
     from .io import load_dataset
@@ -698,6 +715,21 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--force", action="store_true",
                      help="write into a non-empty folder that is not an earlier simulation")
     sim.set_defaults(run=_cmd_simulate)
+
+    camera = command("camera", "camera files: import a calibration tool's file as a dataset camera object")
+    camera_commands = camera.add_subparsers(dest="camera_command", required=True, metavar="{import}")
+    imported = camera_commands.add_parser(
+        "import", help="read an OpenCV, ROS or Kalibr calibration file; write its camera object (JSON)",
+        description="read an OpenCV FileStorage YAML/XML, a ROS camera_info YAML or a Kalibr camchain entry; write "
+                    "the camera object (pinhole or kannala_brandt) that a dataset's camera can be",
+        formatter_class=_Help)
+    imported.add_argument("file", help="the calibration file")
+    imported.add_argument("--format", required=True, choices=["opencv", "ros", "kalibr"],
+                          help="opencv: cv2.FileStorage YAML or XML (as OpenCV's calibration sample writes it); ros: "
+                               "camera_info YAML; kalibr: camchain YAML (with --camera)")
+    imported.add_argument("--camera", help="kalibr: the camchain's entry, e.g. cam0")
+    imported.add_argument("--out", required=True, help="the camera JSON to write")
+    imported.set_defaults(run=_cmd_camera_import)
 
     bench = command("bench", "run the benchmark suite: bench.json, bench.md and bench.png")
     bench.add_argument("--out", required=True, help="folder for bench.json, bench.md and bench.png")

@@ -274,7 +274,7 @@ def test_pwc_n_is_pwc_with_equal_knots(segments):
     if segments > 1:
         named = basis("pwc:" + ",".join(repr(k) for k in knots), ARM)
         np.testing.assert_array_equal(np.asarray(named.functions(s)), np.asarray(equal.functions(s)))
-    # and the nodes L j / N (however they were rounded) start segment j, as before
+    # and the nodes L j / N (however they round) start segment j too
     nodes = jnp.asarray([287.0 * j / segments for j in range(segments)] + [287.0])
     np.testing.assert_array_equal(np.argmax(np.asarray(equal.functions(nodes)), axis=1),
                                   [*range(segments), segments - 1])

@@ -57,7 +57,7 @@ def test_tracker_transforms_are_recovered(rig):
 
 @pytest.mark.slow
 def test_seed_experiment_calibration_on_a_10x10_set(rig_10x10):
-    """The issue's acceptance set: 100 frames, 1 px noise. Measured on seeds 0 / 1 / 2: X_mag_cam 0.12 / 0.21 /
+    """The acceptance set: 100 frames, 1 px noise. Measured on seeds 0 / 1 / 2: X_mag_cam 0.12 / 0.21 /
     0.17 deg and 0.6-1.1 mm, X_tip_sen 0.49 / 0.38 / 0.19 deg and 0.2-0.5 mm, base pose 0.06 / 1.90 / 0.85 deg
     (roll about the base tangent, see ``_joint_fit``) and 0.05 mm. The set is the shared ``rig_10x10``
     (``RigConfig(grid=10, seed=0)``, also solved by the reconstruction tests)."""

@@ -173,3 +173,17 @@ def test_what_the_model_cannot_represent_is_refused_naming_the_file(tmp_path):
     shutil.copy(tmp_path / "camchain.yaml", tmp_path / "not_opencv.yml")
     with pytest.raises(InputError):
         load_camera({"model": "opencv_yaml", "file": "not_opencv.yml"}, tmp_path)
+
+
+def test_camera_import_writes_a_camera_object_that_projects_the_same(tmp_path, capsys):
+    from softshape_jax import cli
+
+    (tmp_path / "camchain.yaml").write_text(KALIBR)
+    out = tmp_path / "cam1.json"
+    assert cli.main(["camera", "import", str(tmp_path / "camchain.yaml"), "--format", "kalibr", "--camera", "cam1",
+                     "--out", str(out)]) == 0
+    assert "wrote the kannala_brandt camera (1280 x 960)" in capsys.readouterr().out
+    _assert_projects_as_opencv(load_camera(out), fisheye=True)
+    assert cli.main(["camera", "import", str(tmp_path / "camchain.yaml"), "--format", "kalibr",
+                     "--out", str(tmp_path / "refused.json")]) == 2
+    assert capsys.readouterr().err.count("\n") == 1 and not (tmp_path / "refused.json").exists()

@@ -741,7 +741,8 @@ def test_a_real_ctrl_c_while_rendering_exits_130_with_one_line_and_writes_nothin
 
 def test_a_ctrl_c_that_python_would_only_report_still_ends_the_command():
     """A KeyboardInterrupt raised where Python cannot propagate it (a garbage-collector callback, here a
-    ``__del__``) was printed as "Exception ignored" with a traceback, and the command went on to exit 0."""
+    ``__del__``), which Python only prints as "Exception ignored" with a traceback, still ends the command
+    (exit 130, not 0)."""
     done = _python(
         "import sys, time\n"
         "from softshape_jax import cli\n"

@@ -158,7 +158,7 @@ def test_views_of_different_frames_are_unexplained(line_set, tmp_path):
 
 
 def test_an_empty_mask_is_its_frame_alone(line_set, tmp_path):
-    """A frame whose masks are empty is not solved (underdetermined); the others are as before."""
+    """A frame whose masks are empty is not solved (underdetermined); the others converge."""
     folder = tmp_path / "empty"
     shutil.copytree(line_set, folder)
     for camera in ("cam0", "cam1"):

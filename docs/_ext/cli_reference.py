@@ -7,9 +7,14 @@ from docutils import nodes
 from sphinx.util.docutils import SphinxDirective
 
 
-def _commands(parser: argparse.ArgumentParser):
+def _commands(parser: argparse.ArgumentParser, prefix: str = ""):
+    """``(name, parser)`` of every command, a command's own commands (``camera import``) in its place."""
     actions = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-    return actions[0].choices.items() if actions else []
+    for name, command in (actions[0].choices.items() if actions else []):
+        if any(isinstance(a, argparse._SubParsersAction) for a in command._actions):
+            yield from _commands(command, f"{prefix}{name} ")
+        else:
+            yield f"{prefix}{name}", command
 
 
 class CliReference(SphinxDirective):
@@ -19,7 +24,7 @@ class CliReference(SphinxDirective):
         parser = cli._parser()
         sections = []
         for name, command in _commands(parser):
-            section = nodes.section(ids=[f"softshape-{name}"])
+            section = nodes.section(ids=[f"softshape-{name.replace(' ', '-')}"])
             section += nodes.title(text=f"softshape {name}")
             if command.description:
                 section += nodes.paragraph(text=command.description)
@@ -29,9 +34,7 @@ class CliReference(SphinxDirective):
                 if isinstance(action, argparse._HelpAction):
                     continue
                 flags = ", ".join(action.option_strings) or action.dest
-                if action.choices and not action.option_strings:
-                    flags += " {" + ",".join(map(str, action.choices)) + "}"
-                elif action.choices:
+                if action.choices:
                     flags += " {" + ",".join(map(str, action.choices)) + "}"
                 elif action.nargs != 0 and action.option_strings:
                     flags += f" {action.metavar or action.dest.upper()}"

@@ -103,7 +103,7 @@ MASK_BASIS = "pwc:75,130"
 FLATNESS_ROUNDS = 3
 """Runs of each batch size from 10^3 frames on, in turns, whose median ``size_flatness`` compares (measured: a
 single run of 10^4 frames read 0.306 ms per frame in a sweep whose 10^3 and 10^5 read 0.208 and 0.247; the best
-of five at 10^3 against single runs had read 33 % where runs in turns read 0.30-0.33 against 0.30-0.31)."""
+of five at 10^3 against single runs read 33 % where runs in turns read 0.30-0.33 against 0.30-0.31)."""
 
 
 @dataclasses.dataclass(frozen=True)

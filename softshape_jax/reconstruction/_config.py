@@ -52,7 +52,7 @@ class BatchPolicy:
 
     A vmapped while loop runs until its slowest problem stops and its cost grows with the batch, so on a CPU
     small slots keep a slow frame from holding up many fast ones; on an accelerator the lanes are idle otherwise,
-    so one slot per chunk is the default there (a choice, not yet measured on a GPU).
+    so one slot per chunk is the default there (a choice, not measured on a GPU).
 
     Attributes:
         chunk_frames: frames per chunk of the constant-strain stage and the summary; longer batches go chunk by
@@ -142,7 +142,7 @@ class BatchPolicy:
         the machine's noise either way (0.312 / 0.276 and 0.333 / 0.380 at 10^3, 0.327 / 0.289 and 0.358 / 0.311
         at 10^4, in two runs; chunks of 1024 or 4096 frames were slower): on a CPU the vmapped loop's lanes run
         one after another, so the host's round trips cost little and screening every seed costs more. On a GPU
-        the lanes run together and the round trips are what remains (not yet measured: no GPU was lent).
+        the lanes run together and the round trips are what remains (not measured on a GPU).
         """
         if self.device_program is not None:
             return self.device_program

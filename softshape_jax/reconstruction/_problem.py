@@ -57,8 +57,8 @@ SPAN_PENALTY = 1e3
 """Pixels per radian of strain outside the constant strains' span, over the arm, in stage 1's penalty
 (:func:`span_penalised`): 1 mrad is a 1 px residual, about what a fit leaves per marker edge. Measured on five
 simulated 100-frame sets x ``pwc2``, ``poly2``, ``pwc3``, all three seeded in their own basis, against ``pwc1``'s
-own solver: every final cost the same to 3e-11 relative, 15 frames of 1500 one step apart (before the initial
-damping was divided, :meth:`Problem.in_span`: 6 frames worse with 1e3 or 1e4, 12 with 1e5)."""
+own solver: every final cost the same to 3e-11 relative, 15 frames of 1500 one step apart (with the initial
+damping undivided, :meth:`Problem.in_span`: 6 frames worse with 1e3 or 1e4, 12 with 1e5)."""
 
 
 class Problem(NamedTuple):
