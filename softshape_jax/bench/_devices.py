@@ -20,7 +20,7 @@ def _measure(dataset: str, basis: str, repeats: int) -> dict:
 
     from ..io import load_dataset
     from ..reconstruction import BatchPolicy
-    from ._suite import batch_ms
+    from ._timing import batch_ms
 
     data = load_dataset(dataset)
     spread, _ = batch_ms(data, basis, repeats, batching=BatchPolicy())

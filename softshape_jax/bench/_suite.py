@@ -74,7 +74,6 @@ from ..reconstruction import (
     grid_minima,
     make_problem,
     memory_estimate,
-    reconstruct,
     screen,
     seeds,
     summarise_batch,
@@ -83,6 +82,7 @@ from ..simulation import RigConfig, TubesConfig, simulate, simulate_tubes, truth
 from . import _peers
 from ._compile import compile_seconds
 from ._devices import sharded_batch
+from ._timing import batch_ms, best_time
 
 COST_TOLERANCE = 1e-9
 """Relative cost difference below which the package and a peer reached the same minimum (both stop on tolerances
@@ -161,27 +161,6 @@ class BenchRun:
     machine: dict
 
 
-def _best(call, repeats: int, statistic=min):
-    """``statistic`` (the best by default) of ``repeats`` timed calls, in seconds, and the last call's result."""
-    times, out = [], None
-    for _ in range(repeats):
-        began = time.perf_counter()
-        out = call()
-        jax.block_until_ready(out)
-        times.append(time.perf_counter() - began)
-    return statistic(times), out
-
-
-def batch_ms(dataset, basis: str, repeats: int, *, compiled: bool = False, statistic=min,
-             **settings) -> tuple[float, object]:
-    """Warm time (ms; ``statistic`` of the repeats, the best by default) of reconstructing ``dataset``, after a
-    first call that compiles (unless ``compiled``: the programs of its shapes ran before), and the result."""
-    if not compiled:
-        reconstruct(dataset, basis, **settings)
-    seconds, result = _best(lambda: reconstruct(dataset, basis, **settings), repeats, statistic)
-    return 1e3 * seconds, result
-
-
 def _tip_error_mm(result, truth: np.ndarray) -> float:
     return float(np.nanmean(np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - truth, axis=1)))
 
@@ -204,12 +183,12 @@ def _stages(dataset, basis: str, repeats: int) -> tuple[dict, np.ndarray]:
     settings = dict(max_iterations=config.max_iterations, loss=config.loss, sharding=sharding,
                     threads=config.batching.host_threads())
     slotted = dict(settings, slot=config.batching.sizes(frames.pixels.shape[0])[1])
-    found = _best(lambda: seeds(problem, frames, grid_minima(problem, frames, lifts=config.lifts, loss=config.loss,
+    found = best_time(lambda: seeds(problem, frames, grid_minima(problem, frames, lifts=config.lifts, loss=config.loss,
                                                              sharding=sharding), **slotted), repeats)
     constant, (candidates, distinct) = found
-    screening, start = _best(lambda: screen(problem, frames, candidates, distinct, **slotted), repeats)
-    final, solution = _best(lambda: final_solve(problem, frames, start, policy=config.batching, **slotted), repeats)
-    summary, _ = _best(lambda: summarise_batch(problem, solution, frames, loss=config.loss), repeats)
+    screening, start = best_time(lambda: screen(problem, frames, candidates, distinct, **slotted), repeats)
+    final, solution = best_time(lambda: final_solve(problem, frames, start, policy=config.batching, **slotted), repeats)
+    summary, _ = best_time(lambda: summarise_batch(problem, solution, frames, loss=config.loss), repeats)
     return {"stage_constant_ms": 1e3 * constant, "stage_screen_ms": 1e3 * screening, "stage_final_ms": 1e3 * final,
             "stage_summary_ms": 1e3 * summary}, start
 

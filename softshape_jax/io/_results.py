@@ -8,11 +8,14 @@ import os
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .._errors import InputError
-from ..reconstruction import Result
+
+if TYPE_CHECKING:  # (io is the first stage: a later stage's type only in annotations)
+    from ..reconstruction import Result
 
 RESULTS_FORMAT = "softshape-results/1"
 BACKBONE_SAMPLES = 41
