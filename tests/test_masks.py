@@ -199,7 +199,7 @@ def test_centreline_needs_a_dataset():
 
 def test_one_view_covariance_carries_the_depth_ambiguity(line_set):
     """From one camera the depth of a thin tube is barely seen: on the converged frames the tip's error is within
-    three standard deviations of the covariance's largest axis (the measured rate on 105 such frames is 94 %),
+    three standard deviations of the covariance's largest axis (measured on 105 and 113 such frames: 98 and 96 %),
     and that axis is far longer than with both cameras."""
     dataset = ss.load_dataset(line_set)
     one = ss.reconstruct(dataset.view("cam0"), KNOTS, cost="centreline")
@@ -267,3 +267,36 @@ def test_settings_it_does_not_solve_with_are_refused(line_set):
     for setting in ({"loss": "huber"}, {"dtype": "float32"}):
         with pytest.raises(ss.InputError, match="centreline"):
             ss.reconstruct(dataset, KNOTS, cost="centreline", **setting)
+
+
+def test_a_mirror_image_in_depth_is_the_reflected_curve():
+    """The one-view rivals: the shape with its part beyond ``s_k`` reflected through the plane that holds the
+    tangent there and is square to the viewing ray is, for a piecewise-constant basis whose knots include
+    ``s_k``, exactly that reflection of the 3-D curve (closed form: ``p'(s) = p_k + S (p(s) - p_k)``)."""
+    from softshape_jax.reconstruction._masks import _mirrored_seeds
+
+    arm = ss.Arm(length_mm=190.0, radius_mm=1.0, strains=("bend_y", "bend_z"))
+    camera = pinhole_from_opencv([[2000.0, 0, 1249.5], [0, 2000.0, 1249.5], [0, 0, 1]], [], 2500, 2500)
+    s = np.linspace(0.0, 190.0, 96)
+    model = ss.make_model(arm, ss.basis(KNOTS, arm), camera, s)
+    base = tube_rig.look_at(np.array([80.0, 230.0, 60.0]), np.array([85.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))
+    a = np.array([0.004, -0.006, 0.011, 0.002, -0.008, 0.013])
+    mirrors = _mirrored_seeds(model, a[None], base[None])[0]
+    poses = lambda x: np.asarray(ss.model.poses_single(model, jnp.asarray(x), jnp.asarray(base)))  # noqa: E731
+    original = poses(a)
+    for start, mirrored in zip((0.0, 75.0, 130.0), mirrors, strict=True):
+        k = int(np.argmin(np.abs(s - start)))
+        assert abs(s[k] - start) < 1.1  # (the reflection's plane is at the query nearest the knot)
+        rotation, point = original[k, :3, :3], original[k, :3, 3]
+        normal = point / np.linalg.norm(point)
+        normal -= (normal @ rotation[:, 0]) * rotation[:, 0]
+        normal /= np.linalg.norm(normal)
+        reflect = np.eye(3) - 2.0 * np.outer(normal, normal)
+        expected = np.where((s >= s[k])[:, None], point + (original[:, :3, 3] - point) @ reflect.T,
+                            original[:, :3, 3])
+        ours = poses(mirrored)[:, :3, 3]
+        if start == 0.0:
+            np.testing.assert_allclose(ours, expected, atol=1e-6)
+        else:  # (the knot lies between queries: the plane is the nearest query's, the strain steps at the knot)
+            np.testing.assert_allclose(ours[s <= start], original[s <= start, :3, 3], atol=1e-6)
+            assert np.abs(ours - expected).max() < 2.0

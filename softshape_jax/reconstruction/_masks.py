@@ -16,7 +16,12 @@ Seeds (solved to convergence, the cheapest kept):
   frame's outcome and took 6x as long);
 - *constant strains* (one view, or a frame that fewer than two views see): the best ``GRID_SEEDS`` constant
   strains of the reconstruction's search grid (``constant_strain_grid``) by the same two-sided cost, lifted into
-  the basis (coarse to fine).
+  the basis (coarse to fine);
+- *mirror images* (one camera): the cheapest solution with its part beyond the base, and beyond each knot of the
+  basis, reflected in depth (:func:`_mirrored_seeds`), solved too, as rivals only: one that fits nearly as well
+  widens the tip's covariance (:func:`_ambiguity`), and the frame keeps its cheapest solution of the seeds above
+  (measured on the independent tube renderer's 120 one-camera frames: choosing among the mirrors as well by cost
+  reported 4 frames more, but 3 more of them beyond 10 mm and one fewer within 5 mm).
 
 A frame is judged by both directions' unweighted distances: where more than ``UNEXPLAINED_SHARE`` of a view's
 detected points lie farther than ``UNEXPLAINED_PX`` from the fitted shape, or as large a share of the shape's
@@ -68,6 +73,9 @@ OUTLINE_POINTS = 400
 """Points of each view's outline (both sides of the arm: twice the centre line's)."""
 GRID_SEEDS = 3
 """Constant-strain seeds per frame (the grid's cheapest by the two-sided cost)."""
+MIRROR_SAMPLES = 191
+"""Arc lengths at which a one-view solution's mirror images are projected onto the basis (every millimetre of the
+190 mm tube robot)."""
 GRID_CURVE_POINTS = 40
 """Centre-line points the grid search's cost uses (resampled from ``CURVE_POINTS``)."""
 GRID_SAMPLES = 16
@@ -83,9 +91,12 @@ tightly than the band's half-width, the band's skeleton cuts the corner (measure
 independent tube renderer: by 4-5 px on 4 frames of 30 whose fits were within 0.3 mm of the truth)."""
 UNEXPLAINED_SHARE = 0.05
 """A view with more than this share of unexplained points (either way) leaves its frame unexplained."""
-AMBIGUOUS_COST_RATIO = 2.0
+AMBIGUOUS_COST_RATIO = 1.25
 """A seed's solution costing at most this times the chosen one's is a rival explanation of the masks, whose tip
-widens the reported covariance (:func:`_ambiguity`)."""
+widens the reported covariance (:func:`_ambiguity`). Measured on the independent tube renderer's one-camera frames
+(strokes and silhouettes, each camera alone, ``pwc:75,130``; seed 0: 105 converged of 120, seed 1: 113), the share
+of tip errors within 3 sigma of the largest axis and the median sigma: 1.25, 98 % / 8.5 mm and 96 % / 9.2 mm; 2,
+98 % / 21 mm and 98 % / 16 mm; without the mirror-image rivals, 94 % / 7.4 mm and 89 % / 7.8 mm."""
 SKELETON_SIGMA = 0.125
 """How well a band's skeleton places its centre line, as a share of the band's width (one standard deviation):
 half the unexplained tolerance ``UNEXPLAINED_WIDTH``."""
@@ -434,17 +445,27 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
         x0 = _grid_seeds(arm, target, camera, curves, base_poses)
         if pairs.any():  # (frames that two views see: their triangulated seed first, the grid's beside it)
             x0[pairs, 0] = _triangulated_seeds(camera, curves, model, prior, base_poses, options)[pairs]
-    starts = x0.shape[1]
-    repeat = lambda tree: jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), starts, axis=0), tree)  # noqa: E731
-    solution = _solve(model, jnp.asarray(prior), repeat(frames), repeat(base_poses), jnp.asarray(
-        x0.reshape(-1, x0.shape[-1])), options, jnp.asarray(config.max_iterations), closed=closed)
-    cost = np.asarray(solution.cost).reshape(count, starts)
-    cost = np.where(np.isfinite(cost), cost, np.inf)
-    chosen = np.argmin(cost, axis=1)
-    pick = np.arange(count) * starts + chosen
-    best_solution = jax.tree_util.tree_map(lambda x: np.asarray(x)[pick], solution)
+
+    def solved(x0: np.ndarray):  # every frame from each of its starts x0 (F, S, n): (F, S, ...) numpy
+        starts = x0.shape[1]
+        repeat = lambda tree: jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), starts, axis=0), tree)  # noqa: E731
+        solution = _solve(model, jnp.asarray(prior), repeat(frames), repeat(base_poses), jnp.asarray(
+            x0.reshape(-1, x0.shape[-1])), options, jnp.asarray(config.max_iterations), closed=closed)
+        return jax.tree_util.tree_map(lambda x: np.asarray(x).reshape(count, starts, *np.shape(x)[1:]), solution)
+
+    def cheapest(solution):
+        cost = np.where(np.isfinite(solution.cost), solution.cost, np.inf)
+        return cost, np.argmin(cost, axis=1)
+
+    solution = solved(x0)
+    cost, chosen = cheapest(solution)
+    best_solution = jax.tree_util.tree_map(lambda x: x[np.arange(count), chosen], solution)
+    if not isinstance(camera, Rig):  # (one view: the chosen solution's mirror images in depth are rivals too)
+        solution = jax.tree_util.tree_map(lambda a, b: np.concatenate([a, b], axis=1), solution,
+                                          solved(_mirrored_seeds(model, best_solution.x, base_poses)))
+        cost, _ = cheapest(solution)
     summary = _summary(model, best_solution, frames, base_poses, config, closed)
-    spread = _ambiguity(np.asarray(solution.outputs).reshape(count, starts, 3), cost, chosen)
+    spread = _ambiguity(solution.outputs, cost, chosen)
     summary = summary._replace(tip_covariance=summary.tip_covariance + spread)
     return Result.from_summary(summary, base_poses, model)
 
@@ -464,6 +485,37 @@ def _stacked(rows: list[list[Curve]]) -> Curve:
     """Per frame per view curves -> one :class:`Curve` with ``(F, V, ...)`` leaves."""
     per_frame = [jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *row) for row in rows]
     return jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *per_frame)
+
+
+def _mirrored_seeds(model, coefficients: np.ndarray, base_poses: np.ndarray) -> np.ndarray:
+    """Per frame, its shape ``coefficients (F, n)`` mirrored in depth from the base and from each of the basis's
+    knots on: ``(F, 1 + K, n)``.
+
+    One camera barely sees depth: a shape and the same shape with its part beyond ``s_k`` reflected through the
+    plane that holds the arm's tangent there and is square to the viewing ray project nearly alike. Reflecting
+    through the plane of unit normal ``m`` (body frame at ``s_k``, square to the tangent) turns the strains beyond
+    it into ``kappa' = -(I - 2 m m^T) kappa``, which is projected onto the basis (:func:`projected_coefficients`).
+    """
+    basis_, arm = model.basis, model.arm
+    s = np.linspace(0.0, arm.length_mm, MIRROR_SAMPLES)
+    starts = np.array([0.0, *basis_.knots_mm])
+    strains = np.asarray(jax.vmap(lambda a: basis_.strain(jnp.asarray(s), a))(jnp.asarray(coefficients)))
+    poses = np.asarray(jax.vmap(lambda a, pose: poses_single(model, a, pose))(jnp.asarray(coefficients),
+                                                                              jnp.asarray(base_poses)))
+    at = np.abs(np.asarray(model.s_mm)[None, :] - starts[:, None]).argmin(axis=1)  # the query nearest each start
+    seeds = np.zeros((len(coefficients), len(starts), basis_.num_coefficients))
+    known = np.ones(s.shape, dtype=bool)
+    for frame in range(len(coefficients)):
+        for k, (start, index) in enumerate(zip(starts, at, strict=True)):
+            rotation, position = poses[frame, index, :3, :3], poses[frame, index, :3, 3]
+            normal = rotation.T @ (position / max(np.linalg.norm(position), 1e-12))
+            normal[0] = 0.0
+            normal /= max(np.linalg.norm(normal), 1e-12)
+            mirrored = np.where((s >= start)[:, None], -(strains[frame] - 2.0 * np.outer(strains[frame] @ normal,
+                                                                                          normal)),
+                                strains[frame])
+            seeds[frame, k] = projected_coefficients(basis_, s, mirrored, known)
+    return seeds
 
 
 def _grid_seeds(arm, target: Basis, camera, curves: list[list[ViewCurve]], base_poses: np.ndarray) -> np.ndarray:
