@@ -13,6 +13,7 @@ import dataclasses
 
 import numpy as np
 
+from .._errors import InputError
 from ..geometry import PieceGrid
 from ..model import FrameData
 from ..reconstruction import Problem
@@ -59,7 +60,7 @@ def numpy_model(problem: Problem) -> NumpyModel:
     model = problem.model
     camera = model.camera
     if getattr(camera, "model", None) != "ocamcalib" or camera.use_invpol:
-        raise ValueError("the numpy forward model implements the exact OCamCalib projection only")
+        raise InputError("the numpy forward model implements the exact OCamCalib projection only")
     grid = model.grid
     if isinstance(grid, PieceGrid):
         knots = np.asarray(grid.knots)

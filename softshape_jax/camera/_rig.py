@@ -10,6 +10,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from .._errors import InputError
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -35,6 +37,6 @@ def rig_from_base_poses(cameras: Sequence[Any], base_poses: Any) -> Rig:
     traced values too, so calibration can move the cameras): camera ``v`` from the first is ``X0_v X0_1^-1``."""
     poses = jnp.stack([jnp.asarray(pose, jnp.float64) for pose in base_poses])
     if len(cameras) != poses.shape[0] or not cameras:
-        raise ValueError(f"a rig needs one base pose per camera, got {len(cameras)} cameras and "
+        raise InputError(f"a rig needs one base pose per camera, got {len(cameras)} cameras and "
                          f"{poses.shape[0]} poses")
     return Rig(tuple(cameras), poses @ jnp.linalg.inv(poses[0]))

@@ -101,7 +101,7 @@ def evaluate(dataset: Any, calibration: Calibration, bases: Sequence[str],
     (default: found from the frames' images or masks, as :func:`~softshape_jax.reconstruction.reconstruct` does).
     """
     if calibration.X_mag_cam is None:
-        raise ValueError("evaluation needs the tracker transforms; the calibration found no tracker data")
+        raise InputError("evaluation needs the tracker transforms; the calibration found no tracker data")
     tracked = tracked_tips(dataset, calibration)
     in_region = region_a(calibration.base_pose, tracked)
     rows, results, errors = [], {}, {}

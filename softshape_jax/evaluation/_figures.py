@@ -23,6 +23,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from .._errors import InputError
 from ..model import STRAIN_NAMES, silhouette
 
 BASIS_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]
@@ -220,7 +221,7 @@ def error_map(positions: np.ndarray, e1: np.ndarray, e2: np.ndarray, title: str,
     maps can share them; by default each scale runs to its own panel's largest error.
     """
     if limits is not None and not (len(limits) == 2 and all(np.isfinite(v) and v > 0 for v in limits)):
-        raise ValueError(f"limits must be two positive numbers (e1_max in mm, e2_max in degrees), not {limits!r}")
+        raise InputError(f"limits must be two positive numbers (e1_max in mm, e2_max in degrees), not {limits!r}")
     positions = np.asarray(positions, np.float64)
     finite = np.all(np.isfinite(positions), axis=1)
     centre = positions[finite].mean(axis=0)

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .._errors import InputError
 from ._se3 import compose, homogeneous, lie_bracket, se3_exp_parts
 
 INTEGRATORS = ("poe", "magnus2", "magnus4")
@@ -81,7 +82,7 @@ def piece_grid(length_mm: float, query_s_mm: Sequence[float], knots_mm: Sequence
 def _checked_query(length_mm: float, query_s_mm: Sequence[float]) -> np.ndarray:
     query = np.asarray(query_s_mm, dtype=np.float64).reshape(-1)
     if query.size and (query.min() < 0.0 or query.max() > length_mm):
-        raise ValueError(f"query arc lengths must lie in [0, {length_mm}], got {query.min()}..{query.max()}")
+        raise InputError(f"query arc lengths must lie in [0, {length_mm}], got {query.min()}..{query.max()}")
     return query
 
 
@@ -98,7 +99,7 @@ def make_grid(
     points = np.unique(np.concatenate([[0.0, length_mm], query, np.asarray(knots_mm, np.float64)]))
     if steps is not None:
         if steps < 1:
-            raise ValueError(f"steps must be a positive integer, got {steps}")
+            raise InputError(f"steps must be a positive integer, got {steps}")
         h_max = length_mm / steps
         pieces = [points[:1]]
         for a, b in zip(points[:-1], points[1:], strict=True):
@@ -131,7 +132,7 @@ def step_twists(strain: StrainFn, nodes: jax.Array, integrator: str) -> jax.Arra
         xi1 = _rod_twist(strain(left + (0.5 - offset) * h[:, 0]))
         xi2 = _rod_twist(strain(left + (0.5 + offset) * h[:, 0]))
         return 0.5 * h * (xi1 + xi2) + (math.sqrt(3.0) / 12.0) * h**2 * lie_bracket(xi1, xi2)
-    raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
+    raise InputError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
 
 
 def integrate(strain: StrainFn, base_pose: jax.Array, grid: Grid | PieceGrid, integrator: str = "magnus4"

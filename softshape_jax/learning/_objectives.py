@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from .._cache import jit
+from .._errors import InputError
 from ..model import FrameData, ShapeModel, poses_single
 from ..reconstruction import lift_matrix, objective_residual, strain_prior_factor
 from ..solve import ImplicitAdjoint, SolverOptions, levenberg_marquardt, robust_loss
@@ -103,7 +104,7 @@ def solved_loss(raw, previous_raw, starts, chunk: Chunk, gram, max_iterations, *
     several times faster (measured: 14 s against 61 s to trace and compile for a 20-frame chunk of BR2 frames).
     """
     if adjoint is None and target != "cost":
-        raise ValueError("the envelope gradient (adjoint=None) holds for the solved cost only")
+        raise InputError("the envelope gradient (adjoint=None) holds for the solved cost only")
     arm = chunk.model.arm
     model, prior = _learned_model(raw, chunk, gram, layout)
     lift = lift_matrix(learned_basis(arm, previous_raw, layout, gram), model.basis)

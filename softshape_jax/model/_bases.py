@@ -174,7 +174,7 @@ def dictionary_functions(kind: str, size: int, length_mm: float, s: jax.Array) -
     if kind == "hat":
         return jnp.maximum(0.0, 1.0 - jnp.abs(s * ((size - 1) / length_mm) - index))
     if kind != "bspline3":
-        raise ValueError(f"unknown dictionary {kind!r}; choose one of {DICTIONARIES}")
+        raise InputError(f"unknown dictionary {kind!r}; choose one of {DICTIONARIES}")
     x = jnp.abs(s * ((size - 3) / length_mm) - (index - 1))
     near = 2.0 / 3.0 - x**2 + 0.5 * x**3
     far = jnp.maximum(2.0 - x, 0.0) ** 3 / 6.0

@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .._errors import InputError
 from .._pytree import static_field
 from ..camera import Rig
 from ..geometry import INTEGRATORS, Grid, PieceGrid, integrate, make_grid, piece_grid
@@ -71,7 +72,7 @@ def make_model(
     ``L / steps``.
     """
     if integrator not in INTEGRATORS:
-        raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
+        raise InputError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
     if steps is None and basis.piecewise_constant:
         grid = piece_grid(arm.length_mm, s_mm, basis.knots_mm)
     else:
@@ -99,7 +100,7 @@ def _section_radii(arm: Arm, s_mm: jax.Array | None, dtype) -> float | jax.Array
     """:meth:`Arm.section_radii` of cross-sections at ``s_mm``, in the poses' ``dtype`` (``s_mm`` may be None
     only for a constant radius)."""
     if s_mm is None and not arm.constant_radius:
-        raise ValueError("the arm has a radius profile: give the cross-sections' arc lengths s_mm")
+        raise InputError("the arm has a radius profile: give the cross-sections' arc lengths s_mm")
     return arm.section_radii(None if s_mm is None else jnp.asarray(s_mm, dtype))
 
 
@@ -162,9 +163,9 @@ def forward(model: ShapeModel, coefficients: jax.Array, base_pose: jax.Array) ->
     coefficients, base_pose = jnp.asarray(coefficients, jnp.float64), jnp.asarray(base_pose, jnp.float64)
     expected = model.basis.num_coefficients
     if coefficients.ndim < 1 or coefficients.shape[-1] != expected:
-        raise ValueError(f"coefficients must have shape (..., {expected}) for basis {model.basis.name}, got "
+        raise InputError(f"coefficients must have shape (..., {expected}) for basis {model.basis.name}, got "
                          f"{coefficients.shape}")
     if base_pose.shape[-2:] != (4, 4):
-        raise ValueError(f"base_pose must have shape (..., 4, 4), got {base_pose.shape}")
+        raise InputError(f"base_pose must have shape (..., 4, 4), got {base_pose.shape}")
     batched = jnp.vectorize(single, signature="(n),(i,j)->(q,i,j),(q,s,u),(q,s)")
     return Projection(*batched(coefficients, base_pose))

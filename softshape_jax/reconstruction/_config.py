@@ -93,12 +93,12 @@ class BatchPolicy:
                 continue
             if field.name in ("shard", "compile_ahead"):
                 if not isinstance(value, bool):
-                    raise ValueError(f"BatchPolicy.{field.name} must be True or False, got {value!r}")
+                    raise InputError(f"BatchPolicy.{field.name} must be True or False, got {value!r}")
             elif field.name == "device_program":
                 if value is not None and not isinstance(value, bool):
-                    raise ValueError(f"BatchPolicy.device_program must be True, False or None, got {value!r}")
+                    raise InputError(f"BatchPolicy.device_program must be True, False or None, got {value!r}")
             elif isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"BatchPolicy.{field.name} must be a positive whole number, got {value!r}")
+                raise InputError(f"BatchPolicy.{field.name} must be a positive whole number, got {value!r}")
 
     def sharding(self) -> NamedSharding | None:
         """Frames along a ``Mesh`` of every visible device (axis ``"frames"``), or None for one device."""

@@ -49,7 +49,7 @@ def fit_prior(dataset: Any, basis: str | Basis = "pwc2", config: Any = None, *,
     if isinstance(results, Result):
         coefficients, solved = np.asarray(results.coefficients), converged_codes(np.asarray(results.status))
         if coefficients.shape != (dataset.num_frames, chosen.num_coefficients):
-            raise ValueError(f"results must be ({dataset.num_frames}, {chosen.num_coefficients}) coefficients of "
+            raise InputError(f"results must be ({dataset.num_frames}, {chosen.num_coefficients}) coefficients of "
                              f"the dataset's frames, got {coefficients.shape}")
     else:
         coefficients, solved = _read_results(Path(results), dataset.frame_ids, chosen)

@@ -231,7 +231,7 @@ def _frames_from(dataset: Any, arm, camera, markers_s_mm, base_pose):
     views = camera.num_views if isinstance(camera, Rig) else 1
     if pixels.ndim != 4 or pixels.shape[1:] != (views * len(markers_s_mm), 2, 2):
         expected = f"(F, {views}, {len(markers_s_mm)}, 2, 2)" if views > 1 else f"(F, {len(markers_s_mm)}, 2, 2)"
-        raise ValueError(f"observations must be {expected}, got {pixels.shape}")
+        raise InputError(f"observations must be {expected}, got {pixels.shape}")
     return arm, camera, np.asarray(markers_s_mm, np.float64), pixels, observed, np.asarray(base_pose, np.float64)
 
 
@@ -279,7 +279,7 @@ def make_problem(
     constant_model = make_model(arm, constant, camera, query, integrator=config.integrator)
     weights = default_weights(markers, arm.length_mm) if weights is None else np.asarray(weights, np.float64)
     if weights.shape != markers.shape or np.any(~(weights > 0)):
-        raise ValueError(f"weights must be {markers.shape[0]} positive numbers, got {weights}")
+        raise InputError(f"weights must be {markers.shape[0]} positive numbers, got {weights}")
     weights = np.tile(weights, num_views(model))
     prior_scale = np.sqrt(config.strain_prior)
     strains_prior, lift = prior_scale * strain_prior_factor(target), lift_matrix(constant, target)
@@ -291,7 +291,7 @@ def make_problem(
     outline = None
     if contour:
         if outlines is None or len(outlines) != count:
-            raise ValueError(f"cost {config.cost!r} needs an outline (or None) for each of the {count} frames")
+            raise InputError(f"cost {config.cost!r} needs an outline (or None) for each of the {count} frames")
         size = min(MAX_OUTLINE_POINTS, max([len(o[0]) for o in outlines if o is not None] + [3]))
         # Beside marker edges, which set the arm's depth, the outline's uniform offset is not read as its width.
         marked = np.any(observed, axis=(1, 2)) & (config.cost == "markers+contour")

@@ -193,11 +193,11 @@ class Tracker:
         pixels = np.asarray(pixels, self.problem.dtype)
         if pixels.shape != self._shape:
             axes = "camera, marker" if self._views > 1 else "marker"
-            raise ValueError(f"Tracker.step expects pixels of shape {self._shape} ([{axes}, left/right, u/v], NaN "
+            raise InputError(f"Tracker.step expects pixels of shape {self._shape} ([{axes}, left/right, u/v], NaN "
                              f"where unseen), got {pixels.shape}")
         if np.isinf(pixels).any():
             where = tuple(int(i) for i in np.argwhere(np.isinf(pixels))[0])
-            raise ValueError(f"Tracker.step takes NaN for an unseen edge, got an infinite pixel at {where}")
+            raise InputError(f"Tracker.step takes NaN for an unseen edge, got an infinite pixel at {where}")
         pixels = pixels.reshape(-1, 2, 2)
         values = self._input_values(inputs)
         self.coefficients, summary = self._step(self.coefficients, pixels, self.prior, values)

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from .._errors import InputError
+
 HESSIANS = ("exact", "gauss_newton")
 
 
@@ -36,7 +38,7 @@ class ImplicitAdjoint:
 
     def __post_init__(self):
         if self.hessian not in HESSIANS:
-            raise ValueError(f"unknown hessian {self.hessian!r}; choose one of {HESSIANS}")
+            raise InputError(f"unknown hessian {self.hessian!r}; choose one of {HESSIANS}")
 
 
 def adjoint_policy(adjoint: str | ImplicitAdjoint) -> ImplicitAdjoint:
@@ -47,4 +49,4 @@ def adjoint_policy(adjoint: str | ImplicitAdjoint) -> ImplicitAdjoint:
         return ImplicitAdjoint()
     if adjoint == "gauss_newton":
         return ImplicitAdjoint(hessian="gauss_newton")
-    raise ValueError(f"unknown adjoint {adjoint!r}; choose 'implicit', 'gauss_newton' or an ImplicitAdjoint")
+    raise InputError(f"unknown adjoint {adjoint!r}; choose 'implicit', 'gauss_newton' or an ImplicitAdjoint")

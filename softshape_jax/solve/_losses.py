@@ -9,13 +9,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .._errors import InputError
+
 LOSSES = ("linear", "huber", "cauchy")
 
 
 def check_loss(loss: str) -> str:
     """``loss`` if it names a loss, else ``ValueError`` listing them."""
     if loss not in LOSSES:
-        raise ValueError(f"unknown loss {loss!r}; choose one of {LOSSES}")
+        raise InputError(f"unknown loss {loss!r}; choose one of {LOSSES}")
     return loss
 
 
