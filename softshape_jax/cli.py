@@ -49,7 +49,7 @@ def _fit_masks(dataset, chosen, config, prior):
 def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> None:
     import numpy as np
 
-    from .io import write_results
+    from .io import write_results, write_results_csv
     from .model import basis as make_basis
     from .reconstruction import check_contour_cost, fits_masks, needed_extraction, reconstruct
 
@@ -94,8 +94,10 @@ def _reconstruct_and_report(dataset, out: Path, args: argparse.Namespace) -> Non
         return
     about_prior = None if prior is None else {"file": str(Path(args.prior).resolve()), "kernel": prior.kernel,
                                               "inputs": list(prior.input_names)}
-    write_results(result, out, dataset.frame_ids, chosen.name,
-                  extraction=reports, prior=about_prior)
+    if getattr(args, "format", "json") == "csv":  # (demo writes JSON)
+        write_results_csv(result, out, dataset.frame_ids, chosen.name)
+    else:
+        write_results(result, out, dataset.frame_ids, chosen.name, extraction=reports, prior=about_prior)
     converged = result.converged
     rms = np.asarray(result.rms_px)
     quality = f"median RMS {float(np.nanmedian(rms[converged])):.3f} px" if converged.any() else "no RMS"
@@ -280,7 +282,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> None:
     from .io import load_dataset
 
     dataset = load_dataset(args.dataset)  # a missing or malformed input is named before any output is
-    _reconstruct_and_report(dataset, Path(args.out) if args.out else dataset.path / "results.json", args)
+    _reconstruct_and_report(dataset, Path(args.out) if args.out else dataset.path / f"results.{args.format}", args)
 
 
 def _join_processes(args: argparse.Namespace) -> None:
@@ -601,7 +603,10 @@ def _parser() -> argparse.ArgumentParser:
 
     rec = command("reconstruct", "reconstruct every frame of a dataset")
     rec.add_argument("dataset", help="dataset folder (or its dataset.json)")
-    rec.add_argument("--out", help="results file (default: DATASET/results.json)")
+    rec.add_argument("--out", help="results file (default: DATASET/results.json, or results.csv)")
+    rec.add_argument("--format", choices=["json", "csv"], default="json",
+                     help="json: softshape-results/1 (every field, the backbones); csv: one row per frame (status, "
+                          "tip position and tangent, its largest sigma, coefficients) for a spreadsheet or pandas")
     rec.add_argument("--overlay", help="folder for one PNG per frame: image, markers and the fitted envelope")
     rec.add_argument("--figures", help="folder for the backbones of every frame in the base frame (shapes_3d.png) "
                                        "and, for frames with an image or mask, overlays/FRAME.png")

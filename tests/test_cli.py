@@ -87,6 +87,25 @@ def test_simulate_writes_a_dataset_and_its_truth(simulated):
     assert [f["id"] for f in truth["frames"]] == list(dataset.frame_ids)
 
 
+def test_reconstruct_writes_a_table_with_the_results_file_s_numbers(simulated, pwc2_run, tmp_path):
+    import csv
+
+    table = tmp_path / "results.csv"
+    code, out, err = _main(["reconstruct", simulated, "--basis", "pwc2", "--format", "csv", "--out", table])
+    assert code == 0, err
+    rows = list(csv.DictReader(table.open()))
+    frames = json.loads(pwc2_run["path"].read_text())["frames"]
+    assert [row["frame"] for row in rows] == [frame["id"] for frame in frames]
+    for row, frame in zip(rows, frames, strict=True):
+        assert row["status"] == frame["status"]
+        pose = np.asarray(frame["tip_pose"])
+        np.testing.assert_allclose([float(row[f"tip_{a}_mm"]) for a in "xyz"], pose[:3, 3], rtol=1e-12)
+        np.testing.assert_allclose([float(row[f"tangent_{a}"]) for a in "xyz"], pose[:3, 0], rtol=1e-12)
+        np.testing.assert_allclose([float(row[f"a{i}"]) for i in range(4)], frame["coefficients"], rtol=1e-12)
+        largest = np.sqrt(np.linalg.eigvalsh(np.asarray(frame["tip_cov_mm2"]))[-1])
+        np.testing.assert_allclose(float(row["tip_sigma_mm"]), largest, rtol=1e-12)
+
+
 def test_simulate_tubes_writes_masks_and_refuses_the_other_robot_s_options(tmp_path):
     code, out, err = _main(["simulate", tmp_path / "tubes", "--robot", "tubes", "--frames", "2", "--masks",
                             "centreline", "--cameras", "1"])

@@ -3,7 +3,8 @@ atomic writes; every refusal is an :class:`InputError` naming file, frame and ke
 
 from .._errors import InputError
 from ._dataset import DATASET_FORMAT, Dataset, View, demo_folder, load_dataset, replaced_folder, save_dataset
-from ._results import RESULTS_FORMAT, results_document, write_json_atomically, write_results
+from ._results import RESULTS_FORMAT, results_document, write_json_atomically, write_results, write_results_csv
 
 __all__ = ["DATASET_FORMAT", "RESULTS_FORMAT", "Dataset", "InputError", "demo_folder", "load_dataset",
-           "View", "replaced_folder", "results_document", "save_dataset", "write_json_atomically", "write_results"]
+           "View", "replaced_folder", "results_document", "save_dataset", "write_json_atomically", "write_results",
+           "write_results_csv"]

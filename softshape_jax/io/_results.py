@@ -86,12 +86,17 @@ def results_document(result: Result, frame_ids: Sequence[str], basis_name: str |
 
 def write_json_atomically(document: dict, path: str | os.PathLike) -> Path:
     """Write ``document`` to ``path`` via a temporary file and a rename: never a half-written file."""
+    return _written_atomically(path, lambda stream: json.dump(document, stream, indent=1))
+
+
+def _written_atomically(path: str | os.PathLike, write) -> Path:
+    """``write(stream)`` into ``path`` via a temporary file and a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
-        with os.fdopen(handle, "w") as stream:
-            json.dump(document, stream, indent=1)
+        with os.fdopen(handle, "w", newline="") as stream:
+            write(stream)
         os.chmod(temporary, 0o644)  # mkstemp's 0600 would hide the file from other users
         os.replace(temporary, path)
     except BaseException:
@@ -107,3 +112,36 @@ def write_results(result: Result, path: str | os.PathLike, frame_ids: Sequence[s
     them)."""
     return write_json_atomically(results_document(result, frame_ids, basis_name, extraction=extraction,
                                                   prior=prior), path)
+
+
+CSV_COLUMNS = ("frame", "status", "converged", "rms_px", "cost", "iterations", "tip_x_mm", "tip_y_mm", "tip_z_mm",
+               "tangent_x", "tangent_y", "tangent_z", "tip_sigma_mm")
+"""The leading columns of :func:`write_results_csv`; the coefficients ``a0``, ``a1``, ... follow."""
+
+
+def write_results_csv(result: Result, path: str | os.PathLike, frame_ids: Sequence[str],
+                      basis_name: str | None = None) -> Path:
+    """Write ``result`` as a table to ``path``, atomically, one row per frame (the columns ``CSV_COLUMNS``, then
+    the coefficients): its status, the tip's position and tangent (camera frame, the tip pose's first column),
+    the tip's largest standard deviation (the square root of ``tip_cov_mm2``'s largest eigenvalue) and the
+    coefficients, the same numbers as :func:`write_results` writes; empty cells where a frame has none."""
+    import csv
+
+    document = results_document(result, frame_ids, basis_name, backbone_samples=2)
+    count = int(np.shape(result.coefficients)[1])
+
+    def cells(frame: dict) -> list:
+        pose = frame["tip_pose"]
+        tip = [""] * 6 if pose is None else [row[3] for row in pose[:3]] + [row[0] for row in pose[:3]]
+        covariance = frame["tip_cov_mm2"]
+        sigma = None if covariance is None else float(np.sqrt(max(np.linalg.eigvalsh(np.asarray(covariance))[-1], 0)))
+        numbers = [frame["rms_px"], frame["cost"], frame["iterations"]]
+        coefficients = frame["coefficients"] or [None] * count
+        return [frame["id"], frame["status"], frame["converged"], *numbers, *tip, sigma, *coefficients]
+
+    def write(stream):
+        writer = csv.writer(stream)
+        writer.writerow([*CSV_COLUMNS, *(f"a{i}" for i in range(count))])
+        writer.writerows([["" if v is None else v for v in cells(frame)] for frame in document["frames"]])
+
+    return _written_atomically(path, write)
