@@ -191,16 +191,26 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
         InputError: ``out_dir`` is a non-empty folder that is not an earlier simulation (it has no
             ``truth.json``), unless ``force``: a user's own dataset there is never replaced by accident.
     """
+    return written_simulation(out_dir, lambda folder: _write_simulation(folder, config, progress), force=force)
+
+
+def written_simulation(out_dir: str | Path, write, *, force: bool = False) -> Path:
+    """``write(folder)`` a simulation into ``out_dir``: into a temporary sibling first, moved into ``out_dir`` at
+    the end (``dataset.json`` last), so an interrupted simulation (Ctrl-C while rendering) leaves ``out_dir`` as it
+    was, not images without a dataset. Returns ``out_dir`` as a ``Path``.
+
+    Raises:
+        InputError: ``out_dir`` is a non-empty folder that is not an earlier simulation (it has no ``truth.json``),
+            unless ``force``.
+    """
     out = Path(out_dir)
     if out.is_dir() and any(out.iterdir()) and not (out / "truth.json").exists() and not force:
         raise InputError("refusing to write into a non-empty folder that is not an earlier simulation "
                          "(--force, or force=True, writes there anyway)", file=out)
-    # Everything is written into a temporary sibling first and moved into ``out`` at the end: an interrupted
-    # simulation (Ctrl-C while rendering) leaves ``out`` as it was, not images without a dataset.
     out.parent.mkdir(parents=True, exist_ok=True)
     building = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        _write_simulation(building, config, progress)
+        write(building)
         out.mkdir(exist_ok=True)
         # dataset.json last: the dataset is whole once it is there
         for name in sorted((p.name for p in building.iterdir()), key=lambda name: name == "dataset.json"):

@@ -27,9 +27,6 @@ whose width is not the tube's diameter.
 from __future__ import annotations
 
 import dataclasses
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -40,7 +37,7 @@ from .._errors import InputError, check_fields
 from ..camera import camera_to_dict, pinhole_from_opencv
 from ..geometry import se3_exp
 from ..io import write_json_atomically
-from ._rig import RENDER_SUPERSAMPLING, _painted, tube_pieces
+from ._rig import RENDER_SUPERSAMPLING, _painted, tube_pieces, written_simulation
 
 SHAPE_FAMILIES = ("C", "J", "S", "3D")
 RENDER_STEP_MM = 0.25
@@ -216,22 +213,7 @@ def simulate_tubes(out_dir: str | Path, config: TubesConfig = TubesConfig(), *, 
         InputError: ``out_dir`` is a non-empty folder that is not an earlier simulation, unless ``force``; no
             shape of a family fits the cameras' images (a margin of half the stroke inside them) in 1000 draws.
     """
-    out = Path(out_dir)
-    if out.is_dir() and any(out.iterdir()) and not (out / "truth.json").exists() and not force:
-        raise InputError("refusing to write into a non-empty folder that is not an earlier simulation "
-                         "(--force, or force=True, writes there anyway)", file=out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    building = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        _write_tubes(building, config, progress)
-        out.mkdir(exist_ok=True)
-        for name in sorted((p.name for p in building.iterdir()), key=lambda name: name == "dataset.json"):
-            if (out / name).is_dir():
-                shutil.rmtree(out / name)
-            os.replace(building / name, out / name)
-    finally:
-        shutil.rmtree(building, ignore_errors=True)
-    return out
+    return written_simulation(out_dir, lambda folder: _write_tubes(folder, config, progress), force=force)
 
 
 def _write_tubes(folder: Path, config: TubesConfig, progress: bool) -> None:
