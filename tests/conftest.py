@@ -1,8 +1,8 @@
-"""Shared test data: each distinct simulated rig is simulated once per session and shared by every module.
+"""Shared test data: each distinct simulated rig is simulated once per test run and shared by every module.
 
 ``simulated_rig(grid, seed, **config)`` returns the folder of ``simulate(..., RigConfig(grid=grid, seed=seed,
 **config))``; a configuration asked for again (by any module) gets the same folder. The folders are shared, so
-tests read them and copy them first (``shutil.copytree``) when they change anything: at the end of the session
+tests read them and copy them first (``shutil.copytree``) when they change anything: at the end of the run
 every shared folder is checked to be byte for byte what the simulator wrote.
 
 Slow tests carry ``@pytest.mark.slow``: ``python -m pytest -m "not slow"`` is the quick run, ``python -m pytest``
@@ -26,7 +26,7 @@ def _fingerprint(folder: Path) -> dict[str, str]:
 @pytest.fixture(scope="session", autouse=True)
 def _private_compilation_cache(tmp_path_factory):
     """The CLI turns on JAX's persistent compilation cache (process-wide): the tests give it a fresh folder of
-    their own, so they never load programs another process or session wrote (nor leave theirs in the user's)."""
+    their own, so they never load programs another process or an earlier run wrote (nor leave theirs in the user's)."""
     import os
 
     os.environ["SOFTSHAPE_CACHE_DIR"] = str(tmp_path_factory.mktemp("compilation-cache"))
@@ -56,7 +56,7 @@ def fingerprint():
 @pytest.fixture(scope="session")
 def simulated_rig(tmp_path_factory):
     """A factory ``simulated_rig(grid, seed, **config) -> Path``: a simulated dataset folder (with ``truth.json``),
-    simulated once per session per configuration. Read-only by contract: copy it before changing it."""
+    simulated once per test run per configuration. Read-only by contract: copy it before changing it."""
     cache: dict[RigConfig, tuple[Path, dict[str, str]]] = {}
 
     def make(grid: int, seed: int, **config) -> Path:
