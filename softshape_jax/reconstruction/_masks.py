@@ -379,18 +379,20 @@ def _rotation(vector: np.ndarray) -> np.ndarray:
 
 
 def projected_coefficients(target: Basis, s: np.ndarray, strains: np.ndarray, known: np.ndarray) -> np.ndarray:
-    """Least-squares coefficients ``(n,)`` of ``target`` for strains ``(S, 3)`` at arc lengths ``s (S,)`` over
-    the piece each sample starts (a strain of ``transported_strains`` holds from its joint to the next), on the
-    pieces whose both ends the curve reaches (``known (S,)`` the samples it reaches)."""
+    """Least-squares coefficients ``(..., n)`` of ``target`` for strains ``(..., S, 3)`` at arc lengths ``s (S,)``
+    over the piece each sample starts (a strain of ``transported_strains`` holds from its joint to the next), on
+    the pieces whose both ends the curve reaches (``known (S,)`` the samples it reaches); one design matrix for
+    every leading index."""
     pieces = known & np.roll(known, -1)
     pieces[-1] = False
     if not pieces.any():
-        return np.zeros(target.num_coefficients)
+        return np.zeros(strains.shape[:-2] + (target.num_coefficients,))
     middle = np.minimum(s + 0.5 * (s[1] - s[0]), target.length_mm)[pieces]
     phi = np.asarray(target.matrix(jnp.asarray(middle)))  # (S', 3, n)
-    design, values = phi.reshape(-1, phi.shape[-1]), strains[pieces].reshape(-1)
+    design = phi.reshape(-1, phi.shape[-1])
+    values = strains[..., pieces, :].reshape(strains.shape[:-2] + (-1,))
     ridge = 1e-9 * np.trace(design.T @ design) / design.shape[1]
-    return np.linalg.solve(design.T @ design + ridge * np.eye(design.shape[1]), design.T @ values)
+    return np.linalg.solve(design.T @ design + ridge * np.eye(design.shape[1]), design.T @ values[..., None])[..., 0]
 
 
 def checked_for_masks(dataset: Any, config: ReconstructConfig) -> Any:
@@ -503,19 +505,16 @@ def _mirrored_seeds(model, coefficients: np.ndarray, base_poses: np.ndarray) -> 
     poses = np.asarray(jax.vmap(lambda a, pose: poses_single(model, a, pose))(jnp.asarray(coefficients),
                                                                               jnp.asarray(base_poses)))
     at = np.abs(np.asarray(model.s_mm)[None, :] - starts[:, None]).argmin(axis=1)  # the query nearest each start
-    seeds = np.zeros((len(coefficients), len(starts), basis_.num_coefficients))
-    known = np.ones(s.shape, dtype=bool)
-    for frame in range(len(coefficients)):
-        for k, (start, index) in enumerate(zip(starts, at, strict=True)):
-            rotation, position = poses[frame, index, :3, :3], poses[frame, index, :3, 3]
-            normal = rotation.T @ (position / max(np.linalg.norm(position), 1e-12))
-            normal[0] = 0.0
-            normal /= max(np.linalg.norm(normal), 1e-12)
-            mirrored = np.where((s >= start)[:, None], -(strains[frame] - 2.0 * np.outer(strains[frame] @ normal,
-                                                                                          normal)),
-                                strains[frame])
-            seeds[frame, k] = projected_coefficients(basis_, s, mirrored, known)
-    return seeds
+    at_starts = poses[:, at]  # (F, K, 4, 4)
+    rotations, positions = at_starts[..., :3, :3], at_starts[..., :3, 3]
+    rays = positions / np.maximum(np.linalg.norm(positions, axis=-1, keepdims=True), 1e-12)
+    normals = np.einsum("fkji,fkj->fki", rotations, rays)  # the viewing ray in the body frame at each start
+    normals[..., 0] = 0.0  # (square to the tangent)
+    normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
+    along = np.einsum("fsa,fka->fks", strains, normals)[..., None] * normals[:, :, None, :]  # (F, K, S, 3)
+    beyond = (s[None, :] >= starts[:, None])[None, :, :, None]
+    mirrored = np.where(beyond, -(strains[:, None] - 2.0 * along), strains[:, None])
+    return projected_coefficients(basis_, s, mirrored, np.ones(s.shape, dtype=bool))
 
 
 def _grid_seeds(arm, target: Basis, camera, curves: list[list[ViewCurve]], base_poses: np.ndarray) -> np.ndarray:
