@@ -9,6 +9,7 @@ The pipeline, one subpackage per stage (each uses the earlier ones only through 
     camera       project / unproject (OCamCalib, pinhole, Kannala-Brandt)
     solve        batched, differentiable Levenberg-Marquardt (implicit adjoint)
     reconstruction  configuration, seeding, batching policy, summary, tracking ─▶ Result
+    video        a video file, image folder or live camera tracked frame by frame ─▶ JSON Lines, overlay video
     calibration  base pose, tracker transforms
     evaluation   Table II, figures
     learning     a strain basis learned by gradient descent through the solve (optax)
@@ -28,7 +29,7 @@ from ._cache import use_compilation_cache
 from ._errors import InputError
 
 _STAGES = ("bench", "calibration", "camera", "evaluation", "extraction", "geometry", "io", "learning", "model",
-           "reconstruction", "simulation", "solve")
+           "reconstruction", "simulation", "solve", "video")
 _STAGE_OF = {
     **dict.fromkeys(("Calibration", "calibrate"), "calibration"),
     **dict.fromkeys(("KannalaBrandt", "OCamCalib", "Pinhole", "load_camera"), "camera"),
@@ -41,6 +42,7 @@ _STAGE_OF = {
                      "reconstruct_sequence", "save_prior"), "reconstruction"),
     **dict.fromkeys(("RigConfig", "simulate"), "simulation"),
     **dict.fromkeys(("ImplicitAdjoint", "Solution", "SolverOptions", "Status", "levenberg_marquardt"), "solve"),
+    **dict.fromkeys(("track",), "video"),
 }
 """Each public name's stage: ``softshape_jax.NAME`` imports it from there on first use."""
 
@@ -115,7 +117,9 @@ __all__ = [
     "simulate",
     "simulation",
     "solve",
+    "track",
     "use_compilation_cache",
+    "video",
     "write_results",
 ]
 __version__ = "0.1.0"

@@ -410,20 +410,35 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:
-    from .simulation import RigConfig, TubesConfig, simulate, simulate_tubes
+    from .simulation import RigConfig, TubesConfig, VideoConfig, simulate, simulate_tubes, simulate_video
 
     _check_output_folder(Path(args.out), flag="OUT")
-    only = {"br2": ("grid", "markers", "noise", "dropout", "profile", "images", "image_noise"),
+    only = {"br2": ("grid", "markers", "noise", "dropout", "profile", "images", "image_noise", "video"),
             "tubes": ("frames", "masks", "line_width")}
+
+    def given(names):
+        return [name for name in names if getattr(args, name) is not None and getattr(args, name) is not False]
+
     for robot, names in only.items():
-        given = [name for name in names if getattr(args, name) is not None and getattr(args, name) is not False]
-        if args.robot != robot and given:
-            flag = "--" + given[0].replace("_", "-")
+        # --frames is the tubes' frame count, and the video's
+        refused = [name for name in given(names) if not (args.video and name == "frames")]
+        if args.robot != robot and refused:
+            flag = "--" + refused[0].replace("_", "-")
             raise InputError(f"{flag} is an option of --robot {robot}, not of --robot {args.robot}")
+    not_video = given(("grid", "dropout", "profile", "images", "cameras")) if args.video else []
+    if not_video:
+        raise InputError(f"--{not_video[0]} is not an option of --video")
 
     def chosen(name, default):
         return default if getattr(args, name) is None else getattr(args, name)
 
+    if args.video:
+        video = VideoConfig(frames=chosen("frames", 300), markers=chosen("markers", 7),
+                            pixel_noise=chosen("noise", 1.0), image_noise=chosen("image_noise", 3.0), seed=args.seed)
+        out = simulate_video(args.out, video, force=args.force, progress=_interactive())
+        print(f"wrote {video.frames} video frames to {out / 'video.mp4'} (rig in {out / 'dataset.json'}, truth in "
+              f"{out / 'truth.json'})")
+        return
     if args.robot == "tubes":
         config = TubesConfig(frames=chosen("frames", 30), masks=chosen("masks", "silhouette"),
                              line_width_px=chosen("line_width", 40), cameras=chosen("cameras", 2), seed=args.seed)
@@ -436,6 +451,59 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
                        images=args.images, image_noise=chosen("image_noise", 3.0), cameras=chosen("cameras", 1))
     out = simulate(args.out, config, force=args.force, progress=_interactive())
     print(f"wrote {config.grid * config.grid} frames to {out / 'dataset.json'} (truth in {out / 'truth.json'})")
+
+
+def _cmd_track(args: argparse.Namespace) -> None:
+    from tqdm.auto import tqdm
+
+    from .io import load_rig
+    from .video import FrameSource, LineWriter, OverlayVideo, SmoothConfig, StreamStats, track
+
+    if args.camera is not None and args.source:
+        raise InputError("give SOURCE (a video file, an image folder or a glob) or --camera INDEX, not both")
+    if args.camera is None and not args.source:
+        raise InputError("nothing to track: give SOURCE (a video file, an image folder or a glob) or --camera INDEX")
+    outputs = [Path(p) for p in (args.out, args.overlay_video) if p not in (None, "-")]
+    for path in outputs:
+        _check_output_file(path, inputs=[*(args.source or []), *(args.masks or []), args.rig])
+    rig = load_rig(args.rig)
+    config = _reconstruct_config(args)
+    sources = [FrameSource(index) for index in args.camera] if args.camera is not None else [
+        FrameSource(source, fps=args.fps) for source in args.source]
+    smooth = False
+    if args.smooth:
+        smooth = SmoothConfig() if args.smooth_acceleration is None else SmoothConfig(args.smooth_acceleration)
+    elif args.smooth_acceleration is not None:
+        raise InputError("--smooth-acceleration sets the filter of --smooth: give --smooth too")
+    frames = track(sources, rig, args.basis, config, masks=args.masks, smooth=smooth, fps=args.fps,
+                   envelope=args.overlay_video is not None)
+    writer = LineWriter(args.out or "-", args.format)
+    overlay = None if args.overlay_video is None else OverlayVideo(
+        args.overlay_video, sources[0].fps, [(view.camera.width, view.camera.height) for view in rig.views])
+    # (a kill by SIGTERM ends as Ctrl-C does: every line whole, the video closed)
+    previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    stats = StreamStats()
+    bar = tqdm(total=sources[0].total, desc="track", unit="frame", disable=not _interactive(), file=sys.stderr)
+    try:
+        for frame in frames:
+            writer.write(frame)
+            if overlay is not None:
+                overlay.write(frame)
+            stats.add(frame)
+            bar.update()
+            bar.set_postfix_str(f"{frame.status}, dropped {sum(s.dropped for s in sources)}", refresh=False)
+    finally:
+        frames.close()
+        bar.close()
+        writer.close()
+        if overlay is not None:
+            overlay.close()
+        signal.signal(signal.SIGTERM, previous)
+        if stats.latencies_ms:
+            print(stats.summary(sum(s.dropped for s in sources)), file=sys.stderr)
+            if args.out not in (None, "-"):
+                print(f"wrote {args.out}" + ("" if overlay is None else f" and {args.overlay_video}"),
+                      file=sys.stderr)
 
 
 def _cmd_camera_import(args: argparse.Namespace) -> None:
@@ -690,8 +758,35 @@ def _parser() -> argparse.ArgumentParser:
     learn.add_argument("--steps", type=_positive_int, default=None, help="integration steps (default: 48)")
     learn.set_defaults(run=_cmd_learn_basis)
 
-    sim = command("simulate", "write a simulated dataset with its truth: the BR2 arm's marker edges (and images), "
-                              "or a concentric-tube robot's masks")
+    trk = command("track", "track a video file, an image folder or a live camera frame by frame, writing one "
+                            "JSON line per frame as it goes")
+    trk.add_argument("source", nargs="*", help="a video file, a folder of images or a glob (quoted), one per camera "
+                                               "of the rig, frames paired by index")
+    trk.add_argument("--camera", type=_natural_int, nargs="+", metavar="INDEX",
+                     help="live cameras by their OpenCV index, one per camera of the rig, instead of SOURCE")
+    trk.add_argument("--rig", required=True, help="a dataset (its frames are not used) or a file with the dataset's "
+                                                  "header only: arm, camera(s), markers, base pose")
+    trk.add_argument("--masks", nargs="+", help="segmentation masks paired with the frames by index: a mask video, "
+                                                "folder or glob per camera (default: segmented from the images)")
+    trk.add_argument("--out", help="the file to write, - for standard output (default)")
+    trk.add_argument("--format", choices=["jsonl", "csv"], default="jsonl",
+                     help="jsonl: one JSON object per frame (frame, time_s, status, tip_pose, coefficients, "
+                          "tip_cov_mm2, latency_ms, ...); csv: one row per frame")
+    trk.add_argument("--overlay-video", help="an MP4 of the input with the detected outline, markers, the fitted "
+                                             "envelope and the status drawn, at the input's rate")
+    trk.add_argument("--smooth", action="store_true",
+                     help="a constant-velocity Kalman filter on the coefficients (each frame's Gauss-Newton "
+                          "covariance as its measurement noise; a jump restarts it)")
+    trk.add_argument("--smooth-acceleration", type=_positive_float,
+                     help="--smooth: the coefficients' acceleration (1/mm per s^2; default 0.02): larger follows "
+                          "faster motion, smaller smooths more")
+    trk.add_argument("--fps", type=_positive_float, help="the frame rate of an image folder (default 30)")
+    basis_option(trk)
+    solver_options(trk)
+    trk.set_defaults(run=_cmd_track)
+
+    sim = command("simulate", "write a simulated dataset with its truth: the BR2 arm's marker edges (and images, or a "
+                              "video of a smooth actuation sequence), or a concentric-tube robot's masks")
     sim.add_argument("out", help="output folder")
     sim.add_argument("--robot", choices=["br2", "tubes"], default="br2",
                      help="br2: the seed's soft arm, marker edges from a pressure grid (default); tubes: a 190 mm "
@@ -712,7 +807,11 @@ def _parser() -> argparse.ArgumentParser:
                           "direction, the several-camera form; tubes: default 2, 90 degrees apart)")
     sim.add_argument("--image-noise", type=_non_negative_float,
                      help="br2: grey-level noise of the images (standard deviation; default 3)")
-    sim.add_argument("--frames", type=_positive_int, help="tubes: number of frames (default 30)")
+    sim.add_argument("--video", action="store_true",
+                     help="br2: a smooth actuation sequence as video.mp4 (1280 x 960, 30 fps), its marker edges and "
+                          "pressures in dataset.json: a few frames dark, a few with the camera panned away")
+    sim.add_argument("--frames", type=_positive_int,
+                     help="tubes: number of frames (default 30); --video: video frames (default 300)")
     sim.add_argument("--masks", choices=["silhouette", "centreline"],
                      help="tubes: the tube's filled outline (default), or its centre line drawn as a stroke whose "
                           "width is not the tube's (--line-width), as a segmentation network may give")

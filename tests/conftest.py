@@ -24,18 +24,31 @@ def _fingerprint(folder: Path) -> dict[str, str]:
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _private_compilation_cache(tmp_path_factory):
-    """The CLI turns on JAX's persistent compilation cache (process-wide): the tests give it a fresh folder of
-    their own, so they never load programs another process or an earlier run wrote (nor leave theirs in the user's)."""
+def _compilation_cache(tmp_path_factory):
+    """JAX's persistent compilation cache (and the package's traced programs beside it), on from the first test and
+    in a folder kept between runs: ``$SOFTSHAPE_TEST_CACHE_DIR``, else ``softshape-jax-tests`` in the user's cache
+    folder (``$XDG_CACHE_HOME``, ``~/.cache``); set empty, a fresh folder of this run's. Never the user's own cache,
+    nor the checkout. The programs are keyed by everything they are built from (the package's source among it), so
+    a kept one is reused only where it is the same program; the CLI commands the tests run, in this process or
+    another, use the same folder."""
     import os
 
-    os.environ["SOFTSHAPE_CACHE_DIR"] = str(tmp_path_factory.mktemp("compilation-cache"))
+    from softshape_jax import use_compilation_cache
+
+    chosen = os.environ.get("SOFTSHAPE_TEST_CACHE_DIR")
+    if chosen == "":
+        folder = tmp_path_factory.mktemp("compilation-cache")
+    else:
+        home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+        folder = Path(chosen) if chosen else home / "softshape-jax-tests"
+    os.environ["SOFTSHAPE_CACHE_DIR"] = str(folder)
+    use_compilation_cache(folder)
 
 
 @pytest.fixture(scope="module", autouse=True)
 def _release_compiled_programs():
     """After each test module, JAX's in-memory compiled programs are dropped (later modules reload theirs from the
-    private persistent cache). Why: the whole suite in one process twice segfaulted inside XLA while compiling, at
+    persistent cache). Why: the whole suite in one process twice segfaulted inside XLA while compiling, at
     the same test, after some thousand programs (each holds memory mappings; the kernel allows 65530), and the
     same test passes in a shorter run."""
     yield

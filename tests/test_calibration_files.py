@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 
 from softshape_jax import InputError, load_dataset, save_dataset
-from softshape_jax.camera import KannalaBrandt, Pinhole, load_camera
+from softshape_jax.camera import KannalaBrandt, Pinhole, camera_to_dict, load_camera
 
 K = np.array([[812.4, 0.0, 641.7], [0.0, 809.9, 478.2], [0.0, 0.0, 1.0]])
 RADTAN = np.array([-0.213, 0.087, 6e-4, -4e-4, -0.011])
 EQUIDISTANT = np.array([0.031, -0.012, 0.004, -8e-4])
+FULL = np.r_[RADTAN, 0.012, -0.004, 0.0015, 2e-4, -1e-4, 3e-4, 1.5e-4, 0.004, -0.003]
+"""OpenCV's whole vector: radial-tangential, rational (k4 k5 k6), thin prism (s1..s4) and tilt (tau_x, tau_y)."""
 SIZE = (1280, 960)
 
 
@@ -116,12 +118,27 @@ def test_an_opencv_fisheye_file_projects_as_cv2_fisheye(tmp_path):
     _assert_projects_as_opencv(camera, fisheye=True)
 
 
+@pytest.mark.parametrize("count", [8, 12, 14])
+def test_opencv_s_rational_thin_prism_and_tilt_terms_project_as_opencv(tmp_path, count):
+    """The 8-, 12- and 14-coefficient vectors of ``cv2.calibrateCamera`` (CALIB_RATIONAL_MODEL, THIN_PRISM_MODEL,
+    TILTED_MODEL), read from OpenCV's own file, and written back as a camera object of the same length."""
+    _write_opencv(tmp_path / "full.yml", FULL[:count])
+    camera = load_camera({"model": "opencv_yaml", "file": "full.yml"}, tmp_path)
+    _assert_projects_as_opencv(camera, fisheye=False, D=FULL[:count])
+    written = camera_to_dict(camera)
+    assert len(written["dist"]) == count
+    _assert_projects_as_opencv(load_camera(written, tmp_path), fisheye=False, D=FULL[:count])
+    rays = np.asarray(camera.unproject(camera.project(_points())))
+    np.testing.assert_allclose(rays, _points() / np.linalg.norm(_points(), axis=1, keepdims=True), atol=1e-9)
+
+
 @pytest.mark.parametrize("model, coefficients, fisheye", [("plumb_bob", RADTAN, False),
+                                                          ("rational_polynomial", FULL[:8], False),
                                                           ("equidistant", EQUIDISTANT, True)])
 def test_a_ros_camera_info_projects_as_opencv(tmp_path, model, coefficients, fisheye):
     _ros(tmp_path / "camera_info.yaml", model, coefficients)
     camera = load_camera({"model": "ros_yaml", "file": "camera_info.yaml"}, tmp_path)
-    _assert_projects_as_opencv(camera, fisheye=fisheye)
+    _assert_projects_as_opencv(camera, fisheye=fisheye, D=None if model == "plumb_bob" else coefficients)
 
 
 def test_a_kalibr_camchain_s_cameras_project_as_opencv(tmp_path):
@@ -150,13 +167,13 @@ def test_a_dataset_with_a_ros_camera_loads_and_its_copy_carries_the_file(tmp_pat
 
 
 def test_what_the_model_cannot_represent_is_refused_naming_the_file(tmp_path):
-    _write_opencv(tmp_path / "rational.yml", np.r_[RADTAN, 0.01, 0.002, 1e-4])
-    with pytest.raises(InputError, match="8 distortion coefficients.*rational") as refused:
-        load_camera({"model": "opencv_yaml", "file": "rational.yml"}, tmp_path)
-    assert "rational.yml" in str(refused.value)
-    _ros(tmp_path / "rational.yaml", "rational_polynomial", np.r_[RADTAN, 0.0, 0.0, 0.0])
-    with pytest.raises(InputError, match="rational_polynomial"):
-        load_camera({"model": "ros_yaml", "file": "rational.yaml"}, tmp_path)
+    _write_opencv(tmp_path / "seven.yml", FULL[:7])
+    with pytest.raises(InputError, match="7 distortion coefficients.*k4 k5 k6") as refused:
+        load_camera({"model": "opencv_yaml", "file": "seven.yml"}, tmp_path)
+    assert "seven.yml" in str(refused.value)
+    _ros(tmp_path / "unknown.yaml", "fov", [0.9])
+    with pytest.raises(InputError, match="'fov'.*rational_polynomial"):
+        load_camera({"model": "ros_yaml", "file": "unknown.yaml"}, tmp_path)
     (tmp_path / "words.yaml").write_text(ROS.format(K="a, b, c, d, e, f, g, h, i", model="plumb_bob", count=1, D="0"))
     with pytest.raises(InputError, match="camera_matrix"):
         load_camera({"model": "ros_yaml", "file": "words.yaml"}, tmp_path)

@@ -522,7 +522,7 @@ def test_in_image_bounds():
 
 def test_load_camera_from_objects_and_files(tmp_path):
     pinhole = load_camera({"model": "pinhole", **PINHOLE})
-    assert isinstance(pinhole, Pinhole) and pinhole.dist.shape == (5,)
+    assert isinstance(pinhole, Pinhole) and pinhole.dist.shape == (14,)  # (OpenCV's whole vector, 0 beyond k3)
     assert isinstance(load_camera({"model": "kannala_brandt", **KANNALA_BRANDT}), KannalaBrandt)
     by_object = load_camera({"model": "ocamcalib", "file": "skewed_800x600.txt"}, base_dir=FIXTURES)
     by_path = load_camera(FIXTURES / "skewed_800x600.txt")

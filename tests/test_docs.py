@@ -13,8 +13,8 @@ import softshape_jax as ss
 
 ROOT = Path(__file__).parents[1]
 DOCS = ROOT / "docs"
-STAGES = ("io", "model", "geometry", "camera", "extraction", "solve", "reconstruction", "calibration", "evaluation",
-          "learning", "simulation", "bench")
+STAGES = ("io", "model", "geometry", "camera", "extraction", "solve", "reconstruction", "video", "calibration",
+          "evaluation", "learning", "simulation", "bench")
 
 
 def python_blocks(path: Path) -> list[str]:

@@ -21,10 +21,20 @@ PAGE = Path(__file__).resolve().parents[1] / "docs" / "formats.md"
 _JSON_BLOCK = re.compile(r"^```json[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
 
 
-def _dataset_blocks() -> list[str]:
+def _format_blocks() -> list[str]:
     """The text of every ```json block that names the dataset format."""
     return [block for block in _JSON_BLOCK.findall(PAGE.read_text(encoding="utf-8"))
             if '"softshape-dataset/1"' in block]
+
+
+def _dataset_blocks() -> list[str]:
+    """The whole datasets among them (with frames)."""
+    return [block for block in _format_blocks() if '"frames"' in block]
+
+
+def _rig_blocks() -> list[str]:
+    """The rigs among them (a dataset without frames)."""
+    return [block for block in _format_blocks() if '"frames"' not in block]
 
 
 def _camera_sizes(doc: dict) -> dict[str | None, tuple[int, int]]:
@@ -84,3 +94,14 @@ def test_dataset_example_loads(index, tmp_path):
                 assert data.observed[k, :, side].tolist() == [edge is not None for edge in frame[key]]
     for view in data.views:
         assert all((mask is None) or mask.is_file() for mask in view.masks)
+
+
+def test_the_rig_example_loads_as_a_rig(tmp_path):
+    assert len(_rig_blocks()) == 1, "the rig example is gone"
+    doc = json.loads(_rig_blocks()[0])
+    (tmp_path / "dataset.json").write_text(_rig_blocks()[0], encoding="utf-8")
+    rig = ss.io.load_rig(tmp_path)
+    assert rig.num_markers == len(doc["markers_s_mm"]) and not rig.observed.any()
+    np.testing.assert_array_equal(rig.base_pose, doc["base_pose"])
+    with pytest.raises(ss.InputError, match="frames"):
+        ss.load_dataset(tmp_path)

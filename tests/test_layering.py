@@ -5,7 +5,8 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).parents[1] / "softshape_jax"
-ORDER = ("geometry", "camera", "extraction", "solve", "model", "io", "reconstruction", "calibration", "simulation",
+ORDER = ("geometry", "camera", "extraction", "solve", "model", "io", "reconstruction", "video", "calibration",
+         "simulation",
          "evaluation", "learning", "bench")
 """The stages in pipeline order (docs/design.md)."""
 

@@ -352,13 +352,15 @@ COVARIANCE_FRAME = 55
 """``b05_t05``: a mid-range bend and twist."""
 
 
-def _noise_draws(rig, batch, sigma: float, seed: int, weights=None) -> tuple[np.ndarray, np.ndarray]:
-    """100 noisy copies of one in-span frame: empirical tip covariance and the mean predicted one."""
+def _noise_draws(rig, batch, sigma: float, seed: int, weights=None) -> tuple[np.ndarray, ...]:
+    """100 noisy copies of one in-span frame: empirical tip covariance and the mean predicted one, then the same
+    of the coefficients."""
     clean, _, _ = _in_span_pixels(rig, "pwc2", np.asarray(batch.coefficients[COVARIANCE_FRAME]))
     noisy = clean + sigma * np.random.default_rng(seed).normal(size=(FRAMES, *clean.shape))
     result = reconstruct(noisy, "pwc2", weights=weights, **rig["settings"])
     assert result.converged.all()
-    return np.cov(_tips(result).T), np.mean(np.asarray(result.tip_covariance), axis=0)
+    return (np.cov(_tips(result).T), np.mean(np.asarray(result.tip_covariance), axis=0),
+            np.cov(np.asarray(result.coefficients).T), np.mean(np.asarray(result.coefficient_covariance), axis=0))
 
 
 def _relative_eigenvalues(covariance: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -376,7 +378,15 @@ def unit_weight_draws(rig, batch):
 def test_tip_covariance_matches_the_spread_over_noise_draws(unit_weight_draws):
     """With equal marker weights (so i.i.d. pixel noise is what the Gauss-Newton covariance assumes), the
     predicted tip covariance matches the spread of 100 re-solves in every direction, within a factor 2."""
-    for sigma, (empirical, predicted) in unit_weight_draws.items():
+    for sigma, (empirical, predicted, *_) in unit_weight_draws.items():
+        ratios = _relative_eigenvalues(empirical, predicted)
+        assert ratios[0] > 0.5 and ratios[-1] < 2.0, (sigma, ratios)
+
+
+def test_coefficient_covariance_matches_the_spread_over_noise_draws(unit_weight_draws):
+    """The coefficients' Gauss-Newton covariance (what a temporal filter takes as measurement noise) matches the
+    spread of the same 100 re-solves in every direction of the coefficients, within a factor 2."""
+    for sigma, (*_, empirical, predicted) in unit_weight_draws.items():
         ratios = _relative_eigenvalues(empirical, predicted)
         assert ratios[0] > 0.5 and ratios[-1] < 2.0, (sigma, ratios)
 
@@ -388,7 +398,7 @@ def test_tip_covariance_scales_with_the_noise_variance(unit_weight_draws):
 
 def test_tip_covariance_with_default_weights_matches_the_linearised_covariance(rig, batch):
     sigma = 1.0
-    empirical, predicted = _noise_draws(rig, batch, sigma, seed=3)
+    empirical, predicted, *_ = _noise_draws(rig, batch, sigma, seed=3)
     # The exact linearised covariance of the tip under i.i.d. pixel noise of variance sigma^2.
     dataset = rig["dataset"]
     arm = dataset.arm

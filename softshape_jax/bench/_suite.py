@@ -28,6 +28,12 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
 - ``markers_contour_ms_per_frame``, ``markers_only_ms_per_frame`` (with images): the warm ``reconstruct`` of a
   rendered 4 x 4 set of 1280 x 960 frames with marker edges, with ``cost="markers+contour"`` (the outlines
   extracted from the images included) and with ``"markers"``, per frame.
+- ``video_frames_per_s``, ``video_latency_p50_ms``, ``video_latency_p99_ms``, ``video_tip_mm``,
+  ``video_converged`` (with video): :func:`~softshape_jax.video.track` over the simulated ``VIDEO_FRAMES``-frame
+  1280 x 960 video (:func:`~softshape_jax.simulation.simulate_video`), end to end: decoding, extraction, tracker
+  step and each frame's JSON line written; the rate after the first frame, latency from each frame's read to its
+  estimate, mean tip error over the converged frames; ``video_smooth_jitter_ratio``: the tip's jitter (RMS of its
+  second difference over consecutive converged frames) with ``smooth=True`` over without.
 - ``peer_<name>_ms_per_frame``, ``peer_<name>_speedup`` (the peer's time per frame over the package's in its
   100-frame batch), ``peer_<name>_costlier_frames`` (frames where the package's final cost exceeds the peer's by
   more than ``COST_TOLERANCE`` relative), ``peer_<name>_worse_frames`` (the peer's exceeds the package's),
@@ -78,7 +84,16 @@ from ..reconstruction import (
     seeds,
     summarise_batch,
 )
-from ..simulation import RigConfig, TubesConfig, simulate, simulate_tubes, truth_tip_poses
+from ..simulation import (
+    RigConfig,
+    TubesConfig,
+    VideoConfig,
+    simulate,
+    simulate_tubes,
+    simulate_video,
+    truth_tip_poses,
+)
+from ..video import LineWriter, StreamStats, tip_jitter_mm, track
 from . import _peers
 from ._compile import compile_seconds
 from ._devices import sharded_batch
@@ -97,6 +112,8 @@ SHARDED_DEVICES = 4
 DEVICE_PROGRAM_MAX_SIZE = 10_000
 """Largest batch of the scaling sweep also timed as one device program (``BatchPolicy(device_program=True)``)."""
 MASK_FRAMES = 8
+VIDEO_FRAMES = 300
+"""The video stage's frames (10 s at 30 frames/s)."""
 MASK_SEED = 5
 MASK_BASIS = "pwc:75,130"
 """The masks stage's batch, shapes and basis (the tubes' transitions as knots)."""
@@ -121,6 +138,7 @@ class BenchConfig:
         integrators, steps: the integration sweep (``poly2``).
         images: measure image to shape on rendered images, and markers+contour on them.
         masks: measure the reconstruction from two-view masks of the concentric-tube robot.
+        video: measure tracking a simulated video end to end.
         sequence_laps: timed laps of the tracking sequence.
         peers: the peers to run (``_peers.PEERS``).
     """
@@ -135,6 +153,7 @@ class BenchConfig:
     steps: tuple[int, ...] = STEPS
     images: bool = True
     masks: bool = True
+    video: bool = True
     sequence_laps: int = 3
     peers: tuple[str, ...] = _peers.PEERS
 
@@ -147,7 +166,7 @@ class BenchConfig:
     def quick(cls, **changes) -> BenchConfig:
         """The quick subset (about a minute on two cores once the programs are in the persistent cache)."""
         return dataclasses.replace(cls(sizes=QUICK_SIZES, scipy_frames=20, bases=(), integrators=(), steps=(),
-                                       images=False, masks=False, sequence_laps=1), **changes)
+                                       images=False, masks=False, video=False, sequence_laps=1), **changes)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -266,6 +285,30 @@ def _masks(folder: Path, repeats: int) -> dict:
                         f"masks_{cost}_backbone_mm": float(errors[converged].mean()) if converged.any() else np.nan,
                         f"masks_{cost}_converged": int(converged.sum())})
     return metrics
+
+
+def _video(folder: Path, basis: str) -> dict:
+    """The ``video_*`` metrics (module docstring)."""
+    simulate_video(folder, VideoConfig(frames=VIDEO_FRAMES), force=True)
+    truth = truth_tip_poses(folder / "truth.json", [str(k) for k in range(VIDEO_FRAMES)])[:, :3, 3]
+    runs = {}
+    for smooth in (False, True):
+        writer, stats, frames = LineWriter(folder / "track.jsonl"), StreamStats(), []
+        try:
+            for frame in track(folder / "video.mp4", folder, basis, smooth=smooth):
+                writer.write(frame)
+                stats.add(frame)
+                frames.append(frame)
+        finally:
+            writer.close()
+        tips, reported = np.array([f.tip_pose[:3, 3] for f in frames]), np.array([f.converged for f in frames])
+        runs[smooth] = dict(stats=stats, tips=tips, reported=reported, jitter=tip_jitter_mm(tips, reported))
+    plain, stats = runs[False], runs[False]["stats"]
+    return {"video_frames_per_s": stats.frames_per_s, "video_latency_p50_ms": stats.latency_ms(50),
+            "video_latency_p99_ms": stats.latency_ms(99),
+            "video_tip_mm": float(np.linalg.norm(plain["tips"] - truth, axis=1)[plain["reported"]].mean()),
+            "video_converged": int(plain["reported"].sum()),
+            "video_smooth_jitter_ratio": runs[True]["jitter"] / plain["jitter"]}
 
 
 def _peer_metrics(name: str, run: _peers.PeerRun, ours: np.ndarray, per_frame_ms: float) -> dict:
@@ -424,6 +467,10 @@ def run_suite(config: BenchConfig = BenchConfig(), *, progress=print) -> BenchRu
         if config.masks:
             progress(f"two-view 2500 x 2500 masks of a concentric-tube robot (1 and {MASK_FRAMES} frames)")
             metrics.update(_masks(scratch / "tubes", min(config.repeats, 2)))
+
+        if config.video:
+            progress(f"tracking a {VIDEO_FRAMES}-frame 1280 x 960 video end to end, then with smoothing")
+            metrics.update(_video(scratch / "video", config.basis))
 
         progress(f"peers (scipy on {min(config.scipy_frames, count)} frames, the JAX peers on {count})")
         peer_metrics, skipped = _peers_of(dataset, config.basis, start, np.asarray(result.cost),

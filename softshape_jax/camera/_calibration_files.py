@@ -1,10 +1,8 @@
 """Cameras from the calibration files of common tools (dataset-format.md, "Camera objects"): OpenCV's
 ``FileStorage`` YAML or XML (``opencv_yaml``), ROS ``camera_info`` YAML (``ros_yaml``) and Kalibr camchain YAML
-(``kalibr_yaml``), each a pinhole with radial-tangential distortion or an equidistant fisheye (Kannala-Brandt, as
-``cv2.fisheye``).
-
-OpenCV's rational, thin-prism and tilt terms (8, 12 or 14 coefficients) are not modelled and are refused, naming
-the file; so is any other distortion model.
+(``kalibr_yaml``), each a pinhole with OpenCV's distortion (radial-tangential, and the rational, thin-prism and tilt
+terms of an 8, 12 or 14-coefficient vector) or an equidistant fisheye (Kannala-Brandt, as ``cv2.fisheye``). Any
+other distortion model is refused, naming the file.
 """
 
 from __future__ import annotations
@@ -15,17 +13,15 @@ import numpy as np
 
 from .._errors import InputError
 from ._kannala_brandt import KannalaBrandt, kannala_brandt_from_opencv
-from ._pinhole import Pinhole, pinhole_from_opencv
-
-_RADTAN = "k1 k2 p1 p2 [k3]: OpenCV's rational, thin-prism and tilt terms are not modelled"
+from ._pinhole import DIST_LENGTHS, DIST_NAMES, Pinhole, pinhole_from_opencv
 
 
 def _pinhole_or_fisheye(K, coefficients, width, height, fisheye: bool) -> Pinhole | KannalaBrandt:
     coefficients = np.asarray(coefficients, np.float64).ravel()
     if fisheye:
         return kannala_brandt_from_opencv(K, coefficients, width, height)
-    if coefficients.size not in (0, 4, 5):
-        raise InputError(f"{coefficients.size} distortion coefficients: expected {_RADTAN}",
+    if coefficients.size not in DIST_LENGTHS:
+        raise InputError(f"{coefficients.size} distortion coefficients: expected {DIST_NAMES}",
                          key="distortion_coefficients")
     return pinhole_from_opencv(K, coefficients, width, height)
 
@@ -71,13 +67,13 @@ def read_opencv_yaml(path: str | Path) -> Pinhole | KannalaBrandt:
 
 def read_ros_yaml(path: str | Path) -> Pinhole | KannalaBrandt:
     """A camera from a ROS ``camera_info`` YAML (the ``camera_calibration`` package's output): ``camera_matrix``
-    and ``distortion_coefficients`` (``rows``, ``cols``, ``data``), ``distortion_model`` ``plumb_bob`` (pinhole) or
-    ``equidistant`` (fisheye), ``image_width``, ``image_height``."""
+    and ``distortion_coefficients`` (``rows``, ``cols``, ``data``), ``distortion_model`` ``plumb_bob`` or
+    ``rational_polynomial`` (pinhole) or ``equidistant`` (fisheye), ``image_width``, ``image_height``."""
     doc = _yaml(path)
     model = _entry(doc, "distortion_model", path)
-    if model not in ("plumb_bob", "equidistant"):
-        raise InputError(f"distortion model {model!r}: expected 'plumb_bob' or 'equidistant'", file=str(path),
-                         key="distortion_model")
+    if model not in ("plumb_bob", "rational_polynomial", "equidistant"):
+        raise InputError(f"distortion model {model!r}: expected 'plumb_bob', 'rational_polynomial' or 'equidistant'",
+                         file=str(path), key="distortion_model")
     K = np.asarray(_matrix(doc, "camera_matrix", path), np.float64).reshape(3, 3)
     coefficients = _matrix(doc, "distortion_coefficients", path)
     size = [_entry(doc, name, path) for name in ("image_width", "image_height")]

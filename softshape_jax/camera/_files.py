@@ -13,7 +13,7 @@ from .._errors import InputError, absolute_path
 from ._calibration_files import read_kalibr_yaml, read_opencv_yaml, read_ros_yaml
 from ._kannala_brandt import KannalaBrandt, kannala_brandt_from_opencv
 from ._ocamcalib import OCamCalib, read_ocamcalib
-from ._pinhole import Pinhole, pinhole_from_opencv
+from ._pinhole import Pinhole, opencv_dist, pinhole_from_opencv
 
 Camera = OCamCalib | Pinhole | KannalaBrandt
 """Any camera model."""
@@ -104,10 +104,7 @@ def camera_to_dict(camera: Camera, file: str = "calib_results.txt") -> dict:
     """
     if isinstance(camera, OCamCalib):
         return {"model": camera.model, "file": file}
-    if isinstance(camera, Pinhole):
-        distortion = {"dist": np.asarray(camera.dist).tolist()}
-    else:
-        distortion = {"D": np.asarray(camera.D).tolist()}
+    distortion = {"dist": opencv_dist(camera)} if isinstance(camera, Pinhole) else {"D": np.asarray(camera.D).tolist()}
     return {"model": camera.model, "K": np.asarray(camera.K).tolist(), **distortion,
             "width": camera.width, "height": camera.height}
 

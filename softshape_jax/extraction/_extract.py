@@ -80,7 +80,8 @@ def read_image(path: str | Path | None, *, grey: bool = False) -> np.ndarray | N
 
 
 def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_mm: np.ndarray, arm: Any,
-                  base_px: np.ndarray | None = None, config: ExtractConfig = ExtractConfig()) -> FrameExtraction:
+                  base_px: np.ndarray | None = None, config: ExtractConfig = ExtractConfig(), *,
+                  markers: bool = True) -> FrameExtraction:
     """Find the arm and its marker edges in one frame.
 
     Args:
@@ -90,6 +91,7 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
         arm: the :class:`~softshape_jax.model.Arm` (its length and radius).
         base_px: ``(2,)`` where the base projects (picks the arm among bright regions), or None.
         config: :class:`ExtractConfig`.
+        markers: look for the markers (False: the outline alone, for a frame whose edges are known).
     """
     num = len(markers_s_mm)
     none = no_markers(num)
@@ -108,9 +110,11 @@ def extract_frame(image: np.ndarray | None, mask: np.ndarray | None, markers_s_m
     loop, border = region_outline(region, None if mask is not None else grey, pixels)
     if grey is None:
         return FrameExtraction(*none, loop, border, "ok", "a mask alone shows no markers")
-    markers = find_markers(grey, region, pixels, loop, np.asarray(markers_s_mm, np.float64), arm.length_mm,
-                           arm.radius_at, config.band_mm, base_px, config.min_band_px)
-    return FrameExtraction(markers.edges, markers.found, loop, border, "ok", markers.note)
+    if not markers:
+        return FrameExtraction(*none, loop, border, "ok", "")
+    found = find_markers(grey, region, pixels, loop, np.asarray(markers_s_mm, np.float64), arm.length_mm,
+                         arm.radius_at, config.band_mm, base_px, config.min_band_px)
+    return FrameExtraction(found.edges, found.found, loop, border, "ok", found.note)
 
 
 def region_outline(region: Region, grey: np.ndarray | None = None, pixels: np.ndarray | None = None
@@ -189,7 +193,7 @@ def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: An
         if (keep and not outlines) or not pictured[index]:  # (a view without image, mask or edges saw nothing)
             frames.append(None)
             continue
-        frame = _extract_file(dataset.images[index], dataset.masks[index], dataset, base_px, config)
+        frame = _extract_file(dataset.images[index], dataset.masks[index], dataset, base_px, config, markers=not keep)
         frames.append(frame)
         if keep:
             continue
@@ -215,7 +219,7 @@ def _extract_views(dataset: Any, config: ExtractConfig, **options: bool) -> Extr
                       tuple(extraction.filled for extraction in found))
 
 
-def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtraction:
+def _extract_file(image_path, mask_path, dataset, base_px, config, *, markers: bool = True) -> FrameExtraction:
     """One frame's extraction from its files. An image that cannot be read (or is not the camera's size) beside a
     good mask leaves the mask's outline (the contour cost fits it) and no markers; a bad mask fails the frame."""
     size = (dataset.camera.height, dataset.camera.width)
@@ -223,7 +227,7 @@ def _extract_file(image_path, mask_path, dataset, base_px, config) -> FrameExtra
     mask, mask_problem = _picture(mask_path, "mask", size)
     if mask_problem or (image_problem and mask is None):
         return FrameExtraction(*no_markers(dataset.num_markers), None, None, *(mask_problem or image_problem))
-    frame = extract_frame(image, mask, dataset.markers_s_mm, dataset.arm, base_px, config)
+    frame = extract_frame(image, mask, dataset.markers_s_mm, dataset.arm, base_px, config, markers=markers)
     if image_problem:
         frame = frame._replace(note="; ".join(filter(None, (f"{image_problem[1]}: the mask's outline alone",
                                                              frame.note))))

@@ -2,9 +2,25 @@
 atomic writes; every refusal is an :class:`InputError` naming file, frame and key."""
 
 from .._errors import InputError
-from ._dataset import DATASET_FORMAT, Dataset, View, demo_folder, load_dataset, replaced_folder, save_dataset
-from ._results import RESULTS_FORMAT, results_document, write_json_atomically, write_results, write_results_csv
+from ._dataset import (
+    DATASET_FORMAT,
+    Dataset,
+    View,
+    demo_folder,
+    load_dataset,
+    load_rig,
+    replaced_folder,
+    save_dataset,
+)
+from ._results import (
+    RESULTS_FORMAT,
+    results_document,
+    tip_cells,
+    write_json_atomically,
+    write_results,
+    write_results_csv,
+)
 
-__all__ = ["DATASET_FORMAT", "RESULTS_FORMAT", "Dataset", "InputError", "demo_folder", "load_dataset",
-           "View", "replaced_folder", "results_document", "save_dataset", "write_json_atomically", "write_results",
-           "write_results_csv"]
+__all__ = ["DATASET_FORMAT", "RESULTS_FORMAT", "Dataset", "InputError", "View", "demo_folder", "load_dataset",
+           "load_rig", "replaced_folder", "results_document", "save_dataset", "tip_cells", "write_json_atomically",
+           "write_results", "write_results_csv"]

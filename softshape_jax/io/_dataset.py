@@ -259,6 +259,31 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
     return _parse_dataset(_read_json(json_path, where), json_path.parent.resolve(), where)
 
 
+def load_rig(path: str | os.PathLike) -> Dataset:
+    """Read a dataset file for its rig alone: the arm, the camera(s), the markers and the base pose(s), as a video
+    or a live camera is tracked with. Its ``frames`` are not read and may be left out (the header-only form of
+    ``docs/formats.md``); the dataset returned has one frame, ``"rig"``, that sees nothing.
+
+    Raises:
+        InputError: as :func:`load_dataset`, for anything but the frames.
+    """
+    json_path = Path(path)
+    if json_path.is_dir():
+        json_path = json_path / "dataset.json"
+    where = _Where(absolute_path(json_path))
+    doc = _read_json(json_path, where)
+    if isinstance(doc, dict):
+        markers = doc.get("markers_s_mm")
+        unseen = {"left_px": [None] * len(markers), "right_px": [None] * len(markers)} if isinstance(
+            markers, list) else {}
+        cameras = doc.get("cameras")
+        ids = [c.get("id") for c in cameras if isinstance(c, dict)] if isinstance(cameras, list) else None
+        frame = {"id": "rig", **({"views": {i: dict(unseen) for i in ids if isinstance(i, str)}} if ids is not None
+                                 else unseen)}
+        doc = {**doc, "frames": [frame]}
+    return _parse_dataset(doc, json_path.parent.resolve(), where)
+
+
 def save_dataset(dataset: Dataset, out_dir: str | os.PathLike, *, base_pose: Any = _KEEP,
                  files: str = "copy") -> Path:
     """Write ``dataset`` as a new dataset folder ``out_dir``, atomically.

@@ -119,6 +119,15 @@ CSV_COLUMNS = ("frame", "status", "converged", "rms_px", "cost", "iterations", "
 """The leading columns of :func:`write_results_csv`; the coefficients ``a0``, ``a1``, ... follow."""
 
 
+def tip_cells(tip_pose: list | None, tip_cov_mm2: list | None) -> list:
+    """The tip's position and tangent (the pose's first column) and its largest standard deviation (the square
+    root of the covariance's largest eigenvalue, mm): the seven tip columns of a results table, None where a frame
+    has none."""
+    tip = [None] * 6 if tip_pose is None else [row[3] for row in tip_pose[:3]] + [row[0] for row in tip_pose[:3]]
+    sigma = None if tip_cov_mm2 is None else float(np.sqrt(max(np.linalg.eigvalsh(np.asarray(tip_cov_mm2))[-1], 0)))
+    return [*tip, sigma]
+
+
 def write_results_csv(result: Result, path: str | os.PathLike, frame_ids: Sequence[str],
                       basis_name: str | None = None) -> Path:
     """Write ``result`` as a table to ``path``, atomically, one row per frame (the columns ``CSV_COLUMNS``, then
@@ -131,13 +140,10 @@ def write_results_csv(result: Result, path: str | os.PathLike, frame_ids: Sequen
     count = int(np.shape(result.coefficients)[1])
 
     def cells(frame: dict) -> list:
-        pose = frame["tip_pose"]
-        tip = [""] * 6 if pose is None else [row[3] for row in pose[:3]] + [row[0] for row in pose[:3]]
-        covariance = frame["tip_cov_mm2"]
-        sigma = None if covariance is None else float(np.sqrt(max(np.linalg.eigvalsh(np.asarray(covariance))[-1], 0)))
         numbers = [frame["rms_px"], frame["cost"], frame["iterations"]]
         coefficients = frame["coefficients"] or [None] * count
-        return [frame["id"], frame["status"], frame["converged"], *numbers, *tip, sigma, *coefficients]
+        return [frame["id"], frame["status"], frame["converged"], *numbers,
+                *tip_cells(frame["tip_pose"], frame["tip_cov_mm2"]), *coefficients]
 
     def write(stream):
         writer = csv.writer(stream)

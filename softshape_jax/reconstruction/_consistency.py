@@ -4,14 +4,19 @@ The outline's nearest-segment matching has minima of its own: refined from a goo
 slide into one that the outline explains worse than the truth and the markers far worse (measured on the
 independent renderer's thick arm, one view, five markers at 0.5 px: a frame 0.24 mm off on its markers ended
 33.5 mm off with the outline). So a frame's combined fit ``a_c`` is held to its markers-only fit ``a_m``: the
-markers' cost may rise by no more than the noise allows a fit that is right,
+markers' cost may rise by no more than one degree of freedom's share of their noise,
 
-    C_m(a_c) - C_m(a_m) <= chi2_n(CONSISTENT_QUANTILE) sigma^2,     sigma^2 = C_m(a_m) / (N - n)
+    C_m(a_c) - C_m(a_m) <= chi2_1(CONSISTENT_QUANTILE) sigma^2,     sigma^2 = C_m(a_m) / (N - n)
 
 (``n`` coefficients, ``N`` marker residual rows; ``sigma^2`` at least ``MIN_EDGE_SIGMA_PX^2`` times the mean marker
-weight). A frame beyond it keeps its markers-only fit, its outline not compared (measured there: a frame resolved
-with the outline's weight cut to 1/16 still ended 3.8 mm off, its outline 40 px RMS away). Directions the markers
-do not see (their cost is flat there) stay the outline's to set.
+weight). The rise bounds every profile of the markers' cost, so within it each scalar of the shape (each
+coordinate of the tip among them) stays inside the markers' own 99 % confidence interval; the ``n``-degree bound
+of the whole coefficient vector lets a combined fit carry the tip out of it (measured on the independent
+renderer's thick arm, one view, five markers: ``pwc2``, which cannot follow the arm's three sections, moved two
+of its three reported tips from 0.12 and 0.25 mm to 0.84 and 0.72 mm with a rise of 11-12 sigma^2, under
+``chi2_4``'s 13.3). A frame beyond it keeps its markers-only fit, its outline not compared (measured there: a frame
+resolved with the outline's weight cut to 1/16 still ended 3.8 mm off, its outline 40 px RMS away). Directions the
+markers do not see (their cost is flat there) stay the outline's to set.
 
 The outline still judges the fit it did not shape: a held frame whose outline lies farther than ``max_rms_px``
 (RMS over its compared contour points) from its markers-only fit is a wrong minimum of the markers, and is
@@ -37,7 +42,7 @@ from ._problem import Problem, objective_residual
 from ._trimming import contour_misfits
 
 CONSISTENT_QUANTILE = 0.99
-"""The chi-square quantile of the markers' cost rise that a combined fit may reach."""
+"""The chi-square quantile (one degree of freedom) of the markers' cost rise that a combined fit may reach."""
 MIN_EDGE_SIGMA_PX = 0.1
 """The least marker-edge noise assumed (pixels), for edges that a fit meets exactly."""
 
@@ -62,7 +67,7 @@ def held_to_markers(problem: Problem, frames: FrameData, on_markers: FrameData, 
     rows_seen = 2 * np.asarray(on_markers.observed).reshape(len(marked), -1).sum(axis=1)
     weights = np.asarray(on_markers.sqrt_weights).astype(np.float64) ** 2
     floor = MIN_EDGE_SIGMA_PX**2 * weights.mean(axis=1)
-    bound = chi2.ppf(CONSISTENT_QUANTILE, n) * np.maximum(base / np.maximum(rows_seen - n, 1), floor)
+    bound = chi2.ppf(CONSISTENT_QUANTILE, 1) * np.maximum(base / np.maximum(rows_seen - n, 1), floor)
     excess = np.asarray(marker_costs(problem, on_markers, np.asarray(best.x))) - base
     held = np.flatnonzero(marked & ~(excess <= bound))
     unexplained = np.zeros(len(marked), dtype=bool)

@@ -555,9 +555,9 @@ def _triangulated_seeds(camera: Rig, curves: list[list[ViewCurve]], model, prior
 
 
 def _curve_covariance(gauss_newton: np.ndarray, tip_jacobian: np.ndarray, frames: Curve, rms: np.ndarray,
-                      closed: bool) -> np.ndarray:
-    """The tip's covariance ``(F, 3, 3)`` (mm^2) for a centre line (or ``closed`` outline) known to ``sigma`` per
-    independent stretch.
+                      closed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The coefficients' covariance ``(F, n, n)`` and the tip's ``(F, 3, 3)`` (mm^2) for a centre line (or
+    ``closed`` outline) known to ``sigma`` per independent stretch.
 
     A detected curve's points are not independent: a band's skeleton (or a mask's edge) errs alike over about the
     band's width, so each view counts ``length / width`` independent points (its polyline's length over the
@@ -577,8 +577,8 @@ def _curve_covariance(gauss_newton: np.ndarray, tip_jacobian: np.ndarray, frames
     floor = np.full_like(mean_width, OUTLINE_SIGMA_PX) if closed else SKELETON_SIGMA * mean_width
     sigma_sq = np.maximum(np.nan_to_num(rms) ** 2, floor**2)
     scale = sigma_sq * weight / independent
-    inverse = np.linalg.pinv(gauss_newton)
-    return scale[:, None, None] * np.einsum("fai,fij,fbj->fab", tip_jacobian, inverse, tip_jacobian)
+    coefficient_cov = scale[:, None, None] * np.linalg.pinv(gauss_newton)
+    return coefficient_cov, np.einsum("fai,fij,fbj->fab", tip_jacobian, coefficient_cov, tip_jacobian)
 
 
 def _summary(model, solution, frames: Curve, base_poses: np.ndarray, config: ReconstructConfig, closed: bool
@@ -591,7 +591,7 @@ def _summary(model, solution, frames: Curve, base_poses: np.ndarray, config: Rec
     jac, tip_jac = np.asarray(solution.jacobian), np.asarray(solution.outputs_jacobian)
     n = a.shape[1]
     gauss_newton = np.einsum("fmi,fmj->fij", jac, jac)
-    tip_cov = _curve_covariance(gauss_newton, tip_jac, frames, rms, closed)
+    coefficient_cov, tip_cov = _curve_covariance(gauss_newton, tip_jac, frames, rms, closed)
     status = np.asarray(solution.status).copy()
     unexplained = np.any((to_data > UNEXPLAINED_SHARE) | (to_model > UNEXPLAINED_SHARE), axis=1)
     none_seen = count < n
@@ -601,5 +601,6 @@ def _summary(model, solution, frames: Curve, base_poses: np.ndarray, config: Rec
     nan = lambda x: np.where(none_seen.reshape((-1,) + (1,) * (x.ndim - 1)), np.nan, x)  # noqa: E731
     return FrameSummary(coefficients=nan(a), tip_pose=nan(tip_poses), cost=2.0 * np.asarray(solution.cost),
                         rms_px=nan(rms), iterations=np.asarray(solution.iterations), status=status,
-                        tip_covariance=nan(tip_cov), prior_determined=np.zeros(a.shape[0], dtype=bool))
+                        tip_covariance=nan(tip_cov), coefficient_covariance=nan(coefficient_cov),
+                        prior_determined=np.zeros(a.shape[0], dtype=bool))
 

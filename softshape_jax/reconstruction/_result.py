@@ -29,6 +29,7 @@ class Result:
         iterations: ``(F,)`` Jacobian evaluations in the final solve.
         status: ``(F,)`` :class:`~softshape_jax.solve.Status` codes.
         tip_covariance: ``(F, 3, 3)`` Gauss-Newton covariance of the tip position (mm^2).
+        coefficient_covariance: ``(F, n, n)`` Gauss-Newton covariance of the coefficients.
         prior_determined: ``(F,)`` bool: frames the image alone leaves underdetermined and the actuation inputs'
             prior determines.
         base_poses: ``(F, 4, 4)`` the base pose each frame was solved with.
@@ -42,6 +43,7 @@ class Result:
     iterations: jax.Array
     status: jax.Array
     tip_covariance: jax.Array
+    coefficient_covariance: jax.Array
     prior_determined: jax.Array
     base_poses: jax.Array
     model: ShapeModel

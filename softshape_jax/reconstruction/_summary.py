@@ -38,6 +38,8 @@ class FrameSummary(NamedTuple):
         iterations: Jacobian evaluations in the final solve.
         status: a :class:`~softshape_jax.solve.Status` code.
         tip_covariance: ``(3, 3)`` Gauss-Newton covariance of the tip position (mm^2).
+        coefficient_covariance: ``(n, n)`` Gauss-Newton covariance of the coefficients (over the directions the
+            data determine; 0 along the others).
         prior_determined: ``()`` bool: the image alone would leave the frame underdetermined, and its
             coefficient prior (from the actuation inputs) determines it.
     """
@@ -49,6 +51,7 @@ class FrameSummary(NamedTuple):
     iterations: jax.Array
     status: jax.Array
     tip_covariance: jax.Array
+    coefficient_covariance: jax.Array
     prior_determined: jax.Array
 
 
@@ -116,7 +119,8 @@ def summarise(problem: Problem, solution: Solution, frame: FrameData, *, loss: s
         prior_determined = camera_underdetermined & ~underdetermined
         covariance_known = (dof > 0) | has_prior
     coefficient_cov = pseudo_inverse @ meat @ pseudo_inverse
-    tip_cov = jnp.where(covariance_known, tip_jacobian @ coefficient_cov @ tip_jacobian.T, jnp.nan).astype(a.dtype)
+    coefficient_cov = jnp.where(covariance_known, coefficient_cov, jnp.nan)
+    tip_cov = (tip_jacobian @ coefficient_cov @ tip_jacobian.T).astype(a.dtype)
 
     status = jnp.where(underdetermined, Status.UNDERDETERMINED, solution.status)
     status = jnp.where(converged(status) & (quality > problem.max_rms_px), Status.HIGH_RESIDUAL, status)
@@ -126,7 +130,9 @@ def summarise(problem: Problem, solution: Solution, frame: FrameData, *, loss: s
     return FrameSummary(
         coefficients=nan_if_unsolved(a), tip_pose=nan_if_unsolved(tip_pose), cost=2.0 * solution.cost,
         rms_px=nan_if_unsolved(rms), iterations=solution.iterations, status=status,
-        tip_covariance=nan_if_unsolved(tip_cov), prior_determined=prior_determined & ~unsolved,
+        tip_covariance=nan_if_unsolved(tip_cov),
+        coefficient_covariance=nan_if_unsolved(coefficient_cov.astype(a.dtype)),
+        prior_determined=prior_determined & ~unsolved,
     )
 
 

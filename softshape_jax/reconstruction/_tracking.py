@@ -28,8 +28,8 @@ class Estimate(NamedTuple):
     """What :meth:`Tracker.step` returns for one frame: its :class:`FrameSummary` fields, then two flags.
 
     Attributes:
-        coefficients, tip_pose, cost, rms_px, iterations, status, tip_covariance, prior_determined: as
-            :class:`FrameSummary`.
+        coefficients, tip_pose, cost, rms_px, iterations, status, tip_covariance, coefficient_covariance,
+            prior_determined: as :class:`FrameSummary`.
         converged: a convergence test passed.
         recovered: the frame was solved from scratch after the warm start failed.
     """
@@ -41,6 +41,7 @@ class Estimate(NamedTuple):
     iterations: jax.Array
     status: jax.Array
     tip_covariance: jax.Array
+    coefficient_covariance: jax.Array
     prior_determined: jax.Array
     converged: bool
     recovered: bool

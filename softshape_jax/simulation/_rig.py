@@ -31,8 +31,9 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -222,31 +223,78 @@ def written_simulation(out_dir: str | Path, write, *, force: bool = False) -> Pa
     return out
 
 
-def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
-    """:func:`simulate`'s files, written into ``folder``."""
-    rng = np.random.default_rng(config.seed)
-    # The images' noise has a stream of its own, so a seed gives the same edges and readings with or without them.
-    image_rng = np.random.default_rng([config.seed, 1])
-    several = config.cameras > 1
-    arm = dataclasses.replace(config.arm, strains=EVERY_DIRECTION) if several else config.arm
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Scene:
+    """What the BR2 simulators share: the arm, the camera, the rig's base pose, the sampled arc lengths and the
+    compiled shape (:func:`_scene`)."""
+
+    arm: Arm
+    config: RigConfig
+    camera: Any
+    base_pose: np.ndarray
+    markers: np.ndarray
+    backbone_s: np.ndarray
+    strain_s: np.ndarray
+    render_s: np.ndarray
+    strain: Callable
+    """``(s, bend_psi, twist_psi, direction_rad)`` -> the true strain ``(..., 3)`` (:func:`true_strain`)."""
+    shape: Callable
+    """``(bend_psi, twist_psi, direction_rad, transform (4, 4))`` -> the poses at ``markers``, ``backbone_s``,
+    ``render_s`` (``transform`` times the rig's camera-from-body), the markers' edge pixels ``(M, 2, 2)`` and their
+    visibility ``(M, 2)``."""
+
+    def edges(self, pixels: np.ndarray, visible: np.ndarray, rng: np.random.Generator) -> dict:
+        """A frame's ``left_px`` and ``right_px``: the edge ``pixels`` with noise, null where not ``visible``,
+        dropped out or outside the image."""
+        noisy = pixels + rng.normal(scale=self.config.pixel_noise, size=pixels.shape)
+        in_image = np.asarray(self.camera.in_image(jnp.asarray(noisy)))
+        seen = visible & (rng.random(visible.shape) >= self.config.dropout) & in_image
+        return {side: [noisy[m, k].round(4).tolist() if seen[m, k] else None for m in range(self.markers.size)]
+                for k, side in enumerate(("left_px", "right_px"))}
+
+    def image(self, poses: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The frame of ``poses`` (as :attr:`shape` gives them) rendered by :func:`render_frame`."""
+        return render_frame(self.camera, poses[self.markers.size + self.backbone_s.size:], self.render_s,
+                            self.markers, self.arm.section_radii(self.render_s), self.config.band_mm, rng,
+                            self.config.image_noise)
+
+    def tip(self, poses: np.ndarray) -> np.ndarray:
+        return poses[self.markers.size + self.backbone_s.size - 1]
+
+    def truth(self, frame_id: str, poses: np.ndarray, bend: float, twist: float, direction: float) -> dict:
+        """A frame's entry of ``truth.json``."""
+        markers, backbone = self.markers.size, self.backbone_s.size
+        return {"id": frame_id, "marker_poses": poses[:markers].tolist(), "tip_pose": self.tip(poses).tolist(),
+                "backbone_mm": poses[markers:markers + backbone, :3, 3].tolist(),
+                "strain_s_mm": self.strain_s.tolist(),
+                "strain": np.asarray(self.strain(jnp.asarray(self.strain_s), bend, twist, direction)).tolist()}
+
+    def dataset(self, frames: list, folder: Path, cameras: dict | None = None) -> dict:
+        """``dataset.json`` of ``frames``, its camera files written into ``folder``: one camera
+        (``calib_results.txt``) at the rig's base pose, or ``cameras`` (id -> base pose), ``calib_<id>.txt`` each."""
+        dataset = {"format": "softshape-dataset/1", "arm": self.arm.as_json(), "markers_s_mm": self.markers.tolist(),
+                   "frames": frames}
+        if cameras is None:
+            dataset.update(camera={"model": "ocamcalib", "file": "calib_results.txt"},
+                           base_pose=self.base_pose.tolist())
+            write_ocamcalib(self.camera, folder / "calib_results.txt")
+            return dataset
+        dataset["cameras"] = [{"id": camera_id, "model": "ocamcalib", "file": f"calib_{camera_id}.txt",
+                               "base_pose": pose.tolist()} for camera_id, pose in cameras.items()]
+        for camera_id in cameras:
+            write_ocamcalib(self.camera, folder / f"calib_{camera_id}.txt")
+        return dataset
+
+
+def _scene(config: RigConfig, arm: Arm, rng: np.random.Generator) -> _Scene:
+    """The scene of ``config`` with ``arm``; the base pose drawn from ``rng`` (:func:`default_base_pose`)."""
     camera = default_camera()
     base_pose = default_base_pose(rng)
-    base_poses = rig_base_poses(base_pose, config.cameras)
-    from_first = [np.eye(4)] + [pose @ np.linalg.inv(base_pose) for pose in base_poses[1:]]  # the first exact
-    camera_ids = [f"cam{v}" for v in range(config.cameras)] if several else [None]
     markers = np.linspace(0.0, arm.length_mm, config.markers)
     backbone_s = np.linspace(0.0, arm.length_mm, 41)
     strain_s = np.linspace(0.0, arm.length_mm, 57)
     render_s = np.linspace(0.0, arm.length_mm, RENDER_SECTIONS)
-    query = np.concatenate([markers, backbone_s, render_s])
-    grid = make_grid(arm.length_mm, query, steps=TRUTH_STEPS)
-
-    x_mag_cam = np.asarray(se3_exp(jnp.asarray([0.3, -0.2, 1.4, 80.0, 120.0, 10.0])))
-    # The paper's sensor mount: offsets along the tip's x and z, a roll about its x (nothing else).
-    x_tip_sen = np.array(se3_exp(jnp.asarray([0.32, 0.0, 0.0, 0.0, 0.0, 0.0])))
-    x_tip_sen[:3, 3] = [-7.0, 0.0, -4.0]
-    x_sen_tip = np.linalg.inv(x_tip_sen)
-    x_cam_mag = np.linalg.inv(x_mag_cam)
+    grid = make_grid(arm.length_mm, np.concatenate([markers, backbone_s, render_s]), steps=TRUTH_STEPS)
 
     def strain(s, bend, twist, direction):
         return true_strain(s, bend, twist, arm.length_mm, config.out_of_plane, config.profile, direction)
@@ -258,6 +306,28 @@ def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
         edges = silhouette(poses[: markers.size], arm.section_radii(markers))
         return poses, camera.project(edges), camera.visible(edges)
 
+    return _Scene(arm, config, camera, base_pose, markers, backbone_s, strain_s, render_s, strain, shape)
+
+
+def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
+    """:func:`simulate`'s files, written into ``folder``."""
+    rng = np.random.default_rng(config.seed)
+    # The images' noise has a stream of its own, so a seed gives the same edges and readings with or without them.
+    image_rng = np.random.default_rng([config.seed, 1])
+    several = config.cameras > 1
+    scene = _scene(config, dataclasses.replace(config.arm, strains=EVERY_DIRECTION) if several else config.arm, rng)
+    base_pose = scene.base_pose
+    base_poses = rig_base_poses(base_pose, config.cameras)
+    from_first = [np.eye(4)] + [pose @ np.linalg.inv(base_pose) for pose in base_poses[1:]]  # the first exact
+    camera_ids = [f"cam{v}" for v in range(config.cameras)] if several else [None]
+
+    x_mag_cam = np.asarray(se3_exp(jnp.asarray([0.3, -0.2, 1.4, 80.0, 120.0, 10.0])))
+    # The paper's sensor mount: offsets along the tip's x and z, a roll about its x (nothing else).
+    x_tip_sen = np.array(se3_exp(jnp.asarray([0.32, 0.0, 0.0, 0.0, 0.0, 0.0])))
+    x_tip_sen[:3, 3] = [-7.0, 0.0, -4.0]
+    x_sen_tip = np.linalg.inv(x_tip_sen)
+    x_cam_mag = np.linalg.inv(x_mag_cam)
+
     frames, truth_frames = [], []
     for i, j, inputs in tqdm(_pressures(config), desc="simulate", unit="frame", disable=not progress):
         bend, twist, direction = inputs["bend_psi"], inputs["twist_psi"], np.radians(inputs.get("bend_direction_deg",
@@ -265,23 +335,16 @@ def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
         frame_id = f"b{i:02d}_t{j:02d}" if not several else f"b{i:02d}_d{j:02d}"
         views = {}
         for camera_id, transform in zip(camera_ids, from_first, strict=True):
-            poses, pixels, visible = (np.asarray(x) for x in shape(bend, twist, direction, transform))
-            noisy = pixels + rng.normal(scale=config.pixel_noise, size=pixels.shape)
-            in_image = np.asarray(camera.in_image(jnp.asarray(noisy)))
-            seen = visible & (rng.random(visible.shape) >= config.dropout) & in_image
-            view = {side: [noisy[m, k].round(4).tolist() if seen[m, k] else None for m in range(markers.size)]
-                    for k, side in enumerate(("left_px", "right_px"))}
+            poses, pixels, visible = (np.asarray(x) for x in scene.shape(bend, twist, direction, transform))
+            view = scene.edges(pixels, visible, rng)
             if config.images:
-                image = render_frame(camera, poses[markers.size + backbone_s.size:], render_s, markers,
-                                     arm.section_radii(render_s), config.band_mm, image_rng, config.image_noise)
                 view["image"] = _image_name(frame_id, camera_id)
                 (folder / view["image"]).parent.mkdir(parents=True, exist_ok=True)
-                _write_jpeg(str(folder / view["image"]), image, config.jpeg_quality)
+                _write_jpeg(str(folder / view["image"]), scene.image(poses, image_rng), config.jpeg_quality)
             views[camera_id] = view
             if camera_id == camera_ids[0]:
                 first_poses = poses
-        tip = first_poses[markers.size + backbone_s.size - 1]
-        reading = x_cam_mag @ tip @ x_sen_tip
+        reading = x_cam_mag @ scene.tip(first_poses) @ x_sen_tip
         reading[:3, :3] = reading[:3, :3] @ _random_small_rotation(rng, config.tracker_noise_deg)
         reading[:3, 3] += rng.normal(scale=config.tracker_noise_mm / np.sqrt(3.0), size=3)
         frames.append({
@@ -290,33 +353,14 @@ def _write_simulation(folder: Path, config: RigConfig, progress: bool) -> None:
                         "quaternion_wxyz": _rotation_to_quaternion(reading[:3, :3]).tolist()},
             "inputs": inputs,
         })
-        truth_frames.append({
-            "id": frame_id, "marker_poses": first_poses[: markers.size].tolist(), "tip_pose": tip.tolist(),
-            "backbone_mm": first_poses[markers.size:markers.size + backbone_s.size, :3, 3].tolist(),
-            "strain_s_mm": strain_s.tolist(),
-            "strain": np.asarray(strain(jnp.asarray(strain_s), bend, twist, direction)).tolist(),
-        })
+        truth_frames.append(scene.truth(frame_id, first_poses, bend, twist, direction))
 
-    dataset = {
-        "format": "softshape-dataset/1",
-        "arm": arm.as_json(),
-        "markers_s_mm": markers.tolist(),
-        "frames": frames,
-    }
-    if several:
-        dataset["cameras"] = [{"id": camera_id, "model": "ocamcalib", "file": f"calib_{camera_id}.txt",
-                               "base_pose": pose.tolist()} for camera_id, pose in zip(camera_ids, base_poses,
-                                                                                      strict=True)]
-        for camera_id in camera_ids:
-            write_ocamcalib(camera, folder / f"calib_{camera_id}.txt")
-    else:
-        dataset.update(camera={"model": "ocamcalib", "file": "calib_results.txt"}, base_pose=base_pose.tolist())
-        write_ocamcalib(camera, folder / "calib_results.txt")
+    by_id = dict(zip(camera_ids, base_poses, strict=True))
+    dataset = scene.dataset(frames, folder, by_id if several else None)
     truth = {"base_pose": base_pose.tolist(), "X_mag_cam": x_mag_cam.tolist(), "X_tip_sen": x_tip_sen.tolist(),
              "frames": truth_frames}
     if several:
-        truth["base_poses"] = {camera_id: pose.tolist() for camera_id, pose in zip(camera_ids, base_poses,
-                                                                                   strict=True)}
+        truth["base_poses"] = {camera_id: pose.tolist() for camera_id, pose in by_id.items()}
     write_json_atomically(truth, folder / "truth.json")
     write_json_atomically(dataset, folder / "dataset.json")
 
