@@ -86,6 +86,25 @@ def test_tracked_tips_match_the_batch_reconstruction_of_the_same_images(stream, 
     assert errors[0].mean() <= errors[1].mean() + 0.01
 
 
+def test_masks_from_a_segmentation_function_or_a_mask_folder(stream, tmp_path):
+    """A user's segmentation (here a threshold of the grey image) given as a function, and the same masks as a
+    folder paired with the frames by index: the good frames track as from the images alone."""
+    def segment(image, camera):
+        assert camera == 0
+        return np.where(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) > 70, 255, 0).astype(np.uint8)
+
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for index, path in enumerate(sorted(stream["frames"].glob("*.png"), key=lambda p: int(p.stem[5:]))):
+        image = cv2.imread(str(path))
+        good = image is not None and image.shape[0] > 240 and index != 3  # (the dark frame's mask: too small)
+        cv2.imwrite(str(masks / f"mask{index}.png"), segment(image, 0) if good else np.zeros((8, 8), np.uint8))
+    for given in (segment, masks):
+        frames = list(track(stream["frames"], stream["rig"], "pwc2", masks=given))
+        assert all(frames[k].converged for k in stream["order"]), [f.status for f in frames]
+    assert frames[3].status == "wrong_size" and "8 x 8 mask" in frames[3].note
+
+
 def test_the_header_only_rig_is_the_dataset_without_frames(stream):
     rig, dataset = load_rig(stream["rig"]), stream["dataset"]
     assert rig.frame_ids == ("rig",) and not rig.observed.any()

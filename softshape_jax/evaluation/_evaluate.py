@@ -15,7 +15,6 @@ above the median bending angle), which needs no knowledge of the rig's orientati
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .._errors import InputError
+from .._files import write_json_atomically
 from ..calibration import Calibration, calibrate, tracker_poses
 from ..io import load_dataset, replaced_folder
 from ..model import basis as make_basis
@@ -185,9 +185,8 @@ def evaluate_to_folder(dataset_path: str | Path, bases: Sequence[str], out: str 
 
 def _write_outputs(dataset: Any, calibration: Calibration, evaluation: Evaluation, folder: Path) -> None:
     (folder / "table.md").write_text(table_markdown(evaluation.rows))
-    (folder / "table.json").write_text(json.dumps({"rows": evaluation.rows, "calibration": calibration.to_json(),
-                                                   "region_a": "tracked tip tangent turned more than the median"},
-                                                  indent=1))
+    write_json_atomically({"rows": evaluation.rows, "calibration": calibration.to_json(),
+                           "region_a": "tracked tip tangent turned more than the median"}, folder / "table.json")
     length = dataset.arm.length_mm
     s = np.linspace(0.0, length, 41)
     tracked = evaluation.tracked

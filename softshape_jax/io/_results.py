@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -13,6 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .._errors import InputError
+from .._files import write_json_atomically, written_atomically
 
 if TYPE_CHECKING:  # (io is the first stage: a later stage's type only in annotations)
     from ..reconstruction import Result
@@ -84,27 +83,6 @@ def results_document(result: Result, frame_ids: Sequence[str], basis_name: str |
             "frames": frames}
 
 
-def write_json_atomically(document: dict, path: str | os.PathLike) -> Path:
-    """Write ``document`` to ``path`` via a temporary file and a rename: never a half-written file."""
-    return _written_atomically(path, lambda stream: json.dump(document, stream, indent=1))
-
-
-def _written_atomically(path: str | os.PathLike, write) -> Path:
-    """``write(stream)`` into ``path`` via a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w", newline="") as stream:
-            write(stream)
-        os.chmod(temporary, 0o644)  # mkstemp's 0600 would hide the file from other users
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def write_results(result: Result, path: str | os.PathLike, frame_ids: Sequence[str], basis_name: str | None = None, *,
                   extraction: Sequence[dict | None] | None = None, prior: dict | None = None) -> Path:
     """Write ``result`` as ``softshape-results/1`` to ``path``, atomically (``extraction``: per frame, its
@@ -150,4 +128,4 @@ def write_results_csv(result: Result, path: str | os.PathLike, frame_ids: Sequen
         writer.writerow([*CSV_COLUMNS, *(f"a{i}" for i in range(count))])
         writer.writerows([["" if v is None else v for v in cells(frame)] for frame in document["frames"]])
 
-    return _written_atomically(path, write)
+    return written_atomically(path, write)

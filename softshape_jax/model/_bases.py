@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import InputError
+from .._files import write_json_atomically
 from .._float64 import floating
 from .._pytree import static_field
 from ._arm import STRAIN_NAMES, Arm
@@ -346,7 +347,7 @@ def save_basis(
     path: str | Path, basis_: Basis, s_mm: np.ndarray | None = None, name: str | None = None,
     about: dict | None = None,
 ) -> None:
-    """Write ``basis_`` sampled at ``s_mm`` (default: 129 points, plus its knots) as ``softshape-basis/1``;
+    """Write ``basis_`` sampled at ``s_mm`` (default: 129 points, plus its knots) as ``softshape-basis/1``, atomically;
     ``about`` (how a learned basis was learned) is kept as the file's ``learning`` entry, which readers ignore."""
     if s_mm is None:
         s_mm = np.union1d(np.linspace(0.0, basis_.length_mm, 129), basis_.knots_mm)
@@ -365,7 +366,7 @@ def save_basis(
                              "weights": np.asarray(basis_.weights).tolist()}
     if about is not None:
         doc["learning"] = about
-    Path(path).write_text(json.dumps(doc))
+    write_json_atomically(doc, path, indent=None)
 
 
 def _dictionary_from(entry, arm: Arm, name: str, fail) -> Basis:

@@ -43,6 +43,7 @@ import scipy.optimize
 
 from .._cache import jit
 from .._errors import InputError
+from .._files import write_json_atomically
 from ..model import Arm, Basis, CoefficientPrior
 
 PRIOR_FORMAT = "softshape-prior/1"
@@ -318,8 +319,6 @@ def save_prior(path: str | os.PathLike, prior: InputPrior, *, frame_ids: Sequenc
                about: dict | None = None) -> Path:
     """Write ``prior`` as ``softshape-prior/1`` JSON, atomically; ``frame_ids`` name its training frames and
     ``about`` (free-form) records how it was made."""
-    from ..io import write_json_atomically  # io depends on this stage: imported when writing
-
     return write_json_atomically(prior_document(prior, frame_ids=frame_ids, about=about), path)
 
 

@@ -185,6 +185,11 @@ def _tracked(dataset: Dataset, sources: list[FrameSource], masks: Any, basis: An
                 outlines.append(None)
                 continue
             mask = masks(image, v) if callable(masks) else (mask_frames[v].image if mask_frames else None)
+            if mask is not None and (mask.shape[1], mask.shape[0]) != size:
+                problems.append("wrong_size")
+                notes.append(f"{label}a {mask.shape[1]} x {mask.shape[0]} mask, the camera's is {size[0]} x {size[1]}")
+                outlines.append(None)
+                continue
             found = extract_frame(image, mask, markers, arm, base_px[v], extract_config)
             outlines.append(found.outline)
             if found.status != "ok":
