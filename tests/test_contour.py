@@ -193,3 +193,20 @@ def test_the_outline_never_overrides_the_markers(thick_arm, variant):
     assert good["markers+contour"] >= good["markers"], good
     wrong = {cost: int(np.sum(results[cost].converged & (errors[cost] >= 10.0))) for cost in results}
     assert wrong["markers+contour"] <= wrong["markers"], wrong
+
+
+@pytest.mark.slow
+def test_markers_and_outlines_in_two_cameras(tmp_path):
+    """Two cameras of the independent renderer, five markers each and both masks: markers+contour (every camera's
+    outline beside its markers) reports at least the frames markers alone report, as near the truth, and an arm
+    folded over itself in one view (part of its silhouette hidden) is not flagged for it."""
+    folder = tube_rig.write_tube_dataset(tmp_path / "two", 12, cap="flat", views=2, radius=7.0,
+                                         markers_s_mm=(38.0, 76.0, 114.0, 152.0, 190.0), edge_noise_px=0.5, seed=11)
+    dataset = load_dataset(folder)
+    truth = np.array([frame["tip_mm"] for frame in json.loads((folder / "truth.json").read_text())["frames"]])
+    results = {cost: reconstruct(dataset, "pwc8", cost=cost) for cost in ("markers", "markers+contour")}
+    errors = {cost: np.linalg.norm(np.asarray(r.tip_poses)[:, :3, 3] - truth, axis=1) for cost, r in results.items()}
+    reported = {cost: r.converged & (errors[cost] < 5.0) for cost, r in results.items()}
+    assert reported["markers"].sum() >= 10 and np.all(reported["markers+contour"] >= reported["markers"])
+    both = reported["markers"] & reported["markers+contour"]
+    assert errors["markers+contour"][both].mean() <= errors["markers"][both].mean() + 0.01

@@ -105,6 +105,26 @@ def test_masks_from_a_segmentation_function_or_a_mask_folder(stream, tmp_path):
     assert frames[3].status == "wrong_size" and "8 x 8 mask" in frames[3].note
 
 
+def test_two_cameras_track_from_one_source_each(simulated_rig, tmp_path):
+    """A rig of two cameras around the base: each camera's images as a folder of its own, frames paired by index;
+    the tips are those of the batch reconstruction of the same images (both views' edges extracted)."""
+    source = simulated_rig(2, 3, cameras=2, pixel_noise=0.0, images=True, bend_psi=(0.0, 12.0))
+    dataset = load_dataset(source)
+    folders = []
+    for view in dataset.views:
+        folder = tmp_path / view.id
+        folder.mkdir()
+        for index, image in enumerate(view.images):
+            shutil.copy(image, folder / f"{index}.jpg")
+        folders.append(folder)
+    tracked = list(track(folders, source, "pwc2"))
+    batch = reconstruct(extract(dataset, replace=True).dataset, "pwc2")
+    assert [f.converged for f in tracked] == list(batch.converged) and batch.converged.all()
+    np.testing.assert_allclose([f.tip_pose[:3, 3] for f in tracked], np.asarray(batch.tip_poses)[:, :3, 3],
+                               atol=0.05)
+    assert tracked[0].edges.shape == (2, dataset.num_markers, 2, 2)
+
+
 def test_the_header_only_rig_is_the_dataset_without_frames(stream):
     rig, dataset = load_rig(stream["rig"]), stream["dataset"]
     assert rig.frame_ids == ("rig",) and not rig.observed.any()

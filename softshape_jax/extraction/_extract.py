@@ -138,11 +138,14 @@ class Extraction(NamedTuple):
             and no outline was asked for, or have neither image nor mask).
         filled_views: ``(F,)`` bool per camera in turn (one for a one-camera dataset), the frames whose edges
             now come from that camera's image.
+        view_frames: with several cameras, each camera's ``frames`` in turn (``frames`` is the first's); empty
+            for one camera.
     """
 
     dataset: Any
     frames: list[FrameExtraction | None]
     filled_views: tuple[np.ndarray, ...]
+    view_frames: tuple[list[FrameExtraction | None], ...] = ()
 
     @property
     def filled(self) -> np.ndarray:
@@ -150,9 +153,15 @@ class Extraction(NamedTuple):
         return self.filled_views[0]
 
     @property
-    def outlines(self) -> list[tuple[np.ndarray, np.ndarray] | None]:
-        """Per frame, its outline ``(K, 2)`` and border flags ``(K,)``, or None: what the contour cost fits."""
-        return [None if f is None or f.outline is None else (f.outline, f.border) for f in self.frames]
+    def outlines(self) -> list:
+        """Per frame, its outline ``(K, 2)`` and border flags ``(K,)``, or None: what the contour cost fits; with
+        several cameras, per frame a list of them, one per camera."""
+        def of(frames):
+            return [None if f is None or f.outline is None else (f.outline, f.border) for f in frames]
+
+        if not self.view_frames:
+            return of(self.frames)
+        return [list(row) for row in zip(*(of(frames) for frames in self.view_frames), strict=True)]
 
 
 def extract(dataset: Any, config: ExtractConfig = ExtractConfig(), *, camera: Any = None, replace: bool = False,
@@ -216,7 +225,7 @@ def _extract_views(dataset: Any, config: ExtractConfig, **options: bool) -> Extr
             if "extraction" in done:
                 frame.setdefault("views", {}).setdefault(view.id, {})["extraction"] = done["extraction"]
     return Extraction(dataclasses.replace(dataset, raw=raw), found[0].frames,
-                      tuple(extraction.filled for extraction in found))
+                      tuple(extraction.filled for extraction in found), tuple(e.frames for e in found))
 
 
 def _extract_file(image_path, mask_path, dataset, base_px, config, *, markers: bool = True) -> FrameExtraction:

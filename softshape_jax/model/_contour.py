@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..camera import Rig
 from ._forward import ShapeModel, edge_points
 
 CONTOUR_SAMPLES = 32
@@ -92,12 +93,22 @@ def resampled_loop(points: np.ndarray | None, on_border: np.ndarray | None, size
 def contour_pixels(model: ShapeModel, poses: jax.Array, markers: int) -> tuple[jax.Array, jax.Array]:
     """The model's contour points ``(2 N + CAP_SAMPLES, 2)`` and whether each is visible, from the model's poses
     ``(Q, 4, 4)`` at its query points ``model.s_mm``: markers first (``markers`` of them), then the ``N`` contour
-    arc lengths, the tip last. Each cross-section has the radius at its own arc length, the cap the tip's."""
+    arc lengths, the tip last. Each cross-section has the radius at its own arc length, the cap the tip's. Through
+    a :class:`~softshape_jax.camera.Rig`, every camera's ``(V, P, 2)`` and ``(V, P)``, each camera's silhouette
+    from its own centre."""
+    if not isinstance(model.camera, Rig):
+        return _view_contour(model, model.camera, poses, markers)
+    views = [_view_contour(model, camera, transform @ poses, markers)
+             for camera, transform in zip(model.camera.cameras, model.camera.from_first, strict=True)]
+    return jnp.stack([pixels for pixels, _ in views]), jnp.stack([visible for _, visible in views])
+
+
+def _view_contour(model: ShapeModel, camera, poses: jax.Array, markers: int) -> tuple[jax.Array, jax.Array]:
     s_mm = model.s_mm
     sides = edge_points(model, poses[markers:-1], s_mm[markers:-1]).reshape(-1, 3)  # (2N, 3)
     tip_radius = model.arm.section_radii(jnp.asarray(s_mm[-1], poses.dtype))
-    points = jnp.concatenate([sides, cap_points(poses[-1], tip_radius, model.camera)])
-    return model.camera.project(points), model.camera.visible(points)
+    points = jnp.concatenate([sides, cap_points(poses[-1], tip_radius, camera)])
+    return camera.project(points), camera.visible(points)
 
 
 def cap_points(tip: jax.Array, radius_mm, camera) -> jax.Array:
@@ -122,12 +133,22 @@ def cap_points(tip: jax.Array, radius_mm, camera) -> jax.Array:
 
 
 def compared(visible: jax.Array, outline: Outline) -> jax.Array:
-    """``(P,)`` bool: which contour points meet ``outline``: visible, kept, and the outline has a valid segment."""
-    return visible & jnp.any(outline.valid) & outline.kept
+    """``(P,)`` bool: which contour points meet ``outline``: visible, kept, and the outline has a valid segment.
+    Every camera's ``(V, P)`` for ``visible (V, P)`` and an outline per camera (an :class:`Outline` whose leaves
+    have a leading camera axis)."""
+    return visible & jnp.any(outline.valid, axis=-1, keepdims=True) & outline.kept
 
 
 def contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Outline) -> jax.Array:
-    """Weighted offsets ``(2 P,)`` of the model's contour points ``(P, 2)`` from the nearest valid outline
+    """:func:`camera_contour_residuals` of one camera, or of every camera (``pixels (V, P, 2)``, ``visible (V, P)``,
+    an outline per camera), camera-major ``(2 V P,)``."""
+    if pixels.ndim == 2:
+        return camera_contour_residuals(pixels, visible, outline)
+    return jax.vmap(camera_contour_residuals)(pixels, visible, outline).reshape(-1)
+
+
+def camera_contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Outline) -> jax.Array:
+    """One camera's weighted offsets ``(2 P,)`` of the model's contour points ``(P, 2)`` from the nearest valid outline
     segment, less the outline's uniform offset where it is ``offset_free``; 0 for points not visible or where the
     outline has no valid segment.
 
@@ -158,3 +179,4 @@ def contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Outline) -
     uniform = jnp.where(outline.offset_free, jnp.nan_to_num(jnp.nanmedian(signed)), 0.0)
     offset = offset - uniform * normal
     return (outline.sqrt_weight * jnp.where(counted[:, None], offset, 0.0)).reshape(-1)
+

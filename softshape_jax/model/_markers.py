@@ -70,27 +70,27 @@ def edge_residuals(model: ShapeModel, coefficients: jax.Array, frame: FrameData)
 
 def observation_residuals(model: ShapeModel, poses: jax.Array, frame: FrameData) -> jax.Array:
     """Every weighted residual of the image observations from the model's poses ``(Q, 4, 4)``: the marker edges
-    ``(4 V M,)``, then, where the frame has an outline, the contour points ``(2 P,)`` (``model`` then reports
-    markers, contour arc lengths and the tip, in that order; one camera)."""
+    ``(4 V M,)``, then, where the frame has an outline, the contour points ``(2 V P,)``, camera-major (``model``
+    then reports markers, contour arc lengths and the tip, in that order)."""
     markers = edge_residuals_from_poses(model, poses, frame)
     if frame.outline is None:
         return markers
-    pixels, visible = contour_pixels(model, poses, frame.pixels.shape[0])
+    pixels, visible = contour_pixels(model, poses, frame.pixels.shape[0] // num_views(model))
     return jnp.concatenate([markers, contour_residuals(pixels, visible, frame.outline)])
 
 
 def observation_counts(model: ShapeModel, poses: jax.Array, frame: FrameData) -> tuple[jax.Array, jax.Array]:
     """Per residual row ``(R,)`` of :func:`observation_residuals`, its weight (square of its ``sqrt`` weight) and
     whether it is an observation (an observed edge or a visible contour point with an outline to meet)."""
-    markers = frame.pixels.shape[0]
     weights = jnp.repeat(frame.sqrt_weights**2, 4)
     counted = jnp.repeat(frame.observed.reshape(-1), 2)
     if frame.outline is None:
         return weights, counted
-    _, visible = contour_pixels(model, poses, markers)
+    _, visible = contour_pixels(model, poses, frame.pixels.shape[0] // num_views(model))
     seen = compared(visible, frame.outline)
-    return (jnp.concatenate([weights, jnp.full(2 * seen.shape[0], frame.outline.sqrt_weight**2)]),
-            jnp.concatenate([counted, jnp.repeat(seen, 2)]))
+    point_weights = jnp.broadcast_to(jnp.asarray(frame.outline.sqrt_weight)[..., None] ** 2, seen.shape)
+    return (jnp.concatenate([weights, jnp.repeat(point_weights.reshape(-1), 2)]),
+            jnp.concatenate([counted, jnp.repeat(seen.reshape(-1), 2)]))
 
 
 def edge_residuals_from_poses(model: ShapeModel, poses: jax.Array, frame: FrameData) -> jax.Array:

@@ -19,10 +19,12 @@ resolved with the outline's weight cut to 1/16 still ended 3.8 mm off, its outli
 markers do not see (their cost is flat there) stay the outline's to set.
 
 The outline still judges the fit it did not shape: a held frame whose outline lies farther than ``max_rms_px``
-(RMS over its compared contour points) from its markers-only fit is a wrong minimum of the markers, and is
-``HIGH_RESIDUAL`` rather than converged (measured on the same arm: of three frames of 16 that markers alone report
-converged 24-37 mm off the true tip, the two held here, 24 and 37 mm off, are flagged; the third, 26 mm off, is not
-held, as its combined fit stays near its markers' wrong minimum).
+(RMS over its compared contour points, those the fit finds hidden trimmed first as ``_trimming`` trims them: an arm
+folded over itself hides part of its own silhouette) from its markers-only fit is a wrong minimum of the markers,
+and is ``HIGH_RESIDUAL`` rather than converged (measured on the same arm: of three frames of 16 that markers alone
+report converged 24-37 mm off the true tip, the two held here, 24 and 37 mm off, are flagged; the third, 26 mm off,
+is not held, as its combined fit stays near its markers' wrong minimum; in two views, two frames 0.05 mm off whose
+fold hides part of one view's silhouette were flagged until the hidden points were trimmed).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from ..model import FrameData
 from ..solve import Solution
 from ._batching import rows, with_rows
 from ._problem import Problem, objective_residual
-from ._trimming import contour_misfits
+from ._trimming import contour_misfits, trimmed
 
 CONSISTENT_QUANTILE = 0.99
 """The chi-square quantile (one degree of freedom) of the markers' cost rise that a combined fit may reach."""
@@ -74,6 +76,9 @@ def held_to_markers(problem: Problem, frames: FrameData, on_markers: FrameData, 
     if held.size == 0:
         return best, frames, unexplained
     misfits = np.asarray(contour_misfits(problem, markers_fit[held], rows(frames, held)))
+    # Points the fit finds hidden (the arm behind itself or its mount) are not evidence against it: trimmed first.
+    visible = np.asarray(trimmed(rows(frames, held), misfits)[0].outline.kept)
+    misfits = np.where(visible, misfits, np.nan).reshape(held.size, -1)
     compared = np.isfinite(misfits)
     rms = np.sqrt(np.sum(np.where(compared, misfits, 0.0) ** 2, axis=1) / np.maximum(compared.sum(axis=1), 1))
     unexplained[held] = rms > float(problem.max_rms_px)

@@ -260,7 +260,8 @@ def make_problem(
         base_pose: ``(4, 4)`` or per-frame ``(F, 4, 4)`` camera-from-base, default the dataset's.
         weights: ``(M,)`` marker weights, default ``0.1 + s_m / L``.
         outlines: per frame, the detected outline ``(K, 2)`` and which of its points lie on the image border
-            ``(K,)``, or None (that frame has none); required when ``config.cost`` uses the contour.
+            ``(K,)``, or None (that frame has none); with several cameras, per frame one such entry per camera
+            (or None for a frame no camera outlines); required when ``config.cost`` uses the contour.
         prior: an :class:`InputPrior` (or its file) that gives every frame a Gaussian on its coefficients from
             its actuation inputs, or None.
         inputs: with ``prior``, input name -> ``(F,)`` values (default: the dataset's ``inputs``).
@@ -270,10 +271,10 @@ def make_problem(
     target = basis_ if isinstance(basis_, Basis) else basis(basis_, arm)
     constant = basis("pwc1", arm)
     contour = config.cost != "markers"
-    if contour and isinstance(camera, Rig):
-        raise InputError(f"cost {config.cost!r} fits one camera's outline beside the markers; with several cameras "
-                         f"use the markers cost, or the contour or centreline cost (every camera's mask by its "
-                         f"outline or centre line)", key="cameras")
+    several = isinstance(camera, Rig)
+    if config.cost == "contour" and several:
+        raise InputError("cost 'contour' with several cameras fits their masks as they are: reconstruct() takes it "
+                         "from a dataset", key="cameras")
     query = np.concatenate([markers, contour_s(arm.length_mm) if contour else [], [arm.length_mm]])
     model = make_model(arm, target, camera, query, integrator=config.integrator, steps=config.steps)
     constant_model = make_model(arm, constant, camera, query, integrator=config.integrator)
@@ -290,15 +291,25 @@ def make_problem(
     count = pixels.shape[0]
     outline = None
     if contour:
+        views = camera.num_views if several else 1
         if outlines is None or len(outlines) != count:
             raise InputError(f"cost {config.cost!r} needs an outline (or None) for each of the {count} frames")
-        size = min(MAX_OUTLINE_POINTS, max([len(o[0]) for o in outlines if o is not None] + [3]))
+        # (several cameras: each frame's outlines are one per camera, or None where a camera has none)
+        per_view = [[None] * views if o is None else (list(o) if several else [o]) for o in outlines]
+        if any(len(row) != views for row in per_view):
+            raise InputError(f"with {views} cameras each frame's outlines are {views}, one per camera (or None)",
+                             key="outlines")
+        size = min(MAX_OUTLINE_POINTS, max([len(o[0]) for row in per_view for o in row if o is not None] + [3]))
         # Beside marker edges, which set the arm's depth, the outline's uniform offset is not read as its width.
         marked = np.any(observed, axis=(1, 2)) & (config.cost == "markers+contour")
-        per_frame = [outline_from_points(*(o if o is not None else (None, None)), size,
-                                         np.sqrt(config.contour_weight), bool(free))
-                     for o, free in zip(outlines, marked, strict=True)]
-        outline = jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *per_frame)
+
+        def stacked(trees):
+            return jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *trees)
+
+        per_frame = [[outline_from_points(*(o if o is not None else (None, None)), size,
+                                          np.sqrt(config.contour_weight), bool(free)) for o in row]
+                     for row, free in zip(per_view, marked, strict=True)]
+        outline = stacked([stacked(row) if several else row[0] for row in per_frame])
         if config.cost == "contour":
             observed = np.zeros_like(observed)
     coefficient_prior = None

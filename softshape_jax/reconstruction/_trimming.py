@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._cache import persistent_jit
-from ..model import FrameData, compared, contour_pixels, contour_residuals, poses_single
+from ..model import FrameData, compared, contour_pixels, contour_residuals, num_views, poses_single
 from ._problem import Problem
 
 TRIM_SIGMAS = 3.0
@@ -27,26 +27,28 @@ TRIM_FLOOR_PX = 3.0
 
 @persistent_jit
 def contour_misfits(problem: Problem, coefficients: jax.Array, frames: FrameData) -> jax.Array:
-    """Each model contour point's distance (px) from the outline at ``coefficients (B, n)``: ``(B, P)``, NaN for
-    points not compared (out of view, trimmed already, or a frame without an outline)."""
+    """Each model contour point's distance (px) from the outline at ``coefficients (B, n)``: ``(B, P)`` (every
+    camera's, ``(B, V, P)``, through several), NaN for points not compared (out of view, trimmed already, or a
+    frame without an outline)."""
 
     def one(a, frame):
         poses = poses_single(problem.model, a, frame.base_pose)
-        pixels, visible = contour_pixels(problem.model, poses, frame.pixels.shape[0])
+        pixels, visible = contour_pixels(problem.model, poses, frame.pixels.shape[0] // num_views(problem.model))
         outline = frame.outline._replace(sqrt_weight=jnp.ones_like(frame.outline.sqrt_weight))
         distance = jnp.linalg.norm(contour_residuals(pixels, visible, outline).reshape(-1, 2), axis=1)
-        return jnp.where(compared(visible, outline), distance, jnp.nan)
+        return jnp.where(compared(visible, outline), distance.reshape(visible.shape), jnp.nan)
 
     return jax.vmap(one)(coefficients, frames)
 
 
 def trimmed(frames: FrameData, misfits: np.ndarray) -> tuple[FrameData, np.ndarray]:
-    """``frames`` (numpy) with the contour points whose ``misfits (B, P)`` mark them hidden no longer kept, and
-    which frames ``(B,)`` lost a point."""
-    misfits = np.asarray(misfits, np.float64)
+    """``frames`` (numpy) with the contour points whose ``misfits (B, P)`` (or ``(B, V, P)``) mark them hidden no
+    longer kept, and which frames ``(B,)`` lost a point. The robust deviation is each frame's, over every camera."""
+    shape = np.shape(misfits)
+    misfits = np.asarray(misfits, np.float64).reshape(shape[0], -1)
     compared = np.isfinite(misfits)
     scale = 1.4826 * np.nanmedian(np.where(compared.any(axis=1, keepdims=True), misfits, 0.0), axis=1)
     limit = np.maximum(TRIM_FLOOR_PX, TRIM_SIGMAS * scale)[:, None]
     hidden = compared & (np.where(compared, misfits, 0.0) > limit)
-    kept = np.asarray(frames.outline.kept) & ~hidden
+    kept = np.asarray(frames.outline.kept) & ~hidden.reshape(shape)
     return frames._replace(outline=frames.outline._replace(kept=kept)), hidden.any(axis=1)
