@@ -19,12 +19,14 @@ resolved with the outline's weight cut to 1/16 still ended 3.8 mm off, its outli
 markers do not see (their cost is flat there) stay the outline's to set.
 
 The outline still judges the fit it did not shape: a held frame whose outline lies farther than ``max_rms_px``
-(RMS over its compared contour points, those the fit finds hidden trimmed first as ``_trimming`` trims them: an arm
-folded over itself hides part of its own silhouette) from its markers-only fit is a wrong minimum of the markers,
-and is ``HIGH_RESIDUAL`` rather than converged (measured on the same arm: of three frames of 16 that markers alone
-report converged 24-37 mm off the true tip, the two held here, 24 and 37 mm off, are flagged; the third, 26 mm off,
-is not held, as its combined fit stays near its markers' wrong minimum; in two views, two frames 0.05 mm off whose
-fold hides part of one view's silhouette were flagged until the hidden points were trimmed).
+(RMS over its compared contour points) from its markers-only fit is a wrong minimum of the markers, and is
+``HIGH_RESIDUAL`` rather than converged (measured on the same arm: of three frames of 16 that markers alone report
+converged 24-37 mm off the true tip, the two held here, 24 and 37 mm off, are flagged; the third, 26 mm off, is not
+held, as its combined fit stays near its markers' wrong minimum). The rule is conservative where an arm folds over
+itself: the mask's outline follows its outer edge, not the gap between the folded legs, so a right fit's silhouette
+there is an arm's width off (measured in two views: 2 of 12 frames 0.05 mm off flagged). Trimming far points before
+judging, or leaving out silhouette points inside the arm's own projected band, reported both wrong frames above
+converged (measured), so neither is done.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from ..model import FrameData
 from ..solve import Solution
 from ._batching import rows, with_rows
 from ._problem import Problem, objective_residual
-from ._trimming import contour_misfits, trimmed
+from ._trimming import contour_misfits
 
 CONSISTENT_QUANTILE = 0.99
 """The chi-square quantile (one degree of freedom) of the markers' cost rise that a combined fit may reach."""
@@ -75,10 +77,7 @@ def held_to_markers(problem: Problem, frames: FrameData, on_markers: FrameData, 
     unexplained = np.zeros(len(marked), dtype=bool)
     if held.size == 0:
         return best, frames, unexplained
-    misfits = np.asarray(contour_misfits(problem, markers_fit[held], rows(frames, held)))
-    # Points the fit finds hidden (the arm behind itself or its mount) are not evidence against it: trimmed first.
-    visible = np.asarray(trimmed(rows(frames, held), misfits)[0].outline.kept)
-    misfits = np.where(visible, misfits, np.nan).reshape(held.size, -1)
+    misfits = np.asarray(contour_misfits(problem, markers_fit[held], rows(frames, held))).reshape(held.size, -1)
     compared = np.isfinite(misfits)
     rms = np.sqrt(np.sum(np.where(compared, misfits, 0.0) ** 2, axis=1) / np.maximum(compared.sum(axis=1), 1))
     unexplained[held] = rms > float(problem.max_rms_px)
