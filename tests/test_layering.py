@@ -42,6 +42,7 @@ def test_every_stage_imports_only_earlier_stages():
 
 
 def test_the_walk_sees_imports():
-    """The check cannot pass vacuously: it finds the reconstruction's imports of the model and the solver."""
+    """The check cannot pass vacuously: it finds the reconstruction's imports of the model, the solver, the camera
+    and the extraction."""
     seen = set().union(*(_imported_stages(p, "reconstruction") for p in (PACKAGE / "reconstruction").rglob("*.py")))
-    assert {"model", "solve", "camera", "io"} <= seen
+    assert {"model", "solve", "camera", "extraction"} <= seen
