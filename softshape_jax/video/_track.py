@@ -172,22 +172,18 @@ def _tracked(dataset: Dataset, sources: list[FrameSource], masks: Any, basis: An
         for v, (view, frame) in enumerate(zip(views, frames, strict=True)):
             label = f"{view.id}: " if several else ""
             size = (view.camera.width, view.camera.height)
-            image = frame.image
+            image, mask, problem = frame.image, None, None
             if image is None:
-                problems.append("no_image")
-                notes.append(label + (frame.note or "no image"))
-                outlines.append(None)
-                continue
-            if (image.shape[1], image.shape[0]) != size:
-                problems.append("wrong_size")
-                notes.append(f"{label}a {image.shape[1]} x {image.shape[0]} image, the camera's is "
-                             f"{size[0]} x {size[1]}")
-                outlines.append(None)
-                continue
-            mask = masks(image, v) if callable(masks) else (mask_frames[v].image if mask_frames else None)
-            if mask is not None and (mask.shape[1], mask.shape[0]) != size:
-                problems.append("wrong_size")
-                notes.append(f"{label}a {mask.shape[1]} x {mask.shape[0]} mask, the camera's is {size[0]} x {size[1]}")
+                problem = "no_image", frame.note or "no image"
+            elif (wrong := _wrong_size(image, "image", size)) is not None:
+                problem = "wrong_size", wrong
+            else:
+                mask = masks(image, v) if callable(masks) else (mask_frames[v].image if mask_frames else None)
+                if (wrong := _wrong_size(mask, "mask", size)) is not None:
+                    problem = "wrong_size", wrong
+            if problem is not None:
+                problems.append(problem[0])
+                notes.append(label + problem[1])
                 outlines.append(None)
                 continue
             found = extract_frame(image, mask, markers, arm, base_px[v], extract_config)
@@ -224,6 +220,14 @@ def _tracked(dataset: Dataset, sources: list[FrameSource], masks: Any, basis: An
                            np.asarray(covariance, np.float64), (time.perf_counter() - captured) * 1e3,
                            markers_found, recovered, smoothed, edges, outlines, drawn, [f.image for f in frames],
                            "; ".join(notes))
+
+
+def _wrong_size(picture: np.ndarray | None, name: str, size: tuple[int, int]) -> str | None:
+    """What is wrong with a camera's ``picture`` (its ``name``: image or mask) that is not the camera's ``size``
+    ``(width, height)``; None where it fits (or there is none)."""
+    if picture is None or (picture.shape[1], picture.shape[0]) == size:
+        return None
+    return f"a {picture.shape[1]} x {picture.shape[0]} {name}, the camera's is {size[0]} x {size[1]}"
 
 
 class _ShapeOf:
