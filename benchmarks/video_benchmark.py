@@ -12,9 +12,10 @@ dark stretch and a stretch where the camera turns away). Per basis of ``--bases`
 Reported: frames converged, mean and median tip error against the simulator's truth over the frames all three
 report, the jitter (RMS of the tip's second difference over runs of consecutive reported frames, mm), what the
 dark and turned-away frames were reported as, and how many frames after each such stretch the tracker needed to
-report again. Writes ``OUT/video.md`` and ``OUT/video.json``.
+report again. ``--cost markers+contour`` fits each frame's outline beside its markers, in all three. Writes
+``OUT/video.md`` and ``OUT/video.json`` (``OUT/video_markers_contour.*`` for that cost).
 
-    python benchmarks/video_benchmark.py --out bench-video
+    python benchmarks/video_benchmark.py --out bench-video [--cost markers+contour]
 """
 
 from __future__ import annotations
@@ -30,32 +31,27 @@ from softshape_jax.extraction import extract_frame
 from softshape_jax.io import load_rig
 from softshape_jax.reconstruction import reconstruct
 from softshape_jax.simulation import VideoConfig, simulate_video, truth_tip_poses
-from softshape_jax.video import FrameSource, LineWriter, StreamStats, tip_jitter_mm, track
+from softshape_jax.video import FrameSource, tip_jitter_mm, track, tracked_to_file
 
 
-def _tracked(video: Path, rig, basis: str, smooth: bool, lines: Path) -> dict:
-    writer, stats, frames = LineWriter(lines), StreamStats(), []
-    try:
-        for frame in tqdm(track(video, rig, basis, smooth=smooth), desc=f"{basis} track{' --smooth' * smooth}",
-                          unit="frame", leave=False):
-            writer.write(frame)
-            stats.add(frame)
-            frames.append(frame)
-    finally:
-        writer.close()
+def _tracked(video: Path, rig, basis: str, cost: str, smooth: bool, lines: Path) -> dict:
+    with tqdm(desc=f"{basis} track{' --smooth' * smooth}", unit="frame", leave=False) as bar:
+        frames, stats = tracked_to_file(track(video, rig, basis, smooth=smooth, cost=cost), lines,
+                                        each=lambda _: bar.update())
     return {"tips": np.array([f.tip_pose[:3, 3] for f in frames]), "converged": np.array([f.converged for f in frames]),
             "status": [f.status for f in frames], "stats": stats}
 
 
-def _batch(video: Path, rig, basis: str) -> dict:
-    edges = []
+def _batch(video: Path, rig, basis: str, cost: str) -> dict:
+    edges, outlines = [], []
     base_px = np.asarray(rig.camera.project(rig.base_pose[:3, 3]))
     with FrameSource(video) as source:
         for frame in source:
             found = extract_frame(frame.image, None, rig.markers_s_mm, rig.arm, base_px)
             edges.append(np.where(found.found[..., None], found.edges, np.nan))
+            outlines.append(None if found.outline is None else (found.outline, found.border))
     result = reconstruct(np.stack(edges), basis, arm=rig.arm, camera=rig.camera, markers_s_mm=rig.markers_s_mm,
-                         base_pose=rig.base_pose)
+                         base_pose=rig.base_pose, cost=cost, outlines=outlines if cost != "markers" else None)
     return {"tips": np.asarray(result.tip_poses)[:, :3, 3], "converged": result.converged,
             "status": result.status_names}
 
@@ -71,6 +67,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", required=True, help="folder for the video and the report")
     parser.add_argument("--bases", default="pwc2,poly3")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cost", default="markers", choices=["markers", "markers+contour"])
     args = parser.parse_args(argv)
     out = Path(args.out)
     folder = out / "video"
@@ -80,11 +77,13 @@ def main(argv=None) -> None:
     truth_doc = json.loads((folder / "truth.json").read_text())
     ids = [frame["id"] for frame in truth_doc["frames"]]
     truth = truth_tip_poses(folder / "truth.json", ids)[:, :3, 3]
-    report = {"seed": args.seed, "frames": len(ids), "bases": {}}
+    report = {"seed": args.seed, "frames": len(ids), "cost": args.cost, "bases": {}}
     for basis in args.bases.split(","):
-        runs = {"track": _tracked(folder / "video.mp4", rig, basis, False, out / f"{basis}.jsonl"),
-                "track --smooth": _tracked(folder / "video.mp4", rig, basis, True, out / f"{basis}_smooth.jsonl"),
-                "batch": _batch(folder / "video.mp4", rig, basis)}
+        name = f"{basis}_{args.cost.replace('+', '_')}"
+        runs = {"track": _tracked(folder / "video.mp4", rig, basis, args.cost, False, out / f"{name}.jsonl"),
+                "track --smooth": _tracked(folder / "video.mp4", rig, basis, args.cost, True,
+                                           out / f"{name}_smooth.jsonl"),
+                "batch": _batch(folder / "video.mp4", rig, basis, args.cost)}
         every = np.logical_and.reduce([run["converged"] for run in runs.values()])
         rows = {}
         for name, run in runs.items():
@@ -101,7 +100,8 @@ def main(argv=None) -> None:
                            latency_p99_ms=run["stats"].latency_ms(99))
             rows[name] = row
         report["bases"][basis] = {"frames_all_report": int(every.sum()), "runs": rows}
-    (out / "video.json").write_text(json.dumps(report, indent=1))
+    stem = "video" if args.cost == "markers" else f"video_{args.cost.replace('+', '_')}"
+    (out / f"{stem}.json").write_text(json.dumps(report, indent=1))
     lines = ["| basis | run | converged | mean tip (mm) | median (mm) | jitter (mm) | dark frames | turned away "
              "| back after dark / turn (frames) | frames/s | latency p50 / p99 (ms) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -113,7 +113,7 @@ def main(argv=None) -> None:
                          f"({per_basis['frames_all_report']}) | {row['median_mm']:.2f} | {row['jitter_mm']:.3f} "
                          f"| {', '.join(row['dark'])} | {', '.join(row['turned_away'])} "
                          f"| {row['back_after_dark']} / {row['back_after_turn']} | {speed} |")
-    (out / "video.md").write_text("\n".join(lines) + "\n")
+    (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -457,7 +457,7 @@ def _cmd_track(args: argparse.Namespace) -> None:
     from tqdm.auto import tqdm
 
     from .io import load_rig
-    from .video import FrameSource, LineWriter, OverlayVideo, SmoothConfig, StreamStats, track
+    from .video import FrameSource, OverlayVideo, SmoothConfig, StreamStats, track, tracked_to_file
 
     if args.camera is not None and args.source:
         raise InputError("give SOURCE (a video file, an image folder or a glob) or --camera INDEX, not both")
@@ -477,25 +477,23 @@ def _cmd_track(args: argparse.Namespace) -> None:
         raise InputError("--smooth-acceleration sets the filter of --smooth: give --smooth too")
     frames = track(sources, rig, args.basis, config, masks=args.masks, smooth=smooth, fps=args.fps,
                    envelope=args.overlay_video is not None)
-    writer = LineWriter(args.out or "-", args.format)
     overlay = None if args.overlay_video is None else OverlayVideo(
         args.overlay_video, sources[0].fps, [(view.camera.width, view.camera.height) for view in rig.views])
     # (a kill by SIGTERM ends as Ctrl-C does: every line whole, the video closed)
     previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     stats = StreamStats()
     bar = tqdm(total=sources[0].total, desc="track", unit="frame", disable=not _interactive(), file=sys.stderr)
+
+    def shown(frame) -> None:
+        if overlay is not None:
+            overlay.write(frame)
+        bar.update()
+        bar.set_postfix_str(f"{frame.status}, dropped {sum(s.dropped for s in sources)}", refresh=False)
+
     try:
-        for frame in frames:
-            writer.write(frame)
-            if overlay is not None:
-                overlay.write(frame)
-            stats.add(frame)
-            bar.update()
-            bar.set_postfix_str(f"{frame.status}, dropped {sum(s.dropped for s in sources)}", refresh=False)
+        tracked_to_file(frames, args.out or "-", args.format, each=shown, keep=False, stats=stats)
     finally:
-        frames.close()
         bar.close()
-        writer.close()
         if overlay is not None:
             overlay.close()
         signal.signal(signal.SIGTERM, previous)

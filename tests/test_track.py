@@ -17,8 +17,9 @@ from test_cli import _main
 
 from softshape_jax.extraction import extract
 from softshape_jax.io import InputError, load_dataset, load_rig
-from softshape_jax.reconstruction import reconstruct
+from softshape_jax.reconstruction import Tracker, reconstruct
 from softshape_jax.simulation import truth_tip_poses
+from softshape_jax.solve import Status
 from softshape_jax.video import FrameSource, track
 
 BAD = {3: "dark", 6: "small", 8: "garbage"}
@@ -125,6 +126,53 @@ def test_two_cameras_track_from_one_source_each(simulated_rig, tmp_path):
     assert tracked[0].edges.shape == (2, dataset.num_markers, 2, 2)
 
 
+@pytest.fixture(scope="module")
+def with_outlines(stream):
+    """The stream tracked with ``cost="markers+contour"``, and the batch reconstruction of the same images."""
+    tracked = list(track(stream["frames"], stream["rig"], "pwc2", cost="markers+contour"))
+    batch = reconstruct(extract(stream["dataset"], replace=True).dataset, "pwc2", cost="markers+contour")
+    return tracked, batch
+
+
+def test_markers_and_outlines_track_as_the_batch_reconstructs_them(stream, with_outlines):
+    """Each good frame's outline fitted beside its markers, tracked, gives the batch's tip to 0.1 mm; the bad
+    frames keep their statuses."""
+    tracked, batch = with_outlines
+    assert batch.converged.all()
+    assert all(tracked[k].converged for k in stream["order"]), [f.status for f in tracked]
+    assert {tracked[k].status for k in BAD} == {"arm_not_found", "wrong_size", "no_image"}
+    np.testing.assert_allclose([tracked[k].tip_pose[:3, 3] for k in stream["order"]],
+                               np.asarray(batch.tip_poses)[:, :3, 3], atol=0.1)
+
+
+def test_a_tracked_outline_cannot_override_the_markers(stream):
+    """Warm steps (no recovery) given each frame's markers beside another frame's outline: the combined fit would
+    pull the shape off its markers, so the step keeps the markers' own fit (the tip of a markers-only tracker,
+    from the same start) and, the outline being far from it, reports high_residual; with the frame's own outline
+    it is converged."""
+    dataset = stream["dataset"]
+    found = extract(dataset, replace=True, outlines=True)
+    edges, outlines = np.asarray(found.dataset.observations), found.outlines
+    markers = Tracker(dataset, "pwc2", recover=False)
+    combined = Tracker(dataset, "pwc2", cost="markers+contour", recover=False)
+    start = markers.step(edges[0]).coefficients
+    combined.coefficients = markers.coefficients = start
+    own = combined.step(edges[1], outline=outlines[1])
+    assert own.converged
+    combined.coefficients = start
+    alone, other = markers.step(edges[1]), combined.step(edges[1], outline=outlines[7])
+    assert Status(int(other.status)) == Status.HIGH_RESIDUAL
+    np.testing.assert_allclose(other.tip_pose, alone.tip_pose, atol=1e-6)
+
+
+def test_tracker_refusals_name_what_is_wrong(stream):
+    with pytest.raises(InputError, match="the tracker fits the markers' edges"):
+        Tracker(stream["dataset"], "pwc2", cost="centreline")
+    tracker = Tracker(stream["dataset"], "pwc2", recover=False)
+    with pytest.raises(InputError, match="needs cost='markers\\+contour'"):
+        tracker.step(np.asarray(stream["dataset"].observations)[0], outline=(np.zeros((5, 2)), np.zeros(5, bool)))
+
+
 def test_the_header_only_rig_is_the_dataset_without_frames(stream):
     rig, dataset = load_rig(stream["rig"]), stream["dataset"]
     assert rig.frame_ids == ("rig",) and not rig.observed.any()
@@ -165,8 +213,8 @@ def test_a_source_that_is_not_there_is_refused(tmp_path, source, message):
 
 
 def test_refusals_name_what_is_wrong(stream, tmp_path):
-    with pytest.raises(InputError, match="track fits the markers' edges"):
-        next(track(stream["frames"], stream["rig"], "pwc2", cost="contour"))
+    with pytest.raises(InputError, match="the tracker fits the markers' edges"):
+        track(stream["frames"], stream["rig"], "pwc2", cost="contour")
     with pytest.raises(InputError, match="2 sources for a rig of 1 camera"):
         next(track([stream["frames"], stream["frames"]], stream["rig"], "pwc2"))
     code, out, err = _main(["track", "--rig", stream["rig"]])

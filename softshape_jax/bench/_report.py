@@ -31,7 +31,7 @@ TARGETS = {"batch_ms": ("<=", 15.0), "peer_plain_lm_speedup": (">=", 10.0), "pee
            "size_flatness": ("<=", 0.2), "extract_and_fit_median_ms": ("<=", 10.0),
            "masks_contour_frame_s": ("<=", 1.0), "masks_centreline_frame_s": ("<=", 1.0),
            "markers_contour_ms_per_frame": ("<=", 50.0), "video_frames_per_s": (">=", 30.0),
-           "video_smooth_jitter_ratio": ("<=", 0.7)}
+           "video_contour_frames_per_s": (">=", 30.0), "video_smooth_jitter_ratio": ("<=", 0.7)}
 """The targets (2-core CPU, ``pwc2``, 100 frames; extraction and fit per 1280 x 960 frame; a two-view 2500 x 2500
 mask frame, extraction included; markers+contour per frame of a warm batch of 1280 x 960 frames; a 1280 x 960 video
 tracked end to end, and the jitter its smoothing leaves)."""
@@ -107,7 +107,8 @@ def markdown(run: BenchRun, command: str) -> str:
                 "masks_contour_converged", "masks_centreline_frame_s", "masks_centreline_batch_s_per_frame",
                 "masks_centreline_backbone_mm", "masks_centreline_converged", "video_frames_per_s",
                 "video_latency_p50_ms", "video_latency_p99_ms", "video_tip_mm", "video_converged",
-                "video_smooth_jitter_ratio", "size_flatness"]
+                "video_smooth_jitter_ratio", "video_contour_frames_per_s", "video_contour_latency_p50_ms",
+                "video_contour_latency_p99_ms", "video_contour_tip_mm", "video_contour_converged", "size_flatness"]
     for name in (n for n in headline if n in m):
         lines.append(f"| `{name}` | {_number(m[name])} | {_against_target(name, m[name])} |")
     lines += ["", f"Peers on the same frames, starts and tolerances (package: {_number(m['per_frame_ms'])} ms per "

@@ -33,7 +33,8 @@ All on one simulated 10 x 10-pressure set (100 frames, 1 px edge noise) unless s
   1280 x 960 video (:func:`~softshape_jax.simulation.simulate_video`), end to end: decoding, extraction, tracker
   step and each frame's JSON line written; the rate after the first frame, latency from each frame's read to its
   estimate, mean tip error over the converged frames; ``video_smooth_jitter_ratio``: the tip's jitter (RMS of its
-  second difference over consecutive converged frames) with ``smooth=True`` over without.
+  second difference over consecutive converged frames) with ``smooth=True`` over without; ``video_contour_*``:
+  the same with ``cost="markers+contour"`` (each frame's outline beside its markers).
 - ``peer_<name>_ms_per_frame``, ``peer_<name>_speedup`` (the peer's time per frame over the package's in its
   100-frame batch), ``peer_<name>_costlier_frames`` (frames where the package's final cost exceeds the peer's by
   more than ``COST_TOLERANCE`` relative), ``peer_<name>_worse_frames`` (the peer's exceeds the package's),
@@ -93,7 +94,7 @@ from ..simulation import (
     simulate_video,
     truth_tip_poses,
 )
-from ..video import LineWriter, StreamStats, tip_jitter_mm, track
+from ..video import tip_jitter_mm, track, tracked_to_file
 from . import _peers
 from ._compile import compile_seconds
 from ._devices import sharded_batch
@@ -292,23 +293,18 @@ def _video(folder: Path, basis: str) -> dict:
     simulate_video(folder, VideoConfig(frames=VIDEO_FRAMES), force=True)
     truth = truth_tip_poses(folder / "truth.json", [str(k) for k in range(VIDEO_FRAMES)])[:, :3, 3]
     runs = {}
-    for smooth in (False, True):
-        writer, stats, frames = LineWriter(folder / "track.jsonl"), StreamStats(), []
-        try:
-            for frame in track(folder / "video.mp4", folder, basis, smooth=smooth):
-                writer.write(frame)
-                stats.add(frame)
-                frames.append(frame)
-        finally:
-            writer.close()
+    for name, options in {"plain": {}, "smooth": dict(smooth=True), "contour": dict(cost="markers+contour")}.items():
+        frames, stats = tracked_to_file(track(folder / "video.mp4", folder, basis, **options), folder / "track.jsonl")
         tips, reported = np.array([f.tip_pose[:3, 3] for f in frames]), np.array([f.converged for f in frames])
-        runs[smooth] = dict(stats=stats, tips=tips, reported=reported, jitter=tip_jitter_mm(tips, reported))
-    plain, stats = runs[False], runs[False]["stats"]
-    return {"video_frames_per_s": stats.frames_per_s, "video_latency_p50_ms": stats.latency_ms(50),
-            "video_latency_p99_ms": stats.latency_ms(99),
-            "video_tip_mm": float(np.linalg.norm(plain["tips"] - truth, axis=1)[plain["reported"]].mean()),
-            "video_converged": int(plain["reported"].sum()),
-            "video_smooth_jitter_ratio": runs[True]["jitter"] / plain["jitter"]}
+        runs[name] = dict(stats=stats, tips=tips, reported=reported, jitter=tip_jitter_mm(tips, reported))
+    metrics = {}
+    for name, prefix in (("plain", "video"), ("contour", "video_contour")):
+        run, stats = runs[name], runs[name]["stats"]
+        metrics.update({f"{prefix}_frames_per_s": stats.frames_per_s, f"{prefix}_latency_p50_ms": stats.latency_ms(50),
+                        f"{prefix}_latency_p99_ms": stats.latency_ms(99),
+                        f"{prefix}_tip_mm": float(np.linalg.norm(run["tips"] - truth, axis=1)[run["reported"]].mean()),
+                        f"{prefix}_converged": int(run["reported"].sum())})
+    return {**metrics, "video_smooth_jitter_ratio": runs["smooth"]["jitter"] / runs["plain"]["jitter"]}
 
 
 def _peer_metrics(name: str, run: _peers.PeerRun, ours: np.ndarray, per_frame_ms: float) -> dict:

@@ -147,6 +147,15 @@ def contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Outline) -
     return jax.vmap(camera_contour_residuals)(pixels, visible, outline).reshape(-1)
 
 
+def _nearest_segments(pixels: jax.Array, a: jax.Array, edge: jax.Array, safe: jax.Array, valid: jax.Array
+                      ) -> jax.Array:
+    """The index ``(P,)`` of each point's nearest valid segment ``a_k + t edge_k``, ``t`` in ``[0, 1]``."""
+    along = jnp.clip(jnp.einsum("pkc,kc->pk", pixels[:, None, :] - a[None], edge) / safe, 0.0, 1.0)
+    closest = a[None] + along[..., None] * edge[None]  # (P, K, 2)
+    distance_sq = jnp.where(valid[None], jnp.sum((pixels[:, None, :] - closest) ** 2, axis=-1), jnp.inf)
+    return jnp.argmin(distance_sq, axis=1)
+
+
 def camera_contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Outline) -> jax.Array:
     """One camera's weighted offsets ``(2 P,)`` of the model's contour points ``(P, 2)`` from the nearest valid outline
     segment, less the outline's uniform offset where it is ``offset_free``; 0 for points not visible or where the
@@ -165,11 +174,11 @@ def camera_contour_residuals(pixels: jax.Array, visible: jax.Array, outline: Out
     edge = b - a
     length_sq = jnp.sum(edge * edge, axis=1)
     safe = jnp.where(length_sq > 0.0, length_sq, 1.0)
-    along = jnp.clip(jnp.einsum("pkc,kc->pk", pixels[:, None, :] - a[None], edge) / safe, 0.0, 1.0)
-    closest = a[None] + along[..., None] * edge[None]  # (P, K, 2)
-    distance_sq = jnp.where(outline.valid[None], jnp.sum((pixels[:, None, :] - closest) ** 2, axis=-1), jnp.inf)
-    nearest = jnp.argmin(distance_sq, axis=1)
-    offset = pixels - jnp.take_along_axis(closest, nearest[:, None, None], axis=1)[:, 0]
+    nearest = _nearest_segments(jax.lax.stop_gradient(pixels), a, edge, safe, outline.valid)
+    # (The search over every segment carries no derivative: only the nearest one's offset is differentiated,
+    # so a Jacobian costs P n, not P K n.)
+    along = jnp.clip(jnp.sum((pixels - a[nearest]) * edge[nearest], axis=1) / safe[nearest], 0.0, 1.0)
+    offset = pixels - (a[nearest] + along[:, None] * edge[nearest])
     # The outward normal of the nearest segment: the loop's turning sense from its signed area (shoelace).
     area = jnp.sum(jnp.where(outline.valid, a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1], 0.0))
     direction = edge[nearest] / jnp.sqrt(safe[nearest])[:, None]

@@ -51,12 +51,31 @@ MIN_EDGE_SIGMA_PX = 0.1
 """The least marker-edge noise assumed (pixels), for edges that a fit meets exactly."""
 
 
+def marker_cost(problem: Problem, a: jax.Array, on_markers: FrameData) -> jax.Array:
+    """One frame's markers-only objective ``()`` (weighted edges and the strain prior) at ``a (n,)``; ``on_markers``
+    without its outline."""
+    return jnp.sum(objective_residual(a, (problem.model, problem.prior, on_markers)) ** 2)
+
+
 @jit
 def marker_costs(problem: Problem, frames: FrameData, coefficients: jax.Array) -> jax.Array:
-    """Each frame's markers-only objective ``(B,)`` (weighted edges and the strain prior) at ``coefficients
-    (B, n)``; ``frames`` without outlines."""
-    return jax.vmap(lambda a, frame: jnp.sum(objective_residual(a, (problem.model, problem.prior, frame)) ** 2))(
-        coefficients, frames)
+    """:func:`marker_cost` of every frame ``(B,)`` at ``coefficients (B, n)``."""
+    return jax.vmap(lambda a, frame: marker_cost(problem, a, frame))(coefficients, frames)
+
+
+def rise_bound(base: jax.Array, on_markers: FrameData, n: int) -> jax.Array:
+    """How far the markers' cost may rise above ``base``, their markers-only minimum (module docstring): per frame
+    of ``on_markers`` (leaves ``(..., V M, ...)``, numpy or traced), ``base`` of the same leading shape."""
+    rows_seen = 2 * jnp.sum(on_markers.observed, axis=(-2, -1))
+    floor = MIN_EDGE_SIGMA_PX**2 * jnp.mean(jnp.asarray(on_markers.sqrt_weights, jnp.float64) ** 2, axis=-1)
+    return chi2.ppf(CONSISTENT_QUANTILE, 1) * jnp.maximum(base / jnp.maximum(rows_seen - n, 1), floor)
+
+
+def outline_rms(misfits: jax.Array) -> jax.Array:
+    """The RMS ``()`` of one frame's contour misfits (any shape, every camera's) over the points compared (not
+    NaN)."""
+    compared_ = jnp.isfinite(misfits)
+    return jnp.sqrt(jnp.sum(jnp.where(compared_, misfits, 0.0) ** 2) / jnp.maximum(compared_.sum(), 1))
 
 
 def held_to_markers(problem: Problem, frames: FrameData, on_markers: FrameData, marked: np.ndarray,
@@ -66,21 +85,15 @@ def held_to_markers(problem: Problem, frames: FrameData, on_markers: FrameData, 
     markers-only fit ``markers_fit (B, n)`` (module docstring); ``solve(frames, start)`` solves rows again.
     Returns the solutions, the frames (those held with no contour point ``kept``) and which frames ``(B,)`` were
     held with their outline unexplained."""
-    n = markers_fit.shape[1]
     base = np.asarray(marker_costs(problem, on_markers, markers_fit))
-    rows_seen = 2 * np.asarray(on_markers.observed).reshape(len(marked), -1).sum(axis=1)
-    weights = np.asarray(on_markers.sqrt_weights).astype(np.float64) ** 2
-    floor = MIN_EDGE_SIGMA_PX**2 * weights.mean(axis=1)
-    bound = chi2.ppf(CONSISTENT_QUANTILE, 1) * np.maximum(base / np.maximum(rows_seen - n, 1), floor)
+    bound = np.asarray(rise_bound(base, on_markers, markers_fit.shape[1]))
     excess = np.asarray(marker_costs(problem, on_markers, np.asarray(best.x))) - base
     held = np.flatnonzero(marked & ~(excess <= bound))
     unexplained = np.zeros(len(marked), dtype=bool)
     if held.size == 0:
         return best, frames, unexplained
-    misfits = np.asarray(contour_misfits(problem, markers_fit[held], rows(frames, held))).reshape(held.size, -1)
-    compared = np.isfinite(misfits)
-    rms = np.sqrt(np.sum(np.where(compared, misfits, 0.0) ** 2, axis=1) / np.maximum(compared.sum(axis=1), 1))
-    unexplained[held] = rms > float(problem.max_rms_px)
+    misfits = np.asarray(contour_misfits(problem, markers_fit[held], rows(frames, held)))
+    unexplained[held] = np.asarray(jax.vmap(outline_rms)(misfits)) > float(problem.max_rms_px)
     kept = np.array(frames.outline.kept, copy=True)
     kept[held] = False
     frames = frames._replace(outline=frames.outline._replace(kept=kept))

@@ -12,16 +12,29 @@ import numpy as np
 from .._cache import baked_program, jit
 from .._errors import InputError
 from ..camera import Rig
-from ..model import Basis, CoefficientPrior, FrameData, num_views
+from ..model import MAX_OUTLINE_POINTS, Basis, CoefficientPrior, FrameData, Outline, num_views, outline_from_points
 from ..solve import Status, converged, levenberg_marquardt
 from ._ahead import in_worker
 from ._batching import rows
 from ._config import ReconstructConfig, configured
+from ._consistency import marker_cost, outline_rms, rise_bound
 from ._prior import InputPrior, as_prior, check_prior, predict
 from ._problem import Problem, in_precision, make_problem, masked, objective_and_tip
 from ._reconstruct import solve_frames
 from ._result import Result
 from ._summary import FrameSummary, summarise
+from ._trimming import contour_misfit, hidden
+
+STEP_ITERATIONS = {"markers": 30, "markers+contour": 100}
+"""A tracker step's Levenberg-Marquardt iterations at most (each solve of the step), by cost, unless the tracker
+is given its own. The outline's nearest-segment matching converges more slowly from a warm start (measured on
+``softshape simulate --video``'s first 120 frames, ``pwc2``: median 6 iterations, 10 % beyond 50, 47 of 120 steps
+stopped at 30)."""
+OUTLINE_STEP_TOLERANCE = 1e-6
+"""The least ``ftol`` and ``xtol`` of a tracker step's solves with the outline: its nearest-segment matching lowers
+the cost by ever smaller steps (measured on ``softshape simulate --video``'s first 140 frames, against the
+default 1e-10: ``poly3``'s mean step 56 -> 13 ms, ``pwc2``'s 11 -> 8 ms, every tip within 2 um of the tighter
+solve's; 1e-4: 8 and 6 ms, tips within 33 um)."""
 
 
 class Estimate(NamedTuple):
@@ -50,21 +63,65 @@ class Estimate(NamedTuple):
 @functools.partial(jit, static_argnames=("max_iterations", "loss"))
 def track_step(problem: Problem, previous: jax.Array, frame: FrameData, *, max_iterations: int,
                loss: str) -> tuple[jax.Array, FrameSummary]:
-    """One tracking step: solve ``frame`` from ``previous`` coefficients; returns (next start, summary)."""
-    solution = levenberg_marquardt(objective_and_tip, previous, (problem.model, problem.prior, frame),
-                                   problem.options, max_iterations=max_iterations, loss=loss, with_outputs=True)
+    """One tracking step: solve ``frame`` from ``previous`` coefficients; returns (next start, summary). A frame
+    with an outline is solved as :func:`_with_outline` does."""
+    if frame.outline is None:
+        solution = _solved(problem, previous, frame, max_iterations, loss)
+        summary = summarise(problem, solution, frame, loss=loss)
+    else:
+        summary = _with_outline(problem, previous, frame, max_iterations, loss)
+    return jnp.where(converged(summary.status), summary.coefficients, previous), summary
+
+
+def _solved(problem: Problem, start: jax.Array, frame: FrameData, max_iterations: int, loss: str):
+    return levenberg_marquardt(objective_and_tip, start, (problem.model, problem.prior, frame), problem.options,
+                               max_iterations=max_iterations, loss=loss, with_outputs=True)
+
+
+def _with_outline(problem: Problem, previous: jax.Array, frame: FrameData, max_iterations: int,
+                  loss: str) -> FrameSummary:
+    """``cost="markers+contour"`` for one frame, as :func:`solve_frames` does a batch but from ``previous``: the
+    markers alone, the combined cost from their fit, once more without the contour points that fit finds hidden
+    (``_trimming``; both combined solves to :data:`OUTLINE_STEP_TOLERANCE`), and the markers' hold
+    (``_consistency``): a combined fit that raises the markers' cost past their noise gives way to the markers'
+    own, ``HIGH_RESIDUAL`` where the outline is far from it too. A frame without marker edges fits its outline
+    alone (its width as the arm's) from ``previous``."""
+    marked = jnp.any(frame.observed)
+    outline = frame.outline._replace(offset_free=jnp.broadcast_to(marked, frame.outline.offset_free.shape))
+    frame = frame._replace(outline=outline)
+    on_markers = frame._replace(outline=None)
+    markers = _solved(problem, previous, on_markers, max_iterations, loss)
+    options = problem.options
+    floor = jnp.asarray(OUTLINE_STEP_TOLERANCE, jnp.result_type(options.ftol))
+    loose = problem._replace(options=options._replace(ftol=jnp.maximum(options.ftol, floor),
+                                                      xtol=jnp.maximum(options.xtol, floor)))
+    combined = _solved(loose, jnp.where(marked, markers.x, previous), frame, max_iterations, loss)
+    gone = hidden(contour_misfit(problem, combined.x, frame))
+    frame = frame._replace(outline=outline._replace(kept=outline.kept & ~gone))
+    combined = jax.lax.cond(gone.any(), lambda: _solved(loose, combined.x, frame, max_iterations, loss),
+                            lambda: combined)
+    base = marker_cost(problem, markers.x, on_markers)
+    rise = marker_cost(problem, combined.x, on_markers) - base
+    held = marked & ~(rise <= rise_bound(base, on_markers, previous.shape[0]))
+    unexplained = held & (outline_rms(contour_misfit(problem, markers.x, frame)) > problem.max_rms_px)
+    frame = frame._replace(outline=frame.outline._replace(kept=frame.outline.kept & ~held))
+    solution = jax.lax.cond(held, lambda: _solved(problem, markers.x, frame, max_iterations, loss),
+                            lambda: combined)
     summary = summarise(problem, solution, frame, loss=loss)
-    return jnp.where(converged(summary.status), solution.x, previous), summary
+    flagged = unexplained & converged(summary.status)
+    return summary._replace(status=jnp.where(flagged, Status.HIGH_RESIDUAL, summary.status))
 
 
-def _raw_step(problem: Problem, template: FrameData, previous: jax.Array, pixels: jax.Array, input_prior: Any,
-              input_values: Any, *, max_iterations: int, loss: str) -> tuple[jax.Array, FrameSummary]:
+def _raw_step(problem: Problem, template: FrameData, previous: jax.Array, pixels: jax.Array, outline: Any,
+              input_prior: Any, input_values: Any, *, max_iterations: int, loss: str
+              ) -> tuple[jax.Array, FrameSummary]:
     """:meth:`Tracker.step`'s program (``baked_program``, with the problem and the one-frame ``template`` baked
-    in): raw ``pixels (V M, 2, 2)`` (NaN where unseen) as the template's observations, with the Gaussian that
-    ``input_prior`` (or None) predicts from ``input_values (d,)``, solved from ``previous (n,)`` as
-    :func:`track_step`."""
+    in): raw ``pixels (V M, 2, 2)`` (NaN where unseen) as the template's observations, its ``outline`` (an
+    :class:`~softshape_jax.model.Outline`, or None for the markers alone), with the Gaussian that ``input_prior``
+    (or None) predicts from ``input_values (d,)``, solved from ``previous (n,)`` as :func:`track_step`."""
     observed = jnp.all(jnp.isfinite(pixels), axis=-1)
-    frame = template._replace(pixels=jnp.where(observed[..., None], pixels, 0.0), observed=observed)
+    frame = template._replace(pixels=jnp.where(observed[..., None], pixels, 0.0), observed=observed,
+                              outline=outline)
     if input_prior is not None:
         frame = frame._replace(coefficient_prior=predict(input_prior, input_values))
     return track_step(problem, previous, frame, max_iterations=max_iterations, loss=loss)
@@ -123,7 +180,8 @@ class Tracker:
     program is kept on disk beside the compilation cache (``baked_program``): a tracker built in a later process
     loads it instead of tracing it.
 
-    With ``recover=True`` a frame the warm start does not solve (the arm moved too far since the last frame, so
+    ``max_iterations`` caps each solve of a step (default by cost: :data:`STEP_ITERATIONS`). With
+    ``recover=True`` a frame the warm start does not solve (the arm moved too far since the last frame, so
     the step stops at its iteration cap, goes non-finite or ends at a poor fit) is solved again from scratch as
     :func:`reconstruct` does (grid search and seeds), and its estimate has ``recovered=True``. The programs for
     that are compiled when the tracker is built, so a jump costs one batch solve of one frame, not a compile; so
@@ -132,18 +190,34 @@ class Tracker:
     With ``prior`` (an :class:`InputPrior` or its file), every ``step`` takes the frame's actuation ``inputs`` too,
     and the prior's Gaussian on the coefficients, predicted inside the compiled step, joins the frame's objective:
     frames whose markers are occluded still track.
+
+    With ``cost="markers+contour"`` every ``step`` takes the frame's detected outline too (one per camera), and the
+    outline adds to the markers' evidence as in :func:`reconstruct`, never overriding it (``_with_outline``); the
+    costs that fit masks alone (``contour``, ``centreline``) seed every frame from its masks, which is
+    :func:`reconstruct`'s work.
     """
 
     def __init__(self, dataset: Any, basis: str | Basis = "pwc2", config: ReconstructConfig | None = None, *,
-                 initial: Any = None, max_iterations: int = 30, recover: bool = True, prior: Any = None,
+                 initial: Any = None, max_iterations: int | None = None, recover: bool = True, prior: Any = None,
                  **settings: Any):
         config, inputs = _split(config, settings)
+        if config.cost not in ("markers", "markers+contour"):
+            raise InputError(f"the tracker fits the markers' edges, with their outlines beside them "
+                             f"('markers+contour'); cost {config.cost!r} seeds each frame from its masks: "
+                             f"reconstruct() (softshape reconstruct) fits such frames", key="cost")
         if not hasattr(dataset, "observations"):
             views = (inputs["camera"].num_views,) if isinstance(inputs.get("camera"), Rig) else ()
             dataset = np.full((1, *views, len(inputs["markers_s_mm"]), 2, 2), np.nan)
-        self.problem, frames = make_problem(dataset, basis, config, **inputs)
+        count = len(dataset.frame_ids) if hasattr(dataset, "observations") else 1
+        outlines = [None] * count if config.cost == "markers+contour" else None
+        self.problem, frames = make_problem(dataset, basis, config, outlines=outlines, **inputs)
         self.config = config
         problem = self.problem
+        self._views = num_views(problem.model)
+        if outlines is not None:  # (every step's outline is resampled to one size: one program)
+            empty = self._outline([None] * self._views if self._views > 1 else None)
+            frames = frames._replace(outline=jax.tree_util.tree_map(
+                lambda x: np.broadcast_to(x, (count, *np.shape(x))), empty))
         n = problem.model.basis.num_coefficients
         self.prior = None
         if prior is not None:
@@ -155,7 +229,6 @@ class Tracker:
             frames = frames._replace(coefficient_prior=CoefficientPrior(np.zeros((count, n), problem.dtype),
                                                                         np.zeros((count, n, n), problem.dtype)))
         self._frame = rows(frames, np.zeros(1, dtype=int))  # a one-frame batch: the recovery's template
-        self._views = num_views(problem.model)
         self._shape = ((self._views,) if self._views > 1 else ()) + (frames.pixels.shape[1] // self._views, 2, 2)
         template = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), frames)
         # (each step's pixels replace these: zeros keep the dataset's first frame out of the program's key)
@@ -164,14 +237,18 @@ class Tracker:
         self.coefficients = jnp.asarray(np.zeros(n) if initial is None else initial, problem.dtype)
         self._recover = recover
 
+        if max_iterations is None:
+            max_iterations = STEP_ITERATIONS[config.cost]
         self._step = baked_program(_raw_step, (problem, template), max_iterations=max_iterations, loss=config.loss)
         self._predict = jit(predict)
         # The step's program is compiled now, in the worker thread, while the recovery's are compiled here.
         pixels = np.zeros(frames.pixels.shape[1:], problem.dtype)
-        compiled = in_worker(lambda: self._step.lower(self.coefficients, pixels, self.prior,
+        no_outline = template.outline
+        compiled = in_worker(lambda: self._step.lower(self.coefficients, pixels, no_outline, self.prior,
                                                       self._no_inputs()).compile())
-        if recover:
-            self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan), self._no_inputs())  # compile now
+        if recover:  # (compiled now; with an outline, for frames with markers: a recovery's usual case)
+            unseen = np.full(self._frame.pixels.shape[1:], 0.0 if outlines is not None else np.nan)
+            self._solve_from_scratch(unseen, no_outline, self._no_inputs())
         compiled.exception()  # (a failure there is the first step's to raise, or not)
 
     def _no_inputs(self) -> np.ndarray | None:
@@ -187,10 +264,29 @@ class Tracker:
                 raise InputError("the tracker's prior needs this input at every step", key=f"inputs.{name}")
         return np.array([inputs[name] for name in self.prior.input_names], self.problem.dtype)
 
-    def step(self, pixels: Any, inputs: Any = None) -> Estimate:
+    def _outline(self, outline: Any) -> Outline | None:
+        """A step's ``outline`` argument as the program's :class:`~softshape_jax.model.Outline` (numpy, every
+        camera's stacked), or None for a tracker of the markers alone."""
+        if self.config.cost == "markers":
+            if outline is not None:
+                raise InputError("this tracker fits the markers alone: an outline needs cost='markers+contour'",
+                                 key="outline")
+            return None
+        per_view = list(outline) if self._views > 1 and outline is not None else [outline]
+        if self._views > 1 and len(per_view) != self._views:
+            raise InputError(f"with {self._views} cameras a step's outline is {self._views} outlines, one per "
+                             f"camera (or None)", key="outline")
+        made = [outline_from_points(*(o if o is not None else (None, None)), MAX_OUTLINE_POINTS,
+                                    np.sqrt(self.config.contour_weight), True) for o in per_view]
+        stacked = jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *made) if self._views > 1 else made[0]
+        return in_precision(stacked, self.config.dtype)
+
+    def step(self, pixels: Any, inputs: Any = None, outline: Any = None) -> Estimate:
         """Solve one frame: ``pixels (M, 2, 2)`` (``(V, M, 2, 2)`` for a dataset's ``V`` cameras) with NaN for
-        unseen edges, and with a prior the frame's actuation ``inputs`` (name -> number, every input of the
-        prior); returns its :class:`Estimate`."""
+        unseen edges, with a prior the frame's actuation ``inputs`` (name -> number, every input of the prior),
+        and with ``cost="markers+contour"`` its detected ``outline``: the closed loop ``(K, 2)`` and which of its
+        points lie on the image's border ``(K,)`` (as :meth:`~softshape_jax.extraction.Extraction.outlines`
+        gives them; one per camera, None where a camera has none), or None; returns its :class:`Estimate`."""
         pixels = np.asarray(pixels, self.problem.dtype)
         if pixels.shape != self._shape:
             axes = "camera, marker" if self._views > 1 else "marker"
@@ -201,19 +297,25 @@ class Tracker:
             raise InputError(f"Tracker.step takes NaN for an unseen edge, got an infinite pixel at {where}")
         pixels = pixels.reshape(-1, 2, 2)
         values = self._input_values(inputs)
-        self.coefficients, summary = self._step(self.coefficients, pixels, self.prior, values)
+        outline = self._outline(outline)
+        self.coefficients, summary = self._step(self.coefficients, pixels, outline, self.prior, values)
         status = int(summary.status)
         recovered = self._recover and not (converged(status) or status == Status.UNDERDETERMINED)
         if recovered:
-            summary = self._solve_from_scratch(pixels, values)
+            summary = self._solve_from_scratch(pixels, outline, values)
             status = int(summary.status)
             if converged(status):
                 self.coefficients = summary.coefficients
         return Estimate(*summary, converged=bool(converged(status)), recovered=recovered)
 
-    def _solve_from_scratch(self, pixels: np.ndarray, values: np.ndarray | None) -> FrameSummary:
+    def _solve_from_scratch(self, pixels: np.ndarray, outline: Outline | None, values: np.ndarray | None
+                            ) -> FrameSummary:
         pixels, observed = masked(np.asarray(pixels, self.problem.dtype)[None])
         frame = self._frame._replace(pixels=pixels, observed=observed)
+        if outline is not None:
+            offset_free = np.broadcast_to(observed.any(), np.shape(outline.offset_free))
+            outline = outline._replace(offset_free=offset_free)
+            frame = frame._replace(outline=jax.tree_util.tree_map(lambda x: np.asarray(x)[None], outline))
         if values is not None:
             gaussian = self._predict(self.prior, values)
             frame = frame._replace(coefficient_prior=CoefficientPrior(*(np.asarray(x)[None] for x in gaussian)))

@@ -25,30 +25,35 @@ TRIM_FLOOR_PX = 3.0
 """Distance (px) below which no contour point is trimmed (an outline's own edge blur and rounding are ~1 px)."""
 
 
+def contour_misfit(problem: Problem, a: jax.Array, frame: FrameData) -> jax.Array:
+    """One frame's model contour points' distances (px) from its outline at ``a (n,)``: ``(P,)`` (``(V, P)``
+    through several cameras), NaN for points not compared (out of view, trimmed already, or no outline)."""
+    poses = poses_single(problem.model, a, frame.base_pose)
+    pixels, visible = contour_pixels(problem.model, poses, frame.pixels.shape[0] // num_views(problem.model))
+    outline = frame.outline._replace(sqrt_weight=jnp.ones_like(frame.outline.sqrt_weight))
+    distance = jnp.linalg.norm(contour_residuals(pixels, visible, outline).reshape(-1, 2), axis=1)
+    return jnp.where(compared(visible, outline), distance.reshape(visible.shape), jnp.nan)
+
+
 @persistent_jit
 def contour_misfits(problem: Problem, coefficients: jax.Array, frames: FrameData) -> jax.Array:
-    """Each model contour point's distance (px) from the outline at ``coefficients (B, n)``: ``(B, P)`` (every
-    camera's, ``(B, V, P)``, through several), NaN for points not compared (out of view, trimmed already, or a
-    frame without an outline)."""
+    """:func:`contour_misfit` of every frame at ``coefficients (B, n)``: ``(B, P)`` (or ``(B, V, P)``)."""
+    return jax.vmap(lambda a, frame: contour_misfit(problem, a, frame))(coefficients, frames)
 
-    def one(a, frame):
-        poses = poses_single(problem.model, a, frame.base_pose)
-        pixels, visible = contour_pixels(problem.model, poses, frame.pixels.shape[0] // num_views(problem.model))
-        outline = frame.outline._replace(sqrt_weight=jnp.ones_like(frame.outline.sqrt_weight))
-        distance = jnp.linalg.norm(contour_residuals(pixels, visible, outline).reshape(-1, 2), axis=1)
-        return jnp.where(compared(visible, outline), distance.reshape(visible.shape), jnp.nan)
 
-    return jax.vmap(one)(coefficients, frames)
+def hidden(misfits: jax.Array) -> jax.Array:
+    """Which of one frame's compared contour points its ``misfits`` (any shape, NaN where not compared) mark
+    hidden (module docstring): the robust deviation is over all of them, every camera's."""
+    flat = misfits.reshape(-1)
+    compared_ = jnp.isfinite(flat)
+    scale = 1.4826 * jnp.nanmedian(jnp.where(compared_.any(), flat, 0.0))
+    limit = jnp.maximum(TRIM_FLOOR_PX, TRIM_SIGMAS * scale)
+    return (compared_ & (jnp.where(compared_, flat, 0.0) > limit)).reshape(misfits.shape)
 
 
 def trimmed(frames: FrameData, misfits: np.ndarray) -> tuple[FrameData, np.ndarray]:
     """``frames`` (numpy) with the contour points whose ``misfits (B, P)`` (or ``(B, V, P)``) mark them hidden no
-    longer kept, and which frames ``(B,)`` lost a point. The robust deviation is each frame's, over every camera."""
-    shape = np.shape(misfits)
-    misfits = np.asarray(misfits, np.float64).reshape(shape[0], -1)
-    compared = np.isfinite(misfits)
-    scale = 1.4826 * np.nanmedian(np.where(compared.any(axis=1, keepdims=True), misfits, 0.0), axis=1)
-    limit = np.maximum(TRIM_FLOOR_PX, TRIM_SIGMAS * scale)[:, None]
-    hidden = compared & (np.where(compared, misfits, 0.0) > limit)
-    kept = np.asarray(frames.outline.kept) & ~hidden.reshape(shape)
-    return frames._replace(outline=frames.outline._replace(kept=kept)), hidden.any(axis=1)
+    longer kept, and which frames ``(B,)`` lost a point."""
+    gone = np.asarray(jax.vmap(hidden)(jnp.asarray(misfits, jnp.float64)))
+    kept = np.asarray(frames.outline.kept) & ~gone
+    return frames._replace(outline=frames.outline._replace(kept=kept)), gone.reshape(gone.shape[0], -1).any(axis=1)

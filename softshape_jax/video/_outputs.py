@@ -10,6 +10,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
@@ -111,6 +112,29 @@ class OverlayVideo:
         if self._writer is not None:
             self._writer.release()
             self._writer = None
+
+
+def tracked_to_file(frames: Iterator[TrackedFrame], path: str | Path, fmt: str = "jsonl", *,
+                    each: Callable[[TrackedFrame], None] | None = None, keep: bool = True,
+                    stats: StreamStats | None = None) -> tuple[list[TrackedFrame], StreamStats]:
+    """Write every frame of ``frames`` (what :func:`~softshape_jax.video.track` gives) as a line of ``path``
+    (:class:`LineWriter`) as it comes, counting it in ``stats`` (a new :class:`StreamStats` unless given: a caller
+    that must report after Ctrl-C holds its own) and handing it to ``each``; the stream and the file are closed
+    however it ends. Returns the frames (none unless ``keep``: a live stream need not be held) and the counts."""
+    writer, kept = LineWriter(path, fmt), []
+    stats = StreamStats() if stats is None else stats
+    try:
+        for frame in frames:
+            writer.write(frame)
+            stats.add(frame)
+            if each is not None:
+                each(frame)
+            if keep:
+                kept.append(frame)
+    finally:
+        frames.close()
+        writer.close()
+    return kept, stats
 
 
 class StreamStats:

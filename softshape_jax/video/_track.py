@@ -101,7 +101,8 @@ def track(sources: Any, rig: str | Path | Dataset, basis: Any = "pwc2", config: 
         rig: a dataset (its frames are not used) or its file or folder, or the header-only form
             (:func:`~softshape_jax.io.load_rig`): arm, camera(s), markers, base pose(s).
         basis, config, settings: as :class:`~softshape_jax.reconstruction.Tracker` (``max_iterations``,
-            ``recover``, ``prior`` and :func:`reconstruct`'s settings); the cost is the markers'.
+            ``recover``, ``prior`` and :func:`reconstruct`'s settings); the cost ``markers`` or
+            ``markers+contour`` (each frame's outline, from its mask or image, beside its markers).
         masks: segmentation masks (non-zero = arm) paired with the frames by index: a source as ``sources`` (a
             mask video, folder or glob; one per camera), or a callable ``(image, camera) -> mask`` (e.g. a
             network), or None (the arm is segmented from the image).
@@ -111,13 +112,11 @@ def track(sources: Any, rig: str | Path | Dataset, basis: Any = "pwc2", config: 
         envelope: also give each estimate's silhouette pixels (``TrackedFrame.envelope``, for overlays).
 
     Raises:
-        InputError: a source that cannot be opened, a rig that breaks the dataset contract, a cost other than the
-            markers', or sources that are not one per camera; a frame that is bad (dark, the wrong size,
-            unreadable) is a frame's status, and the stream goes on.
+        InputError: a source that cannot be opened, a rig that breaks the dataset contract, a cost that fits masks
+            alone (``contour``, ``centreline``: :func:`reconstruct` seeds each frame from them), or sources that are
+            not one per camera; a frame that is bad (dark, the wrong size, unreadable) is a frame's status, and
+            the stream goes on.
     """
-    if settings.get("cost", "markers") != "markers" or (config is not None and config.cost != "markers"):
-        raise InputError("track fits the markers' edges (cost 'markers'); the outline and centre-line costs fit "
-                         "recorded frames with `softshape reconstruct`", key="cost")
     dataset = rig if isinstance(rig, Dataset) else load_rig(rig)
     views = dataset.views
     if any(view.base_pose is None for view in views):
@@ -134,18 +133,32 @@ def track(sources: Any, rig: str | Path | Dataset, basis: Any = "pwc2", config: 
     opened = [s if isinstance(s, FrameSource) else FrameSource(s, fps=fps) for s in sources]
     if isinstance(mask_sources, list):
         opened += [s if isinstance(s, FrameSource) else FrameSource(s, fps=fps, grey=True) for s in mask_sources]
+    try:  # (built before the first frame: a bad setting is refused before any output is written)
+        tracker = Tracker(dataset, basis, config, **settings)
+    except BaseException:
+        _close(opened)
+        raise
+    return _closing(opened, _tracked(dataset, tracker, opened[:len(views)], opened[len(views):] or mask_sources,
+                                     smooth, extract_config or ExtractConfig(), envelope))
+
+
+def _close(sources: list[FrameSource]) -> None:
+    for source in sources:
+        source.close()
+
+
+def _closing(sources: list[FrameSource], frames: Iterator[TrackedFrame]) -> Iterator[TrackedFrame]:
+    """``frames``, with ``sources`` closed when they end, fail or are closed."""
     try:
-        yield from _tracked(dataset, opened[:len(views)], opened[len(views):] or mask_sources, basis, config,
-                            smooth, extract_config or ExtractConfig(), envelope, settings)
+        yield from frames
     finally:
-        for source in opened:
-            source.close()
+        _close(sources)
 
 
-def _tracked(dataset: Dataset, sources: list[FrameSource], masks: Any, basis: Any, config: Any,
-             smooth: bool | SmoothConfig, extract_config: ExtractConfig, with_envelope: bool,
-             settings: dict) -> Iterator[TrackedFrame]:
-    tracker = Tracker(dataset, basis, config, **settings)
+def _tracked(dataset: Dataset, tracker: Tracker, sources: list[FrameSource], masks: Any,
+             smooth: bool | SmoothConfig, extract_config: ExtractConfig, with_envelope: bool
+             ) -> Iterator[TrackedFrame]:
+    with_outline = tracker.config.cost == "markers+contour"
     views = dataset.views
     arm, markers = dataset.arm, dataset.markers_s_mm
     n = tracker.problem.model.basis.num_coefficients
@@ -169,6 +182,7 @@ def _tracked(dataset: Dataset, sources: list[FrameSource], masks: Any, basis: An
         index, time_s, captured = frames[0].index, frames[0].time_s, min(f.captured for f in frames)
         edges = np.full((len(views), len(markers), 2, 2), np.nan)
         outlines, notes, problems = [], [], []
+        fitted = [None] * len(views)  # (each camera's outline, for the outline's cost)
         for v, (view, frame) in enumerate(zip(views, frames, strict=True)):
             label = f"{view.id}: " if several else ""
             size = (view.camera.width, view.camera.height)
@@ -188,6 +202,7 @@ def _tracked(dataset: Dataset, sources: list[FrameSource], masks: Any, basis: An
                 continue
             found = extract_frame(image, mask, markers, arm, base_px[v], extract_config)
             outlines.append(found.outline)
+            fitted[v] = None if found.outline is None else (found.outline, found.border)
             if found.status != "ok":
                 problems.append("arm_not_found")
                 notes.append(label + found.status)
@@ -204,7 +219,8 @@ def _tracked(dataset: Dataset, sources: list[FrameSource], masks: Any, basis: An
                 coefficients, smoothed = predicted[0], True
                 tip_pose, covariance = shapes[0].tip(coefficients, predicted[1])
         else:
-            estimate = tracker.step(edges if several else edges[0])
+            outline = (fitted if several else fitted[0]) if with_outline else None
+            estimate = tracker.step(edges if several else edges[0], outline=outline)
             status, recovered = Status(int(estimate.status)).word, estimate.recovered
             coefficients = np.asarray(estimate.coefficients, np.float64)
             tip_pose, covariance = np.asarray(estimate.tip_pose), np.asarray(estimate.tip_covariance)
