@@ -198,9 +198,9 @@ def test_the_outline_never_overrides_the_markers(thick_arm, variant):
 @pytest.mark.slow
 def test_markers_and_outlines_in_two_cameras(tmp_path):
     """Two cameras of the independent renderer, five markers each and both masks: markers+contour (every camera's
-    outline beside its markers) reports the frames markers alone report, as near the truth, but for the frames
-    folded over themselves in a view (its mask's outline follows the outer edge, not the gap between the legs:
-    flagged high_residual, the conservative side)."""
+    outline beside its markers) reports every frame markers alone report, as near the truth, those folded over
+    themselves in a view included (that mask's outline follows the outer edge, not the gap between the legs; the
+    other camera's outline explains their markers-only fit)."""
     folder = tube_rig.write_tube_dataset(tmp_path / "two", 12, cap="flat", views=2, radius=7.0,
                                          markers_s_mm=(38.0, 76.0, 114.0, 152.0, 190.0), edge_noise_px=0.5, seed=11)
     dataset = load_dataset(folder)
@@ -209,8 +209,7 @@ def test_markers_and_outlines_in_two_cameras(tmp_path):
     errors = {cost: np.linalg.norm(np.asarray(r.tip_poses)[:, :3, 3] - truth, axis=1) for cost, r in results.items()}
     reported = {cost: r.converged & (errors[cost] < 5.0) for cost, r in results.items()}
     lost = reported["markers"] & ~reported["markers+contour"]
-    assert reported["markers"].sum() >= 10 and lost.sum() <= 2
-    assert set(results["markers+contour"].status_names[k] for k in np.flatnonzero(lost)) <= {"high_residual"}
+    assert reported["markers"].sum() >= 10 and not lost.any(), results["markers+contour"].status_names
     assert not (results["markers+contour"].converged & (errors["markers+contour"] >= 5.0)).any()
     both = reported["markers"] & reported["markers+contour"]
     assert errors["markers+contour"][both].mean() <= errors["markers"][both].mean() + 0.01

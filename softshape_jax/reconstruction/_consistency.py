@@ -19,14 +19,17 @@ resolved with the outline's weight cut to 1/16 still ended 3.8 mm off, its outli
 markers do not see (their cost is flat there) stay the outline's to set.
 
 The outline still judges the fit it did not shape: a held frame whose outline lies farther than ``max_rms_px``
-(RMS over its compared contour points) from its markers-only fit is a wrong minimum of the markers, and is
-``HIGH_RESIDUAL`` rather than converged (measured on the same arm: of three frames of 16 that markers alone report
-converged 24-37 mm off the true tip, the two held here, 24 and 37 mm off, are flagged; the third, 26 mm off, is not
-held, as its combined fit stays near its markers' wrong minimum). The rule is conservative where an arm folds over
-itself: the mask's outline follows its outer edge, not the gap between the folded legs, so a right fit's silhouette
-there is an arm's width off (measured in two views: 2 of 12 frames 0.05 mm off flagged). Trimming far points before
-judging, or leaving out silhouette points inside the arm's own projected band, reported both wrong frames above
-converged (measured), so neither is done.
+(RMS over its compared contour points) from its markers-only fit in every camera is a wrong minimum of the markers,
+and is ``HIGH_RESIDUAL`` rather than converged (measured on the same arm: of three frames of 16 that markers alone
+report converged 24-37 mm off the true tip, the two held here, 24 and 37 mm off, are flagged; the third, 26 mm off,
+is not held, as its combined fit stays near its markers' wrong minimum). One camera whose outline the fit explains
+is enough: where an arm folds over itself in a view, that mask's outline follows the outer edge, not the gap
+between the folded legs, so a right fit's silhouette there is an arm's width off, while a wrong minimum of the
+markers of several cameras would have to meet every camera's markers (measured in two views, 12 frames: the two
+folded frames, 0.05 mm off, have RMS 39.4 and 14.7 px in the folded view, 1.2 and 0.4 px in the other; judged on
+both views at once they were flagged). In one view, trimming far points before judging, or leaving out silhouette
+points inside the arm's own projected band, reported both wrong frames above converged (measured), so neither is
+done.
 """
 
 from __future__ import annotations
@@ -71,11 +74,15 @@ def rise_bound(base: jax.Array, on_markers: FrameData, n: int) -> jax.Array:
     return chi2.ppf(CONSISTENT_QUANTILE, 1) * jnp.maximum(base / jnp.maximum(rows_seen - n, 1), floor)
 
 
-def outline_rms(misfits: jax.Array) -> jax.Array:
-    """The RMS ``()`` of one frame's contour misfits (any shape, every camera's) over the points compared (not
-    NaN)."""
-    compared_ = jnp.isfinite(misfits)
-    return jnp.sqrt(jnp.sum(jnp.where(compared_, misfits, 0.0) ** 2) / jnp.maximum(compared_.sum(), 1))
+def outline_unexplained(misfits: jax.Array, max_rms_px: jax.Array) -> jax.Array:
+    """Whether one frame's contour ``misfits`` (``(P,)``, or ``(V, P)`` through several cameras; NaN where not
+    compared) leave its outline unexplained: the RMS over the compared points beyond ``max_rms_px`` in every
+    camera that compares any (module docstring), ``()`` bool."""
+    per_view = misfits if misfits.ndim == 2 else misfits[None]
+    compared_ = jnp.isfinite(per_view)
+    counts = compared_.sum(axis=1)
+    rms = jnp.sqrt(jnp.sum(jnp.where(compared_, per_view, 0.0) ** 2, axis=1) / jnp.maximum(counts, 1))
+    return jnp.any(counts > 0) & jnp.all((rms > max_rms_px) | (counts == 0))
 
 
 def held_to_markers(problem: Problem, frames: FrameData, on_markers: FrameData, marked: np.ndarray,
@@ -93,7 +100,7 @@ def held_to_markers(problem: Problem, frames: FrameData, on_markers: FrameData, 
     if held.size == 0:
         return best, frames, unexplained
     misfits = np.asarray(contour_misfits(problem, markers_fit[held], rows(frames, held)))
-    unexplained[held] = np.asarray(jax.vmap(outline_rms)(misfits)) > float(problem.max_rms_px)
+    unexplained[held] = np.asarray(jax.vmap(outline_unexplained, in_axes=(0, None))(misfits, problem.max_rms_px))
     kept = np.array(frames.outline.kept, copy=True)
     kept[held] = False
     frames = frames._replace(outline=frames.outline._replace(kept=kept))

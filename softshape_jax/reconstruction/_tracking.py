@@ -17,7 +17,7 @@ from ..solve import Status, converged, levenberg_marquardt
 from ._ahead import in_worker
 from ._batching import rows
 from ._config import ReconstructConfig, configured
-from ._consistency import marker_cost, outline_rms, rise_bound
+from ._consistency import marker_cost, outline_unexplained, rise_bound
 from ._prior import InputPrior, as_prior, check_prior, predict
 from ._problem import Problem, in_precision, make_problem, masked, objective_and_tip
 from ._reconstruct import solve_frames
@@ -103,7 +103,7 @@ def _with_outline(problem: Problem, previous: jax.Array, frame: FrameData, max_i
     base = marker_cost(problem, markers.x, on_markers)
     rise = marker_cost(problem, combined.x, on_markers) - base
     held = marked & ~(rise <= rise_bound(base, on_markers, previous.shape[0]))
-    unexplained = held & (outline_rms(contour_misfit(problem, markers.x, frame)) > problem.max_rms_px)
+    unexplained = held & outline_unexplained(contour_misfit(problem, markers.x, frame), problem.max_rms_px)
     frame = frame._replace(outline=frame.outline._replace(kept=frame.outline.kept & ~held))
     solution = jax.lax.cond(held, lambda: _solved(problem, markers.x, frame, max_iterations, loss),
                             lambda: combined)
