@@ -26,7 +26,7 @@ from softshape_jax.simulation import RigConfig, simulate, truth_tip_poses
 def _tip_errors(result, to_first: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Tip position errors (mm, NaN where not reported) of a result whose poses are in a camera ``to_first``
     ``(4, 4)`` maps into the first camera's frame."""
-    tips = (to_first @ np.asarray(result.tip_poses))[:, :3, 3]
+    tips = (to_first @ np.asarray(result.tip_pose))[:, :3, 3]
     return np.where(np.asarray(result.converged), np.linalg.norm(tips - truth[:, :3, 3], axis=1), np.nan)
 
 

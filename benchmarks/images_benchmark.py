@@ -96,7 +96,7 @@ def main() -> None:
         for basis in args.bases.split(","):
             for cost in COSTS:
                 result = reconstruct(extracted, basis, cost=cost, outlines=outlines)
-                error = np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - truth, axis=1)
+                error = np.linalg.norm(np.asarray(result.tip_pose)[:, :3, 3] - truth, axis=1)
                 rows.append({"image_noise": noise, "basis": basis, "cost": cost,
                              "tip_mean_mm": float(np.nanmean(error)), "tip_max_mm": float(np.nanmax(error)),
                              "reported": int(np.isfinite(error).sum()), "converged": int(result.converged.sum()),

@@ -64,7 +64,7 @@ def _scores(markers, combined, truth: dict) -> dict:
     tip = np.array([frame["tip_mm"] for frame in truth["frames"]])
     s = np.asarray(truth["frames"][0]["backbone_s_mm"])
     backbone = np.array([frame["backbone_mm"] for frame in truth["frames"]])
-    errors = {name: np.linalg.norm(np.asarray(r.tip_poses)[:, :3, 3] - tip, axis=1) for name, r in results.items()}
+    errors = {name: np.linalg.norm(np.asarray(r.tip_pose)[:, :3, 3] - tip, axis=1) for name, r in results.items()}
     shape = {name: np.linalg.norm(np.asarray(r.poses(s))[..., :3, 3] - backbone, axis=-1).mean(axis=1)
              for name, r in results.items()}
     both = np.asarray(markers.converged) & np.asarray(combined.converged)

@@ -45,7 +45,7 @@ METHODS = ["bilevel", "joint", "tracker", "supervised", "pca"]
 def tip_error(dataset, basis, truth_path: Path) -> float:
     result = ss.reconstruct(dataset, basis, progress=False)
     truth = truth_tip_poses(truth_path, dataset.frame_ids)
-    return float(np.mean(np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - truth[:, :3, 3], axis=1)))
+    return float(np.mean(np.linalg.norm(np.asarray(result.tip_pose)[:, :3, 3] - truth[:, :3, 3], axis=1)))
 
 
 def step_split(dataset, dim: int, repeats: int = 5) -> dict:

@@ -29,7 +29,8 @@ import numpy as np
 
 from softshape_jax.io import load_dataset
 from softshape_jax.model import make_model, poses_single
-from softshape_jax.reconstruction import fit_prior, frame_inputs, predict_frames, reconstruct, save_prior
+from softshape_jax.prior import frame_inputs, predict_frames, save_prior
+from softshape_jax.reconstruction import fit_prior, reconstruct
 from softshape_jax.simulation import RigConfig, simulate, truth_tip_poses
 
 OCCLUSIONS = {"none": None, "distal quarter": 0.75, "distal half": 0.5, "all but the base marker": 0.0}
@@ -57,7 +58,7 @@ def _subset(source: Path, out: Path, keep: np.ndarray, occluded_above_mm: float 
 def _tip_errors(result, truth: np.ndarray) -> tuple[float, int]:
     """Mean tip error (mm) over the frames reported (converged), and how many."""
     reported = result.converged
-    errors = np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - truth, axis=1)[reported]
+    errors = np.linalg.norm(np.asarray(result.tip_pose)[:, :3, 3] - truth, axis=1)[reported]
     return (float(errors.mean()) if errors.size else float("nan")), int(reported.sum())
 
 

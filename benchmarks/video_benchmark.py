@@ -52,7 +52,7 @@ def _batch(video: Path, rig, basis: str, cost: str) -> dict:
             outlines.append(None if found.outline is None else (found.outline, found.border))
     result = reconstruct(np.stack(edges), basis, arm=rig.arm, camera=rig.camera, markers_s_mm=rig.markers_s_mm,
                          base_pose=rig.base_pose, cost=cost, outlines=outlines if cost != "markers" else None)
-    return {"tips": np.asarray(result.tip_poses)[:, :3, 3], "converged": result.converged,
+    return {"tips": np.asarray(result.tip_pose)[:, :3, 3], "converged": result.converged,
             "status": result.status_names}
 
 

@@ -29,7 +29,7 @@ from ._cache import use_compilation_cache
 from ._errors import InputError
 
 _STAGES = ("bench", "calibration", "camera", "evaluation", "extraction", "geometry", "io", "learning", "model",
-           "reconstruction", "simulation", "solve", "video")
+           "prior", "reconstruction", "simulation", "solve", "video")
 _STAGE_OF = {
     **dict.fromkeys(("Calibration", "calibrate"), "calibration"),
     **dict.fromkeys(("KannalaBrandt", "OCamCalib", "Pinhole", "load_camera"), "camera"),
@@ -38,8 +38,8 @@ _STAGE_OF = {
     **dict.fromkeys(("LearnConfig", "learn_basis", "save_learned"), "learning"),
     **dict.fromkeys(("BR2", "STRAIN_NAMES", "Arm", "Basis", "Projection", "ShapeModel", "basis", "forward",
                      "load_basis", "make_model", "save_basis"), "model"),
-    **dict.fromkeys(("InputPrior", "Result", "Tracker", "fit_prior", "load_prior", "reconstruct",
-                     "reconstruct_sequence", "save_prior"), "reconstruction"),
+    **dict.fromkeys(("InputPrior", "load_prior", "save_prior"), "prior"),
+    **dict.fromkeys(("Result", "Tracker", "fit_prior", "reconstruct", "reconstruct_sequence"), "reconstruction"),
     **dict.fromkeys(("RigConfig", "simulate"), "simulation"),
     **dict.fromkeys(("ImplicitAdjoint", "Solution", "SolverOptions", "Status", "levenberg_marquardt"), "solve"),
     **dict.fromkeys(("track",), "video"),

@@ -146,7 +146,7 @@ def _checked_prior(args: argparse.Namespace, dataset, chosen):
     None without one."""
     if not getattr(args, "prior", None):
         return None
-    from .reconstruction import check_prior, frame_inputs, load_prior
+    from .prior import check_prior, frame_inputs, load_prior
 
     prior = load_prior(args.prior)
     check_prior(prior, chosen, dataset.arm, file=args.prior)
@@ -159,7 +159,8 @@ def _cmd_fit_prior(args: argparse.Namespace) -> None:
 
     from .io import load_dataset
     from .model import basis as make_basis
-    from .reconstruction import fit_prior, save_prior
+    from .prior import save_prior
+    from .reconstruction import fit_prior
 
     dataset = load_dataset(args.dataset)
     out = Path(args.out)

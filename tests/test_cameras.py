@@ -167,7 +167,7 @@ def test_a_camera_that_sees_nothing_costs_nothing(two_cameras, tmp_path):
     blind = reconstruct(load_dataset(folder), "pwc2")
     alone = reconstruct(two_cameras.view("cam0"), "pwc2")
     np.testing.assert_allclose(blind.cost, alone.cost, rtol=1e-9)
-    np.testing.assert_allclose(blind.tip_poses, alone.tip_poses, atol=1e-7)
+    np.testing.assert_allclose(blind.tip_pose, alone.tip_pose, atol=1e-7)
 
 
 def test_two_views_reconstruct_noise_free_frames_exactly(two_cameras):
@@ -176,7 +176,7 @@ def test_two_views_reconstruct_noise_free_frames_exactly(two_cameras):
     truth = json.loads((two_cameras.path / "truth.json").read_text())
     result = reconstruct(two_cameras, "poly3")
     tips = np.array([frame["tip_pose"] for frame in truth["frames"]])[:, :3, 3]
-    error = np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - tips, axis=1)
+    error = np.linalg.norm(np.asarray(result.tip_pose)[:, :3, 3] - tips, axis=1)
     assert np.all(np.asarray(result.converged))
     assert np.all(np.asarray(result.rms_px) < 1.0) and error.mean() < 2.0, (result.rms_px, error)
 
@@ -249,7 +249,7 @@ def test_the_tracker_follows_every_camera(two_cameras):
     pixels = np.stack([np.where(view.observed[..., None], view.observations, np.nan) for view in two_cameras.views],
                       axis=1)  # (F, V, M, 2, 2)
     tips = np.stack([np.asarray(tracker.step(frame).tip_pose) for frame in pixels])
-    np.testing.assert_allclose(tips[:, :3, 3], np.asarray(batch.tip_poses)[:, :3, 3], atol=1e-3)
+    np.testing.assert_allclose(tips[:, :3, 3], np.asarray(batch.tip_pose)[:, :3, 3], atol=1e-3)
     with pytest.raises(ValueError, match=r"\(2, 7, 2, 2\) \(\[camera, marker"):
         tracker.step(pixels[0, 0])
 

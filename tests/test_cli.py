@@ -693,7 +693,7 @@ def test_calibrate_and_evaluate_draw_their_bars_when_asked(simulated, monkeypatc
 
     dataset = load_dataset(simulated)
     stand_in = types.SimpleNamespace(rms_px=np.ones(dataset.num_frames), converged=np.ones(dataset.num_frames, bool),
-                                     tip_poses=np.repeat(np.eye(4)[None], dataset.num_frames, axis=0))
+                                     tip_pose=np.repeat(np.eye(4)[None], dataset.num_frames, axis=0))
     monkeypatch.setattr(calibrating, "reconstruct", lambda *args, **kwargs: stand_in)
     monkeypatch.setattr(calibrating, "_tracker_transforms", lambda *args: (np.eye(4), np.eye(4), 1.0))
     monkeypatch.setattr(evaluating, "reconstruct", lambda *args, **kwargs: stand_in)

@@ -132,7 +132,7 @@ def test_the_outline_improves_the_tip_beyond_the_markers(rendered):
     # them.
     both = results["markers"].converged
     assert results["markers+contour"].converged.all() and both.sum() >= 3
-    errors = {cost: np.linalg.norm(np.asarray(result.tip_poses)[both, :3, 3] - truth[both], axis=1).mean()
+    errors = {cost: np.linalg.norm(np.asarray(result.tip_pose)[both, :3, 3] - truth[both], axis=1).mean()
               for cost, result in results.items()}
     assert errors["markers+contour"] < 0.8 * errors["markers"], errors
 
@@ -153,7 +153,7 @@ def test_the_real_frame_from_its_mask_alone():
     assert result.status_names == ["converged"] and float(result.rms_px[0]) < 1.0
     # Measured 4.66 mm, with a reported 1-sigma depth uncertainty of 2.7 mm: the silhouette's width is what sets
     # the arm's depth here (pwc2 7.4, pwc3 4.7, cheb2 5.4 mm: other minima of the same flat depth valley).
-    assert np.linalg.norm(np.asarray(result.tip_poses)[0, :3, 3] - tip) < 5.0
+    assert np.linalg.norm(np.asarray(result.tip_pose)[0, :3, 3] - tip) < 5.0
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +184,7 @@ def test_the_outline_never_overrides_the_markers(thick_arm, variant):
     dataset = load_dataset(folder)
     truth = np.array([frame["tip_mm"] for frame in json.loads((folder / "truth.json").read_text())["frames"]])
     results = {cost: reconstruct(dataset, "pwc8", cost=cost) for cost in ("markers", "markers+contour")}
-    errors = {cost: np.linalg.norm(np.asarray(r.tip_poses)[:, :3, 3] - truth, axis=1) for cost, r in results.items()}
+    errors = {cost: np.linalg.norm(np.asarray(r.tip_pose)[:, :3, 3] - truth, axis=1) for cost, r in results.items()}
     both = results["markers"].converged & results["markers+contour"].converged
     assert both.sum() >= 12
     change = errors["markers+contour"][both] - errors["markers"][both]
@@ -206,7 +206,7 @@ def test_markers_and_outlines_in_two_cameras(tmp_path):
     dataset = load_dataset(folder)
     truth = np.array([frame["tip_mm"] for frame in json.loads((folder / "truth.json").read_text())["frames"]])
     results = {cost: reconstruct(dataset, "pwc8", cost=cost) for cost in ("markers", "markers+contour")}
-    errors = {cost: np.linalg.norm(np.asarray(r.tip_poses)[:, :3, 3] - truth, axis=1) for cost, r in results.items()}
+    errors = {cost: np.linalg.norm(np.asarray(r.tip_pose)[:, :3, 3] - truth, axis=1) for cost, r in results.items()}
     reported = {cost: r.converged & (errors[cost] < 5.0) for cost, r in results.items()}
     lost = reported["markers"] & ~reported["markers+contour"]
     assert reported["markers"].sum() >= 10 and lost.sum() <= 2

@@ -18,7 +18,7 @@ from softshape_jax.reconstruction import (
     reconstruct,
     reconstruct_on_device,
 )
-from softshape_jax.reconstruction._device import screened_problems
+from softshape_jax.reconstruction.execution._device import screened_problems
 
 # Small slots and a short first round: stragglers in several rounds, on the device and on the host alike.
 SMALL = dict(slot_problems=2, first_round_iterations=2)
@@ -33,7 +33,7 @@ def _same(device, slots):
     np.testing.assert_array_equal(np.asarray(device.status), np.asarray(slots.status))
     np.testing.assert_array_equal(np.asarray(device.iterations), np.asarray(slots.iterations))
     np.testing.assert_allclose(np.asarray(device.cost), np.asarray(slots.cost), rtol=1e-9)
-    np.testing.assert_allclose(np.asarray(device.tip_poses), np.asarray(slots.tip_poses), atol=1e-8)
+    np.testing.assert_allclose(np.asarray(device.tip_pose), np.asarray(slots.tip_pose), atol=1e-8)
 
 
 @pytest.mark.parametrize("basis", ["pwc2", "poly2"])

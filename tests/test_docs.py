@@ -13,7 +13,7 @@ import softshape_jax as ss
 
 ROOT = Path(__file__).parents[1]
 DOCS = ROOT / "docs"
-STAGES = ("io", "model", "geometry", "camera", "extraction", "solve", "reconstruction", "video", "calibration",
+STAGES = ("io", "model", "geometry", "camera", "extraction", "solve", "prior", "reconstruction", "video", "calibration",
           "evaluation", "learning", "simulation", "bench")
 
 
@@ -60,4 +60,4 @@ def test_the_quickstart_runs_as_written(page, tmp_path, monkeypatch):
     exec(compile(code, page, "exec"), namespace)
     result = namespace["result"]
     assert all(word == "converged" for word in result.status_names)
-    assert np.asarray(result.tip_poses).shape == (16, 4, 4) and (tmp_path / "results.json").is_file()
+    assert np.asarray(result.tip_pose).shape == (16, 4, 4) and (tmp_path / "results.json").is_file()

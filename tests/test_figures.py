@@ -190,14 +190,14 @@ class _StraightArms:
     """A stand-in for a reconstruction Result: ``F`` straight arms along their base tangent, one unsolved."""
 
     def __init__(self, count: int, rng):
-        self.base_poses = np.tile(np.eye(4), (count, 1, 1))
-        self.base_poses[:, :3, 3] = rng.normal(0.0, 50.0, (count, 3)) + [0.0, 0.0, 300.0]
+        self.base_pose = np.tile(np.eye(4), (count, 1, 1))
+        self.base_pose[:, :3, 3] = rng.normal(0.0, 50.0, (count, 3)) + [0.0, 0.0, 300.0]
         self.unsolved = 1
 
     def poses(self, s_mm):
-        along = np.tile(np.eye(4), (len(self.base_poses), len(s_mm), 1, 1))
+        along = np.tile(np.eye(4), (len(self.base_pose), len(s_mm), 1, 1))
         along[..., 0, 3] = np.asarray(s_mm)
-        poses = self.base_poses[:, None] @ along
+        poses = self.base_pose[:, None] @ along
         poses[self.unsolved] = np.nan
         return poses
 

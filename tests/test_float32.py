@@ -70,12 +70,12 @@ def test_float32_finds_float64s_solutions(rig, device_program):
     policy = BatchPolicy(device_program=device_program)
     double = reconstruct(rig, "pwc2", batching=policy)
     single = reconstruct(rig, "pwc2", batching=policy, dtype="float32")
-    assert single.cost.dtype == single.tip_poses.dtype == jnp.float32
+    assert single.cost.dtype == single.tip_pose.dtype == jnp.float32
     # The straight frames' twist (Gram eigenvalues 1e-7 of the largest) is still resolved: every frame converges.
     assert single.status_names == double.status_names == ["converged"] * rig.num_frames
     np.testing.assert_allclose(np.asarray(single.cost, np.float64), np.asarray(double.cost), rtol=1e-4)
-    np.testing.assert_allclose(np.asarray(single.tip_poses, np.float64)[:, :3, 3],
-                               np.asarray(double.tip_poses)[:, :3, 3], atol=0.05)
+    np.testing.assert_allclose(np.asarray(single.tip_pose, np.float64)[:, :3, 3],
+                               np.asarray(double.tip_pose)[:, :3, 3], atol=0.05)
 
 
 def test_float32_tracker_steps_in_float32(rig):
@@ -102,5 +102,5 @@ def test_float32_fits_a_masks_outline_as_float64_does():
     double = reconstruct(dataset, "pwc2", cost="contour", outlines=outlines)
     single = reconstruct(dataset, "pwc2", cost="contour", outlines=outlines, dtype="float32")
     assert single.status_names == double.status_names == ["converged"] and single.cost.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(single.tip_poses, np.float64)[0, :3, 3],
-                               np.asarray(double.tip_poses)[0, :3, 3], atol=0.1)
+    np.testing.assert_allclose(np.asarray(single.tip_pose, np.float64)[0, :3, 3],
+                               np.asarray(double.tip_pose)[0, :3, 3], atol=0.1)

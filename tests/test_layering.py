@@ -5,7 +5,7 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).parents[1] / "softshape_jax"
-ORDER = ("geometry", "camera", "extraction", "solve", "model", "io", "reconstruction", "video", "calibration",
+ORDER = ("geometry", "camera", "extraction", "solve", "model", "io", "prior", "reconstruction", "video", "calibration",
          "simulation",
          "evaluation", "learning", "bench")
 """The stages in pipeline order (docs/design.md)."""
@@ -14,6 +14,7 @@ ORDER = ("geometry", "camera", "extraction", "solve", "model", "io", "reconstruc
 def _imported_stages(path: Path, stage: str) -> set[str]:
     """The other stages that a module of ``stage`` imports, outside ``if TYPE_CHECKING:`` blocks."""
     found: set[str] = set()
+    top = len(path.relative_to(PACKAGE).parts)  # (a relative import of this level names the package's modules)
 
     class Imports(ast.NodeVisitor):
         def visit_If(self, node):
@@ -22,7 +23,7 @@ def _imported_stages(path: Path, stage: str) -> set[str]:
 
         def visit_ImportFrom(self, node):
             names = [node.module.split(".")[0]] if node.module else [alias.name for alias in node.names]
-            if node.level == 2 or (node.level == 0 and (node.module or "").startswith("softshape_jax.")):
+            if node.level == top or (node.level == 0 and (node.module or "").startswith("softshape_jax.")):
                 names = [node.module.split(".")[1]] if node.level == 0 else names
                 found.update(name for name in names if name in ORDER and name != stage)
 
@@ -45,4 +46,6 @@ def test_the_walk_sees_imports():
     """The check cannot pass vacuously: it finds the reconstruction's imports of the model, the solver, the camera
     and the extraction."""
     seen = set().union(*(_imported_stages(p, "reconstruction") for p in (PACKAGE / "reconstruction").rglob("*.py")))
-    assert {"model", "solve", "camera", "extraction"} <= seen
+    assert {"model", "solve", "camera", "extraction", "prior"} <= seen
+    nested = PACKAGE / "reconstruction" / "execution" / "_memory.py"
+    assert {"model", "geometry"} <= _imported_stages(nested, "reconstruction")

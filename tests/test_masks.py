@@ -165,7 +165,7 @@ def test_an_empty_mask_is_its_frame_alone(line_set, tmp_path):
         cv2.imwrite(str(folder / "masks" / f"f002_{camera}.png"), np.zeros((2500, 2500), np.uint8))
     result = ss.reconstruct(ss.load_dataset(folder), KNOTS, cost="centreline")
     assert Status(int(result.status[2])) == Status.UNDERDETERMINED
-    assert np.isnan(np.asarray(result.tip_poses[2])).all()
+    assert np.isnan(np.asarray(result.tip_pose[2])).all()
     assert result.converged[[0, 1, 3]].all()
 
 
@@ -205,7 +205,7 @@ def test_one_view_covariance_carries_the_depth_ambiguity(line_set):
     one = ss.reconstruct(dataset.view("cam0"), KNOTS, cost="centreline")
     two = ss.reconstruct(dataset, KNOTS, cost="centreline")
     frames = json.loads((line_set / "truth.json").read_text())["frames"]
-    error = np.linalg.norm(np.asarray(one.tip_poses)[:, :3, 3] - [f["tip_mm"] for f in frames], axis=1)
+    error = np.linalg.norm(np.asarray(one.tip_pose)[:, :3, 3] - [f["tip_mm"] for f in frames], axis=1)
     largest = np.sqrt(np.linalg.eigvalsh(np.asarray(one.tip_covariance))[:, -1])
     good = one.converged
     assert good.sum() >= 4 and np.mean(error[good] <= 3.0 * largest[good]) >= 0.75
@@ -242,7 +242,7 @@ def test_a_frame_seen_by_one_camera_is_seeded_and_says_how_unsure(line_set, tmp_
     cv2.imwrite(str(folder / "masks" / "f004_cam1.png"), np.zeros((2500, 2500), np.uint8))
     result = ss.reconstruct(ss.load_dataset(folder), KNOTS, cost="centreline")
     truth = json.loads((folder / "truth.json").read_text())["frames"][4]["tip_mm"]
-    error = np.linalg.norm(np.asarray(result.tip_poses[4])[:3, 3] - truth)
+    error = np.linalg.norm(np.asarray(result.tip_pose[4])[:3, 3] - truth)
     largest = np.sqrt(np.linalg.eigvalsh(np.asarray(result.tip_covariance))[:, -1])
     assert np.isfinite(error) and error <= 3.0 * largest[4]
     assert largest[4] > 5.0 * np.median(np.delete(largest, 4))

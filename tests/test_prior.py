@@ -13,19 +13,16 @@ import pytest
 import softshape_jax as ss
 from softshape_jax import cli
 from softshape_jax.model import CoefficientPrior, prior_residuals
-from softshape_jax.reconstruction import (
+from softshape_jax.prior import (
     InputPrior,
     check_prior,
     fit_input_prior,
-    fit_prior,
     load_prior,
     predict,
     predict_frames,
-    reconstruct,
     save_prior,
-    solve_batch,
-    summarise_batch,
 )
+from softshape_jax.reconstruction import fit_prior, reconstruct, solve_batch, summarise_batch
 from softshape_jax.simulation import truth_tip_poses
 
 GRID = 4
@@ -155,7 +152,7 @@ def test_occluded_frames_are_reported_with_the_prior(split):
     assert set(without.status_names) == {"underdetermined"}
     result = reconstruct(test, "pwc2", prior=split["prior"])
     assert result.converged.all() and np.asarray(result.prior_determined).all()
-    errors = np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - split["tips"], axis=1)
+    errors = np.linalg.norm(np.asarray(result.tip_pose)[:, :3, 3] - split["tips"], axis=1)
     # 8 training frames on a 4 x 4 grid (the benchmark's 9 x 9 grid: docs/guide/actuation-prior.md)
     assert errors.mean() < 10.0
     assert np.all(np.isfinite(np.asarray(result.tip_covariance)))
@@ -177,7 +174,7 @@ def test_two_cameras_with_a_prior_report_their_occluded_frames(simulated_rig, tm
     assert result.converged.all() and np.asarray(result.prior_determined).all()
     tips = truth_tip_poses(source / "truth.json", test.frame_ids)[:, :3, 3]
     # Measured 4.6 mm from 13 training frames (3 bending directions).
-    assert np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - tips, axis=1).mean() < 8.0
+    assert np.linalg.norm(np.asarray(result.tip_pose)[:, :3, 3] - tips, axis=1).mean() < 8.0
 
 
 def test_frames_the_camera_determines_are_not_flagged(split):

@@ -66,7 +66,7 @@ def batch(rig):
 
 
 def _tips(result: Result) -> np.ndarray:
-    return np.asarray(result.tip_poses)[:, :3, 3]
+    return np.asarray(result.tip_pose)[:, :3, 3]
 
 
 def _tip_errors(result: Result, rig) -> np.ndarray:
@@ -266,7 +266,7 @@ def missing(rig):
 def test_dropped_edges_and_an_unseen_marker_stay_accurate(rig, batch, missing):
     for k in [*FEW_DROPPED, *MARKER_OUT_OF_VIEW]:
         assert missing.status_names[k] == "converged", k
-        for leaf in (missing.coefficients, missing.tip_poses, missing.tip_covariance, missing.rms_px):
+        for leaf in (missing.coefficients, missing.tip_pose, missing.tip_covariance, missing.rms_px):
             assert np.all(np.isfinite(np.asarray(leaf[k]))), k
         shift = np.linalg.norm(_tips(missing)[k] - _tips(batch)[k])
         assert shift < 2.0, (k, shift)
@@ -278,7 +278,7 @@ def test_frames_with_too_few_edges_are_underdetermined(missing, frame):
     assert missing.status_names[frame] == "underdetermined"
     assert not missing.converged[frame]
     assert np.all(np.isnan(np.asarray(missing.coefficients[frame])))
-    assert np.all(np.isnan(np.asarray(missing.tip_poses[frame])))
+    assert np.all(np.isnan(np.asarray(missing.tip_pose[frame])))
     assert np.all(np.isnan(np.asarray(missing.poses([100.0])[frame])))
 
 
@@ -286,7 +286,7 @@ def test_other_frames_in_the_batch_are_unaffected(batch, missing):
     touched = [*FEW_DROPPED, *MARKER_OUT_OF_VIEW, ONLY_BASE, NOTHING]
     others = np.setdiff1d(np.arange(FRAMES), touched)
     np.testing.assert_array_equal(np.asarray(missing.status)[others], np.asarray(batch.status)[others])
-    for name in ("coefficients", "tip_poses", "cost", "rms_px", "tip_covariance"):
+    for name in ("coefficients", "tip_pose", "cost", "rms_px", "tip_covariance"):
         np.testing.assert_allclose(np.asarray(getattr(missing, name))[others],
                                    np.asarray(getattr(batch, name))[others], rtol=1e-9, atol=1e-12)
 
@@ -305,7 +305,7 @@ def test_null_edges_in_a_dataset_match_nan_pixels(rig, missing, tmp_path):
     np.testing.assert_array_equal(dataset.observed, ~holes)
     result = reconstruct(dataset, "pwc2")
     assert result.status_names == missing.status_names
-    for name in ("coefficients", "tip_poses", "cost"):
+    for name in ("coefficients", "tip_pose", "cost"):
         np.testing.assert_allclose(np.asarray(getattr(result, name)), np.asarray(getattr(missing, name)),
                                    rtol=1e-9, atol=1e-12)
 
@@ -660,7 +660,7 @@ def test_poses_at_arbitrary_arc_lengths(rig, batch):
     s = np.array([0.0, 13.7, length / 3, 200.1, length - 1.0, length])
     poses = np.asarray(batch.poses(s))
     assert poses.shape == (FRAMES, s.size, 4, 4) and np.all(np.isfinite(poses))
-    np.testing.assert_allclose(poses[:, -1], np.asarray(batch.tip_poses), atol=1e-9)
+    np.testing.assert_allclose(poses[:, -1], np.asarray(batch.tip_pose), atol=1e-9)
     np.testing.assert_allclose(poses[:, 0], np.broadcast_to(rig["dataset"].base_pose, (FRAMES, 4, 4)), atol=1e-12)
     rotations = poses[..., :3, :3]
     np.testing.assert_allclose(rotations @ np.swapaxes(rotations, -1, -2), np.broadcast_to(np.eye(3), rotations.shape),

@@ -32,7 +32,7 @@ on_device = reconstruct(dataset, "pwc2", batching=BatchPolicy(device_program=Tru
 print(json.dumps({"devices": jax.device_count(), "policy_devices": BatchPolicy().num_devices,
                   "single": np.asarray(single.cost).tolist(), "spread": np.asarray(spread.cost).tolist(),
                   "on_device": np.asarray(on_device.cost).tolist(),
-                  "tips": float(np.max(np.abs(np.asarray(single.tip_poses) - np.asarray(spread.tip_poses)))),
+                  "tips": float(np.max(np.abs(np.asarray(single.tip_pose) - np.asarray(spread.tip_pose)))),
                   "status": bool((np.asarray(single.status) == np.asarray(spread.status)).all())}))
 """
 

@@ -10,7 +10,7 @@ import pytest
 
 from softshape_jax import load_dataset, reconstruct
 from softshape_jax.reconstruction import BatchPolicy, solve_batch
-from softshape_jax.reconstruction._batching import in_threads
+from softshape_jax.reconstruction.execution._batching import in_threads
 
 _marker = contextvars.ContextVar("marker", default="unset")
 

@@ -80,7 +80,7 @@ def test_tracked_tips_match_the_batch_reconstruction_of_the_same_images(stream, 
     batch = reconstruct(extract(dataset, replace=True).dataset, "pwc2")
     truth = truth_tip_poses(stream["source"] / "truth.json", dataset.frame_ids)[:, :3, 3]
     tracked_tips = np.array([tracked[k].tip_pose[:3, 3] for k in stream["order"]])
-    batch_tips = np.asarray(batch.tip_poses)[:, :3, 3]
+    batch_tips = np.asarray(batch.tip_pose)[:, :3, 3]
     assert batch.converged.all()
     np.testing.assert_allclose(tracked_tips, batch_tips, atol=0.05)
     errors = [np.linalg.norm(tips - truth, axis=1) for tips in (tracked_tips, batch_tips)]
@@ -121,7 +121,7 @@ def test_two_cameras_track_from_one_source_each(simulated_rig, tmp_path):
     tracked = list(track(folders, source, "pwc2"))
     batch = reconstruct(extract(dataset, replace=True).dataset, "pwc2")
     assert [f.converged for f in tracked] == list(batch.converged) and batch.converged.all()
-    np.testing.assert_allclose([f.tip_pose[:3, 3] for f in tracked], np.asarray(batch.tip_poses)[:, :3, 3],
+    np.testing.assert_allclose([f.tip_pose[:3, 3] for f in tracked], np.asarray(batch.tip_pose)[:, :3, 3],
                                atol=0.05)
     assert tracked[0].edges.shape == (2, dataset.num_markers, 2, 2)
 
@@ -142,7 +142,7 @@ def test_markers_and_outlines_track_as_the_batch_reconstructs_them(stream, with_
     assert all(tracked[k].converged for k in stream["order"]), [f.status for f in tracked]
     assert {tracked[k].status for k in BAD} == {"arm_not_found", "wrong_size", "no_image"}
     np.testing.assert_allclose([tracked[k].tip_pose[:3, 3] for k in stream["order"]],
-                               np.asarray(batch.tip_poses)[:, :3, 3], atol=0.1)
+                               np.asarray(batch.tip_pose)[:, :3, 3], atol=0.1)
 
 
 def test_a_tracked_outline_cannot_override_the_markers(stream):

@@ -182,7 +182,7 @@ class BenchRun:
 
 
 def _tip_error_mm(result, truth: np.ndarray) -> float:
-    return float(np.nanmean(np.linalg.norm(np.asarray(result.tip_poses)[:, :3, 3] - truth, axis=1)))
+    return float(np.nanmean(np.linalg.norm(np.asarray(result.tip_pose)[:, :3, 3] - truth, axis=1)))
 
 
 def _serpentine(grid: int) -> list[int]:
@@ -218,7 +218,7 @@ def _float32(dataset, basis: str, repeats: int, double, double_ms: float, truth:
     milliseconds, single = batch_ms(dataset, basis, repeats, dtype="float32")
     cost, reference = np.asarray(single.cost, np.float64), np.asarray(double.cost)
     relative = (cost - reference) / reference
-    tip = np.asarray(single.tip_poses, np.float64)[:, :3, 3] - np.asarray(double.tip_poses)[:, :3, 3]
+    tip = np.asarray(single.tip_pose, np.float64)[:, :3, 3] - np.asarray(double.tip_pose)[:, :3, 3]
     return {"float32_batch_ms": milliseconds, "float32_speedup": double_ms / milliseconds,
             "float32_tip_mm": _tip_error_mm(single, truth),
             "float32_tip_shift_max_mm": float(np.nanmax(np.linalg.norm(tip, axis=1))),
@@ -397,8 +397,8 @@ def _integration(dataset, truth: np.ndarray, config: BenchConfig) -> dict:
             milliseconds, result = batch_ms(dataset, "poly2", config.repeats, integrator=integrator, steps=steps)
             reference = make_model(dataset.arm, result.model.basis, dataset.camera, [dataset.arm.length_mm],
                                    steps=REFERENCE_STEPS)
-            tips = np.asarray(forward(reference, np.nan_to_num(result.coefficients), result.base_poses).poses)
-            drift = np.linalg.norm(tips[:, -1, :3, 3] - np.asarray(result.tip_poses)[:, :3, 3], axis=1)
+            tips = np.asarray(forward(reference, np.nan_to_num(result.coefficients), result.base_pose).poses)
+            drift = np.linalg.norm(tips[:, -1, :3, 3] - np.asarray(result.tip_pose)[:, :3, 3], axis=1)
             key = f"steps_{integrator}_{steps}"
             metrics.update({f"{key}_ms": milliseconds, f"{key}_tip_mm": _tip_error_mm(result, truth),
                             f"{key}_integration_mm": float(np.mean(drift))})

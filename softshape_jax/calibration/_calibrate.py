@@ -417,7 +417,7 @@ def _tracker_transforms(dataset: Any, base_pose: np.ndarray, result: Result, con
         raise InputError(f"calibrating the tracker needs 3 or more frames with tracker data that reconstruct; "
                          f"found {int(usable.sum())}", file=str(dataset.file), key="tracker")
     readings = tracker_poses(dataset)[usable]
-    mag_start, sen_start = _initial_tracker_transforms(readings, np.asarray(result.tip_poses)[usable])
+    mag_start, sen_start = _initial_tracker_transforms(readings, np.asarray(result.tip_pose)[usable])
 
     camera, radius = dataset.camera, dataset.arm.section_radii(dataset.markers_s_mm[-1])  # the tip marker's
     observed = jnp.asarray(dataset.observed[usable, -1])  # (U, 2)

@@ -109,7 +109,7 @@ def evaluate(dataset: Any, calibration: Calibration, bases: Sequence[str],
         chosen = make_basis(name, dataset.arm)
         result = reconstruct(dataset, chosen, config, base_pose=calibration.base_pose, outlines=outlines)
         # Every solved frame counts, a poor fit included: the table scores what the basis can do.
-        tips = np.asarray(result.tip_poses)
+        tips = np.asarray(result.tip_pose)
         e1, e2 = tip_errors(tips, tracked)
         order, segments = _order_and_segments(chosen)
         row = {"basis": chosen.name, "order": order, "segments": segments, "parameters": chosen.num_coefficients,

@@ -176,7 +176,7 @@ def backbones_figure(result, length_mm: float, out: Path, title: str = "", sampl
     from matplotlib.colors import Normalize
 
     s_mm = np.linspace(0.0, length_mm, samples)
-    in_base = np.linalg.inv(np.asarray(result.base_poses))[:, None] @ np.asarray(result.poses(s_mm))
+    in_base = np.linalg.inv(np.asarray(result.base_pose))[:, None] @ np.asarray(result.poses(s_mm))
     curves = in_base[..., :3, 3]  # (F, S, 3)
     solved = np.all(np.isfinite(curves), axis=(1, 2))
     figure = _new_figure(*size)

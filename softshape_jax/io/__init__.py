@@ -14,6 +14,7 @@ from ._dataset import (
 )
 from ._results import (
     RESULTS_FORMAT,
+    finite_list,
     results_document,
     tip_cells,
     write_json_atomically,
@@ -21,6 +22,7 @@ from ._results import (
     write_results_csv,
 )
 
-__all__ = ["DATASET_FORMAT", "RESULTS_FORMAT", "Dataset", "InputError", "View", "demo_folder", "load_dataset",
+__all__ = ["DATASET_FORMAT", "RESULTS_FORMAT", "Dataset", "InputError", "View", "demo_folder", "finite_list",
+           "load_dataset",
            "load_rig", "replaced_folder", "results_document", "save_dataset", "tip_cells", "write_json_atomically",
            "write_results", "write_results_csv"]

@@ -6,7 +6,7 @@ import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -21,7 +21,7 @@ BACKBONE_SAMPLES = 41
 """Backbone points written per frame, evenly spaced in arc length."""
 
 
-def _matrix(value: np.ndarray) -> list | None:
+def finite_list(value: Any) -> list | None:
     """A nested list, or None when any entry is not finite (an unsolved frame)."""
     value = np.asarray(value, dtype=np.float64)
     return value.tolist() if np.all(np.isfinite(value)) else None
@@ -55,7 +55,7 @@ def results_document(result: Result, frame_ids: Sequence[str], basis_name: str |
     backbone = np.asarray(result.poses(backbone_s)[..., :3, 3])
     # Host copies once: indexing the device arrays frame by frame dispatches an operation per entry.
     base_poses, coefficients, tip_poses, cost, rms_px, iterations, tip_covariance = (np.asarray(x) for x in (
-        result.base_poses, result.coefficients, result.tip_poses, result.cost, result.rms_px, result.iterations,
+        result.base_pose, result.coefficients, result.tip_pose, result.cost, result.rms_px, result.iterations,
         result.tip_covariance))
     converged, status_names = result.converged, result.status_names
     prior_determined = np.asarray(result.prior_determined)
@@ -64,16 +64,16 @@ def results_document(result: Result, frame_ids: Sequence[str], basis_name: str |
         solved = bool(np.all(np.isfinite(coefficients[k])))
         frames.append({
             "id": frame_id,
-            "coefficients": _matrix(coefficients[k]),
-            "tip_pose": _matrix(tip_poses[k]),
+            "coefficients": finite_list(coefficients[k]),
+            "tip_pose": finite_list(tip_poses[k]),
             "cost": _number(cost[k]),
             "rms_px": _number(rms_px[k]),
             "iterations": int(iterations[k]),
             "converged": bool(converged[k]),
             "status": status_names[k],
-            "tip_cov_mm2": _matrix(tip_covariance[k]),
+            "tip_cov_mm2": finite_list(tip_covariance[k]),
             "backbone_s_mm": backbone_s.tolist() if solved else None,
-            "backbone_mm": _matrix(backbone[k]) if solved else None,
+            "backbone_mm": finite_list(backbone[k]) if solved else None,
             **({"extraction": extraction[k]} if extraction is not None and extraction[k] is not None else {}),
             **({"prior_determined": True} if prior_determined[k] else {}),
         })

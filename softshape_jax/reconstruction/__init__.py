@@ -9,14 +9,11 @@ basis), :func:`solve_frames` (seeding, slotted solve and summary of one batch), 
 :func:`check_contour_cost` (a contour needs images or masks) and
 :func:`join_processes` (several processes or hosts as one runtime), with :func:`placed` and :func:`fetched`
 (a batch spread over the devices, and brought back from every process).
-The actuation inputs' prior: :func:`fit_prior` (from a dataset) or :func:`fit_input_prior` (from arrays), an
-:class:`InputPrior` that :func:`predict` turns into a Gaussian on a frame's coefficients, saved and read by
-:func:`save_prior` / :func:`load_prior` (``softshape-prior/1``); ``reconstruct(..., prior=)`` and
-``Tracker(..., prior=)`` use it.
+The actuation inputs' prior (the :mod:`~softshape_jax.prior` stage) fitted to a dataset's reconstruction:
+:func:`fit_prior`; ``reconstruct(..., prior=)`` and ``Tracker(..., prior=)`` use one.
 """
 
 from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
-from ._batching import fetched, final_solve, join_processes, placed, solve_batch, solve_in_slots
 from ._config import (
     COSTS,
     DEFAULT_CONTOUR_WEIGHT,
@@ -29,7 +26,6 @@ from ._config import (
     ReconstructConfig,
     configured,
 )
-from ._device import reconstruct_on_device
 from ._fit_prior import fit_prior
 from ._masks import (
     ViewCurve,
@@ -39,20 +35,6 @@ from ._masks import (
     transported_strains,
     triangulated,
     view_curves,
-)
-from ._memory import available_memory, check_memory, memory_estimate
-from ._prior import (
-    KERNELS,
-    PRIOR_FORMAT,
-    InputPrior,
-    check_prior,
-    fit_input_prior,
-    frame_inputs,
-    frame_priors,
-    load_prior,
-    predict,
-    predict_frames,
-    save_prior,
 )
 from ._problem import (
     Problem,
@@ -85,16 +67,17 @@ from ._seeding import (
 )
 from ._summary import FrameSummary, summarise, summarise_batch
 from ._tracking import Estimate, Tracker, reconstruct_sequence, track_step
+from .execution._batching import fetched, final_solve, join_processes, placed, solve_batch, solve_in_slots
+from .execution._device import reconstruct_on_device
+from .execution._memory import available_memory, check_memory, memory_estimate
 
 __all__ = ["COSTS", "DEFAULT_CONTOUR_WEIGHT", "DEFAULT_LOSS_SCALE_PX", "DEFAULT_MAX_RMS_PX", "DEFAULT_STRAIN_PRIOR",
-           "KERNELS", "MAX_STEPS", "MEMORY_FRACTION", "PRIOR_FORMAT", "BatchPolicy", "Estimate", "FrameSummary",
-           "InputPrior", "Problem", "ReconstructConfig", "Result", "Tracker", "ViewCurve",
-           "available_memory", "check_contour_cost", "check_memory", "check_prior", "checked_for_masks", "configured",
-           "constant_strain_grid", "curve_reports", "fetched", "fits_masks", "final_solve", "fit_input_prior",
-           "fit_prior", "frame_inputs", "frame_priors", "grid_minima", "grid_pixels", "grid_search", "join_processes",
-           "lift_matrix", "load_prior", "make_problem", "masked", "memory_estimate", "needed_extraction",
-           "objective_and_tip", "objective_residual", "placed", "predict", "predict_frames", "reconstruct",
-           "reconstruct_from_masks", "reconstruct_on_device", "reconstruct_sequence", "rig_grid_pixels", "save_prior",
-           "screen", "seeds", "solve_batch", "solve_frames", "solve_in_slots", "solved_minima", "solves_in_span",
-           "strain_prior_factor", "summarise", "summarise_batch", "track_step", "transported_strains", "triangulated",
-           "view_curves", "with_extraction"]
+           "MAX_STEPS", "MEMORY_FRACTION", "BatchPolicy", "Estimate", "FrameSummary", "Problem", "ReconstructConfig",
+           "Result", "Tracker", "ViewCurve", "available_memory", "check_contour_cost", "check_memory",
+           "checked_for_masks", "configured", "constant_strain_grid", "curve_reports", "fetched", "fits_masks",
+           "final_solve", "fit_prior", "grid_minima", "grid_pixels", "grid_search", "join_processes", "lift_matrix",
+           "make_problem", "masked", "memory_estimate", "needed_extraction", "objective_and_tip", "objective_residual",
+           "placed", "reconstruct", "reconstruct_from_masks", "reconstruct_on_device", "reconstruct_sequence",
+           "rig_grid_pixels", "screen", "seeds", "solve_batch", "solve_frames", "solve_in_slots", "solved_minima",
+           "solves_in_span", "strain_prior_factor", "summarise", "summarise_batch", "track_step", "transported_strains",
+           "triangulated", "view_curves", "with_extraction"]

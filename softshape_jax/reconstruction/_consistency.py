@@ -41,9 +41,9 @@ from scipy.stats import chi2
 from .._cache import jit
 from ..model import FrameData
 from ..solve import Solution
-from ._batching import rows, with_rows
 from ._problem import Problem, objective_residual
 from ._trimming import contour_misfits
+from .execution._batching import rows, with_rows
 
 CONSISTENT_QUANTILE = 0.99
 """The chi-square quantile (one degree of freedom) of the markers' cost rise that a combined fit may reach."""

@@ -1,5 +1,6 @@
 """The actuation inputs' prior from a dataset: its frames' inputs against their reconstructed coefficients (this
-package's reconstruction, or a results file of an earlier one), fitted by :func:`fit_input_prior`."""
+package's reconstruction, or a results file of an earlier one), fitted by
+:func:`~softshape_jax.prior.fit_input_prior`."""
 
 from __future__ import annotations
 
@@ -13,9 +14,9 @@ import numpy as np
 from .._errors import InputError
 from ..model import Basis
 from ..model import basis as make_basis
+from ..prior import DEFAULT_DEGREE, InputPrior, fit_input_prior
 from ..solve import converged as converged_codes
 from ._config import configured
-from ._prior import DEFAULT_DEGREE, InputPrior, fit_input_prior
 from ._reconstruct import reconstruct
 from ._result import Result
 

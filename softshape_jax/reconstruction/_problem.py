@@ -41,9 +41,9 @@ from ..model import (
     poses_single,
     prior_residuals,
 )
+from ..prior import frame_priors
 from ..solve import SolverOptions
 from ._config import ReconstructConfig
-from ._prior import frame_priors
 
 CONSTANT_GRID_POINTS = {1: 61, 2: 31, 3: 11}
 """Points per active strain of the constant-strain search grid, by the number of active strains (the grid has
@@ -262,8 +262,8 @@ def make_problem(
         outlines: per frame, the detected outline ``(K, 2)`` and which of its points lie on the image border
             ``(K,)``, or None (that frame has none); with several cameras, per frame one such entry per camera
             (or None for a frame no camera outlines); required when ``config.cost`` uses the contour.
-        prior: an :class:`InputPrior` (or its file) that gives every frame a Gaussian on its coefficients from
-            its actuation inputs, or None.
+        prior: an :class:`~softshape_jax.prior.InputPrior` (or its file) that gives every frame a Gaussian on its
+            coefficients from its actuation inputs, or None.
         inputs: with ``prior``, input name -> ``(F,)`` values (default: the dataset's ``inputs``).
     """
     arm, camera, markers, pixels, observed, base_pose = _frames_from(dataset, arm, camera, markers_s_mm,

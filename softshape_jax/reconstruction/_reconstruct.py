@@ -12,18 +12,18 @@ from tqdm.auto import tqdm
 from .._errors import InputError
 from ..model import Basis, FrameData
 from ..solve import Status, converged
-from ._ahead import Ahead, compile_ahead
-from ._batching import fetched, final_solve, padded, placed, rows, with_rows
 from ._config import BatchPolicy, ReconstructConfig, configured
 from ._consistency import held_to_markers
-from ._device import reconstruct_on_device, runs_on_device
 from ._masks import reconstruct_from_masks
-from ._memory import check_memory
 from ._problem import Problem, make_problem
 from ._result import Result
 from ._seeding import base_pose_groups, grid_minima, screen, seeds, solves_in_span
 from ._summary import FrameSummary, summarise_batch
 from ._trimming import contour_misfits, trimmed
+from .execution._ahead import Ahead, compile_ahead
+from .execution._batching import fetched, final_solve, padded, placed, rows, with_rows
+from .execution._device import reconstruct_on_device, runs_on_device
+from .execution._memory import check_memory
 
 
 def solve_frames(problem: Problem, frames: FrameData, *, max_iterations: int, loss: str, lifts: int,
@@ -183,8 +183,9 @@ def reconstruct(
         weights: ``(M,)`` marker weights, default ``0.1 + s_m / L``.
         outlines: per frame, a detected outline ``(K, 2)`` and which of its points lie on the image border
             ``(K,)``, or None; for ``cost="contour"`` or ``"markers+contour"`` (default: from the images).
-        prior: an :class:`InputPrior` or a ``softshape-prior/1`` file (:func:`fit_prior`): each frame's
-            coefficients get the Gaussian its actuation inputs predict (a frame lacking one is refused).
+        prior: an :class:`~softshape_jax.prior.InputPrior` or a ``softshape-prior/1`` file (:func:`fit_prior`):
+            each frame's coefficients get the Gaussian its actuation inputs predict (a frame lacking one is
+            refused).
         inputs: with ``prior``, input name -> ``(F,)`` values (default: the dataset's).
         **settings: fields of :class:`ReconstructConfig` to override (``loss="huber"``, ``steps=50``, ...).
 

@@ -22,7 +22,7 @@ class Result:
 
     Attributes:
         coefficients: ``(F, n)`` strain coefficients (NaN for frames not solved).
-        tip_poses: ``(F, 4, 4)`` camera-from-tip ``X(L)``.
+        tip_pose: ``(F, 4, 4)`` camera-from-tip ``X(L)``.
         cost: ``(F,)`` the minimised objective: weighted sum of squared pixel residuals (robust when a robust
             loss was used) plus the strain prior's tiny share.
         rms_px: ``(F,)`` unweighted RMS of the pixel distances over observed edges.
@@ -32,12 +32,12 @@ class Result:
         coefficient_covariance: ``(F, n, n)`` Gauss-Newton covariance of the coefficients.
         prior_determined: ``(F,)`` bool: frames the image alone leaves underdetermined and the actuation inputs'
             prior determines.
-        base_poses: ``(F, 4, 4)`` the base pose each frame was solved with.
+        base_pose: ``(F, 4, 4)`` the base pose each frame was solved with.
         model: the forward model at the markers (and the tip).
     """
 
     coefficients: jax.Array
-    tip_poses: jax.Array
+    tip_pose: jax.Array
     cost: jax.Array
     rms_px: jax.Array
     iterations: jax.Array
@@ -45,14 +45,24 @@ class Result:
     tip_covariance: jax.Array
     coefficient_covariance: jax.Array
     prior_determined: jax.Array
-    base_poses: jax.Array
+    base_pose: jax.Array
     model: ShapeModel
 
     @classmethod
     def from_summary(cls, summary: FrameSummary, base_poses, model: ShapeModel) -> Result:
         """A result from batched per-frame summaries ``(F, ...)``."""
         fields = {name: jnp.asarray(value) for name, value in summary._asdict().items()}
-        return cls(tip_poses=fields.pop("tip_pose"), base_poses=jnp.asarray(base_poses), model=model, **fields)
+        return cls(base_pose=jnp.asarray(base_poses), model=model, **fields)
+
+    @property
+    def tip_poses(self) -> jax.Array:
+        """:attr:`tip_pose` under its former name (kept for one release)."""
+        return self.tip_pose
+
+    @property
+    def base_poses(self) -> jax.Array:
+        """:attr:`base_pose` under its former name (kept for one release)."""
+        return self.base_pose
 
     @property
     def converged(self) -> np.ndarray:
@@ -69,7 +79,7 @@ class Result:
         solved)."""
         m = self.model
         model = make_model(m.arm, m.basis, m.camera, s_mm, integrator=m.integrator, steps=steps)
-        return _solved_poses(model, self.coefficients, self.base_poses)
+        return _solved_poses(model, self.coefficients, self.base_pose)
 
 
 @jit

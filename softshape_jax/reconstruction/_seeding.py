@@ -25,8 +25,8 @@ import numpy as np
 from .._cache import persistent_jit
 from ..model import FrameData, ShapeModel, compared, contour_pixels, edge_pixels, num_views, poses_single
 from ..solve import robust_loss
-from ._batching import fetched, placed, rows, solve_in_slots
 from ._problem import CONSTANT_GRID_POINTS, Problem
+from .execution._batching import fetched, placed, rows, solve_in_slots
 
 STAGE1_ITERATIONS = 3
 """Constant-strain steps from each grid minimum: stage 1 only seeds stage 2 (measured on three simulated

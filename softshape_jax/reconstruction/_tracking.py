@@ -13,17 +13,17 @@ from .._cache import baked_program, jit
 from .._errors import InputError
 from ..camera import Rig
 from ..model import MAX_OUTLINE_POINTS, Basis, CoefficientPrior, FrameData, Outline, num_views, outline_from_points
+from ..prior import InputPrior, as_prior, check_prior, predict
 from ..solve import Status, converged, levenberg_marquardt
-from ._ahead import in_worker
-from ._batching import rows
 from ._config import ReconstructConfig, configured
 from ._consistency import marker_cost, outline_rms, rise_bound
-from ._prior import InputPrior, as_prior, check_prior, predict
 from ._problem import Problem, in_precision, make_problem, masked, objective_and_tip
 from ._reconstruct import solve_frames
 from ._result import Result
 from ._summary import FrameSummary, summarise
 from ._trimming import contour_misfit, hidden
+from .execution._ahead import in_worker
+from .execution._batching import rows
 
 STEP_ITERATIONS = {"markers": 30, "markers+contour": 100}
 """A tracker step's Levenberg-Marquardt iterations at most (each solve of the step), by cost, unless the tracker
@@ -187,9 +187,9 @@ class Tracker:
     that are compiled when the tracker is built, so a jump costs one batch solve of one frame, not a compile; so
     is the step's own (in the worker thread, meanwhile), so the first step costs no compile either.
 
-    With ``prior`` (an :class:`InputPrior` or its file), every ``step`` takes the frame's actuation ``inputs`` too,
-    and the prior's Gaussian on the coefficients, predicted inside the compiled step, joins the frame's objective:
-    frames whose markers are occluded still track.
+    With ``prior`` (an :class:`~softshape_jax.prior.InputPrior` or its file), every ``step`` takes the frame's
+    actuation ``inputs`` too, and the prior's Gaussian on the coefficients, predicted inside the compiled step,
+    joins the frame's objective: frames whose markers are occluded still track.
 
     With ``cost="markers+contour"`` every ``step`` takes the frame's detected outline too (one per camera), and the
     outline adds to the markers' evidence as in :func:`reconstruct`, never overriding it (``_with_outline``); the

@@ -10,8 +10,8 @@ implicit function theorem (:class:`ImplicitAdjoint`).
 from .. import _float64  # noqa: F401  (before any JAX array: float64 throughout)
 from ._adjoint import HESSIANS, ImplicitAdjoint
 from ._lm import (
+    LeastSquaresProblem,
     LMState,
-    Problem,
     Solution,
     SolverOptions,
     init,
@@ -23,7 +23,9 @@ from ._lm import (
 from ._losses import LOSSES, check_loss, robust_loss
 from ._status import Status, converged, status_words
 
-__all__ = ["HESSIANS", "LOSSES", "ImplicitAdjoint", "LMState", "Problem", "Solution", "SolverOptions", "Status",
-           "check_loss", "converged", "init", "levenberg_marquardt", "levenberg_marquardt_batch",
-           "robust_loss", "status_words", "step",
-           "terminate"]
+Problem = LeastSquaresProblem
+""":class:`LeastSquaresProblem` under its former name (kept for one release; not exported)."""
+
+__all__ = ["HESSIANS", "LOSSES", "ImplicitAdjoint", "LMState", "LeastSquaresProblem", "Solution", "SolverOptions",
+           "Status", "check_loss", "converged", "init", "levenberg_marquardt", "levenberg_marquardt_batch",
+           "robust_loss", "status_words", "step", "terminate"]

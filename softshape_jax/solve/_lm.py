@@ -99,8 +99,9 @@ class Solution(NamedTuple):
     outputs_jacobian: jax.Array | None = None
 
 
-class Problem(NamedTuple):
-    """The static part of a solve: what :func:`init` and :func:`step` need besides the traced values.
+class LeastSquaresProblem(NamedTuple):
+    """The static part of a least-squares solve: what :func:`init` and :func:`step` need besides the traced
+    values (the reconstruction's :class:`~softshape_jax.reconstruction.Problem` is the objective's inputs).
 
     Attributes:
         residual_fn: ``(x (n,), data) -> (m,)``, or ``-> ((m,), (k,))`` with ``with_outputs``.
@@ -157,7 +158,7 @@ class LMState(NamedTuple):
     status: jax.Array
 
 
-def init(problem: Problem, x0: jax.Array, data: Any, options: SolverOptions) -> LMState:
+def init(problem: LeastSquaresProblem, x0: jax.Array, data: Any, options: SolverOptions) -> LMState:
     """The state whose first :func:`step` evaluates ``x0`` (trial step 0): one copy of the Jacobian in the program.
 
     Sizes come from a shape-only evaluation of the residual function (no traced Jacobian before the loop).
@@ -171,7 +172,7 @@ def init(problem: Problem, x0: jax.Array, data: Any, options: SolverOptions) -> 
                    jnp.zeros(2, dtype), jnp.asarray(False), jnp.asarray(-1), jnp.asarray(int(Status.RUNNING)))
 
 
-def step(problem: Problem, state: LMState, data: Any, options: SolverOptions,
+def step(problem: LeastSquaresProblem, state: LMState, data: Any, options: SolverOptions,
          max_iterations: jax.Array) -> LMState:
     """One iteration: evaluate ``x + step``, accept it if it lowers the cost, update the damping, test convergence,
     and solve for the next step. A problem that has stopped comes back unchanged."""
@@ -239,7 +240,7 @@ def step(problem: Problem, state: LMState, data: Any, options: SolverOptions,
     return jax.tree_util.tree_map(lambda old, upd: jnp.where(s.status == Status.RUNNING, upd, old), s, new)
 
 
-def _secant_update(problem: Problem, s: LMState, accepted: jax.Array, step: jax.Array, r_new: jax.Array,
+def _secant_update(problem: LeastSquaresProblem, s: LMState, accepted: jax.Array, step: jax.Array, r_new: jax.Array,
                    jac_new: jax.Array, actual: jax.Array) -> tuple[jax.Array, jax.Array]:
     """The structured secant estimate ``S ~ sum_i r_i Hess(r_i)`` after a step (Dennis, Gay and Welsch's NL2SOL
     update, sized by ``min(1, |s' y#| / |s' S s|)``), and whether the next step uses ``J'J + S`` (the model
@@ -296,7 +297,7 @@ def levenberg_marquardt(
         adjoint: how derivatives of the solution are taken (static): ``"implicit"`` (the exact Hessian),
             ``"gauss_newton"`` or an :class:`ImplicitAdjoint`. It costs nothing unless something is differentiated.
     """
-    problem = Problem(residual_fn, check_loss(loss), with_outputs)
+    problem = LeastSquaresProblem(residual_fn, check_loss(loss), with_outputs)
     options = SolverOptions() if options is None else options
     x0 = floating(x0)  # float64, or float32 where ``x0`` is (the float32 mode)
     options = SolverOptions(*(jnp.asarray(value, x0.dtype) for value in options))
@@ -327,7 +328,7 @@ def levenberg_marquardt_batch(
         data_axes: ``data``'s batch axes, as ``jax.vmap``'s ``in_axes`` (0: every leaf; None for a shared part).
         residual_fn, options, max_iterations, loss, with_outputs: as :func:`levenberg_marquardt`.
     """
-    problem = Problem(residual_fn, check_loss(loss), with_outputs)
+    problem = LeastSquaresProblem(residual_fn, check_loss(loss), with_outputs)
     x0 = floating(x0)
     options = SolverOptions(*(jnp.asarray(value, x0.dtype) for value in (options or SolverOptions())))
     max_iterations = jnp.asarray(max_iterations)
@@ -337,18 +338,19 @@ def levenberg_marquardt_batch(
     return _solution(problem, final)
 
 
-def _solution(problem: Problem, final: LMState) -> Solution:
+def _solution(problem: LeastSquaresProblem, final: LMState) -> Solution:
     outputs = (final.outputs, final.outputs_jacobian) if problem.with_outputs else (None, None)
     return Solution(final.x, final.cost, final.residuals, final.jacobian, final.iterations, final.status, *outputs)
 
 
-def _iterate(problem: Problem, x0, data, options: SolverOptions, max_iterations) -> Solution:
+def _iterate(problem: LeastSquaresProblem, x0, data, options: SolverOptions, max_iterations) -> Solution:
     final = lax.while_loop(lambda s: ~terminate(s), lambda s: step(problem, s, data, options, max_iterations),
                            init(problem, x0, data, options))
     return _solution(problem, final)
 
 
-def _solve_primal(problem: Problem, adjoint: ImplicitAdjoint, x0, data, options, max_iterations) -> Solution:
+def _solve_primal(problem: LeastSquaresProblem, adjoint: ImplicitAdjoint, x0, data, options,
+                  max_iterations) -> Solution:
     del adjoint
     return _iterate(problem, x0, data, options, max_iterations)
 
@@ -357,7 +359,7 @@ _solve = jax.custom_jvp(_solve_primal, nondiff_argnums=(0, 1))
 
 
 @_solve.defjvp
-def _solve_jvp(problem: Problem, adjoint: ImplicitAdjoint, primals, tangents):
+def _solve_jvp(problem: LeastSquaresProblem, adjoint: ImplicitAdjoint, primals, tangents):
     """The implicit function theorem (see ``_adjoint``): ``dx = -H^+ (dg/dtheta) dtheta`` with
     ``theta = (data, loss scale)``, then every output's tangent from one JVP of its evaluation at ``x*``."""
     x0, data, options, max_iterations = primals

@@ -16,7 +16,7 @@ import numpy as np
 
 from .._errors import InputError
 from ..extraction import ExtractConfig, extract_frame
-from ..io import Dataset, load_rig
+from ..io import Dataset, finite_list, load_rig
 from ..model import make_model, poses_single, silhouette
 from ..reconstruction import Tracker
 from ..solve import Status
@@ -39,7 +39,8 @@ class TrackedFrame(NamedTuple):
         status: the solver's status word, or one of ``STREAM_STATUSES``.
         tip_pose: ``(4, 4)`` camera-from-tip of the first camera (smoothed with a filter), NaN where none.
         coefficients: ``(n,)`` the strain coefficients (smoothed with a filter), NaN where none.
-        tip_cov_mm2: ``(3, 3)`` the tip position's covariance (the filter's with a filter), NaN where none.
+        tip_covariance: ``(3, 3)`` the tip position's covariance (mm^2; the filter's with a filter), NaN where
+            none: the line's ``tip_cov_mm2``.
         latency_ms: from the frame's capture (its read) to this estimate.
         markers_found: markers with both edges found, over every camera.
         recovered: the frame was solved from scratch after the warm start failed.
@@ -56,7 +57,7 @@ class TrackedFrame(NamedTuple):
     status: str
     tip_pose: np.ndarray
     coefficients: np.ndarray
-    tip_cov_mm2: np.ndarray
+    tip_covariance: np.ndarray
     latency_ms: float
     markers_found: int
     recovered: bool
@@ -75,13 +76,9 @@ class TrackedFrame(NamedTuple):
     def as_json(self) -> dict:
         """The frame as one JSON object (a line of ``softshape track``'s output): every attribute but the
         per-pixel ones (edges, outlines, envelope, images); None where a number is not finite."""
-        def listed(value):
-            value = np.asarray(value, np.float64)
-            return value.tolist() if np.all(np.isfinite(value)) else None
-
         return {"frame": self.frame, "time_s": round(self.time_s, 6), "status": self.status,
-                "converged": self.converged, "tip_pose": listed(self.tip_pose),
-                "coefficients": listed(self.coefficients), "tip_cov_mm2": listed(self.tip_cov_mm2),
+                "converged": self.converged, "tip_pose": finite_list(self.tip_pose),
+                "coefficients": finite_list(self.coefficients), "tip_cov_mm2": finite_list(self.tip_covariance),
                 "latency_ms": round(self.latency_ms, 3), "markers_found": self.markers_found,
                 "recovered": self.recovered, "smoothed": self.smoothed, **({"note": self.note} if self.note else {})}
 

@@ -7,13 +7,13 @@ import os
 
 import jax
 
-from .._errors import InputError
-from ..geometry import PieceGrid
-from ..model import FrameData, ShapeModel
-from ._config import MEMORY_FRACTION, ReconstructConfig
+from ..._errors import InputError
+from ...geometry import PieceGrid
+from ...model import FrameData, ShapeModel
+from .._config import MEMORY_FRACTION, ReconstructConfig
+from .._problem import Problem
+from .._seeding import COARSE_OUTLINE_STRIDE
 from ._device import runs_on_device, screened_problems
-from ._problem import Problem
-from ._seeding import COARSE_OUTLINE_STRIDE
 
 SOLVE_BYTES_PER_NODE = 280
 """Working memory of the target-basis solve per integration node and Jacobian column (the forward-mode Jacobian

@@ -14,13 +14,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._cache import persistent_jit
-from ..model import FrameData, num_views
-from ..solve import Solution, Status
-from ._batching import solve_batch
-from ._config import BatchPolicy
-from ._problem import Problem
-from ._seeding import (
+from ..._cache import persistent_jit
+from ...model import FrameData, num_views
+from ...solve import Solution, Status
+from .._config import BatchPolicy
+from .._problem import Problem
+from .._seeding import (
     SCREEN_ITERATIONS,
     STAGE1_ITERATIONS,
     candidates,
@@ -29,7 +28,8 @@ from ._seeding import (
     solves_in_span,
     stage1_frames,
 )
-from ._summary import FrameSummary, summarise_batch
+from .._summary import FrameSummary, summarise_batch
+from ._batching import solve_batch
 
 
 def runs_on_device(policy: BatchPolicy, frames: FrameData) -> bool:

@@ -14,11 +14,11 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
-from .._cache import persistent_jit
-from ..model import FrameData, ShapeModel
-from ..solve import Solution, SolverOptions, Status, levenberg_marquardt_batch
-from ._config import BatchPolicy
-from ._problem import Problem, objective_and_tip
+from ..._cache import persistent_jit
+from ...model import FrameData, ShapeModel
+from ...solve import Solution, SolverOptions, Status, levenberg_marquardt_batch
+from .._config import BatchPolicy
+from .._problem import Problem, objective_and_tip
 
 
 @persistent_jit(static_argnames=("loss",))

@@ -21,11 +21,11 @@ from typing import Any
 import jax
 import numpy as np
 
-from ..model import FrameData
+from ...model import FrameData
+from .._problem import Problem
+from .._seeding import candidates
+from .._summary import summarise_batch
 from ._batching import in_pool, placed, slot_of, solve_batch
-from ._problem import Problem
-from ._seeding import candidates
-from ._summary import summarise_batch
 
 _compiled_ahead: set = set()
 """Signatures whose programs this process has compiled ahead already (a warm call submits nothing)."""
