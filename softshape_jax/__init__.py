@@ -8,7 +8,8 @@ The pipeline, one subpackage per stage (each uses the earlier ones only through 
     geometry     integrate dX/ds = X [[hat(kappa), e1], [0, 0]] (PoE / Magnus / exact pwc)
     camera       project / unproject (OCamCalib, pinhole, Kannala-Brandt)
     solve        batched, differentiable Levenberg-Marquardt (implicit adjoint)
-    reconstruction  configuration, seeding, batching policy, summary, tracking ─▶ Result
+    prior        the actuation inputs' prior: a Gaussian on a frame's coefficients from its inputs
+    reconstruction  configuration, problem, seeding, batching policy, summary, tracking ─▶ Result
     video        a video file, image folder or live camera tracked frame by frame ─▶ JSON Lines, overlay video
     calibration  base pose, tracker transforms
     evaluation   Table II, figures

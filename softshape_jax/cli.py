@@ -478,8 +478,12 @@ def _cmd_track(args: argparse.Namespace) -> None:
         raise InputError("--smooth-acceleration sets the filter of --smooth: give --smooth too")
     frames = track(sources, rig, args.basis, config, masks=args.masks, smooth=smooth, fps=args.fps,
                    envelope=args.overlay_video is not None)
-    overlay = None if args.overlay_video is None else OverlayVideo(
-        args.overlay_video, sources[0].fps, [(view.camera.width, view.camera.height) for view in rig.views])
+    try:
+        overlay = None if args.overlay_video is None else OverlayVideo(
+            args.overlay_video, sources[0].fps, [(view.camera.width, view.camera.height) for view in rig.views])
+    except BaseException:
+        frames.close()
+        raise
     # (a kill by SIGTERM ends as Ctrl-C does: every line whole, the video closed)
     previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     stats = StreamStats()

@@ -17,7 +17,7 @@ from test_cli import _main
 
 from softshape_jax.extraction import extract
 from softshape_jax.io import InputError, load_dataset, load_rig
-from softshape_jax.reconstruction import Tracker, reconstruct
+from softshape_jax.reconstruction import Tracker, reconstruct, reconstruct_sequence
 from softshape_jax.simulation import truth_tip_poses
 from softshape_jax.solve import Status
 from softshape_jax.video import FrameSource, track
@@ -108,7 +108,8 @@ def test_masks_from_a_segmentation_function_or_a_mask_folder(stream, tmp_path):
 
 def test_two_cameras_track_from_one_source_each(simulated_rig, tmp_path):
     """A rig of two cameras around the base: each camera's images as a folder of its own, frames paired by index;
-    the tips are those of the batch reconstruction of the same images (both views' edges extracted)."""
+    the tips are those of the batch reconstruction of the same images (both views' edges extracted), with the
+    markers and with every camera's outline beside them."""
     source = simulated_rig(2, 3, cameras=2, pixel_noise=0.0, images=True, bend_psi=(0.0, 12.0))
     dataset = load_dataset(source)
     folders = []
@@ -118,12 +119,17 @@ def test_two_cameras_track_from_one_source_each(simulated_rig, tmp_path):
         for index, image in enumerate(view.images):
             shutil.copy(image, folder / f"{index}.jpg")
         folders.append(folder)
-    tracked = list(track(folders, source, "pwc2"))
-    batch = reconstruct(extract(dataset, replace=True).dataset, "pwc2")
-    assert [f.converged for f in tracked] == list(batch.converged) and batch.converged.all()
-    np.testing.assert_allclose([f.tip_pose[:3, 3] for f in tracked], np.asarray(batch.tip_pose)[:, :3, 3],
-                               atol=0.05)
+    found = extract(dataset, replace=True).dataset
+    for cost, atol in (("markers", 0.05), ("markers+contour", 0.1)):  # (each camera's outline beside its markers)
+        tracked = list(track(folders, source, "pwc2", cost=cost))
+        batch = reconstruct(found, "pwc2", cost=cost)
+        assert [f.converged for f in tracked] == list(batch.converged) and batch.converged.all(), cost
+        np.testing.assert_allclose([f.tip_pose[:3, 3] for f in tracked], np.asarray(batch.tip_pose)[:, :3, 3],
+                                   atol=atol)
     assert tracked[0].edges.shape == (2, dataset.num_markers, 2, 2)
+    steps = Tracker(dataset, "pwc2", cost="markers+contour")  # (no camera's outline: the markers alone)
+    edges = [np.where(np.asarray(v.observed[0])[..., None], np.asarray(v.observations[0]), np.nan) for v in found.views]
+    assert steps.step(np.stack(edges), outline=None).converged
 
 
 @pytest.fixture(scope="module")
@@ -168,6 +174,8 @@ def test_a_tracked_outline_cannot_override_the_markers(stream):
 def test_tracker_refusals_name_what_is_wrong(stream):
     with pytest.raises(InputError, match="the tracker fits the markers' edges"):
         Tracker(stream["dataset"], "pwc2", cost="centreline")
+    with pytest.raises(InputError, match="reconstruct_sequence fits the markers' edges"):
+        reconstruct_sequence(stream["dataset"], "pwc2", cost="markers+contour")
     tracker = Tracker(stream["dataset"], "pwc2", recover=False)
     with pytest.raises(InputError, match="needs cost='markers\\+contour'"):
         tracker.step(np.asarray(stream["dataset"].observations)[0], outline=(np.zeros((5, 2)), np.zeros(5, bool)))

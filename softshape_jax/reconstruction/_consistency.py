@@ -26,8 +26,8 @@ is not held, as its combined fit stays near its markers' wrong minimum). One cam
 is enough: where an arm folds over itself in a view, that mask's outline follows the outer edge, not the gap
 between the folded legs, so a right fit's silhouette there is an arm's width off, while a wrong minimum of the
 markers of several cameras would have to meet every camera's markers (measured in two views, 12 frames: the two
-folded frames, 0.05 mm off, have RMS 39.4 and 14.7 px in the folded view, 1.2 and 0.4 px in the other; judged on
-both views at once they were flagged). In one view, trimming far points before judging, or leaving out silhouette
+folded frames, 0.05 mm off, have RMS 39.4 and 14.7 px in the folded view, 1.2 and 0.4 px in the other: judging
+both views at once would flag them). In one view, trimming far points before judging, or leaving out silhouette
 points inside the arm's own projected band, reported both wrong frames above converged (measured), so neither is
 done.
 """

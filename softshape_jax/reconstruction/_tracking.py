@@ -12,7 +12,16 @@ import numpy as np
 from .._cache import baked_program, jit
 from .._errors import InputError
 from ..camera import Rig
-from ..model import MAX_OUTLINE_POINTS, Basis, CoefficientPrior, FrameData, Outline, num_views, outline_from_points
+from ..model import (
+    CAP_SAMPLES,
+    MAX_OUTLINE_POINTS,
+    Basis,
+    CoefficientPrior,
+    FrameData,
+    Outline,
+    num_views,
+    outline_from_points,
+)
 from ..prior import InputPrior, as_prior, check_prior, predict
 from ..solve import Status, converged, levenberg_marquardt
 from ._config import ReconstructConfig, configured
@@ -87,7 +96,7 @@ def _with_outline(problem: Problem, previous: jax.Array, frame: FrameData, max_i
     own, ``HIGH_RESIDUAL`` where the outline is far from it too. A frame without marker edges fits its outline
     alone (its width as the arm's) from ``previous``."""
     marked = jnp.any(frame.observed)
-    outline = frame.outline._replace(offset_free=jnp.broadcast_to(marked, frame.outline.offset_free.shape))
+    outline = _beside_markers(frame.outline, marked)
     frame = frame._replace(outline=outline)
     on_markers = frame._replace(outline=None)
     markers = _solved(problem, previous, on_markers, max_iterations, loss)
@@ -110,6 +119,15 @@ def _with_outline(problem: Problem, previous: jax.Array, frame: FrameData, max_i
     summary = summarise(problem, solution, frame, loss=loss)
     flagged = unexplained & converged(summary.status)
     return summary._replace(status=jnp.where(flagged, Status.HIGH_RESIDUAL, summary.status))
+
+
+def _beside_markers(outline: Outline, marked: jax.Array) -> Outline:
+    """A step's ``outline`` (built for a frame without markers) for a frame with marker edges (``marked``, a bool
+    that may be traced): its uniform offset left free and its tip's cap not compared, as :func:`make_problem`
+    builds it for such a frame."""
+    cap = jnp.arange(outline.kept.shape[-1]) >= outline.kept.shape[-1] - CAP_SAMPLES
+    return outline._replace(offset_free=jnp.broadcast_to(marked, jnp.shape(outline.offset_free)),
+                            kept=outline.kept & ~(cap & marked))
 
 
 def _raw_step(problem: Problem, template: FrameData, previous: jax.Array, pixels: jax.Array, outline: Any,
@@ -146,6 +164,10 @@ def reconstruct_sequence(dataset: Any, basis: str | Basis = "pwc2", config: Reco
     sequence is one compiled ``lax.scan``.
     """
     config, inputs = _split(config, settings)
+    if config.cost != "markers":
+        raise InputError(f"reconstruct_sequence fits the markers' edges; cost {config.cost!r} tracks frame by "
+                         f"frame with a Tracker (markers+contour) or fits recorded frames with reconstruct()",
+                         key="cost")
     problem, frames = make_problem(dataset, basis, config, **inputs)
     if initial is None:
         first = jax.tree_util.tree_map(lambda x: x[:1], frames)
@@ -272,12 +294,12 @@ class Tracker:
                 raise InputError("this tracker fits the markers alone: an outline needs cost='markers+contour'",
                                  key="outline")
             return None
-        per_view = list(outline) if self._views > 1 and outline is not None else [outline]
+        per_view = [None] * self._views if outline is None else list(outline) if self._views > 1 else [outline]
         if self._views > 1 and len(per_view) != self._views:
             raise InputError(f"with {self._views} cameras a step's outline is {self._views} outlines, one per "
                              f"camera (or None)", key="outline")
         made = [outline_from_points(*(o if o is not None else (None, None)), MAX_OUTLINE_POINTS,
-                                    np.sqrt(self.config.contour_weight), True) for o in per_view]
+                                    np.sqrt(self.config.contour_weight)) for o in per_view]
         stacked = jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *made) if self._views > 1 else made[0]
         return in_precision(stacked, self.config.dtype)
 
@@ -313,8 +335,7 @@ class Tracker:
         pixels, observed = masked(np.asarray(pixels, self.problem.dtype)[None])
         frame = self._frame._replace(pixels=pixels, observed=observed)
         if outline is not None:
-            offset_free = np.broadcast_to(observed.any(), np.shape(outline.offset_free))
-            outline = outline._replace(offset_free=offset_free)
+            outline = jax.tree_util.tree_map(np.asarray, _beside_markers(outline, observed.any()))
             frame = frame._replace(outline=jax.tree_util.tree_map(lambda x: np.asarray(x)[None], outline))
         if values is not None:
             gaussian = self._predict(self.prior, values)

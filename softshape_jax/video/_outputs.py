@@ -121,9 +121,10 @@ def tracked_to_file(frames: Iterator[TrackedFrame], path: str | Path, fmt: str =
     (:class:`LineWriter`) as it comes, counting it in ``stats`` (a new :class:`StreamStats` unless given: a caller
     that must report after Ctrl-C holds its own) and handing it to ``each``; the stream and the file are closed
     however it ends. Returns the frames (none unless ``keep``: a live stream need not be held) and the counts."""
-    writer, kept = LineWriter(path, fmt), []
+    writer, kept = None, []
     stats = StreamStats() if stats is None else stats
     try:
+        writer = LineWriter(path, fmt)
         for frame in frames:
             writer.write(frame)
             stats.add(frame)
@@ -133,7 +134,8 @@ def tracked_to_file(frames: Iterator[TrackedFrame], path: str | Path, fmt: str =
                 kept.append(frame)
     finally:
         frames.close()
-        writer.close()
+        if writer is not None:
+            writer.close()
     return kept, stats
 
 

@@ -69,6 +69,11 @@ class TrackedFrame(NamedTuple):
     note: str
 
     @property
+    def tip_cov_mm2(self) -> np.ndarray:
+        """:attr:`tip_covariance` under its former name (kept for one release)."""
+        return self.tip_covariance
+
+    @property
     def converged(self) -> bool:
         """A convergence test passed (the estimate is trustworthy)."""
         return self.status == "converged"
@@ -135,7 +140,7 @@ def track(sources: Any, rig: str | Path | Dataset, basis: Any = "pwc2", config: 
     except BaseException:
         _close(opened)
         raise
-    return _closing(opened, _tracked(dataset, tracker, opened[:len(views)], opened[len(views):] or mask_sources,
+    return _Stream(opened, _tracked(dataset, tracker, opened[:len(views)], opened[len(views):] or mask_sources,
                                      smooth, extract_config or ExtractConfig(), envelope))
 
 
@@ -144,12 +149,26 @@ def _close(sources: list[FrameSource]) -> None:
         source.close()
 
 
-def _closing(sources: list[FrameSource], frames: Iterator[TrackedFrame]) -> Iterator[TrackedFrame]:
-    """``frames``, with ``sources`` closed when they end, fail or are closed."""
-    try:
-        yield from frames
-    finally:
-        _close(sources)
+class _Stream:
+    """What :func:`track` returns: an iterator of its frames whose end, failure or :meth:`close` closes the
+    sources, whether it was started or not."""
+
+    def __init__(self, sources: list[FrameSource], frames: Iterator[TrackedFrame]):
+        self._sources, self._frames = sources, frames
+
+    def __iter__(self) -> _Stream:
+        return self
+
+    def __next__(self) -> TrackedFrame:
+        try:
+            return next(self._frames)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        self._frames.close()
+        _close(self._sources)
 
 
 def _tracked(dataset: Dataset, tracker: Tracker, sources: list[FrameSource], masks: Any,

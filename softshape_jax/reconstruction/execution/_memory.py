@@ -74,7 +74,7 @@ def check_memory(problem: Problem, frames: FrameData, config: ReconstructConfig)
     threads = config.batching.host_threads()
     if runs_on_device(config.batching, frames):
         slot, threads = screened_problems(chunk, config.lifts), 1
-    outline_points = 0 if frames.outline is None else frames.outline.points.shape[1]
+    outline_points = 0 if frames.outline is None else frames.outline.points.shape[-2]
     needed = memory_estimate(problem, chunk, slot, threads=threads, outline_points=outline_points)
     if config.memory_limit_gb is None:
         limit, which = MEMORY_FRACTION * available_memory(), f"{MEMORY_FRACTION:.0%} of the memory available"
