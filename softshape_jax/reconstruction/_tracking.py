@@ -202,12 +202,15 @@ class Tracker:
     program is kept on disk beside the compilation cache (``baked_program``): a tracker built in a later process
     loads it instead of tracing it.
 
-    ``max_iterations`` caps each solve of a step (default by cost: :data:`STEP_ITERATIONS`). With
-    ``recover=True`` a frame the warm start does not solve (the arm moved too far since the last frame, so
-    the step stops at its iteration cap, goes non-finite or ends at a poor fit) is solved again from scratch as
-    :func:`reconstruct` does (grid search and seeds), and its estimate has ``recovered=True``. The programs for
-    that are compiled when the tracker is built, so a jump costs one batch solve of one frame, not a compile; so
-    is the step's own (in the worker thread, meanwhile), so the first step costs no compile either.
+    ``max_iterations`` caps each solve of a step (default by cost: :data:`STEP_ITERATIONS`). With ``recover=True`` a
+    frame the warm start does not solve (the arm moved too far since the last frame, so the step stops at its
+    iteration cap, goes non-finite or ends at a poor fit) is solved again from scratch as :func:`reconstruct` does
+    (grid search and seeds), and its estimate has ``recovered=True``; with an outline, its markers are solved so and
+    the step runs again from their fit (an outline alone is not searched from scratch, which is
+    :func:`reconstruct`'s seeding from masks: measured on a 300-frame video, the first such search mid-stream,
+    compiling, halved the tracked rate). The programs for that are compiled when the tracker is built, so a jump
+    costs one batch solve of one frame, not a compile; so is the step's own (in the worker thread, meanwhile), so
+    the first step costs no compile either.
 
     With ``prior`` (an :class:`~softshape_jax.prior.InputPrior` or its file), every ``step`` takes the frame's
     actuation ``inputs`` too, and the prior's Gaussian on the coefficients, predicted inside the compiled step,
@@ -268,9 +271,8 @@ class Tracker:
         no_outline = template.outline
         compiled = in_worker(lambda: self._step.lower(self.coefficients, pixels, no_outline, self.prior,
                                                       self._no_inputs()).compile())
-        if recover:  # (compiled now; with an outline, for frames with markers: a recovery's usual case)
-            unseen = np.full(self._frame.pixels.shape[1:], 0.0 if outlines is not None else np.nan)
-            self._solve_from_scratch(unseen, no_outline, self._no_inputs())
+        if recover:  # (compiled now: the markers' recovery, which a frame with an outline starts from too)
+            self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan), self._no_inputs())
         compiled.exception()  # (a failure there is the first step's to raise, or not)
 
     def _no_inputs(self) -> np.ndarray | None:
@@ -324,19 +326,19 @@ class Tracker:
         status = int(summary.status)
         recovered = self._recover and not (converged(status) or status == Status.UNDERDETERMINED)
         if recovered:
-            summary = self._solve_from_scratch(pixels, outline, values)
-            status = int(summary.status)
-            if converged(status):
+            summary = self._solve_from_scratch(pixels, values)
+            if outline is not None and np.all(np.isfinite(summary.coefficients)):
+                # (the markers from scratch, then the step from their fit, as reconstruct() seeds the outline)
+                self.coefficients, summary = self._step(summary.coefficients, pixels, outline, self.prior, values)
+            elif converged(int(summary.status)):
                 self.coefficients = summary.coefficients
+            status = int(summary.status)
         return Estimate(*summary, converged=bool(converged(status)), recovered=recovered)
 
-    def _solve_from_scratch(self, pixels: np.ndarray, outline: Outline | None, values: np.ndarray | None
-                            ) -> FrameSummary:
+    def _solve_from_scratch(self, pixels: np.ndarray, values: np.ndarray | None) -> FrameSummary:
+        """The markers' edges ``pixels`` solved from scratch (grid search and seeds), with the prior's Gaussian."""
         pixels, observed = masked(np.asarray(pixels, self.problem.dtype)[None])
-        frame = self._frame._replace(pixels=pixels, observed=observed)
-        if outline is not None:
-            outline = jax.tree_util.tree_map(np.asarray, _beside_markers(outline, observed.any()))
-            frame = frame._replace(outline=jax.tree_util.tree_map(lambda x: np.asarray(x)[None], outline))
+        frame = self._frame._replace(pixels=pixels, observed=observed, outline=None)
         if values is not None:
             gaussian = self._predict(self.prior, values)
             frame = frame._replace(coefficient_prior=CoefficientPrior(*(np.asarray(x)[None] for x in gaussian)))
