@@ -470,8 +470,9 @@ def test_a_tracker_refuses_an_infinite_pixel(rig):
         Tracker(rig["dataset"], "pwc2", recover=False).step(pixels)
 
 
-def test_a_built_tracker_s_first_step_compiles_nothing(rig):
-    """The step's program is compiled while the tracker is built (a cap no other test uses: a new program)."""
+def test_a_built_tracker_s_steps_compile_nothing(rig):
+    """The step's program is compiled while the tracker is built (a cap no other test uses: a new program), for
+    the start it is built with and for every later step's (the previous step's output)."""
     import logging
 
     compiled = []
@@ -487,6 +488,7 @@ def test_a_built_tracker_s_first_step_compiles_nothing(rig):
     try:
         with jax.log_compiles():
             assert tracker.step(rig["pixels"][0]).converged
+            assert tracker.step(rig["pixels"][1]).converged
     finally:
         logger.removeHandler(recorder)
     assert compiled == []

@@ -465,7 +465,8 @@ def run_suite(config: BenchConfig = BenchConfig(), *, progress=print) -> BenchRu
             metrics.update(_masks(scratch / "tubes", min(config.repeats, 2)))
 
         if config.video:
-            progress(f"tracking a {VIDEO_FRAMES}-frame 1280 x 960 video end to end, then with smoothing")
+            progress(f"tracking a {VIDEO_FRAMES}-frame 1280 x 960 video end to end, then with smoothing and with "
+                     f"each frame's outline")
             metrics.update(_video(scratch / "video", config.basis))
 
         progress(f"peers (scipy on {min(config.scipy_frames, count)} frames, the JAX peers on {count})")

@@ -259,7 +259,10 @@ class Tracker:
         # (each step's pixels replace these: zeros keep the dataset's first frame out of the program's key)
         template = template._replace(pixels=jnp.zeros_like(template.pixels),
                                      observed=jnp.zeros_like(template.observed))
-        self.coefficients = jnp.asarray(np.zeros(n) if initial is None else initial, problem.dtype)
+        # (committed to the device, as every step's output is: the program compiled for an uncommitted start
+        # is another, measured compiling anew at the second step, 22-27 s with an outline)
+        self._device = jax.devices()[0]
+        self.coefficients = self._committed(np.zeros(n) if initial is None else initial)
         self._recover = recover
 
         if max_iterations is None:
@@ -274,6 +277,10 @@ class Tracker:
         if recover:  # (compiled now: the markers' recovery, which a frame with an outline starts from too)
             self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan), self._no_inputs())
         compiled.exception()  # (a failure there is the first step's to raise, or not)
+
+    def _committed(self, coefficients: Any) -> jax.Array:
+        """``coefficients`` in the problem's precision, committed to the step's device."""
+        return jax.device_put(jnp.asarray(coefficients, self.problem.dtype), self._device)
 
     def _no_inputs(self) -> np.ndarray | None:
         return None if self.prior is None else np.asarray(self.prior.input_mean)
@@ -322,14 +329,16 @@ class Tracker:
         pixels = pixels.reshape(-1, 2, 2)
         values = self._input_values(inputs)
         outline = self._outline(outline)
-        self.coefficients, summary = self._step(self.coefficients, pixels, outline, self.prior, values)
+        self.coefficients, summary = self._step(self._committed(self.coefficients), pixels, outline, self.prior,
+                                                values)
         status = int(summary.status)
         recovered = self._recover and not (converged(status) or status == Status.UNDERDETERMINED)
         if recovered:
             summary = self._solve_from_scratch(pixels, values)
             if outline is not None and np.all(np.isfinite(summary.coefficients)):
                 # (the markers from scratch, then the step from their fit, as reconstruct() seeds the outline)
-                self.coefficients, summary = self._step(summary.coefficients, pixels, outline, self.prior, values)
+                self.coefficients, summary = self._step(self._committed(summary.coefficients), pixels, outline,
+                                                        self.prior, values)
             elif converged(int(summary.status)):
                 self.coefficients = summary.coefficients
             status = int(summary.status)
