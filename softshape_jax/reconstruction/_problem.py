@@ -30,6 +30,7 @@ from ..model import (
     Arm,
     Basis,
     FrameData,
+    Outline,
     ShapeModel,
     basis,
     contour_s,
@@ -294,22 +295,16 @@ def make_problem(
         views = camera.num_views if several else 1
         if outlines is None or len(outlines) != count:
             raise InputError(f"cost {config.cost!r} needs an outline (or None) for each of the {count} frames")
-        # (several cameras: each frame's outlines are one per camera, or None where a camera has none)
-        per_view = [[None] * views if o is None else (list(o) if several else [o]) for o in outlines]
+        per_view = [camera_outlines(o, views, several) for o in outlines]
         if any(len(row) != views for row in per_view):
             raise InputError(f"with {views} cameras each frame's outlines are {views}, one per camera (or None)",
                              key="outlines")
         size = min(MAX_OUTLINE_POINTS, max([len(o[0]) for row in per_view for o in row if o is not None] + [3]))
         # Beside marker edges, which set the arm's depth, the outline's uniform offset is not read as its width.
         marked = np.any(observed, axis=(1, 2)) & (config.cost == "markers+contour")
-
-        def stacked(trees):
-            return jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *trees)
-
-        per_frame = [[outline_from_points(*(o if o is not None else (None, None)), size,
-                                          np.sqrt(config.contour_weight), bool(free)) for o in row]
+        per_frame = [frame_outline(row, size, np.sqrt(config.contour_weight), bool(free), several)
                      for row, free in zip(per_view, marked, strict=True)]
-        outline = stacked([stacked(row) if several else row[0] for row in per_frame])
+        outline = _stacked(per_frame)
         if config.cost == "contour":
             observed = np.zeros_like(observed)
     coefficient_prior = None
@@ -320,6 +315,26 @@ def make_problem(
     frames = FrameData(pixels, observed, np.broadcast_to(np.sqrt(weights), (count, weights.size)),
                        np.broadcast_to(base_pose, (count, 4, 4)), outline, coefficient_prior)
     return in_precision((problem, frames), config.dtype)
+
+
+def camera_outlines(outline: Any, views: int, several: bool) -> list:
+    """One frame's detected outline(s) as a list of one per camera: for a rig (``several``) the frame's entries
+    (None where a camera has none), or None for all ``views``; for one camera, ``[outline]``."""
+    if outline is None:
+        return [None] * views
+    return list(outline) if several else [outline]
+
+
+def frame_outline(per_view: list, size: int, sqrt_weight: float, offset_free: bool, several: bool) -> Outline:
+    """One frame's :class:`~softshape_jax.model.Outline` (numpy) from its :func:`camera_outlines`, each resampled to
+    ``size`` points; a rig's (``several``) stacked ``(V, ...)``."""
+    made = [outline_from_points(*(o if o is not None else (None, None)), size, sqrt_weight, offset_free)
+            for o in per_view]
+    return _stacked(made) if several else made[0]
+
+
+def _stacked(trees: list) -> Any:
+    return jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *trees)
 
 
 def in_precision(tree: Any, dtype: str) -> Any:

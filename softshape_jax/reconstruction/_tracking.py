@@ -20,13 +20,20 @@ from ..model import (
     FrameData,
     Outline,
     num_views,
-    outline_from_points,
 )
 from ..prior import InputPrior, as_prior, check_prior, predict
 from ..solve import Status, converged, levenberg_marquardt
 from ._config import ReconstructConfig, configured
 from ._consistency import marker_cost, outline_unexplained, rise_bound
-from ._problem import Problem, in_precision, make_problem, masked, objective_and_tip
+from ._problem import (
+    Problem,
+    camera_outlines,
+    frame_outline,
+    in_precision,
+    make_problem,
+    masked,
+    objective_and_tip,
+)
 from ._reconstruct import solve_frames
 from ._result import Result
 from ._summary import FrameSummary, summarise
@@ -303,14 +310,13 @@ class Tracker:
                 raise InputError("this tracker fits the markers alone: an outline needs cost='markers+contour'",
                                  key="outline")
             return None
-        per_view = [None] * self._views if outline is None else list(outline) if self._views > 1 else [outline]
-        if self._views > 1 and len(per_view) != self._views:
+        several = self._views > 1
+        per_view = camera_outlines(outline, self._views, several)
+        if len(per_view) != self._views:
             raise InputError(f"with {self._views} cameras a step's outline is {self._views} outlines, one per "
                              f"camera (or None)", key="outline")
-        made = [outline_from_points(*(o if o is not None else (None, None)), MAX_OUTLINE_POINTS,
-                                    np.sqrt(self.config.contour_weight)) for o in per_view]
-        stacked = jax.tree_util.tree_map(lambda *leaves: np.stack(leaves), *made) if self._views > 1 else made[0]
-        return in_precision(stacked, self.config.dtype)
+        made = frame_outline(per_view, MAX_OUTLINE_POINTS, np.sqrt(self.config.contour_weight), False, several)
+        return in_precision(made, self.config.dtype)
 
     def step(self, pixels: Any, inputs: Any = None, outline: Any = None) -> Estimate:
         """Solve one frame: ``pixels (M, 2, 2)`` (``(V, M, 2, 2)`` for a dataset's ``V`` cameras) with NaN for

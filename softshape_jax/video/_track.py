@@ -197,8 +197,8 @@ def _tracked(dataset: Dataset, tracker: Tracker, sources: list[FrameSource], mas
         frames, mask_frames = got[:len(views)], got[len(views):]
         index, time_s, captured = frames[0].index, frames[0].time_s, min(f.captured for f in frames)
         edges = np.full((len(views), len(markers), 2, 2), np.nan)
-        outlines, notes, problems = [], [], []
-        fitted = [None] * len(views)  # (each camera's outline, for the outline's cost)
+        notes, problems = [], []
+        fitted = [None] * len(views)  # (each camera's outline and its border flags, as the outline's cost takes)
         for v, (view, frame) in enumerate(zip(views, frames, strict=True)):
             label = f"{view.id}: " if several else ""
             size = (view.camera.width, view.camera.height)
@@ -214,10 +214,8 @@ def _tracked(dataset: Dataset, tracker: Tracker, sources: list[FrameSource], mas
             if problem is not None:
                 problems.append(problem[0])
                 notes.append(label + problem[1])
-                outlines.append(None)
                 continue
             found = extract_frame(image, mask, markers, arm, base_px[v], extract_config)
-            outlines.append(found.outline)
             fitted[v] = None if found.outline is None else (found.outline, found.border)
             if found.status != "ok":
                 problems.append("arm_not_found")
@@ -250,8 +248,8 @@ def _tracked(dataset: Dataset, tracker: Tracker, sources: list[FrameSource], mas
             drawn = np.stack([shape.envelope(coefficients) for shape in shapes])
         yield TrackedFrame(index, float(time_s), status, np.asarray(tip_pose, np.float64), coefficients,
                            np.asarray(covariance, np.float64), (time.perf_counter() - captured) * 1e3,
-                           markers_found, recovered, smoothed, edges, outlines, drawn, [f.image for f in frames],
-                           "; ".join(notes))
+                           markers_found, recovered, smoothed, edges, [None if f is None else f[0] for f in fitted],
+                           drawn, [f.image for f in frames], "; ".join(notes))
 
 
 def _wrong_size(picture: np.ndarray | None, name: str, size: tuple[int, int]) -> str | None:
