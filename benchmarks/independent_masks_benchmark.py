@@ -1,4 +1,4 @@
-"""Markers against markers+contour on masks this package did not render.
+"""Markers against markers+contour, and the masks alone, on masks this package did not render.
 
 The independent renderer of the tests (``tests/tube_rig.py``: closed-form arcs, ``cv2.projectPoints``, ray-cast
 masks) draws an arm as thick for its length as a soft arm (radius ``--radius`` mm, 190 mm, three sections of
@@ -9,7 +9,9 @@ dilation or erosion, once or twice), blurred (Gaussian, sigma 2 px, thresholded 
 ``cost="markers+contour"`` on every variant. Per variant and basis: how many frames each cost reports (converged),
 and how many of them within 5 mm of the true tip; the mean (and median) tip error over the frames both report; the
 mean tip error and the mean backbone error (every millimetre of arc) over the frames both report within 5 mm.
-Writes ``OUT/independent_masks.md`` and ``OUT/independent_masks.json``.
+Each variant's masks alone (``cost="contour"``, no marker): how many frames it reports, how many of them within
+5 mm and 10 mm or more off, their mean tip error, and how many lie within three standard deviations (the largest
+axis of the reported tip covariance). Writes ``OUT/independent_masks.md`` and ``OUT/independent_masks.json``.
 
     python benchmarks/independent_masks_benchmark.py --out bench-masks
 """
@@ -81,6 +83,22 @@ def _scores(markers, combined, truth: dict) -> dict:
     return row
 
 
+def reported_scores(tips: np.ndarray, covariances: np.ndarray, reported: np.ndarray, truth: np.ndarray) -> dict:
+    """How the frames a run reports (``reported (F,)``: converged) fare, from their tips ``(F, 3)`` and tip
+    covariances ``(F, 3, 3)`` against the true tips ``(F, 3)``: how many, how many within 5 mm and 10 mm or more
+    off, their mean and largest tip error, and how many lie within three standard deviations (the covariance's
+    largest axis)."""
+    errors = np.linalg.norm(tips - truth, axis=1)
+    sigma = np.sqrt(np.linalg.eigvalsh(np.nan_to_num(covariances))[:, -1].clip(0.0))
+    some = bool(reported.any())
+    return {"reported": int(reported.sum()), "frames": int(reported.size),
+            "reported_within_5mm": int(np.sum(reported & (errors < 5.0))),
+            "reported_10mm_or_more": int(np.sum(reported & (errors >= 10.0))),
+            "mean_mm": float(errors[reported].mean()) if some else None,
+            "max_mm": float(errors[reported].max()) if some else None,
+            "within_3_sigma": int(np.sum(reported & (errors <= 3.0 * sigma)))}
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="folder for the datasets and the report")
@@ -99,7 +117,7 @@ def main(argv=None) -> None:
                for name, (cap, change) in VARIANTS.items()}
     bases = args.bases.split(",")
     report, started = {"count": args.count, "seed": args.seed, "radius_mm": args.radius, "variants": {}}, time.time()
-    with tqdm(total=len(bases) * (2 + len(VARIANTS)), desc="fits") as bar:
+    with tqdm(total=len(bases) * (2 + 2 * len(VARIANTS)), desc="fits") as bar:
         markers = {}
         for basis in bases:
             for cap, source in sources.items():
@@ -109,7 +127,13 @@ def main(argv=None) -> None:
             dataset = load_dataset(folders[name])
             for basis in bases:
                 combined = reconstruct(dataset, basis, cost="markers+contour")
-                report["variants"].setdefault(name, {})[basis] = _scores(markers[basis, cap], combined, truth)
+                row = _scores(markers[basis, cap], combined, truth)
+                bar.update()
+                alone = reconstruct(dataset, basis, cost="contour")
+                row["contour"] = reported_scores(np.asarray(alone.tip_pose)[:, :3, 3],
+                                                 np.asarray(alone.tip_covariance), np.asarray(alone.converged),
+                                                 np.array([frame["tip_mm"] for frame in truth["frames"]]))
+                report["variants"].setdefault(name, {})[basis] = row
                 bar.update()
     report["seconds"] = time.time() - started
     (out / "independent_masks.json").write_text(json.dumps(report, indent=1))
@@ -125,6 +149,14 @@ def main(argv=None) -> None:
                          f"({row['frames_both']}) | {mm(m['median_mm'])} → {mm(c['median_mm'])} "
                          f"| {mm(m['mean_within_5mm'])} → {mm(c['mean_within_5mm'])} ({close}) "
                          f"| {mm(m['backbone_mean_within_5mm'])} → {mm(c['backbone_mean_within_5mm'])} |")
+    lines += ["", "Masks alone (`contour`, one camera, no marker):", "",
+              "| masks | basis | reported | within 5 mm | 10 mm or more | mean tip, reported (mm) | within 3 sigma |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, per_basis in report["variants"].items():
+        for basis, row in per_basis.items():
+            a = row["contour"]
+            lines.append(f"| {name} | `{basis}` | {a['reported']} | {a['reported_within_5mm']} "
+                         f"| {a['reported_10mm_or_more']} | {mm(a['mean_mm'])} | {a['within_3_sigma']} |")
     (out / "independent_masks.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -18,6 +18,7 @@ from softshape_jax.io import load_dataset
 from softshape_jax.model import CONTOUR_POINTS, FrameData, contour_residuals, outline_from_points
 from softshape_jax.reconstruction import (
     ReconstructConfig,
+    Tracker,
     make_problem,
     objective_residual,
     reconstruct,
@@ -193,6 +194,27 @@ def test_the_outline_never_overrides_the_markers(thick_arm, variant):
     assert good["markers+contour"] >= good["markers"], good
     wrong = {cost: int(np.sum(results[cost].converged & (errors[cost] >= 10.0))) for cost in results}
     assert wrong["markers+contour"] <= wrong["markers"], wrong
+
+
+@pytest.mark.slow
+def test_one_view_of_masks_alone_reports_only_shapes_that_cover_them(thick_arm):
+    """One camera, the thick arm's masks alone: the outline objective (model points to the mask's outline) has
+    minima that explain part of a mask and run off in depth (measured: 7 of 16 frames reported, every one 16-232 mm
+    off). Judged by whether the fit covers the mask's outline, and refitted both ways from the masks' seeds where
+    not, every frame reported is within 5 mm of the truth; a tracker of the same masks reports the same way."""
+    folder = thick_arm["flat"]
+    dataset = load_dataset(folder)
+    truth = np.array([frame["tip_mm"] for frame in json.loads((folder / "truth.json").read_text())["frames"]])
+    result = reconstruct(dataset, "pwc8", cost="contour")
+    errors = np.linalg.norm(np.asarray(result.tip_pose)[:, :3, 3] - truth, axis=1)
+    assert result.converged.sum() >= 6 and errors[result.converged].max() < 5.0, (result.status_names, errors)
+    assert set(result.status_names) <= {"converged", "outline_unexplained", "high_residual", "max_iterations"}
+    tracker = Tracker(dataset, "pwc8", cost="contour")
+    for k in range(4):
+        mask = cv2.imread(str(folder / "masks" / f"f{k:03d}_cam0.png"), cv2.IMREAD_GRAYSCALE)
+        estimate = tracker.step(masks=mask)
+        if estimate.converged:
+            assert np.linalg.norm(np.asarray(estimate.tip_pose)[:3, 3] - truth[k]) < 5.0, k
 
 
 @pytest.mark.slow

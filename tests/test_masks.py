@@ -18,7 +18,8 @@ import tube_rig
 import softshape_jax as ss
 from softshape_jax.camera import pinhole_from_opencv, rig_from_base_poses
 from softshape_jax.extraction import centre_line, largest_or_nearest_region
-from softshape_jax.reconstruction import transported_strains, triangulated
+from softshape_jax.io import InputError
+from softshape_jax.reconstruction import Tracker, transported_strains, triangulated
 from softshape_jax.solve import Status
 
 KNOTS = "pwc:75,130"
@@ -300,3 +301,52 @@ def test_a_mirror_image_in_depth_is_the_reflected_curve():
         else:  # (the knot lies between queries: the plane is the nearest query's, the strain steps at the knot)
             np.testing.assert_allclose(ours[s <= start], original[s <= start, :3, 3], atol=1e-6)
             assert np.abs(ours - expected).max() < 2.0
+
+
+@pytest.fixture(scope="module")
+def moving_line(tmp_path_factory):
+    """Sixteen two-view frames of one smooth motion of the independent renderer's tube, drawn as 40 px strokes."""
+    return tube_rig.write_tube_dataset(tmp_path_factory.mktemp("moving"), 16, kind="centreline", seed=11, motion=True)
+
+
+@pytest.mark.slow
+def test_a_tracked_motion_is_the_batch_reconstruction_of_its_masks(moving_line):
+    """``track`` with ``cost="centreline"`` on each camera's mask stream (the strokes as images and as masks): every
+    frame has the batch's status, and the frames both report converged the batch's tip to 0.05 mm, within 0.5 mm
+    of the truth on average; each of those after the first is solved from the previous frame's solution, without
+    a recovery from scratch."""
+    dataset = ss.load_dataset(moving_line)
+    truth = np.array([frame["tip_mm"] for frame in json.loads((moving_line / "truth.json").read_text())["frames"]])
+    batch = ss.reconstruct(dataset, KNOTS, cost="centreline")
+    streams = [str(moving_line / "masks" / f"*_{view.id}.png") for view in dataset.views]
+    tracked = list(ss.track(streams, dataset, KNOTS, cost="centreline", masks=streams))
+    assert [f.status for f in tracked] == batch.status_names
+    good = np.asarray(batch.converged)
+    assert good.sum() >= 10
+    tips = np.array([f.tip_pose[:3, 3] for f in tracked])
+    np.testing.assert_allclose(tips[good], np.asarray(batch.tip_pose)[good, :3, 3], atol=0.05)
+    assert np.linalg.norm(tips[good] - truth[good], axis=1).mean() <= 0.5
+    assert not any(f.recovered for f, ok in zip(tracked[1:], good[1:], strict=True) if ok)
+    assert all(f.markers_found == 0 and f.coefficients.shape == (6,) for f in tracked)
+
+
+@pytest.mark.slow
+def test_a_mask_tracker_takes_masks_and_refuses_what_it_cannot_use(moving_line):
+    """A centre-line tracker's step takes one mask per camera (None where a camera has none) and refuses marker
+    pixels, a mask of another size and a wrong number of masks; a prior is refused when it is built."""
+    dataset = ss.load_dataset(moving_line)
+    masks = [cv2.imread(str(moving_line / "masks" / f"f000_{view.id}.png"), cv2.IMREAD_GRAYSCALE)
+             for view in dataset.views]
+    with pytest.raises(InputError, match="tracks a rig's masks as they are"):
+        Tracker(dataset, KNOTS, cost="centreline", prior="prior.json")
+    tracker = Tracker(dataset, KNOTS, cost="centreline", recover=False)
+    with pytest.raises(InputError, match="fits masks alone"):
+        tracker.step(np.zeros((2, 1, 2, 2)))
+    with pytest.raises(InputError, match="one per camera"):
+        tracker.step(masks=masks[:1])
+    with pytest.raises(InputError, match="the camera 'cam1' is 2500 x 2500"):
+        tracker.step(masks=[masks[0], masks[1][:100]])
+    one_view = tracker.step(masks=[masks[0], None])
+    both = tracker.step(masks=masks)
+    assert both.converged and np.all(np.isfinite(one_view.tip_pose))
+    assert np.trace(np.asarray(both.tip_covariance)) < np.trace(np.asarray(one_view.tip_covariance))

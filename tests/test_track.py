@@ -172,13 +172,13 @@ def test_a_tracked_outline_cannot_override_the_markers(stream):
 
 
 def test_tracker_refusals_name_what_is_wrong(stream):
-    with pytest.raises(InputError, match="the tracker fits the markers' edges"):
-        Tracker(stream["dataset"], "pwc2", cost="centreline")
     with pytest.raises(InputError, match="reconstruct_sequence fits the markers' edges"):
         reconstruct_sequence(stream["dataset"], "pwc2", cost="markers+contour")
     tracker = Tracker(stream["dataset"], "pwc2", recover=False)
     with pytest.raises(InputError, match="needs cost='markers\\+contour'"):
         tracker.step(np.asarray(stream["dataset"].observations)[0], outline=(np.zeros((5, 2)), np.zeros(5, bool)))
+    with pytest.raises(InputError, match="fits marker edges: a step takes pixels"):
+        tracker.step(masks=np.zeros((10, 10), np.uint8))
 
 
 def test_the_header_only_rig_is_the_dataset_without_frames(stream):
@@ -221,8 +221,6 @@ def test_a_source_that_is_not_there_is_refused(tmp_path, source, message):
 
 
 def test_refusals_name_what_is_wrong(stream, tmp_path):
-    with pytest.raises(InputError, match="the tracker fits the markers' edges"):
-        track(stream["frames"], stream["rig"], "pwc2", cost="contour")
     with pytest.raises(InputError, match="2 sources for a rig of 1 camera"):
         next(track([stream["frames"], stream["frames"]], stream["rig"], "pwc2"))
     code, out, err = _main(["track", "--rig", stream["rig"]])

@@ -220,6 +220,24 @@ def tube_shapes(count: int, rng: np.random.Generator, accept=None, max_tries: in
     return out
 
 
+def tube_motion(count: int, rng: np.random.Generator, accept=None, frames_per_key: int = 8,
+                radius=RADIUS_PROFILE) -> np.ndarray:
+    """A smooth motion of ``count`` frames ``(count, 3, 3)`` through key shapes drawn by :func:`tube_shapes` (all
+    its kinds and bends), ``frames_per_key`` frames apart, the curvatures between them interpolated linearly; a key
+    is skipped where a frame on the way to it fails the keys' own checks."""
+    keys = math.ceil(count / frames_per_key) + 1
+    pool = list(tube_shapes(4 * keys, rng, accept, radius=radius))
+    out = [pool.pop(0)]
+    while len(out) < count:
+        if not pool:
+            raise RuntimeError("no key shape reachable from the last one")
+        key = pool.pop(0)
+        way = [out[-1] + (key - out[-1]) * k / frames_per_key for k in range(1, frames_per_key + 1)]
+        if all(not _touches_itself(w, radius=radius) and (accept is None or accept(w)) for w in way):
+            out.extend(way)
+    return np.asarray(out[:count])
+
+
 def bend_angle(kappas: np.ndarray) -> np.ndarray:
     """Total bend angle ``sum_i |kappa_i| l_i`` (rad) of curvature sets ``(..., 3, 3)``."""
     return (np.linalg.norm(np.asarray(kappas), axis=-1) * SECTION_LENGTHS_MM).sum(axis=-1)
@@ -561,7 +579,7 @@ def marker_edges(poses_cam: np.ndarray, radius_mm: np.ndarray, K: np.ndarray, di
 def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouette", seed: int = 0, cap: str = "round",
                        views: int = 2, cameras: Sequence[Camera] | None = None, thickness_px: int = 40,
                        supersample: int = 1, markers_s_mm: Sequence[float] = (LENGTH_MM,), radius=RADIUS_PROFILE,
-                       edge_noise_px: float | None = None) -> Path:
+                       edge_noise_px: float | None = None, motion: bool = False) -> Path:
     """Write a ``softshape-dataset/1`` folder of ``count`` mask-only frames and its ``truth.json``.
 
     Layout: ``dataset.json``, ``truth.json``, ``masks/f000_cam0.png``, ... With ``views=2`` the dataset has
@@ -592,6 +610,8 @@ def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouett
         radius: the tube's radius, a number or ``[s_mm, r_mm]`` knots (default ``RADIUS_PROFILE``; e.g. 7 mm
             for an arm as thick for its length as a soft arm).
         edge_noise_px: with a number, the frames have marker edges, that noisy.
+        motion: the frames are one smooth motion (:func:`tube_motion`; ``shape`` ``"motion"`` in the truth),
+            not independent shapes.
 
     Returns:
         The folder, as a ``Path``.
@@ -612,7 +632,7 @@ def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouett
                    for camera in cameras)
 
     rng = np.random.default_rng(seed)
-    shapes = tube_shapes(count, rng, accept, radius=radius)
+    shapes = (tube_motion if motion else tube_shapes)(count, rng, accept, radius=radius)
     truth_s = dense_s(TRUTH_STEP_MM)
     strain_s = np.linspace(0.0, LENGTH_MM, 57)
     markers = np.asarray(markers_s_mm, np.float64)
@@ -641,7 +661,7 @@ def write_tube_dataset(folder: str | Path, count: int, *, kind: str = "silhouett
         truth_poses = backbone(kappas, truth_s, first)
         section = np.searchsorted(np.asarray(SECTION_ENDS_MM[:-1]), strain_s, side="right")
         truth_frames.append({
-            "id": frame_id, "shape": SHAPE_KINDS[index % len(SHAPE_KINDS)],
+            "id": frame_id, "shape": "motion" if motion else SHAPE_KINDS[index % len(SHAPE_KINDS)],
             "bend_deg": float(np.degrees(bend_angle(kappas))), "kappas": kappas.tolist(),
             "section_ends_mm": list(SECTION_ENDS_MM),
             "backbone_s_mm": truth_s.tolist(), "backbone_mm": truth_poses[:, :3, 3].tolist(),

@@ -64,6 +64,7 @@ from ._config import ReconstructConfig
 from ._problem import constant_strain_grid, dataset_rig, lift_matrix, strain_prior_factor
 from ._result import Result
 from ._summary import FrameSummary
+from .execution._batching import with_rows
 
 MASK_SAMPLES = 48
 """Arc lengths (evenly over ``[0, L]``) at which the backbone is projected and compared with the centre lines."""
@@ -239,11 +240,19 @@ def _view_curve(dataset: Any, view, frame: int, outlines: bool) -> ViewCurve:
         raise InputError(f"{path.name} is {picture.shape[1]} x {picture.shape[0]}, the camera "
                          f"{view.id!r} is {view.camera.width} x {view.camera.height}", file=str(path),
                          frame=dataset.frame_ids[frame], key="mask" if path == mask_path else "image")
+    return picture_curve(picture, mask_path is not None, view.camera, view.base_pose, outlines)
+
+
+def picture_curve(picture: np.ndarray, is_mask: bool, camera: Any, base_pose: Any, outlines: bool = False
+                  ) -> ViewCurve:
+    """One view's :class:`ViewCurve` from its ``picture`` ``(H, W)`` uint8: a mask (``is_mask``: non-zero = arm)
+    or a grey image (the arm segmented from it), seen by ``camera`` (one camera) from the base at ``base_pose``
+    ``(4, 4)`` (or None); with ``outlines``, the region's outline too."""
     base_px = None
-    if view.base_pose is not None:
-        base_px = np.asarray(view.camera.project(np.asarray(view.base_pose)[:3, 3]), np.float64)
+    if base_pose is not None:
+        base_px = np.asarray(camera.project(np.asarray(base_pose)[:3, 3]), np.float64)
     others = 0
-    if mask_path is not None:
+    if is_mask:
         binary = (picture > 0).astype(np.uint8)
         region = largest_or_nearest_region(binary, base_px, MIN_REGION_PX)
         contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -251,7 +260,7 @@ def _view_curve(dataset: Any, view, frame: int, outlines: bool) -> ViewCurve:
     else:
         region = segment_arm(picture, base_px, MIN_REGION_PX)
     if region is None:
-        return ViewCurve(None, False, "the mask is empty" if mask_path is not None else "arm not found")
+        return ViewCurve(None, False, "the mask is empty" if is_mask else "arm not found")
     line = centre_line(region, base_px, CURVE_POINTS)
     if line is None:
         return ViewCurve(None, False, "no centre line")
@@ -410,6 +419,43 @@ def checked_for_masks(dataset: Any, config: ReconstructConfig) -> Any:
     return dataset_rig(dataset) if dataset.camera_id is not None else dataset.camera
 
 
+class CurveFit(NamedTuple):
+    """What fits a rig's masks (numpy and static parts, fixed per rig and basis): the ``model`` (its backbone at
+    ``MASK_SAMPLES`` arc lengths, every camera), the strain prior's rows ``(n, n)``, the ``camera`` (a
+    :class:`Rig` for several) and whether outlines (``closed``, ``cost="contour"``) or centre lines are fitted."""
+
+    model: Any
+    prior: np.ndarray
+    camera: Any
+    closed: bool
+
+
+def curve_fit(dataset: Any, basis_: str | Basis, config: ReconstructConfig, *, checked: bool = True) -> CurveFit:
+    """The :class:`CurveFit` of ``dataset``'s rig (arm, camera(s), base pose; its frames are not read) for
+    ``basis_`` (a name or :class:`Basis`), after :func:`checked_for_masks` refuses what it cannot use (``checked``;
+    else for judging fits only)."""
+    if checked:
+        camera = checked_for_masks(dataset, config)
+    else:
+        camera = dataset_rig(dataset) if dataset.camera_id is not None else dataset.camera
+    arm = dataset.arm
+    target = basis_ if isinstance(basis_, Basis) else basis(basis_, arm)
+    s = np.linspace(0.0, arm.length_mm, MASK_SAMPLES)
+    model = make_model(arm, target, camera, s, integrator=config.integrator, steps=config.steps)
+    prior = np.sqrt(config.strain_prior) * np.asarray(strain_prior_factor(target))
+    return CurveFit(model, prior, camera, config.cost == "contour")
+
+
+def curve_frames(fit: CurveFit, curves: list[list[ViewCurve]]) -> Curve:
+    """Every frame's views' curves ``curves`` as one :class:`Curve` ``(F, V, ...)``: the outlines resampled to
+    ``OUTLINE_POINTS`` (``fit.closed``), else the centre lines to ``CURVE_POINTS``."""
+    if fit.closed:
+        return _stacked([[outline_curve(*(c.outline or (None, None)), OUTLINE_POINTS, c.width_px) for c in row]
+                         for row in curves])
+    return _stacked([[curve_from_points(c.points, c.tip_on_border, CURVE_POINTS, c.width_px) for c in row]
+                     for row in curves])
+
+
 def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: ReconstructConfig,
                            curves: list[list[ViewCurve]] | None = None) -> Result:
     """Reconstruct every frame of ``dataset`` from its masks' centre lines, or (``config.cost == "contour"``)
@@ -421,55 +467,117 @@ def reconstruct_from_masks(dataset: Any, basis_: str | Basis, config: Reconstruc
         config: the settings (``cost``, ``strain_prior``, ``max_iterations``, solver tolerances).
         curves: every frame's :func:`view_curves` (default: found here; with outlines for the contour).
     """
-    camera = checked_for_masks(dataset, config)
-    closed = config.cost == "contour"
+    fit = curve_fit(dataset, basis_, config)
     if curves is None:
-        curves = view_curves(dataset, outlines=closed, progress=config.progress)
-    arm = dataset.arm
-    target = basis_ if isinstance(basis_, Basis) else basis(basis_, arm)
-    s = np.linspace(0.0, arm.length_mm, MASK_SAMPLES)
-    model = make_model(arm, target, camera, s, integrator=config.integrator, steps=config.steps)
-    prior = np.sqrt(config.strain_prior) * np.asarray(strain_prior_factor(target))
-    count = dataset.num_frames
-    base_poses = np.broadcast_to(np.asarray(dataset.base_pose, np.float64), (count, 4, 4))
-    if closed:
-        frames = _stacked([[outline_curve(*(c.outline or (None, None)), OUTLINE_POINTS, c.width_px) for c in row]
-                           for row in curves])
-    else:
-        frames = _stacked([[curve_from_points(c.points, c.tip_on_border, CURVE_POINTS, c.width_px) for c in row]
-                           for row in curves])
-    options = config.solver_options()
+        curves = view_curves(dataset, outlines=fit.closed, progress=config.progress)
+    base_poses = np.broadcast_to(np.asarray(dataset.base_pose, np.float64), (dataset.num_frames, 4, 4))
+    return Result.from_summary(fit_curves(fit, curves, base_poses, config)[0], base_poses, fit.model)
 
+
+def fit_curves(fit: CurveFit, curves: list[list[ViewCurve]], base_poses: np.ndarray, config: ReconstructConfig,
+               also: np.ndarray | None = None) -> tuple[FrameSummary, np.ndarray]:
+    """Every frame's views' ``curves`` fitted from the seeds of the module docstring (triangulated, constant
+    strains, mirror images as rivals), and from ``also (F, n)`` where given (a tracker's previous solution, the
+    last seed), from the base at ``base_poses (F, 4, 4)`` (the first camera's frame); returns the frames'
+    summaries ``(F, ...)`` (numpy), the mirror rivals' spread in the tip's covariance, and whether each frame's
+    chosen solution came from ``also`` ``(F,)``."""
+    model, camera, closed = fit.model, fit.camera, fit.closed
+    count = len(curves)
+    frames = curve_frames(fit, curves)
+    options = config.solver_options()
     pairs = np.array([sum(c.points is not None for c in row) >= 2 for row in curves])
     if pairs.all():
-        x0 = _triangulated_seeds(camera, curves, model, prior, base_poses, options)[:, None]
+        x0 = _triangulated_seeds(camera, curves, model, fit.prior, base_poses, options)[:, None]
     else:
-        x0 = _grid_seeds(arm, target, camera, curves, base_poses)
+        x0 = _grid_seeds(model.arm, model.basis, camera, curves, base_poses)
         if pairs.any():  # (frames that two views see: their triangulated seed first, the grid's beside it)
-            x0[pairs, 0] = _triangulated_seeds(camera, curves, model, prior, base_poses, options)[pairs]
+            x0[pairs, 0] = _triangulated_seeds(camera, curves, model, fit.prior, base_poses, options)[pairs]
+    if also is not None:
+        x0 = np.concatenate([x0, np.asarray(also, x0.dtype)[:, None]], axis=1)
 
-    def solved(x0: np.ndarray):  # every frame from each of its starts x0 (F, S, n): (F, S, ...) numpy
-        starts = x0.shape[1]
-        repeat = lambda tree: jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), starts, axis=0), tree)  # noqa: E731
-        solution = _solve(model, jnp.asarray(prior), repeat(frames), repeat(base_poses), jnp.asarray(
-            x0.reshape(-1, x0.shape[-1])), options, jnp.asarray(config.max_iterations), closed=closed)
-        return jax.tree_util.tree_map(lambda x: np.asarray(x).reshape(count, starts, *np.shape(x)[1:]), solution)
-
-    def cheapest(solution):
-        cost = np.where(np.isfinite(solution.cost), solution.cost, np.inf)
-        return cost, np.argmin(cost, axis=1)
+    def solved(x0: np.ndarray):
+        return _solved_from(fit, frames, base_poses, x0, config, config.max_iterations)
 
     solution = solved(x0)
-    cost, chosen = cheapest(solution)
+    cost, chosen = _cheapest(solution)
     best_solution = jax.tree_util.tree_map(lambda x: x[np.arange(count), chosen], solution)
     if not isinstance(camera, Rig):  # (one view: the chosen solution's mirror images in depth are rivals too)
         solution = jax.tree_util.tree_map(lambda a, b: np.concatenate([a, b], axis=1), solution,
                                           solved(_mirrored_seeds(model, best_solution.x, base_poses)))
-        cost, _ = cheapest(solution)
+        cost, _ = _cheapest(solution)
     summary = _summary(model, best_solution, frames, base_poses, config, closed)
     spread = _ambiguity(solution.outputs, cost, chosen)
-    summary = summary._replace(tip_covariance=summary.tip_covariance + spread)
-    return Result.from_summary(summary, base_poses, model)
+    from_also = np.full(count, False) if also is None else chosen == x0.shape[1] - 1
+    return summary._replace(tip_covariance=summary.tip_covariance + spread), from_also
+
+
+def refit_curves(fit: CurveFit, frames: Curve, base_poses: np.ndarray, x0: np.ndarray, config: ReconstructConfig,
+                 max_iterations: int) -> FrameSummary:
+    """Every frame's curves ``frames`` (:func:`curve_frames`) solved from one start each, ``x0 (F, n)`` (a tracker's
+    warm start), at most ``max_iterations``; their summaries ``(F, ...)`` as :func:`fit_curves` judges them,
+    without rivals (for several cameras, which leave no mirror image in depth)."""
+    solution = _solved_from(fit, frames, base_poses, np.asarray(x0)[:, None], config, max_iterations)
+    best = jax.tree_util.tree_map(lambda x: x[:, 0], solution)
+    return _summary(fit.model, best, frames, base_poses, config, fit.closed)
+
+
+def covered_or_refitted(fit: CurveFit, curves: list[list[ViewCurve]], base_poses: np.ndarray,
+                        summary: FrameSummary, config: ReconstructConfig, refit: bool = True) -> FrameSummary:
+    """One camera's ``cost="contour"`` fitted on the outline objective (``summary (F, ...)``, numpy), judged by its
+    masks' outlines ``curves`` (``fit.closed``).
+
+    That objective matches the model's outline points to the mask's outline, one way only: a shape that explains
+    part of the mask and runs off in depth is a minimum of it. So a converged frame whose fit leaves more than
+    ``UNEXPLAINED_SHARE`` of the mask's outline farther than the unexplained tolerance from its projected outline
+    (the data-to-model direction) has status ``OUTLINE_UNEXPLAINED``; such a frame, and any other that objective
+    leaves unconverged, is fitted both ways from the masks' seeds (:func:`fit_curves`) and takes that fit where it
+    is converged. The other direction is not judged: the arm's part behind its mount, which that objective trims,
+    has no outline to meet (measured on the real frame: 8 % of the model's outline, 3 % of the mask's). Refitting
+    (``refit``) needs the linear loss in float64 (:func:`refits_masks`); with other settings the frame is only
+    flagged.
+    """
+    status = np.asarray(summary.status)
+    frames = curve_frames(fit, curves)
+    _, to_model, *_ = _misfits(fit.model, frames, jnp.asarray(base_poses),
+                               jnp.asarray(np.nan_to_num(np.asarray(summary.coefficients, np.float64))), closed=True)
+    uncovered = converged(status) & np.any(np.asarray(to_model) > UNEXPLAINED_SHARE, axis=1)
+    summary = summary._replace(status=np.where(uncovered, Status.OUTLINE_UNEXPLAINED, status))
+    pictured = np.array([any(c.outline is not None for c in row) for row in curves])
+    again = np.flatnonzero(pictured & ~converged(np.asarray(summary.status)))
+    if again.size == 0 or not (refit and refits_masks(config)):
+        return summary
+    refitted, _ = fit_curves(fit, [curves[k] for k in again], base_poses[again], config)
+    took = again[converged(np.asarray(refitted.status))]
+    if took.size == 0:
+        return summary
+    chosen = jax.tree_util.tree_map(lambda x: np.asarray(x)[converged(np.asarray(refitted.status))], refitted)
+    return with_rows(summary, took, chosen)
+
+
+def refits_masks(config: ReconstructConfig) -> bool:
+    """Whether ``config`` solves the masks' two-sided fit (:func:`checked_for_masks`: the linear loss, float64)."""
+    return (config.loss, config.dtype) == ("linear", "float64")
+
+
+def _solved_from(fit: CurveFit, frames: Curve, base_poses: np.ndarray, x0: np.ndarray, config: ReconstructConfig,
+                 max_iterations: int) -> Any:
+    """Every frame's curves ``frames`` ``(F, ...)`` solved from each of its starts ``x0 (F, S, n)``: the solutions'
+    leaves ``(F, S, ...)`` (numpy)."""
+    count, starts = x0.shape[:2]
+
+    def repeat(tree):
+        return jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), starts, axis=0), tree)
+
+    solution = _solve(fit.model, jnp.asarray(fit.prior), repeat(frames), repeat(base_poses),
+                      jnp.asarray(x0.reshape(-1, x0.shape[-1])), config.solver_options(), jnp.asarray(max_iterations),
+                      closed=fit.closed)
+    return jax.tree_util.tree_map(lambda x: np.asarray(x).reshape(count, starts, *np.shape(x)[1:]), solution)
+
+
+def _cheapest(solution: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The solutions' costs ``(F, S)`` (inf where not finite) and each frame's cheapest ``(F,)``."""
+    cost = np.where(np.isfinite(solution.cost), solution.cost, np.inf)
+    return cost, np.argmin(cost, axis=1)
 
 
 def _ambiguity(tips: np.ndarray, cost: np.ndarray, chosen: np.ndarray) -> np.ndarray:

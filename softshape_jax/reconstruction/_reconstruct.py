@@ -14,7 +14,7 @@ from ..model import Basis, FrameData
 from ..solve import Status, converged
 from ._config import BatchPolicy, ReconstructConfig, configured
 from ._consistency import held_to_markers
-from ._masks import reconstruct_from_masks
+from ._masks import covered_or_refitted, curve_fit, reconstruct_from_masks, view_curves
 from ._problem import Problem, make_problem
 from ._result import Result
 from ._seeding import base_pose_groups, grid_minima, screen, seeds, solves_in_span
@@ -228,4 +228,10 @@ def reconstruct(
             pieces.append(jax.tree_util.tree_map(lambda x, s=start: x[: min(chunk, count - s)], fetched(out)))
             bar.update(min(chunk, count - start))
     summary = jax.tree_util.tree_map(lambda *parts: np.concatenate(parts), *pieces)
+    if config.cost == "contour" and hasattr(dataset, "views") and arm is None and camera is None:
+        # (one camera's masks: the fit judged by whether it covers their outlines)
+        fit = curve_fit(dataset, problem.model.basis, config, checked=False)
+        curves = view_curves(dataset, outlines=True, progress=config.progress)
+        base_poses = np.broadcast_to(np.asarray(frames.base_pose, np.float64), (count, 4, 4))
+        summary = covered_or_refitted(fit, curves, base_poses, summary, config)
     return Result.from_summary(summary, frames.base_pose, problem.model)

@@ -25,6 +25,8 @@ from ..prior import InputPrior, as_prior, check_prior, predict
 from ..solve import Status, converged, levenberg_marquardt
 from ._config import ReconstructConfig, configured
 from ._consistency import marker_cost, outline_unexplained, rise_bound
+from ._curve_tracking import CurveSteps
+from ._masks import ViewCurve, covered_or_refitted
 from ._problem import (
     Problem,
     camera_outlines,
@@ -34,14 +36,14 @@ from ._problem import (
     masked,
     objective_and_tip,
 )
-from ._reconstruct import solve_frames
+from ._reconstruct import fits_masks, solve_frames
 from ._result import Result
 from ._summary import FrameSummary, summarise
 from ._trimming import contour_misfit, hidden
 from .execution._ahead import in_worker
 from .execution._batching import rows
 
-STEP_ITERATIONS = {"markers": 30, "markers+contour": 100}
+STEP_ITERATIONS = {"markers": 30, "markers+contour": 100, "contour": 100, "centreline": 100}
 """A tracker step's Levenberg-Marquardt iterations at most (each solve of the step), by cost, unless the tracker
 is given its own. The outline's nearest-segment matching converges more slowly from a warm start (measured on
 ``softshape simulate --video``'s first 120 frames, ``pwc2``: median 6 iterations, 10 % beyond 50, 47 of 120 steps
@@ -212,39 +214,56 @@ class Tracker:
     ``max_iterations`` caps each solve of a step (default by cost: :data:`STEP_ITERATIONS`). With ``recover=True`` a
     frame the warm start does not solve (the arm moved too far since the last frame, so the step stops at its
     iteration cap, goes non-finite or ends at a poor fit) is solved again from scratch as :func:`reconstruct` does
-    (grid search and seeds), and its estimate has ``recovered=True``; with an outline, its markers are solved so and
-    the step runs again from their fit (an outline alone is not searched from scratch, which is
-    :func:`reconstruct`'s seeding from masks: measured on a 300-frame video, the first such search mid-stream,
-    compiling, halved the tracked rate). The programs for that are compiled when the tracker is built, so a jump
-    costs one batch solve of one frame, not a compile; so is the step's own (in the worker thread, meanwhile), so
-    the first step costs no compile either.
+    (grid search and seeds), and its estimate has ``recovered=True``; with an outline beside markers, its markers
+    are solved so and the step runs again from their fit (the outline is not searched from scratch there: measured
+    on a 300-frame video, the first such search mid-stream, compiling, halved the tracked rate). The programs for
+    that are compiled when the tracker is built, so a jump costs one batch solve of one frame, not a compile; so is
+    the step's own (in the worker thread, meanwhile), so the first step costs no compile either.
 
     With ``prior`` (an :class:`~softshape_jax.prior.InputPrior` or its file), every ``step`` takes the frame's
     actuation ``inputs`` too, and the prior's Gaussian on the coefficients, predicted inside the compiled step,
     joins the frame's objective: frames whose markers are occluded still track.
 
     With ``cost="markers+contour"`` every ``step`` takes the frame's detected outline too (one per camera), and the
-    outline adds to the markers' evidence as in :func:`reconstruct`, never overriding it (``_with_outline``); the
-    costs that fit masks alone (``contour``, ``centreline``) seed every frame from its masks, which is
-    :func:`reconstruct`'s work.
+    outline adds to the markers' evidence as in :func:`reconstruct`, never overriding it (``_with_outline``). The
+    costs that fit masks alone take each frame's ``masks`` (one per camera) instead of pixels and are fitted as
+    :func:`reconstruct` fits them: ``contour`` in one camera by the mask's outline on the objective above (recovered
+    by the outline's own search from scratch), judged by whether it covers the mask's outline and, where not,
+    refitted both ways from the mask's seeds (``covered_or_refitted``, whose programs are compiled when the tracker
+    is built too); ``centreline``, and ``contour`` in several cameras, by every view's centre line or outline
+    matched both ways (``_curve_tracking``: in several cameras the step from the previous solution, the recovery
+    from the masks' seeds; in one camera, whose mirror images in depth a warm start would keep, the masks' seeds
+    with the previous solution as one more seed).
     """
 
     def __init__(self, dataset: Any, basis: str | Basis = "pwc2", config: ReconstructConfig | None = None, *,
                  initial: Any = None, max_iterations: int | None = None, recover: bool = True, prior: Any = None,
                  **settings: Any):
         config, inputs = _split(config, settings)
-        if config.cost not in ("markers", "markers+contour"):
-            raise InputError(f"the tracker fits the markers' edges, with their outlines beside them "
-                             f"('markers+contour'); cost {config.cost!r} seeds each frame from its masks: "
-                             f"reconstruct() (softshape reconstruct) fits such frames", key="cost")
+        self.config = config
+        self._recover = recover
+        if max_iterations is None:
+            max_iterations = STEP_ITERATIONS[config.cost]
+        self._curves = self._judge = None
+        if config.cost in ("contour", "centreline") and not hasattr(dataset, "views"):
+            raise InputError(f"cost {config.cost!r} tracks a rig's masks: give the rig as a dataset "
+                             f"(softshape_jax.io.load_rig), not plain arrays", key="cost")
+        if fits_masks(dataset, config.cost):
+            if prior is not None or inputs:
+                raise InputError(f"cost {config.cost!r} tracks a rig's masks as they are: without a prior or "
+                                 f"overrides", key="cost")
+            self._curves = CurveSteps(dataset, basis, config, initial=initial, max_iterations=max_iterations,
+                                      recover=recover)
+            self.basis, self.prior = self._curves.fit.model.basis, None
+            return
         if not hasattr(dataset, "observations"):
             views = (inputs["camera"].num_views,) if isinstance(inputs.get("camera"), Rig) else ()
             dataset = np.full((1, *views, len(inputs["markers_s_mm"]), 2, 2), np.nan)
         count = len(dataset.frame_ids) if hasattr(dataset, "observations") else 1
-        outlines = [None] * count if config.cost == "markers+contour" else None
+        outlines = [None] * count if config.cost != "markers" else None
         self.problem, frames = make_problem(dataset, basis, config, outlines=outlines, **inputs)
-        self.config = config
         problem = self.problem
+        self.basis = problem.model.basis
         self._views = num_views(problem.model)
         if outlines is not None:  # (every step's outline is resampled to one size: one program)
             empty = self._outline([None] * self._views if self._views > 1 else None)
@@ -269,21 +288,34 @@ class Tracker:
         # (committed to the device, as every step's output is: the program compiled for an uncommitted start
         # is another, measured compiling anew at the second step, 22-27 s with an outline)
         self._device = jax.devices()[0]
-        self.coefficients = self._committed(np.zeros(n) if initial is None else initial)
-        self._recover = recover
+        self._coefficients = self._committed(np.zeros(n) if initial is None else initial)
 
-        if max_iterations is None:
-            max_iterations = STEP_ITERATIONS[config.cost]
         self._step = baked_program(_raw_step, (problem, template), max_iterations=max_iterations, loss=config.loss)
         self._predict = jit(predict)
         # The step's program is compiled now, in the worker thread, while the recovery's are compiled here.
         pixels = np.zeros(frames.pixels.shape[1:], problem.dtype)
         no_outline = template.outline
-        compiled = in_worker(lambda: self._step.lower(self.coefficients, pixels, no_outline, self.prior,
+        compiled = in_worker(lambda: self._step.lower(self._coefficients, pixels, no_outline, self.prior,
                                                       self._no_inputs()).compile())
-        if recover:  # (compiled now: the markers' recovery, which a frame with an outline starts from too)
-            self._solve_from_scratch(np.full(self._frame.pixels.shape[1:], np.nan), self._no_inputs())
+        if recover:  # (compiled now: the markers' recovery, which a frame with an outline starts from too; the
+            # outline's own search where the cost has no markers)
+            unseen = np.full(self._frame.pixels.shape[1:], np.nan)
+            self._solve_from_scratch(unseen, self._no_inputs(), no_outline if config.cost == "contour" else None)
+        if config.cost == "contour":  # (with the masks' fit that judges a step)
+            self._judge = CurveSteps(dataset, basis, config, recover=recover, judge_only=True)
         compiled.exception()  # (a failure there is the first step's to raise, or not)
+
+    @property
+    def coefficients(self) -> Any:
+        """``(n,)`` the last solution (the next step's start)."""
+        return self._curves.coefficients if self._curves is not None else self._coefficients
+
+    @coefficients.setter
+    def coefficients(self, value: Any) -> None:
+        if self._curves is not None:
+            self._curves.coefficients = np.asarray(value, np.float64).reshape(self._curves.coefficients.shape)
+        else:
+            self._coefficients = self._committed(value)
 
     def _committed(self, coefficients: Any) -> jax.Array:
         """``coefficients`` in the problem's precision, committed to the step's device."""
@@ -318,12 +350,32 @@ class Tracker:
         made = frame_outline(per_view, MAX_OUTLINE_POINTS, np.sqrt(self.config.contour_weight), False, several)
         return in_precision(made, self.config.dtype)
 
-    def step(self, pixels: Any, inputs: Any = None, outline: Any = None) -> Estimate:
+    def step(self, pixels: Any = None, inputs: Any = None, outline: Any = None, *, masks: Any = None) -> Estimate:
         """Solve one frame: ``pixels (M, 2, 2)`` (``(V, M, 2, 2)`` for a dataset's ``V`` cameras) with NaN for
         unseen edges, with a prior the frame's actuation ``inputs`` (name -> number, every input of the prior),
         and with ``cost="markers+contour"`` its detected ``outline``: the closed loop ``(K, 2)`` and which of its
         points lie on the image's border ``(K,)`` (as :meth:`~softshape_jax.extraction.Extraction.outlines`
-        gives them; one per camera, None where a camera has none), or None; returns its :class:`Estimate`."""
+        gives them; one per camera, None where a camera has none), or None; returns its :class:`Estimate`.
+
+        The costs that fit masks alone (``contour``, ``centreline``) take the frame's ``masks`` instead: one
+        ``(H, W)`` segmentation per camera (non-zero = arm; a single array for one camera), None where a camera
+        has none."""
+        masks_alone = self.config.cost in ("contour", "centreline")
+        if masks_alone and (pixels is not None or outline is not None):
+            raise InputError(f"cost {self.config.cost!r} fits masks alone: a step takes masks=, not pixels or an "
+                             f"outline", key="masks")
+        if not masks_alone and masks is not None:
+            raise InputError(f"cost {self.config.cost!r} fits marker edges: a step takes pixels (and an outline), "
+                             f"not masks", key="masks")
+        if self._curves is not None:
+            summary, recovered = self._curves.step(masks)
+            return Estimate(*summary, converged=bool(converged(int(summary.status))), recovered=recovered)
+        curve = None
+        if masks_alone:
+            curve = self._judge.curves(masks)[0]
+            pixels, outline = np.full(self._shape, np.nan), curve.outline
+        elif pixels is None:
+            raise InputError("Tracker.step needs the frame's marker pixels", key="pixels")
         pixels = np.asarray(pixels, self.problem.dtype)
         if pixels.shape != self._shape:
             axes = "camera, marker" if self._views > 1 else "marker"
@@ -335,25 +387,45 @@ class Tracker:
         pixels = pixels.reshape(-1, 2, 2)
         values = self._input_values(inputs)
         outline = self._outline(outline)
-        self.coefficients, summary = self._step(self._committed(self.coefficients), pixels, outline, self.prior,
-                                                values)
+        self._coefficients, summary = self._step(self._committed(self._coefficients), pixels, outline,
+                                                 self.prior, values)
         status = int(summary.status)
         recovered = self._recover and not (converged(status) or status == Status.UNDERDETERMINED)
         if recovered:
-            summary = self._solve_from_scratch(pixels, values)
-            if outline is not None and np.all(np.isfinite(summary.coefficients)):
-                # (the markers from scratch, then the step from their fit, as reconstruct() seeds the outline)
-                self.coefficients, summary = self._step(self._committed(summary.coefficients), pixels, outline,
-                                                        self.prior, values)
+            # (no markers: the outline's own search from scratch; else the markers', and with an outline the
+            # step again from their fit, as reconstruct() seeds the outline)
+            summary = self._solve_from_scratch(pixels, values, outline if masks_alone else None)
+            stepped = not masks_alone and outline is not None and np.all(np.isfinite(summary.coefficients))
+            if stepped:
+                self._coefficients, summary = self._step(self._committed(summary.coefficients), pixels, outline,
+                                                         self.prior, values)
             elif converged(int(summary.status)):
-                self.coefficients = summary.coefficients
+                self._coefficients = self._committed(summary.coefficients)
+            status = int(summary.status)
+        if curve is not None and curve.outline is not None:
+            summary, refitted = self._judged(summary, curve)
+            recovered |= refitted
             status = int(summary.status)
         return Estimate(*summary, converged=bool(converged(status)), recovered=recovered)
 
-    def _solve_from_scratch(self, pixels: np.ndarray, values: np.ndarray | None) -> FrameSummary:
-        """The markers' edges ``pixels`` solved from scratch (grid search and seeds), with the prior's Gaussian."""
+    def _judged(self, summary: FrameSummary, curve: ViewCurve) -> tuple[FrameSummary, bool]:
+        """One camera's contour step's ``summary`` judged by the mask's ``curve`` as :func:`reconstruct` judges it
+        (``covered_or_refitted``, refitted from the mask's seeds with ``recover``); whether it was refitted."""
+        given = FrameSummary(*(np.asarray(x)[None] for x in summary))
+        judged = covered_or_refitted(self._judge.fit, [[curve]], self._judge.base_pose, given, self.config,
+                                     refit=self._recover)
+        refitted = not np.array_equal(judged.coefficients, given.coefficients, equal_nan=True)
+        if refitted:
+            self._coefficients = self._committed(judged.coefficients[0])
+        return FrameSummary(*(jnp.asarray(x[0]) for x in judged)), refitted
+
+    def _solve_from_scratch(self, pixels: np.ndarray, values: np.ndarray | None,
+                            outline: Outline | None = None) -> FrameSummary:
+        """The markers' edges ``pixels`` (and an ``outline``, for a frame fitted by it alone) solved from scratch
+        (grid search and seeds), with the prior's Gaussian."""
         pixels, observed = masked(np.asarray(pixels, self.problem.dtype)[None])
-        frame = self._frame._replace(pixels=pixels, observed=observed, outline=None)
+        batch_outline = None if outline is None else jax.tree_util.tree_map(lambda x: np.asarray(x)[None], outline)
+        frame = self._frame._replace(pixels=pixels, observed=observed, outline=batch_outline)
         if values is not None:
             gaussian = self._predict(self.prior, values)
             frame = frame._replace(coefficient_prior=CoefficientPrior(*(np.asarray(x)[None] for x in gaussian)))

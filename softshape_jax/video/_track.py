@@ -10,12 +10,13 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._errors import InputError
-from ..extraction import ExtractConfig, extract_frame
+from ..extraction import ExtractConfig, extract_frame, segment_arm
 from ..io import Dataset, finite_list, load_rig
 from ..model import make_model, poses_single, silhouette
 from ..reconstruction import Tracker
@@ -103,8 +104,10 @@ def track(sources: Any, rig: str | Path | Dataset, basis: Any = "pwc2", config: 
         rig: a dataset (its frames are not used) or its file or folder, or the header-only form
             (:func:`~softshape_jax.io.load_rig`): arm, camera(s), markers, base pose(s).
         basis, config, settings: as :class:`~softshape_jax.reconstruction.Tracker` (``max_iterations``,
-            ``recover``, ``prior`` and :func:`reconstruct`'s settings); the cost ``markers`` or
-            ``markers+contour`` (each frame's outline, from its mask or image, beside its markers).
+            ``recover``, ``prior`` and :func:`reconstruct`'s settings); the cost ``markers``,
+            ``markers+contour`` (each frame's outline, from its mask or image, beside its markers), or one that
+            fits masks alone: ``contour``, ``centreline`` (each camera's mask, else the arm segmented from its
+            image, no markers looked for).
         masks: segmentation masks (non-zero = arm) paired with the frames by index: a source as ``sources`` (a
             mask video, folder or glob; one per camera), or a callable ``(image, camera) -> mask`` (e.g. a
             network), or None (the arm is segmented from the image).
@@ -114,8 +117,7 @@ def track(sources: Any, rig: str | Path | Dataset, basis: Any = "pwc2", config: 
         envelope: also give each estimate's silhouette pixels (``TrackedFrame.envelope``, for overlays).
 
     Raises:
-        InputError: a source that cannot be opened, a rig that breaks the dataset contract, a cost that fits masks
-            alone (``contour``, ``centreline``: :func:`reconstruct` seeds each frame from them), or sources that are
+        InputError: a source that cannot be opened, a rig that breaks the dataset contract, or sources that are
             not one per camera; a frame that is bad (dark, the wrong size, unreadable) is a frame's status, and
             the stream goes on.
     """
@@ -175,10 +177,11 @@ def _tracked(dataset: Dataset, tracker: Tracker, sources: list[FrameSource], mas
              smooth: bool | SmoothConfig, extract_config: ExtractConfig, with_envelope: bool
              ) -> Iterator[TrackedFrame]:
     with_outline = tracker.config.cost == "markers+contour"
+    masks_alone = tracker.config.cost in ("contour", "centreline")
     views = dataset.views
     arm, markers = dataset.arm, dataset.markers_s_mm
-    n = tracker.problem.model.basis.num_coefficients
-    shapes = [_ShapeOf(arm, tracker.problem.model.basis, view.camera, view.base_pose) for view in views]
+    n = tracker.basis.num_coefficients
+    shapes = [_ShapeOf(arm, tracker.basis, view.camera, view.base_pose) for view in views]
     for shape in shapes:  # (compiled before the first frame is read: its latency is the stream's)
         shape.tip(np.zeros(n), np.eye(n))
         if with_envelope:
@@ -199,6 +202,7 @@ def _tracked(dataset: Dataset, tracker: Tracker, sources: list[FrameSource], mas
         edges = np.full((len(views), len(markers), 2, 2), np.nan)
         notes, problems = [], []
         fitted = [None] * len(views)  # (each camera's outline and its border flags, as the outline's cost takes)
+        arms = [None] * len(views)  # (each camera's mask of the arm, for the costs that fit masks alone)
         for v, (view, frame) in enumerate(zip(views, frames, strict=True)):
             label = f"{view.id}: " if several else ""
             size = (view.camera.width, view.camera.height)
@@ -211,9 +215,15 @@ def _tracked(dataset: Dataset, tracker: Tracker, sources: list[FrameSource], mas
                 mask = masks(image, v) if callable(masks) else (mask_frames[v].image if mask_frames else None)
                 if (wrong := _wrong_size(mask, "mask", size)) is not None:
                     problem = "wrong_size", wrong
+            if problem is None and masks_alone:
+                arms[v] = _arm_mask(image, mask, base_px[v], extract_config)
+                if arms[v] is None:
+                    problem = "arm_not_found", "the mask is empty" if mask is not None else "arm not found"
             if problem is not None:
                 problems.append(problem[0])
                 notes.append(label + problem[1])
+                continue
+            if masks_alone:
                 continue
             found = extract_frame(image, mask, markers, arm, base_px[v], extract_config)
             fitted[v] = None if found.outline is None else (found.outline, found.border)
@@ -234,7 +244,10 @@ def _tracked(dataset: Dataset, tracker: Tracker, sources: list[FrameSource], mas
                 tip_pose, covariance = shapes[0].tip(coefficients, predicted[1])
         else:
             outline = (fitted if several else fitted[0]) if with_outline else None
-            estimate = tracker.step(edges if several else edges[0], outline=outline)
+            if masks_alone:
+                estimate = tracker.step(masks=arms if several else arms[0])
+            else:
+                estimate = tracker.step(edges if several else edges[0], outline=outline)
             status, recovered = Status(int(estimate.status)).word, estimate.recovered
             coefficients = np.asarray(estimate.coefficients, np.float64)
             tip_pose, covariance = np.asarray(estimate.tip_pose), np.asarray(estimate.tip_covariance)
@@ -250,6 +263,17 @@ def _tracked(dataset: Dataset, tracker: Tracker, sources: list[FrameSource], mas
                            np.asarray(covariance, np.float64), (time.perf_counter() - captured) * 1e3,
                            markers_found, recovered, smoothed, edges, [None if f is None else f[0] for f in fitted],
                            drawn, [f.image for f in frames], "; ".join(notes))
+
+
+def _arm_mask(image: np.ndarray, mask: np.ndarray | None, base_px: np.ndarray, config: ExtractConfig
+              ) -> np.ndarray | None:
+    """The arm's mask ``(H, W)`` in one camera: its given ``mask``, else the arm segmented from its ``image`` (as
+    the extraction finds it); None where there is no arm."""
+    if mask is not None:
+        return mask if np.any(mask) else None
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    region = segment_arm(grey, base_px, config.min_arm_px)
+    return None if region is None else region.full()
 
 
 def _wrong_size(picture: np.ndarray | None, name: str, size: tuple[int, int]) -> str | None:
