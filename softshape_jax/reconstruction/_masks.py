@@ -1,5 +1,6 @@
 """Marker-free reconstruction from masks, in one view or several: ``cost="centreline"``, and ``cost="contour"``
-in several views.
+in several views; one view's ``cost="contour"``, fitted on the outline objective (``_problem``), is judged here by
+whether it covers the mask's outline, and refitted both ways where not (:func:`covered_or_refitted`).
 
 Per frame and camera the mask (or, without one, the arm segmented from the image) gives an ordered centre line
 (:func:`~softshape_jax.extraction.centre_line`) and, for the contour, its outline; the solver fits the projected
