@@ -210,11 +210,15 @@ def test_one_view_of_masks_alone_reports_only_shapes_that_cover_them(thick_arm):
     assert result.converged.sum() >= 6 and errors[result.converged].max() < 5.0, (result.status_names, errors)
     assert set(result.status_names) <= {"converged", "outline_unexplained", "high_residual", "max_iterations"}
     tracker = Tracker(dataset, "pwc8", cost="contour")
+    tracked = []
     for k in range(4):
         mask = cv2.imread(str(folder / "masks" / f"f{k:03d}_cam0.png"), cv2.IMREAD_GRAYSCALE)
-        estimate = tracker.step(masks=mask)
+        tracked.append(tracker.step(masks=mask))
+    assert any(estimate.converged for estimate in tracked)
+    for k, estimate in enumerate(tracked):
         if estimate.converged:
             assert np.linalg.norm(np.asarray(estimate.tip_pose)[:3, 3] - truth[k]) < 5.0, k
+    assert Status(int(tracker.step(masks=None).status)) == Status.UNDERDETERMINED
 
 
 @pytest.mark.slow

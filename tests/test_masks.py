@@ -332,8 +332,9 @@ def test_a_tracked_motion_is_the_batch_reconstruction_of_its_masks(moving_line):
 
 @pytest.mark.slow
 def test_a_mask_tracker_takes_masks_and_refuses_what_it_cannot_use(moving_line):
-    """A centre-line tracker's step takes one mask per camera (None where a camera has none) and refuses marker
-    pixels, a mask of another size and a wrong number of masks; a prior is refused when it is built."""
+    """A centre-line tracker's step takes one mask per camera (None where a camera has none; none at all is an
+    underdetermined frame, solved from nothing, the last shape kept) and refuses marker pixels, a mask of another
+    size and a wrong number of masks; a prior is refused when it is built."""
     dataset = ss.load_dataset(moving_line)
     masks = [cv2.imread(str(moving_line / "masks" / f"f000_{view.id}.png"), cv2.IMREAD_GRAYSCALE)
              for view in dataset.views]
@@ -350,3 +351,6 @@ def test_a_mask_tracker_takes_masks_and_refuses_what_it_cannot_use(moving_line):
     both = tracker.step(masks=masks)
     assert both.converged and np.all(np.isfinite(one_view.tip_pose))
     assert np.trace(np.asarray(both.tip_covariance)) < np.trace(np.asarray(one_view.tip_covariance))
+    unseen = tracker.step(masks=[None, None])
+    assert Status(int(unseen.status)) == Status.UNDERDETERMINED and not unseen.recovered
+    np.testing.assert_array_equal(tracker.coefficients, both.coefficients)

@@ -29,7 +29,8 @@ class CurveSteps:
     reached) from scratch, from the masks' seeds. One camera barely sees depth: a shape and its mirror images in
     depth fit its masks alike, and a warm start that takes one of them keeps it (measured on a 24-frame motion of
     the independent renderer's strokes: mean tip error 39 mm, against 8.4 mm frame by frame), so there every frame
-    is fitted from the masks' seeds with the previous solution as one more seed, the cheapest kept.
+    is fitted from the masks' seeds with the previous solution as one more seed, the cheapest kept (``recover`` and
+    ``max_iterations`` do not apply there: every frame is searched, to ``config.max_iterations``).
 
     With ``judge_only`` it holds the fit that judges another objective's solutions by the masks (:meth:`curves`,
     :func:`~softshape_jax.reconstruction._masks.covered_or_refitted`), its recovery compiled as well.
@@ -46,11 +47,12 @@ class CurveSteps:
         self.coefficients = np.zeros(n) if initial is None else np.asarray(initial, np.float64).reshape(n)
         # Compiled now (the step, and the recovery with every view and with the first alone), so that no frame
         # of the stream waits for a compile: the straight arm's own projection stands in for a frame's curves.
-        straight = self._straight_curves()
         if judge_only:
             if recover and refits_masks(config):
-                fit_curves(self.fit, [straight], self.base_pose, config)
-        elif self.several:
+                fit_curves(self.fit, [self._straight_curves()], self.base_pose, config)
+            return
+        straight = self._straight_curves()
+        if self.several:
             self._refit(straight)
             if recover:
                 for row in (straight, [straight[0]] + [ViewCurve(None, False, "")] * (len(straight) - 1)):
@@ -65,9 +67,11 @@ class CurveSteps:
         pixels, visible = (np.asarray(x) for x in centre_line_pixels(model.camera, poses))
         loops, seen = (np.asarray(x) for x in outline_pixels(model, poses)) if self.fit.closed else (None, None)
         curves = []
-        for v in range(pixels.shape[0]):
-            outline = None if loops is None else (loops[v][seen[v]], np.zeros(int(seen[v].sum()), bool))
-            curves.append(ViewCurve(pixels[v][visible[v]], False, "", WARM_UP_WIDTH_PX, outline))
+        for v in range(pixels.shape[0]):  # (a view that sees too little of it has no curve, as a mask would give)
+            points = pixels[v][visible[v]] if visible[v].sum() >= 2 else None
+            outline = None if loops is None or seen[v].sum() < 3 else (loops[v][seen[v]],
+                                                                       np.zeros(int(seen[v].sum()), bool))
+            curves.append(ViewCurve(points, False, "", WARM_UP_WIDTH_PX, outline))
         return curves
 
     def curves(self, masks: Any) -> list[ViewCurve]:
@@ -89,6 +93,14 @@ class CurveSteps:
             row.append(picture_curve(mask, True, view.camera, view.base_pose, self.fit.closed))
         return row
 
+    def _unseen(self) -> FrameSummary:
+        """The summary of a frame no camera sees the arm in: ``UNDERDETERMINED``, NaN values."""
+        n = self.fit.model.basis.num_coefficients
+        return FrameSummary(coefficients=np.full(n, np.nan), tip_pose=np.full((4, 4), np.nan), cost=np.array(0.0),
+                            rms_px=np.array(np.nan), iterations=np.array(0), status=np.array(Status.UNDERDETERMINED),
+                            tip_covariance=np.full((3, 3), np.nan), coefficient_covariance=np.full((n, n), np.nan),
+                            prior_determined=np.array(False))
+
     def _refit(self, row: list[ViewCurve]) -> FrameSummary:
         return refit_curves(self.fit, curve_frames(self.fit, [row]), self.base_pose, self.coefficients[None],
                             self.config, self.max_iterations)
@@ -97,6 +109,8 @@ class CurveSteps:
         """One frame from its ``masks`` (:meth:`curves`): its summary (leaves without the frame axis) and whether
         it was solved from scratch (one camera: whether a seed of the masks, not the previous solution, won)."""
         row = self.curves(masks)
+        if all(c.points is None and c.outline is None for c in row):  # (nothing to fit: nothing solved)
+            return self._unseen(), False
         if self.several:
             summary = self._refit(row)
             status = int(summary.status[0])

@@ -264,7 +264,7 @@ def picture_curve(picture: np.ndarray, is_mask: bool, camera: Any, base_pose: An
         return ViewCurve(None, False, "the mask is empty" if is_mask else "arm not found")
     line = centre_line(region, base_px, CURVE_POINTS)
     if line is None:
-        return ViewCurve(None, False, "no centre line")
+        return ViewCurve(None, False, "no centre line", outline=region_outline(region) if outlines else None)
     notes = []
     if others > 0:
         chosen = "nearest the base" if base_px is not None else "largest"
@@ -405,12 +405,12 @@ def projected_coefficients(target: Basis, s: np.ndarray, strains: np.ndarray, kn
     return np.linalg.solve(design.T @ design + ridge * np.eye(design.shape[1]), design.T @ values[..., None])[..., 0]
 
 
-def checked_for_masks(dataset: Any, config: ReconstructConfig) -> Any:
+def checked_for_masks(dataset: Any, config: ReconstructConfig, *, settings: bool = True) -> Any:
     """The camera (a :class:`Rig` for several) that :func:`reconstruct_from_masks` fits ``dataset`` through,
-    after refusing (``InputError``) what it cannot use, before any mask is read: an unknown base pose, and
-    settings it does not solve with (a robust loss, float32)."""
+    after refusing (``InputError``) what it cannot use, before any mask is read: an unknown base pose, and (with
+    ``settings``) settings it does not solve with (a robust loss, float32)."""
     for name, default in (("loss", "linear"), ("dtype", "float64")):
-        if getattr(config, name) != default:
+        if settings and getattr(config, name) != default:
             raise InputError(f"cost {config.cost!r} from masks is solved with {name} {default!r}, not "
                              f"{getattr(config, name)!r}", key=name)
     if dataset.base_pose is None:
@@ -433,12 +433,9 @@ class CurveFit(NamedTuple):
 
 def curve_fit(dataset: Any, basis_: str | Basis, config: ReconstructConfig, *, checked: bool = True) -> CurveFit:
     """The :class:`CurveFit` of ``dataset``'s rig (arm, camera(s), base pose; its frames are not read) for
-    ``basis_`` (a name or :class:`Basis`), after :func:`checked_for_masks` refuses what it cannot use (``checked``;
-    else for judging fits only)."""
-    if checked:
-        camera = checked_for_masks(dataset, config)
-    else:
-        camera = dataset_rig(dataset) if dataset.camera_id is not None else dataset.camera
+    ``basis_`` (a name or :class:`Basis`), after :func:`checked_for_masks` refuses what it cannot use (without
+    ``checked``, the settings it does not solve with are let pass: for judging fits only)."""
+    camera = checked_for_masks(dataset, config, settings=checked)
     arm = dataset.arm
     target = basis_ if isinstance(basis_, Basis) else basis(basis_, arm)
     s = np.linspace(0.0, arm.length_mm, MASK_SAMPLES)
@@ -523,7 +520,8 @@ def refit_curves(fit: CurveFit, frames: Curve, base_poses: np.ndarray, x0: np.nd
 
 
 def covered_or_refitted(fit: CurveFit, curves: list[list[ViewCurve]], base_poses: np.ndarray,
-                        summary: FrameSummary, config: ReconstructConfig, refit: bool = True) -> FrameSummary:
+                        summary: FrameSummary, config: ReconstructConfig, refit: bool = True
+                        ) -> tuple[FrameSummary, np.ndarray]:
     """One camera's ``cost="contour"`` fitted on the outline objective (``summary (F, ...)``, numpy), judged by its
     masks' outlines ``curves`` (``fit.closed``).
 
@@ -535,7 +533,7 @@ def covered_or_refitted(fit: CurveFit, curves: list[list[ViewCurve]], base_poses
     is converged. The other direction is not judged: the arm's part behind its mount, which that objective trims,
     has no outline to meet (measured on the real frame: 8 % of the model's outline, 3 % of the mask's). Refitting
     (``refit``) needs the linear loss in float64 (:func:`refits_masks`); with other settings the frame is only
-    flagged.
+    flagged. Returns the judged summaries and which frames took the refit ``(F,)``.
     """
     status = np.asarray(summary.status)
     frames = curve_frames(fit, curves)
@@ -545,14 +543,14 @@ def covered_or_refitted(fit: CurveFit, curves: list[list[ViewCurve]], base_poses
     summary = summary._replace(status=np.where(uncovered, Status.OUTLINE_UNEXPLAINED, status))
     pictured = np.array([any(c.outline is not None for c in row) for row in curves])
     again = np.flatnonzero(pictured & ~converged(np.asarray(summary.status)))
+    took = np.zeros(len(curves), dtype=bool)
     if again.size == 0 or not (refit and refits_masks(config)):
-        return summary
+        return summary, took
     refitted, _ = fit_curves(fit, [curves[k] for k in again], base_poses[again], config)
-    took = again[converged(np.asarray(refitted.status))]
-    if took.size == 0:
-        return summary
-    chosen = jax.tree_util.tree_map(lambda x: np.asarray(x)[converged(np.asarray(refitted.status))], refitted)
-    return with_rows(summary, took, chosen)
+    good = converged(np.asarray(refitted.status))
+    took[again[good]] = True
+    chosen = jax.tree_util.tree_map(lambda x: np.asarray(x)[good], refitted)
+    return with_rows(summary, again[good], chosen), took
 
 
 def refits_masks(config: ReconstructConfig) -> bool:

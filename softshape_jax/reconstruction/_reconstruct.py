@@ -191,7 +191,10 @@ def reconstruct(
 
     ``cost="centreline"`` fits every camera's mask (or segmented image) by its centre line, both ways, seeded by
     triangulation across views (:func:`reconstruct_from_masks`), and so does ``cost="contour"`` with several
-    cameras, by the outline; the dataset is then taken as it is.
+    cameras, by the outline; the dataset is then taken as it is. ``cost="contour"`` in one camera fits the outline
+    objective, and (for a dataset whose arm and camera are not overridden) judges each frame by whether it covers
+    its mask's (or segmented image's) outline, refitting it both ways from the mask's seeds where not
+    (:func:`~softshape_jax.reconstruction._masks.covered_or_refitted`; the refit has no prior).
 
     Raises:
         InputError: more than ``MAX_STEPS`` steps, or a working memory estimated above the configuration's
@@ -233,5 +236,5 @@ def reconstruct(
         fit = curve_fit(dataset, problem.model.basis, config, checked=False)
         curves = view_curves(dataset, outlines=True, progress=config.progress)
         base_poses = np.broadcast_to(np.asarray(frames.base_pose, np.float64), (count, 4, 4))
-        summary = covered_or_refitted(fit, curves, base_poses, summary, config)
+        summary, _ = covered_or_refitted(fit, curves, base_poses, summary, config)
     return Result.from_summary(summary, frames.base_pose, problem.model)

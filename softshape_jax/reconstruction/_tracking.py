@@ -62,7 +62,9 @@ class Estimate(NamedTuple):
         coefficients, tip_pose, cost, rms_px, iterations, status, tip_covariance, coefficient_covariance,
             prior_determined: as :class:`FrameSummary`.
         converged: a convergence test passed.
-        recovered: the frame was solved from scratch after the warm start failed.
+        recovered: the frame was solved from scratch after the warm start failed (for the masks alone in one
+            camera: a seed of the masks, not the previous solution, gave the frame's fit, or its outline's fit was
+            refitted both ways).
     """
 
     coefficients: jax.Array
@@ -230,10 +232,11 @@ class Tracker:
     :func:`reconstruct` fits them: ``contour`` in one camera by the mask's outline on the objective above (recovered
     by the outline's own search from scratch), judged by whether it covers the mask's outline and, where not,
     refitted both ways from the mask's seeds (``covered_or_refitted``, whose programs are compiled when the tracker
-    is built too); ``centreline``, and ``contour`` in several cameras, by every view's centre line or outline
-    matched both ways (``_curve_tracking``: in several cameras the step from the previous solution, the recovery
-    from the masks' seeds; in one camera, whose mirror images in depth a warm start would keep, the masks' seeds
-    with the previous solution as one more seed).
+    is built, with ``recover``); ``centreline``, and ``contour`` in several cameras, by every view's centre line or
+    outline matched both ways (``_curve_tracking``: in several cameras the step from the previous solution, the
+    recovery from the masks' seeds; in one camera, whose mirror images in depth a warm start would keep, the masks'
+    seeds with the previous solution as one more seed, every frame: ``recover`` and ``max_iterations`` do not
+    apply).
     """
 
     def __init__(self, dataset: Any, basis: str | Basis = "pwc2", config: ReconstructConfig | None = None, *,
@@ -248,6 +251,10 @@ class Tracker:
         if config.cost in ("contour", "centreline") and not hasattr(dataset, "views"):
             raise InputError(f"cost {config.cost!r} tracks a rig's masks: give the rig as a dataset "
                              f"(softshape_jax.io.load_rig), not plain arrays", key="cost")
+        overridden = [name for name in ("arm", "camera", "markers_s_mm", "base_pose") if name in inputs]
+        if config.cost in ("contour", "centreline") and overridden:
+            raise InputError(f"cost {config.cost!r} tracks a rig's masks as the rig describes them: "
+                             f"{', '.join(overridden)} cannot be given with it (set them in the rig)", key="cost")
         if fits_masks(dataset, config.cost):
             if prior is not None or inputs:
                 raise InputError(f"cost {config.cost!r} tracks a rig's masks as they are: without a prior or "
@@ -302,7 +309,7 @@ class Tracker:
             unseen = np.full(self._frame.pixels.shape[1:], np.nan)
             self._solve_from_scratch(unseen, self._no_inputs(), no_outline if config.cost == "contour" else None)
         if config.cost == "contour":  # (with the masks' fit that judges a step)
-            self._judge = CurveSteps(dataset, basis, config, recover=recover, judge_only=True)
+            self._judge = CurveSteps(dataset, self.basis, config, recover=recover, judge_only=True)
         compiled.exception()  # (a failure there is the first step's to raise, or not)
 
     @property
@@ -387,8 +394,8 @@ class Tracker:
         pixels = pixels.reshape(-1, 2, 2)
         values = self._input_values(inputs)
         outline = self._outline(outline)
-        self._coefficients, summary = self._step(self._committed(self._coefficients), pixels, outline,
-                                                 self.prior, values)
+        previous = self._coefficients
+        self._coefficients, summary = self._step(self._committed(previous), pixels, outline, self.prior, values)
         status = int(summary.status)
         recovered = self._recover and not (converged(status) or status == Status.UNDERDETERMINED)
         if recovered:
@@ -403,21 +410,23 @@ class Tracker:
                 self._coefficients = self._committed(summary.coefficients)
             status = int(summary.status)
         if curve is not None and curve.outline is not None:
-            summary, refitted = self._judged(summary, curve)
+            summary, refitted = self._judged(summary, curve, previous)
             recovered |= refitted
             status = int(summary.status)
         return Estimate(*summary, converged=bool(converged(status)), recovered=recovered)
 
-    def _judged(self, summary: FrameSummary, curve: ViewCurve) -> tuple[FrameSummary, bool]:
+    def _judged(self, summary: FrameSummary, curve: ViewCurve, previous: jax.Array) -> tuple[FrameSummary, bool]:
         """One camera's contour step's ``summary`` judged by the mask's ``curve`` as :func:`reconstruct` judges it
-        (``covered_or_refitted``, refitted from the mask's seeds with ``recover``); whether it was refitted."""
+        (``covered_or_refitted``, refitted from the mask's seeds with ``recover``); whether it was refitted. A step
+        the judgement leaves unconverged hands on ``previous``, the step's start, as an unconverged step does."""
         given = FrameSummary(*(np.asarray(x)[None] for x in summary))
-        judged = covered_or_refitted(self._judge.fit, [[curve]], self._judge.base_pose, given, self.config,
-                                     refit=self._recover)
-        refitted = not np.array_equal(judged.coefficients, given.coefficients, equal_nan=True)
-        if refitted:
+        judged, took = covered_or_refitted(self._judge.fit, [[curve]], self._judge.base_pose, given, self.config,
+                                           refit=self._recover)
+        if took[0]:
             self._coefficients = self._committed(judged.coefficients[0])
-        return FrameSummary(*(jnp.asarray(x[0]) for x in judged)), refitted
+        elif not converged(int(judged.status[0])) and converged(int(given.status[0])):
+            self._coefficients = previous
+        return FrameSummary(*(jnp.asarray(x[0]) for x in judged)), bool(took[0])
 
     def _solve_from_scratch(self, pixels: np.ndarray, values: np.ndarray | None,
                             outline: Outline | None = None) -> FrameSummary:

@@ -47,7 +47,8 @@ class TrackedFrame(NamedTuple):
         recovered: the frame was solved from scratch after the warm start failed.
         smoothed: the estimate is the filter's (a converged frame filtered, or one predicted through a short gap).
         edges: ``(V, M, 2, 2)`` the marker edges found (NaN where not), per camera.
-        outlines: per camera, the arm's detected outline ``(K, 2)`` or None.
+        outlines: per camera, the arm's detected outline ``(K, 2)`` or None (None for the costs that fit masks
+            alone, whose tracker finds its own from each mask).
         envelope: ``(V, S, 2, 2)`` the estimate's left/right silhouette pixels along the arm, per camera, or None.
         images: per camera, the frame's decoded image (or None).
         note: what went wrong where it did (empty otherwise).
