@@ -13,7 +13,16 @@ from .._errors import InputError
 from ..model import centre_line_pixels, outline_pixels, poses_single
 from ..solve import Status, converged
 from ._config import ReconstructConfig
-from ._masks import ViewCurve, curve_fit, curve_frames, fit_curves, picture_curve, refit_curves, refits_masks
+from ._masks import (
+    ViewCurve,
+    curve_fit,
+    curve_frames,
+    fit_curves,
+    mirror_spread,
+    picture_curve,
+    refit_curves,
+    refits_masks,
+)
 from ._summary import FrameSummary
 
 WARM_UP_WIDTH_PX = 10.0
@@ -49,7 +58,10 @@ class CurveSteps:
         # of the stream waits for a compile: the straight arm's own projection stands in for a frame's curves.
         if judge_only:
             if recover and refits_masks(config):
-                fit_curves(self.fit, [self._straight_curves()], self.base_pose, config)
+                straight = self._straight_curves()
+                fit_curves(self.fit, [straight], self.base_pose, config)
+                mirror_spread(self.fit, curve_frames(self.fit, [straight]), self.base_pose, self.coefficients[None],
+                              np.zeros((1, 3)), config)
             return
         straight = self._straight_curves()
         if self.several:

@@ -530,7 +530,8 @@ def covered_or_refitted(fit: CurveFit, curves: list[list[ViewCurve]], base_poses
     ``UNEXPLAINED_SHARE`` of the mask's outline farther than the unexplained tolerance from its projected outline
     (the data-to-model direction) has status ``OUTLINE_UNEXPLAINED``; such a frame, and any other that objective
     leaves unconverged, is fitted both ways from the masks' seeds (:func:`fit_curves`) and takes that fit where it
-    is converged. The other direction is not judged: the arm's part behind its mount, which that objective trims,
+    is converged; a frame it keeps has its mirror images' spread in the tip's covariance (:func:`mirror_spread`).
+    The other direction is not judged: the arm's part behind its mount, which that objective trims,
     has no outline to meet (measured on the real frame: 8 % of the model's outline, 3 % of the mask's). Refitting
     (``refit``) needs the linear loss in float64 (:func:`refits_masks`); with other settings the frame is only
     flagged. Returns the judged summaries and which frames took the refit ``(F,)``.
@@ -544,13 +545,38 @@ def covered_or_refitted(fit: CurveFit, curves: list[list[ViewCurve]], base_poses
     pictured = np.array([any(c.outline is not None for c in row) for row in curves])
     again = np.flatnonzero(pictured & ~converged(np.asarray(summary.status)))
     took = np.zeros(len(curves), dtype=bool)
-    if again.size == 0 or not (refit and refits_masks(config)):
+    if not (refit and refits_masks(config)):
+        return summary, took
+    kept = np.flatnonzero(pictured & converged(np.asarray(summary.status)))
+    if kept.size:  # (a kept fit's mirror images in depth, fitted both ways, are its rivals, as fit_curves weighs)
+        spread = mirror_spread(fit, jax.tree_util.tree_map(lambda x: np.asarray(x)[kept], frames), base_poses[kept],
+                               np.asarray(summary.coefficients, np.float64)[kept],
+                               np.asarray(summary.tip_pose, np.float64)[kept, :3, 3], config)
+        covariance = np.array(summary.tip_covariance)
+        covariance[kept] += spread
+        summary = summary._replace(tip_covariance=covariance)
+    if again.size == 0:
         return summary, took
     refitted, _ = fit_curves(fit, [curves[k] for k in again], base_poses[again], config)
     good = converged(np.asarray(refitted.status))
     took[again[good]] = True
     chosen = jax.tree_util.tree_map(lambda x: np.asarray(x)[good], refitted)
     return with_rows(summary, again[good], chosen), took
+
+
+def mirror_spread(fit: CurveFit, frames: Curve, base_poses: np.ndarray, coefficients: np.ndarray, tips: np.ndarray,
+                  config: ReconstructConfig) -> np.ndarray:
+    """The tip's spread ``(F, 3, 3)`` over one camera's rivals of fits found on another objective: each fit
+    ``coefficients (F, n)`` (its tip ``tips (F, 3)``) solved both ways from itself (a cost to compare) and from its
+    mirror images in depth (:func:`_mirrored_seeds`), the rivals those within ``AMBIGUOUS_COST_RATIO`` of its
+    cost (:func:`_ambiguity`)."""
+    own = _solved_from(fit, frames, base_poses, coefficients[:, None], config, config.max_iterations)
+    rivals = _solved_from(fit, frames, base_poses, _mirrored_seeds(fit.model, coefficients, base_poses), config,
+                          config.max_iterations)
+    solution = jax.tree_util.tree_map(lambda a, b: np.concatenate([a, b], axis=1), own, rivals)
+    outputs = np.array(solution.outputs)
+    outputs[:, 0] = tips  # (the fit's own tip, not its two-sided refinement's)
+    return _ambiguity(outputs, _cheapest(solution)[0], np.zeros(len(tips), int))
 
 
 def refits_masks(config: ReconstructConfig) -> bool:
