@@ -493,15 +493,11 @@ def fit_curves(fit: CurveFit, curves: list[list[ViewCurve]], base_poses: np.ndar
     if also is not None:
         x0 = np.concatenate([x0, np.asarray(also, x0.dtype)[:, None]], axis=1)
 
-    def solved(x0: np.ndarray):
-        return _solved_from(fit, frames, base_poses, x0, config, config.max_iterations)
-
-    solution = solved(x0)
+    solution = _solved_from(fit, frames, base_poses, x0, config, config.max_iterations)
     cost, chosen = _cheapest(solution)
     best_solution = jax.tree_util.tree_map(lambda x: x[np.arange(count), chosen], solution)
     if not isinstance(camera, Rig):  # (one view: the chosen solution's mirror images in depth are rivals too)
-        solution = jax.tree_util.tree_map(lambda a, b: np.concatenate([a, b], axis=1), solution,
-                                          solved(_mirrored_seeds(model, best_solution.x, base_poses)))
+        solution = _with_mirrors(fit, frames, base_poses, solution, best_solution.x, config)
         cost, _ = _cheapest(solution)
     summary = _summary(model, best_solution, frames, base_poses, config, closed)
     spread = _ambiguity(solution.outputs, cost, chosen)
@@ -571,12 +567,19 @@ def mirror_spread(fit: CurveFit, frames: Curve, base_poses: np.ndarray, coeffici
     mirror images in depth (:func:`_mirrored_seeds`), the rivals those within ``AMBIGUOUS_COST_RATIO`` of its
     cost (:func:`_ambiguity`)."""
     own = _solved_from(fit, frames, base_poses, coefficients[:, None], config, config.max_iterations)
-    rivals = _solved_from(fit, frames, base_poses, _mirrored_seeds(fit.model, coefficients, base_poses), config,
-                          config.max_iterations)
-    solution = jax.tree_util.tree_map(lambda a, b: np.concatenate([a, b], axis=1), own, rivals)
+    solution = _with_mirrors(fit, frames, base_poses, own, coefficients, config)
     outputs = np.array(solution.outputs)
     outputs[:, 0] = tips  # (the fit's own tip, not its two-sided refinement's)
     return _ambiguity(outputs, _cheapest(solution)[0], np.zeros(len(tips), int))
+
+
+def _with_mirrors(fit: CurveFit, frames: Curve, base_poses: np.ndarray, solution: Any, coefficients: np.ndarray,
+                  config: ReconstructConfig) -> Any:
+    """``solution`` ``(F, S, ...)`` with the solutions from ``coefficients (F, n)``'s mirror images in depth
+    (:func:`_mirrored_seeds`) after its own: ``(F, S + 1 + K, ...)``."""
+    mirrors = _solved_from(fit, frames, base_poses, _mirrored_seeds(fit.model, coefficients, base_poses), config,
+                           config.max_iterations)
+    return jax.tree_util.tree_map(lambda a, b: np.concatenate([a, b], axis=1), solution, mirrors)
 
 
 def refits_masks(config: ReconstructConfig) -> bool:
